@@ -1,0 +1,146 @@
+"""Per-pixel front-to-back compositing of features, depth and alpha (gsplat 1.5.3 semantics).
+
+Threads are laid out so that one CUDA block of ``tile_size**2`` threads is one tile of one image
+and one channel chunk: every thread of a block walks the same depth-sorted Gaussian list, so the
+per-Gaussian loads are shared through the cache. Features are processed in chunks of ``CH``
+channels held in registers (a compile-time vector length); images with more channels run several
+chunks side by side in the same launch. Depth (``depth_mode`` 1: accumulated, 2: expected, i.e.
+divided by alpha) is composited by the chunk-0 thread only, together with alpha and the index of
+the last contributing intersection that the backward pass starts from.
+
+Kernels are generated per ``CH`` by :func:`composite_kernels` and cached; only the variants in use
+are compiled.
+"""
+
+import functools
+
+import warp as wp
+
+ALPHA_THRESHOLD = wp.constant(1.0 / 255.0)
+T_EPS = wp.constant(1e-4)
+MAX_ALPHA = wp.constant(0.999)
+ED_EPS = wp.constant(1e-10)
+
+# Channel-chunk widths with a compiled variant: exact for D <= 4, padded above.
+CHUNK_SIZES = (1, 2, 3, 4, 8, 16, 32, 64)
+
+
+def chunk_size_for(channels: int, max_chunk: int = 32) -> int:
+    """Smallest compiled chunk width that holds ``channels``, capped at ``max_chunk``."""
+    for ch in CHUNK_SIZES:
+        if ch >= channels or ch >= max_chunk:
+            return ch
+    return CHUNK_SIZES[-1]
+
+
+@wp.func
+def pixel_of(tid: int, tile_size: int, tile_width: int, n_tiles: int, n_chunks: int) -> wp.vec4i:
+    """(image, tile, chunk, pixel-in-tile) of a thread; tiles are the slowest-moving index."""
+    tile_px = tile_size * tile_size
+    local = tid % tile_px
+    rest = tid // tile_px
+    chunk = rest % n_chunks
+    rest = rest // n_chunks
+    tile = rest % n_tiles
+    image = rest // n_tiles
+    return wp.vec4i(image, tile, chunk, local)
+
+
+@functools.cache
+def composite_kernels(CH: int):
+    """Forward (and backward) compositing kernels for a channel chunk of width ``CH``."""
+    vec_t = wp.types.vector(length=CH, dtype=wp.float32)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def composite_fwd(
+        means2d: wp.array(dtype=wp.vec2),  # [G] projected means, flat over images
+        conics: wp.array(dtype=wp.vec3),  # [G]
+        opacities: wp.array(dtype=float),  # [G]
+        colors: wp.array2d(dtype=vec_t),  # [rows, n_chunks] feature chunks
+        color_mode: int,  # 0: row = g, 1: row = g % n_mod, 2: row = color_rows[g]
+        n_mod: int,
+        color_rows: wp.array(dtype=wp.int64),
+        depths: wp.array(dtype=float),  # [G], read when depth_mode > 0
+        backgrounds: wp.array2d(dtype=vec_t),  # [I, n_chunks], read when has_bg
+        has_bg: int,
+        tile_offsets: wp.array(dtype=wp.int32),  # [I * n_tiles]
+        flatten_ids: wp.array(dtype=wp.int32),  # [n_isects]
+        n_isects: int,
+        width: int,
+        height: int,
+        tile_size: int,
+        tile_width: int,
+        n_tiles: int,
+        n_chunks: int,
+        n_feat: int,  # feature channels written (<= n_chunks * CH)
+        out_stride: int,  # channels per pixel in `render` (n_feat, + 1 with depth)
+        depth_mode: int,  # 0: none, 1: D, 2: ED; depth goes to channel n_feat
+        tid_offset: int,  # lets the CPU path split one launch over threads
+        render: wp.array(dtype=float),  # [I * H * W * out_stride]
+        alphas: wp.array(dtype=float),  # [I * H * W]
+        last_ids: wp.array(dtype=wp.int32),  # [I * H * W]
+    ):
+        tid = wp.tid() + tid_offset
+        loc = pixel_of(tid, tile_size, tile_width, n_tiles, n_chunks)
+        image = loc[0]
+        tile = loc[1]
+        chunk = loc[2]
+        i = (tile // tile_width) * tile_size + loc[3] // tile_size
+        j = (tile % tile_width) * tile_size + loc[3] % tile_size
+        if i >= height or j >= width:
+            return
+        px = float(j) + 0.5
+        py = float(i) + 0.5
+        flat_tile = image * n_tiles + tile
+        start = int(tile_offsets[flat_tile])
+        end = n_isects
+        if flat_tile + 1 < tile_offsets.shape[0]:
+            end = int(tile_offsets[flat_tile + 1])
+
+        acc = vec_t()
+        depth_acc = float(0.0)
+        T = float(1.0)
+        last = int(-1)
+        for k in range(start, end):
+            g = int(flatten_ids[k])
+            xy = means2d[g]
+            co = conics[g]
+            dx = xy[0] - px
+            dy = xy[1] - py
+            sigma = 0.5 * (co[0] * dx * dx + co[2] * dy * dy) + co[1] * dx * dy
+            alpha = wp.min(MAX_ALPHA, opacities[g] * wp.exp(-sigma))
+            if sigma < 0.0 or alpha < ALPHA_THRESHOLD:
+                continue
+            next_T = T * (1.0 - alpha)
+            if next_T <= T_EPS:
+                break
+            vis = alpha * T
+            if n_feat > 0:
+                row = g
+                if color_mode == 1:
+                    row = g % n_mod
+                elif color_mode == 2:
+                    row = int(color_rows[g])
+                acc = acc + vis * colors[row, chunk]
+            if depth_mode > 0:
+                depth_acc = depth_acc + vis * depths[g]
+            last = k
+            T = next_T
+
+        pix = (image * height + i) * width + j
+        if has_bg == 1:
+            acc = acc + T * backgrounds[image, chunk]
+        base = pix * out_stride + chunk * CH
+        for c in range(CH):
+            if chunk * CH + c < n_feat:
+                render[base + c] = acc[c]
+        if chunk == 0:
+            a = 1.0 - T
+            alphas[pix] = a
+            last_ids[pix] = wp.int32(last)
+            if depth_mode == 1:
+                render[pix * out_stride + n_feat] = depth_acc
+            elif depth_mode == 2:
+                render[pix * out_stride + n_feat] = depth_acc / wp.max(a, ED_EPS)
+
+    return composite_fwd

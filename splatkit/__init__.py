@@ -1,0 +1,19 @@
+"""splatkit: Warp-accelerated differentiable Gaussian rasterization for 3D-aware robot pretraining."""
+
+from splatkit.compositing import rasterize_to_pixels
+from splatkit.projection import fully_fused_projection, quat_scale_to_covar_preci
+from splatkit.rendering import rasterization
+from splatkit.sh import spherical_harmonics
+from splatkit.tiles import isect_offset_encode, isect_tiles
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "rasterization",
+    "quat_scale_to_covar_preci",
+    "fully_fused_projection",
+    "isect_tiles",
+    "isect_offset_encode",
+    "rasterize_to_pixels",
+    "spherical_harmonics",
+]

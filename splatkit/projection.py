@@ -1,0 +1,307 @@
+"""Covariances and the fused EWA projection, as differentiable torch ops over Warp kernels.
+
+Public functions mirror gsplat 1.5.3's ``quat_scale_to_covar_preci`` and ``fully_fused_projection``
+(without gsplat's optional leading batch dimensions).
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+import warp as wp
+from torch import Tensor
+
+from splatkit import _checks
+from splatkit._warp import dummy, launch_scope, wview
+from splatkit.kernels import projection as K
+
+_TRIU = ([0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2])
+
+
+# --------------------------------------------------------------------------------------------
+# quaternion + scale -> covariance / precision
+# --------------------------------------------------------------------------------------------
+
+
+@torch.library.custom_op("splatkit::quat_scale_to_covar_preci", mutates_args=())
+def _covar_preci_op(quats: Tensor, scales: Tensor) -> tuple[Tensor, Tensor]:
+    n = quats.shape[0]
+    covars = torch.empty((n, 3, 3), dtype=torch.float32, device=quats.device)
+    precis = torch.empty_like(covars)
+    if n:
+        with launch_scope(quats) as dev:
+            wp.launch(
+                K.quat_scale_to_covar_preci_kernel, dim=n,
+                inputs=[wview(quats, wp.vec4), wview(scales, wp.vec3)],
+                outputs=[wview(covars, wp.mat33), wview(precis, wp.mat33)], device=dev,
+            )
+    return covars, precis
+
+
+@_covar_preci_op.register_fake
+def _(quats, scales):
+    n = quats.shape[0]
+    return quats.new_empty((n, 3, 3)), quats.new_empty((n, 3, 3))
+
+
+def _covar_preci_setup(ctx, inputs, output):
+    ctx.save_for_backward(*inputs, *output)
+
+
+def _covar_preci_backward(ctx, v_covars, v_precis):
+    quats, scales, covars, precis = ctx.saved_tensors
+    v_quats = torch.zeros_like(quats)
+    v_scales = torch.zeros_like(scales)
+    v_covars = torch.zeros_like(covars) if v_covars is None else v_covars.contiguous()
+    v_precis = torch.zeros_like(precis) if v_precis is None else v_precis.contiguous()
+    if quats.shape[0]:
+        with launch_scope(quats) as dev:
+            wp.launch(
+                K.quat_scale_to_covar_preci_kernel, dim=quats.shape[0],
+                inputs=[wview(quats, wp.vec4), wview(scales, wp.vec3)],
+                outputs=[wview(covars, wp.mat33), wview(precis, wp.mat33)],
+                adj_inputs=[wview(v_quats, wp.vec4), wview(v_scales, wp.vec3)],
+                adj_outputs=[wview(v_covars, wp.mat33), wview(v_precis, wp.mat33)],
+                adjoint=True, device=dev,
+            )
+    return v_quats, v_scales
+
+
+_covar_preci_op.register_autograd(_covar_preci_backward, setup_context=_covar_preci_setup)
+
+
+def quat_scale_to_covar_preci(
+    quats: Tensor,
+    scales: Tensor,
+    compute_covar: bool = True,
+    compute_preci: bool = True,
+    triu: bool = False,
+) -> tuple[Optional[Tensor], Optional[Tensor]]:
+    """Covariance ``R S S^T R^T`` and precision ``R S^-2 R^T`` of Gaussians.
+
+    Args:
+        quats: [..., 4] wxyz quaternions (normalised inside).
+        scales: [..., 3] standard deviations along the rotated axes (world units).
+        compute_covar / compute_preci: return None for the one not wanted.
+        triu: return the upper triangle [..., 6] (xx, xy, xz, yy, yz, zz) instead of [..., 3, 3].
+
+    Returns:
+        (covars, precis), each [..., 3, 3] or [..., 6], or None.
+    """
+    _checks.tensor("quats", quats, (..., 4))
+    _checks.tensor("scales", scales, (..., 3))
+    _checks.same_device(quats=quats, scales=scales)
+    if quats.shape[:-1] != scales.shape[:-1]:
+        raise ValueError(f"scales: expected leading shape {tuple(quats.shape[:-1])} like quats, got {tuple(scales.shape)}")
+    batch = quats.shape[:-1]
+    covars, precis = _covar_preci_op(quats.reshape(-1, 4).contiguous(), scales.reshape(-1, 3).contiguous())
+    covars, precis = covars.reshape(*batch, 3, 3), precis.reshape(*batch, 3, 3)
+    if triu:
+        covars = covars[..., _TRIU[0], _TRIU[1]]
+        precis = precis[..., _TRIU[0], _TRIU[1]]
+    return (covars if compute_covar else None), (precis if compute_preci else None)
+
+
+# --------------------------------------------------------------------------------------------
+# fused projection
+# --------------------------------------------------------------------------------------------
+
+
+def _projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev):
+    use_covars = covars is not None
+    return [
+        wview(means, wp.vec3),
+        wview(covars, flat=False) if use_covars else dummy(float, dev, 2),
+        dummy(wp.vec4, dev) if use_covars else wview(quats, wp.vec4),
+        dummy(wp.vec3, dev) if use_covars else wview(scales, wp.vec3),
+        wview(opacities) if opacities is not None else dummy(float, dev),
+        wview(viewmats, wp.mat44),
+        wview(Ks, wp.mat33),
+    ]
+
+
+@torch.library.custom_op("splatkit::fully_fused_projection", mutates_args=())
+def _projection_op(
+    means: Tensor,
+    covars: Optional[Tensor],
+    quats: Optional[Tensor],
+    scales: Optional[Tensor],
+    opacities: Optional[Tensor],
+    viewmats: Tensor,
+    Ks: Tensor,
+    width: int,
+    height: int,
+    eps2d: float,
+    near_plane: float,
+    far_plane: float,
+    radius_clip: float,
+    calc_compensations: bool,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    C, N = viewmats.shape[0], means.shape[0]
+    dev_t = means.device
+    radii = torch.zeros((C, N, 2), dtype=torch.int32, device=dev_t)
+    means2d = torch.zeros((C, N, 2), dtype=torch.float32, device=dev_t)
+    depths = torch.zeros((C, N), dtype=torch.float32, device=dev_t)
+    conics = torch.zeros((C, N, 3), dtype=torch.float32, device=dev_t)
+    comps = torch.zeros((C, N) if calc_compensations else (0,), dtype=torch.float32, device=dev_t)
+    if C * N:
+        with launch_scope(means) as dev:
+            wp.launch(
+                K.fully_fused_projection_kernel, dim=C * N,
+                inputs=_projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
+                + [N, width, height, eps2d, near_plane, far_plane, radius_clip,
+                   int(covars is not None), int(opacities is not None), int(calc_compensations)],
+                outputs=[wview(radii, wp.vec2i), wview(means2d, wp.vec2), wview(depths),
+                         wview(conics, wp.vec3), wview(comps) if calc_compensations else dummy(float, dev)],
+                device=dev,
+            )
+    return radii, means2d, depths, conics, comps
+
+
+@_projection_op.register_fake
+def _(means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d, near_plane, far_plane, radius_clip, calc_compensations):
+    C, N = viewmats.shape[0], means.shape[0]
+    f = means.new_empty
+    return (f((C, N, 2), dtype=torch.int32), f((C, N, 2)), f((C, N)), f((C, N, 3)),
+            f((C, N) if calc_compensations else (0,)))
+
+
+def _projection_setup(ctx, inputs, output):
+    (means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d,
+     near_plane, far_plane, radius_clip, calc_compensations) = inputs
+    ctx.scalars = (width, height, eps2d, near_plane, far_plane, radius_clip, calc_compensations)
+    ctx.has = (covars is not None, quats is not None, scales is not None, opacities is not None)
+    ctx.save_for_backward(means, covars, quats, scales, opacities, viewmats, Ks, *output)
+
+
+def _projection_backward(ctx, v_radii, v_means2d, v_depths, v_conics, v_comps):
+    means, covars, quats, scales, opacities, viewmats, Ks, radii, means2d, depths, conics, comps = ctx.saved_tensors
+    width, height, eps2d, near_plane, far_plane, radius_clip, calc_comp = ctx.scalars
+    C, N = viewmats.shape[0], means.shape[0]
+
+    def grad_or_zeros(v, like):
+        return torch.zeros_like(like) if v is None else v.contiguous()
+
+    v_means2d = grad_or_zeros(v_means2d, means2d)
+    v_depths = grad_or_zeros(v_depths, depths)
+    v_conics = grad_or_zeros(v_conics, conics)
+    v_comps = grad_or_zeros(v_comps, comps)
+    g_means = torch.zeros_like(means)
+    g_covars = torch.zeros_like(covars) if covars is not None else None
+    g_quats = torch.zeros_like(quats) if covars is None else None
+    g_scales = torch.zeros_like(scales) if covars is None else None
+    need_vm = ctx.needs_input_grad[5]
+    g_viewmats = torch.zeros_like(viewmats) if need_vm else None
+    if C * N:
+        with launch_scope(means) as dev:
+            fwd_in = _projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
+            adj_in = [
+                wview(g_means, wp.vec3),
+                wview(g_covars, flat=False) if covars is not None else None,
+                wview(g_quats, wp.vec4) if covars is None else None,
+                wview(g_scales, wp.vec3) if covars is None else None,
+                None,
+                wview(g_viewmats, wp.mat44) if need_vm else None,
+                None,
+            ]
+            scalars = [N, width, height, eps2d, near_plane, far_plane, radius_clip,
+                       int(covars is not None), int(opacities is not None), int(calc_comp)]
+            outs = [wview(radii, wp.vec2i), wview(means2d, wp.vec2), wview(depths), wview(conics, wp.vec3),
+                    wview(comps) if calc_comp else dummy(float, dev)]
+            adj_out = [None, wview(v_means2d, wp.vec2), wview(v_depths), wview(v_conics, wp.vec3),
+                       wview(v_comps) if calc_comp else None]
+            wp.launch(
+                K.fully_fused_projection_kernel, dim=C * N,
+                inputs=fwd_in + scalars, outputs=outs,
+                adj_inputs=adj_in + [None] * len(scalars), adj_outputs=adj_out,
+                adjoint=True, device=dev,
+            )
+    return (g_means, g_covars, g_quats, g_scales, None, g_viewmats, None,
+            None, None, None, None, None, None, None)
+
+
+_projection_op.register_autograd(_projection_backward, setup_context=_projection_setup)
+
+
+def fully_fused_projection(
+    means: Tensor,
+    covars: Optional[Tensor],
+    quats: Optional[Tensor],
+    scales: Optional[Tensor],
+    viewmats: Tensor,
+    Ks: Tensor,
+    width: int,
+    height: int,
+    eps2d: float = 0.3,
+    near_plane: float = 0.01,
+    far_plane: float = 1e10,
+    radius_clip: float = 0.0,
+    packed: bool = False,
+    sparse_grad: bool = False,
+    calc_compensations: bool = False,
+    camera_model: str = "pinhole",
+    opacities: Optional[Tensor] = None,
+) -> tuple[Tensor, ...]:
+    """Projects 3D Gaussians to 2D conics in each camera (gsplat 1.5.3 semantics).
+
+    Args:
+        means: [N, 3] world positions. covars: [N, 6] upper-triangle covariances, or None to use
+        quats [N, 4] (wxyz, unnormalised) and scales [N, 3]. viewmats: [C, 4, 4] world-to-camera
+        (OpenCV axes). Ks: [C, 3, 3] pinhole intrinsics (pixels). width, height: image size.
+        eps2d: screen-space dilation (pixels^2). near_plane, far_plane: z range kept (world units).
+        radius_clip: drop Gaussians whose radii are both <= this (pixels). packed: return only the
+        visible (camera, Gaussian) pairs. sparse_grad: accepted for compatibility; gradients are
+        dense. calc_compensations: antialiasing factor sqrt(det(cov2d) / det(cov2d + eps2d I)).
+        opacities: [N], if given, tighten radii by opacity and cull alpha-invisible Gaussians.
+
+    Returns:
+        Unpacked: (radii [C,N,2] int32, means2d [C,N,2], depths [C,N], conics [C,N,3],
+        compensations [C,N] or None). Culled entries have radii 0 and zeros elsewhere.
+        Packed: (batch_ids [nnz], camera_ids [nnz], gaussian_ids [nnz] int64, radii [nnz,2],
+        means2d [nnz,2], depths [nnz], conics [nnz,3], compensations [nnz] or None).
+    """
+    if camera_model != "pinhole":
+        raise ValueError(f"camera_model: only 'pinhole' is supported, got {camera_model!r}")
+    _checks.projection_inputs(means, covars, quats, scales, opacities, viewmats, Ks, width, height)
+    radii, means2d, depths, conics, comps = _projection_op(
+        means.contiguous(), None if covars is None else covars.contiguous(),
+        None if covars is not None else quats.contiguous(), None if covars is not None else scales.contiguous(),
+        None if opacities is None else opacities.contiguous(), viewmats.contiguous(), Ks.contiguous(),
+        int(width), int(height), float(eps2d), float(near_plane), float(far_plane), float(radius_clip),
+        bool(calc_compensations),
+    )
+    comps = comps if calc_compensations else None
+    if not packed:
+        return radii, means2d, depths, conics, comps
+    camera_ids, gaussian_ids, src = pack_visible(radii)
+    nnz_out = (
+        radii.reshape(-1, 2)[src], means2d.reshape(-1, 2)[src], depths.reshape(-1)[src], conics.reshape(-1, 3)[src],
+        None if comps is None else comps.reshape(-1)[src],
+    )
+    batch_ids = torch.zeros_like(camera_ids)
+    return (batch_ids, camera_ids, gaussian_ids) + nnz_out
+
+
+def pack_visible(radii: Tensor, nnz: Optional[int] = None) -> tuple[Tensor, Tensor, Tensor]:
+    """(camera_ids, gaussian_ids, flat source index) of entries with both radii > 0, camera-major.
+
+    ``nnz`` may be passed when already known, to avoid a host read.
+    """
+    C, N = radii.shape[0], radii.shape[1]
+    dev_t = radii.device
+    visible = (radii > 0).all(dim=-1).reshape(-1)
+    slot = torch.cumsum(visible, dim=0, dtype=torch.int32)
+    if nnz is None:
+        nnz = int(slot[-1]) if slot.numel() else 0
+    camera_ids = torch.empty(nnz, dtype=torch.int64, device=dev_t)
+    gaussian_ids = torch.empty(nnz, dtype=torch.int64, device=dev_t)
+    src = torch.empty(nnz, dtype=torch.int32, device=dev_t)
+    if nnz:
+        with launch_scope(radii) as dev:
+            wp.launch(
+                K.compact_kernel, dim=C * N,
+                inputs=[wview(radii.reshape(-1, 2), wp.vec2i), wview(slot), N],
+                outputs=[wview(camera_ids), wview(gaussian_ids), wview(src)], device=dev,
+            )
+    return camera_ids, gaussian_ids, src.long()

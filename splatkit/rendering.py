@@ -1,0 +1,233 @@
+"""``rasterization()``: the drop-in for ``gsplat.rasterization`` (gsplat 1.5.3 semantics)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Optional
+
+import torch
+from torch import Tensor
+
+from splatkit import _checks
+from splatkit.compositing import composite
+from splatkit.projection import _projection_op, pack_visible
+from splatkit.sh import spherical_harmonics
+from splatkit.tiles import count_tiles, fill_and_sort, isect_offset_encode
+
+RENDER_MODES = ("RGB", "D", "ED", "RGB+D", "RGB+ED")
+
+
+def _validate(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree, covars,
+              backgrounds, render_mode, rasterize_mode, tile_size, channel_chunk):
+    # Finiteness is checked later on the device, read back with the intersection count.
+    _checks.tensor("means", means, (None, 3), finite=False)
+    n = means.shape[0]
+    if covars is None:
+        _checks.tensor("quats", quats, (n, 4), finite=False)
+        _checks.tensor("scales", scales, (n, 3), finite=False)
+    else:
+        _checks.tensor("covars", covars, (n, 3, 3), finite=False)
+    _checks.tensor("opacities", opacities, (n,), finite=False)
+    _checks.tensor("viewmats", viewmats, (None, 4, 4), finite=False)
+    c = viewmats.shape[0]
+    if c < 1:
+        raise ValueError("viewmats: expected at least one camera, got shape [0, 4, 4]")
+    _checks.tensor("Ks", Ks, (c, 3, 3), finite=False)
+    _checks.image_size(width, height)
+    if render_mode not in RENDER_MODES:
+        raise ValueError(f"render_mode: expected one of {RENDER_MODES}, got {render_mode!r}")
+    if rasterize_mode not in ("classic", "antialiased"):
+        raise ValueError(f"rasterize_mode: expected 'classic' or 'antialiased', got {rasterize_mode!r}")
+    if isinstance(tile_size, bool) or not isinstance(tile_size, int) or not 1 <= tile_size <= 32:
+        raise ValueError(f"tile_size: expected an integer in 1..32, got {tile_size!r}")
+    if isinstance(channel_chunk, bool) or not isinstance(channel_chunk, int) or channel_chunk < 1:
+        raise ValueError(f"channel_chunk: expected an integer >= 1, got {channel_chunk!r}")
+    if sh_degree is None:
+        if not isinstance(colors, torch.Tensor) or colors.dim() not in (2, 3):
+            raise ValueError(f"colors: expected [N, D] or [C, N, D], got {_shape(colors)}")
+        _checks.tensor("colors", colors, ((n, None) if colors.dim() == 2 else (c, n, None)), finite=False)
+        if colors.shape[-1] < 1:
+            raise ValueError("colors: expected at least one channel")
+    else:
+        if isinstance(sh_degree, bool) or not isinstance(sh_degree, int) or not 0 <= sh_degree <= 3:
+            raise ValueError(f"sh_degree: expected None or an integer in 0..3, got {sh_degree!r}")
+        if not isinstance(colors, torch.Tensor) or colors.dim() not in (3, 4):
+            raise ValueError(f"colors: with sh_degree expected [N, K, 3] or [C, N, K, 3], got {_shape(colors)}")
+        _checks.tensor("colors", colors, ((n, None, 3) if colors.dim() == 3 else (c, n, None, 3)), finite=False)
+        if colors.shape[-2] < (sh_degree + 1) ** 2:
+            raise ValueError(f"colors: sh_degree {sh_degree} needs K >= {(sh_degree + 1) ** 2} coefficients, got {colors.shape[-2]}")
+    n_feat = 0 if render_mode in ("D", "ED") else (3 if sh_degree is not None else colors.shape[-1])
+    if backgrounds is not None:
+        _checks.tensor("backgrounds", backgrounds, (c, 3 if sh_degree is not None else colors.shape[-1]), finite=False)
+    _checks.same_device(means=means, quats=quats, scales=scales, covars=covars, opacities=opacities, colors=colors,
+                        viewmats=viewmats, Ks=Ks, backgrounds=backgrounds)
+    return n_feat
+
+
+def _shape(x: Any) -> str:
+    return str(list(x.shape)) if isinstance(x, torch.Tensor) else type(x).__name__
+
+
+def rasterization(
+    means: Tensor,
+    quats: Optional[Tensor],
+    scales: Optional[Tensor],
+    opacities: Tensor,
+    colors: Tensor,
+    viewmats: Tensor,
+    Ks: Tensor,
+    width: int,
+    height: int,
+    near_plane: float = 0.01,
+    far_plane: float = 1e10,
+    radius_clip: float = 0.0,
+    eps2d: float = 0.3,
+    sh_degree: Optional[int] = None,
+    packed: bool = True,
+    tile_size: int = 16,
+    backgrounds: Optional[Tensor] = None,
+    render_mode: str = "RGB",
+    sparse_grad: bool = False,
+    absgrad: bool = False,
+    rasterize_mode: str = "classic",
+    channel_chunk: int = 32,
+    distributed: bool = False,
+    camera_model: str = "pinhole",
+    segmented: bool = False,
+    covars: Optional[Tensor] = None,
+    with_ut: bool = False,
+    with_eval3d: bool = False,
+    **unsupported: Any,
+) -> tuple[Tensor, Tensor, dict[str, Any]]:
+    """Renders 3D Gaussians into C images of D-channel features, depth and alpha.
+
+    Same arguments, defaults, returns and conventions as ``gsplat.rasterization`` (1.5.3), for
+    unbatched inputs. Runs on the device of the inputs: Warp's CPU device for CPU tensors, the
+    same CUDA device and torch's current stream for CUDA tensors.
+
+    Args:
+        means: [N, 3] centres (world units). quats: [N, 4] wxyz rotations (normalised inside).
+        scales: [N, 3] standard deviations (world units). opacities: [N] in [0, 1].
+        colors: [N, D] or per camera [C, N, D] features, any D >= 1; with ``sh_degree``,
+            SH coefficients [N, K, 3] or [C, N, K, 3].
+        viewmats: [C, 4, 4] world-to-camera (OpenCV: x right, y down, z forward).
+        Ks: [C, 3, 3] pinhole intrinsics in pixels. width, height: image size in pixels.
+        near_plane, far_plane: camera-z range kept. radius_clip: drop Gaussians whose pixel radii
+            are both <= this. eps2d: screen-space dilation (pixels^2).
+        packed: project into a compact list of visible (camera, Gaussian) pairs (same images).
+        tile_size: tile edge in pixels. backgrounds: [C, D] colour behind the Gaussians.
+        render_mode: "RGB" (features), "D" (accumulated depth), "ED" (expected depth =
+            D / alpha), "RGB+D", "RGB+ED" (features then one depth channel).
+        sparse_grad: accepted; gradients are dense. absgrad: also accumulate
+            |d loss / d means2d| per entry into ``meta["means2d"].absgrad``.
+        rasterize_mode: "classic" or "antialiased" (opacity times the compensation factor).
+        channel_chunk: widest channel chunk composited per thread (performance only).
+        covars: [N, 3, 3] covariances used instead of quats and scales.
+
+    Returns:
+        render_colors [C, H, W, X] (X = D, 1 or D + 1 by mode), render_alphas [C, H, W, 1],
+        and meta (radii, means2d, depths, conics, opacities, camera_ids, gaussian_ids,
+        tiles_per_gauss, isect_ids, flatten_ids, isect_offsets, tile_width, tile_height,
+        width, height, tile_size, n_cameras, n_batches).
+    """
+    if unsupported:
+        raise ValueError(f"{next(iter(unsupported))}: not supported by splatkit.rasterization")
+    for name, flag in (("distributed", distributed), ("with_ut", with_ut), ("with_eval3d", with_eval3d)):
+        if flag:
+            raise ValueError(f"{name}: not supported by splatkit.rasterization (pass False)")
+    if camera_model != "pinhole":
+        raise ValueError(f"camera_model: only 'pinhole' is supported, got {camera_model!r}")
+    n_feat = _validate(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree, covars,
+                       backgrounds, render_mode, rasterize_mode, tile_size, channel_chunk)
+    C, N = viewmats.shape[0], means.shape[0]
+    dev = means.device
+    covars6 = covars[:, [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]].contiguous() if covars is not None else None
+
+    radii, means2d, depths, conics, comps = _projection_op(
+        means.contiguous(), covars6,
+        None if covars is not None else quats.contiguous(), None if covars is not None else scales.contiguous(),
+        opacities.contiguous(), viewmats.contiguous(), Ks.contiguous(), int(width), int(height), float(eps2d),
+        float(near_plane), float(far_plane), float(radius_clip), rasterize_mode == "antialiased",
+    )
+    tile_width = math.ceil(width / tile_size)
+    tile_height = math.ceil(height / tile_size)
+    counts = count_tiles(means2d.reshape(-1, 2), radii.reshape(-1, 2), tile_size, tile_width, tile_height)
+    cum = torch.cumsum(counts, dim=0)
+
+    # The one host read per call: intersection count, packed size and the finiteness flags.
+    inputs = {"means": means, "quats": quats, "scales": scales, "covars": covars, "opacities": opacities,
+              "colors": colors, "viewmats": viewmats, "Ks": Ks, "backgrounds": backgrounds}
+    inputs = {k: v for k, v in inputs.items() if v is not None}
+    stats = [cum[-1] if cum.numel() else torch.zeros((), dtype=torch.int64, device=dev)]
+    if packed:
+        stats.append((radii > 0).all(dim=-1).sum())
+    stats += [(~torch.isfinite(v)).any() for v in inputs.values()]
+    host = torch.stack([s.to(torch.int64) for s in stats]).tolist()
+    bad = [k for k, flag in zip(inputs, host[-len(inputs):]) if flag]
+    if bad:
+        raise ValueError(f"{bad[0]}: contains NaN or infinite values")
+    n_isects = host[0]
+
+    meta: dict[str, Any] = {}
+    if packed:
+        camera_ids, gaussian_ids, src = pack_visible(radii, nnz=host[1])
+        radii_e = radii.reshape(-1, 2)[src]
+        means2d_e = means2d.reshape(-1, 2)[src]
+        depths_e = depths.reshape(-1)[src]
+        conics_e = conics.reshape(-1, 3)[src]
+        opac_e = opacities[gaussian_ids]
+        if comps.numel():
+            opac_e = opac_e * comps.reshape(-1)[src]
+        cum_e, image_ids = cum[src], camera_ids
+        meta.update(batch_ids=torch.zeros_like(camera_ids), camera_ids=camera_ids, gaussian_ids=gaussian_ids)
+        flat = (radii_e, means2d_e, depths_e, conics_e)
+        tiles_per_gauss = counts[src]
+    else:
+        opac_e = opacities.expand(C, N)
+        if comps.numel():
+            opac_e = opac_e * comps
+        radii_e, means2d_e, depths_e, conics_e = radii, means2d, depths, conics
+        cum_e, image_ids = cum, None
+        meta.update(batch_ids=None, camera_ids=None, gaussian_ids=None)
+        flat = (radii.reshape(-1, 2), means2d.reshape(-1, 2), depths.reshape(-1), conics.reshape(-1, 3))
+        tiles_per_gauss = counts.reshape(C, N)
+    meta.update(radii=radii_e, means2d=means2d_e, depths=depths_e, conics=conics_e, opacities=opac_e)
+
+    # Colours per flat entry: shared rows (no copy), per-camera rows, or SH evaluated per entry.
+    color_rows, color_mod, feats = None, 0, None
+    if n_feat:
+        if sh_degree is None:
+            if colors.dim() == 2:
+                feats = colors
+                color_rows, color_mod = (gaussian_ids, 0) if packed else (None, N)
+            else:
+                feats = colors.reshape(C * N, -1)
+                color_rows = src if packed else None
+        else:
+            campos = torch.inverse(viewmats)[:, :3, 3]
+            if packed:
+                dirs = means[gaussian_ids] - campos[camera_ids]
+                shs = colors[gaussian_ids] if colors.dim() == 3 else colors[camera_ids, gaussian_ids]
+                feats = spherical_harmonics(sh_degree, dirs, shs)
+            else:
+                dirs = means[None, :, :] - campos[:, None, :]
+                shs = colors.expand(C, *colors.shape) if colors.dim() == 3 else colors
+                feats = spherical_harmonics(sh_degree, dirs, shs, masks=(radii > 0).all(dim=-1)).reshape(C * N, 3)
+            feats = torch.clamp_min(feats + 0.5, 0.0)
+
+    isect_ids, flatten_ids = fill_and_sort(
+        flat[1], flat[0], flat[2], cum_e, n_isects, C, N, image_ids, tile_size, tile_width, tile_height,
+    )
+    isect_offsets = isect_offset_encode(isect_ids, C, tile_width, tile_height)
+    meta.update(tile_width=tile_width, tile_height=tile_height, tiles_per_gauss=tiles_per_gauss,
+                isect_ids=isect_ids, flatten_ids=flatten_ids, isect_offsets=isect_offsets,
+                width=width, height=height, tile_size=tile_size, n_batches=1, n_cameras=C)
+
+    depth_mode = {"D": "D", "ED": "ED", "RGB+D": "D", "RGB+ED": "ED"}.get(render_mode)
+    render, alphas = composite(
+        flat[1], flat[3], opac_e.reshape(-1), feats, isect_offsets, flatten_ids, width, height, tile_size,
+        color_rows=color_rows, color_mod=color_mod, depths=flat[2] if depth_mode else None, depth_mode=depth_mode,
+        backgrounds=backgrounds if n_feat else None, max_chunk=min(channel_chunk, 64),
+        absgrad_of=means2d_e if absgrad else None,
+    )
+    return render, alphas, meta

@@ -1,0 +1,148 @@
+"""Tile binning: gsplat 1.5.3's ``isect_tiles`` and ``isect_offset_encode`` over Warp kernels."""
+
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import torch
+import warp as wp
+from torch import Tensor
+
+from splatkit import _checks
+from splatkit._warp import dummy, launch_scope, wview
+from splatkit.kernels import tiles as K
+
+
+def tile_bits(n_tiles: int) -> int:
+    """Bits of the tile id in a sort key (gsplat: floor(log2(n)) + 1)."""
+    return int(math.floor(math.log2(n_tiles))) + 1
+
+
+def count_tiles(means2d: Tensor, radii: Tensor, tile_size: int, tile_width: int, tile_height: int) -> Tensor:
+    """Tiles touched by each entry: int32 [M] for flat means2d [M,2] and radii [M,2]."""
+    counts = torch.empty(means2d.shape[0], dtype=torch.int32, device=means2d.device)
+    if counts.numel():
+        with launch_scope(means2d) as dev:
+            wp.launch(
+                K.tiles_per_gauss_kernel, dim=counts.numel(),
+                inputs=[wview(means2d, wp.vec2), wview(radii, wp.vec2i), tile_size, tile_width, tile_height],
+                outputs=[wview(counts)], device=dev,
+            )
+    return counts
+
+
+def fill_and_sort(
+    means2d: Tensor,
+    radii: Tensor,
+    depths: Tensor,
+    cum_counts: Tensor,
+    n_isects: int,
+    n_images: int,
+    n_per_image: int,
+    image_ids: Optional[Tensor],
+    tile_size: int,
+    tile_width: int,
+    tile_height: int,
+    sort: bool = True,
+) -> tuple[Tensor, Tensor]:
+    """Writes the keys and flat ids of every intersection, then radix-sorts them by key."""
+    dev_t = means2d.device
+    n_tiles = tile_width * tile_height
+    tbits = tile_bits(n_tiles)
+    ibits = tile_bits(max(n_images, 1))
+    if tbits + ibits > 32:
+        raise ValueError(f"tile_size: {n_images} images of {n_tiles} tiles need {tbits + ibits} key bits (max 32)")
+    # radix_sort_pairs needs room for 2 * count.
+    keys = torch.empty(2 * n_isects, dtype=torch.int64, device=dev_t)
+    vals = torch.empty(2 * n_isects, dtype=torch.int32, device=dev_t)
+    if n_isects:
+        with launch_scope(means2d) as dev:
+            wp.launch(
+                K.isect_fill_kernel, dim=means2d.shape[0],
+                inputs=[wview(means2d, wp.vec2), wview(radii, wp.vec2i), wview(depths.view(torch.int32)),
+                        wview(cum_counts),
+                        wview(image_ids) if image_ids is not None else dummy(wp.int64, dev),
+                        int(image_ids is not None), max(n_per_image, 1), tile_size, tile_width, tile_height, tbits],
+                outputs=[wview(keys), wview(vals)], device=dev,
+            )
+            if sort:
+                wp.utils.radix_sort_pairs(wview(keys), wview(vals), n_isects, end_bit=32 + tbits + ibits)
+    return keys[:n_isects], vals[:n_isects]
+
+
+@torch.no_grad()
+def isect_tiles(
+    means2d: Tensor,
+    radii: Tensor,
+    depths: Tensor,
+    tile_size: int,
+    tile_width: int,
+    tile_height: int,
+    sort: bool = True,
+    segmented: bool = False,
+    packed: bool = False,
+    n_images: Optional[int] = None,
+    image_ids: Optional[Tensor] = None,
+    gaussian_ids: Optional[Tensor] = None,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Maps projected Gaussians to the tiles their boxes touch (gsplat 1.5.3 semantics).
+
+    Args:
+        means2d: [I, N, 2] (unpacked) or [nnz, 2] (packed) pixel positions.
+        radii: int32 [I, N, 2] or [nnz, 2] box half-sizes in pixels (0 = culled).
+        depths: [I, N] or [nnz] camera z.
+        tile_size, tile_width, tile_height: tile edge in pixels and the tile grid.
+        sort: sort by key. segmented: accepted; one global sort is used.
+        packed: inputs are packed; then n_images and image_ids [nnz] are required.
+
+    Returns:
+        tiles_per_gauss int32 [I, N] or [nnz]; isect_ids int64 [n_isects]
+        (image | tile | depth bits); flatten_ids int32 [n_isects] into the flat entries.
+    """
+    if packed:
+        _checks.tensor("means2d", means2d, (None, 2))
+        nnz = means2d.shape[0]
+        _checks.tensor("radii", radii, (nnz, 2), dtype=torch.int32)
+        _checks.tensor("depths", depths, (nnz,))
+        if n_images is None or image_ids is None:
+            raise ValueError("n_images, image_ids: required when packed=True")
+        _checks.tensor("image_ids", image_ids, (nnz,), dtype=torch.int64)
+        I, n_per_image, lead = int(n_images), nnz, (nnz,)
+    else:
+        _checks.tensor("means2d", means2d, (..., None, 2))
+        lead = means2d.shape[:-1]
+        _checks.tensor("radii", radii, tuple(lead) + (2,), dtype=torch.int32)
+        _checks.tensor("depths", depths, tuple(lead))
+        I, n_per_image = math.prod(lead[:-1]), lead[-1]
+    _checks.same_device(means2d=means2d, radii=radii, depths=depths, image_ids=image_ids)
+    m2 = means2d.reshape(-1, 2).contiguous()
+    r2 = radii.reshape(-1, 2).contiguous()
+    counts = count_tiles(m2, r2, tile_size, tile_width, tile_height)
+    cum = torch.cumsum(counts, dim=0)
+    n_isects = int(cum[-1]) if cum.numel() else 0
+    isect_ids, flatten_ids = fill_and_sort(
+        m2, r2, depths.reshape(-1).contiguous(), cum, n_isects, I, n_per_image,
+        image_ids.contiguous() if packed else None, tile_size, tile_width, tile_height, sort,
+    )
+    return counts.reshape(lead), isect_ids, flatten_ids
+
+
+@torch.no_grad()
+def isect_offset_encode(isect_ids: Tensor, n_images: int, tile_width: int, tile_height: int) -> Tensor:
+    """First sorted intersection of every (image, tile): int32 [I, tile_height, tile_width].
+
+    Tile t of image i owns ``isect_ids[offsets[i, t] : next offset)`` (``n_isects`` after the last).
+    """
+    _checks.tensor("isect_ids", isect_ids, (None,), dtype=torch.int64)
+    n_tiles = tile_width * tile_height
+    offsets = torch.zeros((n_images, tile_height, tile_width), dtype=torch.int32, device=isect_ids.device)
+    n = isect_ids.shape[0]
+    if n:
+        with launch_scope(isect_ids) as dev:
+            wp.launch(
+                K.isect_offset_kernel, dim=n,
+                inputs=[wview(isect_ids), n, n_tiles, tile_bits(n_tiles)],
+                outputs=[wview(offsets.reshape(-1))], device=dev,
+            )
+    return offsets

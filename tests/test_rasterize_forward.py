@@ -1,0 +1,257 @@
+"""Forward rasterizer: every stage against the float64 reference in ``reference.py``."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+import splatkit
+from conftest import random_scene, to
+import reference as ref
+
+
+def _away_from_ties(pr, tol=1e-3):
+    """Entries whose radius is not within ``tol`` of an integer (ceil may differ in float32)."""
+    ok = torch.ones_like(pr["valid"])
+    for k in ("extend_x", "extend_y"):
+        e = pr[k].detach()
+        frac = e - torch.floor(e)
+        ok &= (frac > tol) & (frac < 1 - tol)
+    return ok
+
+
+def test_quat_scale_to_covar_preci(device):
+    g = torch.Generator().manual_seed(0)
+    q = torch.randn(50, 4, generator=g)
+    s = torch.rand(50, 3, generator=g) + 0.1
+    cov, pre = splatkit.quat_scale_to_covar_preci(q.to(device), s.to(device))
+    rc, rp = ref.covar_preci(q.double(), s.double())
+    torch.testing.assert_close(cov.cpu().double(), rc, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(pre.cpu().double(), rp, atol=1e-3, rtol=1e-5)
+    ct, pt = splatkit.quat_scale_to_covar_preci(q.to(device), s.to(device), triu=True)
+    assert ct.shape == (50, 6) and pt.shape == (50, 6)
+    torch.testing.assert_close(ct.cpu().double(), rc[:, [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]], atol=1e-5, rtol=1e-5)
+    assert splatkit.quat_scale_to_covar_preci(q, s, compute_preci=False)[1] is None
+
+
+@pytest.mark.parametrize("calc_comp", [False, True])
+@pytest.mark.parametrize("cameras", [1, 3])
+def test_projection_matches_reference(device, cameras, calc_comp):
+    sc = random_scene(1 + cameras, n=200, cameras=cameras)
+    d = to(sc, device)
+    radii, m2, dep, con, comp = splatkit.fully_fused_projection(
+        d["means"], None, d["quats"], d["scales"], d["viewmats"], d["Ks"], sc["width"], sc["height"],
+        calc_compensations=calc_comp, opacities=d["opacities"])
+    pr = ref.project(sc["means"].double(), sc["quats"].double(), sc["scales"].double(), sc["opacities"].double(),
+                     sc["viewmats"].double(), sc["Ks"].double(), sc["width"], sc["height"], calc_compensations=calc_comp)
+    ok = _away_from_ties(pr)
+    assert ok.float().mean() > 0.95
+    assert torch.equal(radii.cpu().long()[ok], pr["radii"][ok])
+    v = pr["valid"] & ok
+    # The scene's awkward Gaussians are culled in every camera they are made for.
+    assert not pr["valid"][0, 0] and not pr["valid"][:, 1].any() and not pr["valid"][:, 5].any()
+    assert v.sum() > 50
+    torch.testing.assert_close(m2.cpu().double()[v], pr["means2d"][v], atol=2e-3, rtol=1e-5)
+    torch.testing.assert_close(dep.cpu().double()[v], pr["depths"][v], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(con.cpu().double()[v], pr["conics"][v], atol=1e-5, rtol=1e-3)
+    if calc_comp:
+        torch.testing.assert_close(comp.cpu().double()[v], pr["comps"][v], atol=1e-5, rtol=1e-4)
+    else:
+        assert comp is None
+    assert (m2.cpu()[~pr["valid"] & ok] == 0).all()  # culled entries are zeroed
+
+
+def test_projection_packed_is_the_visible_subset(device):
+    sc = to(random_scene(7, n=150, cameras=3), device)
+    args = (sc["means"], None, sc["quats"], sc["scales"], sc["viewmats"], sc["Ks"], sc["width"], sc["height"])
+    un = splatkit.fully_fused_projection(*args, opacities=sc["opacities"], calc_compensations=True)
+    pk = splatkit.fully_fused_projection(*args, opacities=sc["opacities"], calc_compensations=True, packed=True)
+    batch_ids, cam, gid = pk[:3]
+    vis = (un[0] > 0).all(-1)
+    c_ref, g_ref = torch.nonzero(vis, as_tuple=True)
+    assert torch.equal(cam, c_ref) and torch.equal(gid, g_ref) and (batch_ids == 0).all()
+    for u, p in zip(un, pk[3:]):
+        assert torch.equal(u[c_ref, g_ref], p)
+
+
+def test_projection_with_covars_equals_quats_scales(device):
+    sc = to(random_scene(3, n=100, cameras=2), device)
+    cov, _ = splatkit.quat_scale_to_covar_preci(sc["quats"], sc["scales"], triu=True)
+    a = splatkit.fully_fused_projection(sc["means"], None, sc["quats"], sc["scales"], sc["viewmats"], sc["Ks"], 64, 48)
+    b = splatkit.fully_fused_projection(sc["means"], cov, None, None, sc["viewmats"], sc["Ks"], 64, 48)
+    assert torch.equal(a[0], b[0])
+    torch.testing.assert_close(a[3], b[3], atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("tile_size", [8, 16])
+def test_isect_tiles_and_offsets_match_brute_force(device, tile_size):
+    sc = to(random_scene(11, n=180, cameras=3), device)
+    W, H = sc["width"], sc["height"]
+    radii, m2, dep, _, _ = splatkit.fully_fused_projection(
+        sc["means"], None, sc["quats"], sc["scales"], sc["viewmats"], sc["Ks"], W, H, opacities=sc["opacities"])
+    tw, th = math.ceil(W / tile_size), math.ceil(H / tile_size)
+    tiles, ids, flat = splatkit.isect_tiles(m2, radii, dep, tile_size, tw, th)
+    r_tiles, r_ids, r_flat = ref.intersections(m2.cpu(), radii.cpu(), dep.cpu(), tile_size, tw, th)
+    assert torch.equal(tiles.cpu().long(), r_tiles)
+    assert torch.equal(ids.cpu(), r_ids)
+    assert torch.equal(flat.cpu().long(), r_flat)
+    offsets = splatkit.isect_offset_encode(ids, 3, tw, th)
+    assert offsets.shape == (3, th, tw) and offsets.dtype == torch.int32
+    image_tile = (r_ids >> 32)
+    tbits = int(math.floor(math.log2(tw * th))) + 1
+    linear = (image_tile >> tbits) * (tw * th) + (image_tile & ((1 << tbits) - 1))
+    want = torch.searchsorted(linear, torch.arange(3 * tw * th))
+    assert torch.equal(offsets.cpu().reshape(-1).long(), want)
+
+
+def test_isect_tiles_packed_equals_unpacked(device):
+    sc = to(random_scene(12, n=120, cameras=2), device)
+    W, H = sc["width"], sc["height"]
+    args = (sc["means"], None, sc["quats"], sc["scales"], sc["viewmats"], sc["Ks"], W, H)
+    radii, m2, dep, _, _ = splatkit.fully_fused_projection(*args, opacities=sc["opacities"])
+    _, cam, gid, pr, pm, pd, _, _ = splatkit.fully_fused_projection(*args, opacities=sc["opacities"], packed=True)
+    t_u, ids_u, flat_u = splatkit.isect_tiles(m2, radii, dep, 16, 4, 3)
+    t_p, ids_p, flat_p = splatkit.isect_tiles(pm, pr, pd, 16, 4, 3, packed=True, n_images=2, image_ids=cam, gaussian_ids=gid)
+    assert torch.equal(ids_u, ids_p)
+    # Packed flat ids index the packed list; map them back to (camera * N + gaussian).
+    assert torch.equal(flat_u.long(), (cam * 120 + gid)[flat_p.long()])
+
+
+@pytest.mark.parametrize("channels", [1, 3, 32, 64, 129])
+def test_rasterize_to_pixels_matches_reference(device, channels):
+    sc = random_scene(20 + channels, n=150, cameras=2, channels=channels, per_camera_colors=True)
+    d = to(sc, device)
+    W, H = sc["width"], sc["height"]
+    radii, m2, dep, con, _ = splatkit.fully_fused_projection(
+        d["means"], None, d["quats"], d["scales"], d["viewmats"], d["Ks"], W, H, opacities=d["opacities"])
+    tiles, ids, flat = splatkit.isect_tiles(m2, radii, dep, 16, 4, 3)
+    offsets = splatkit.isect_offset_encode(ids, 2, 4, 3)
+    opac = d["opacities"].expand(2, -1).contiguous()
+    bg = torch.rand(2, channels, generator=torch.Generator().manual_seed(5)).to(device)
+    img, alpha = splatkit.rasterize_to_pixels(m2, con, d["colors"], opac, W, H, 16, offsets, flat, backgrounds=bg)
+    assert img.shape == (2, H, W, channels) and alpha.shape == (2, H, W, 1)
+    rect = ref.tile_rects(m2.cpu(), radii.cpu(), 16, 4, 3)
+    for c in range(2):
+        v = (radii[c] > 0).all(-1).cpu()
+        f, _, a = ref.composite_image(m2[c].cpu()[v], con[c].cpu()[v], opac[c].cpu()[v], sc["colors"][c][v],
+                                      dep[c].cpu()[v], rect[c][v], W, H, 16, bg[c].cpu())
+        assert (img[c].cpu().double() - f).abs().max() < 1e-4
+        assert (alpha[c, ..., 0].cpu().double() - a).abs().max() < 1e-4
+
+
+MODES = ["RGB", "D", "ED", "RGB+D", "RGB+ED"]
+
+
+@pytest.mark.parametrize("render_mode", MODES)
+@pytest.mark.parametrize("packed", [True, False])
+def test_rasterization_matches_reference(device, render_mode, packed):
+    sc = random_scene(30 + MODES.index(render_mode), n=160, cameras=3, channels=3)
+    d = to(sc, device)
+    bg = torch.rand(3, 3, generator=torch.Generator().manual_seed(1))
+    img, alpha, meta = splatkit.rasterization(**d, render_mode=render_mode, packed=packed, backgrounds=bg.to(device))
+    r_img, r_alpha, _ = ref.render(**sc, render_mode=render_mode, backgrounds=bg)
+    assert img.shape == r_img.shape and alpha.shape == r_alpha.shape
+    assert (img.cpu().double() - r_img).abs().max() < 1e-4
+    assert (alpha.cpu().double() - r_alpha).abs().max() < 1e-4
+    for key in ("radii", "means2d", "depths", "conics", "opacities", "tiles_per_gauss", "isect_ids", "flatten_ids",
+                "isect_offsets", "width", "height", "tile_size", "n_cameras", "camera_ids", "gaussian_ids"):
+        assert key in meta
+    assert meta["n_cameras"] == 3 and meta["isect_offsets"].shape == (3, 3, 4)
+
+
+@pytest.mark.parametrize("channels", [1, 32, 64, 129])
+def test_rasterization_feature_widths(device, channels):
+    sc = random_scene(40 + channels, n=140, cameras=2, channels=channels, per_camera_colors=channels == 64)
+    d = to(sc, device)
+    img, alpha, _ = splatkit.rasterization(**d, render_mode="RGB+ED", packed=channels % 2 == 1)
+    r_img, r_alpha, _ = ref.render(**sc, render_mode="RGB+ED")
+    assert img.shape == (2, 48, 64, channels + 1)
+    assert (img.cpu().double() - r_img).abs().max() < 1e-4
+    assert (alpha.cpu().double() - r_alpha).abs().max() < 1e-4
+
+
+@pytest.mark.parametrize("sh_degree", [0, 1, 2, 3])
+def test_rasterization_sh_colors(device, sh_degree):
+    sc = random_scene(50 + sh_degree, n=120, cameras=2)
+    sc["colors"] = torch.randn(120, 16, 3, generator=torch.Generator().manual_seed(sh_degree)) * 0.3
+    d = to(sc, device)
+    for packed in (True, False):
+        img, _, _ = splatkit.rasterization(**d, sh_degree=sh_degree, packed=packed)
+        r_img, _, _ = ref.render(**sc, sh_degree=sh_degree)
+        assert (img.cpu().double() - r_img).abs().max() < 1e-4
+
+
+def test_rasterization_antialiased_and_covars(device):
+    sc = random_scene(60, n=150, cameras=2)
+    d = to(sc, device)
+    img, alpha, _ = splatkit.rasterization(**d, rasterize_mode="antialiased", render_mode="RGB+D")
+    r_img, r_alpha, _ = ref.render(**sc, rasterize_mode="antialiased", render_mode="RGB+D")
+    assert (img.cpu().double() - r_img).abs().max() < 1e-4
+    cov, _ = ref.covar_preci(sc["quats"].double(), sc["scales"].double())
+    img2, _, _ = splatkit.rasterization(**{**d, "quats": None, "scales": None}, covars=cov.float().to(device))
+    r2, _, _ = ref.render(**{**sc, "quats": None, "scales": None}, covars=cov)
+    assert (img2.cpu().double() - r2).abs().max() < 1e-4
+
+
+def test_packed_and_unpacked_render_identically(device):
+    sc = to(random_scene(70, n=200, cameras=3, channels=32), device)
+    a = splatkit.rasterization(**sc, packed=True, render_mode="RGB+ED")
+    b = splatkit.rasterization(**sc, packed=False, render_mode="RGB+ED")
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+
+
+def test_single_isotropic_gaussian_analytic(device):
+    """One isotropic Gaussian on the optical axis: peak, profile and footprint in closed form."""
+    W = H = 64
+    f, z, s, o = 80.0, 2.0, 0.05, 0.8
+    var = (f * s / z) ** 2 + 0.3  # screen variance after the eps2d dilation, pixels^2
+    means = torch.tensor([[0.0, 0.0, z]])
+    img, alpha, meta = splatkit.rasterization(
+        means.to(device), torch.tensor([[1.0, 0, 0, 0]]).to(device), torch.full((1, 3), s).to(device),
+        torch.tensor([o]).to(device), torch.ones(1, 1).to(device), torch.eye(4)[None].to(device),
+        torch.tensor([[[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]]]).to(device), W, H)
+    a = alpha[0, ..., 0].cpu().double()
+    # Pixel centres are at +0.5: the four central pixels sit at distance^2 = 0.5 from the mean.
+    peak = o * math.exp(-0.5 * 0.5 / var)
+    assert abs(a.max().item() - peak) < 1e-5
+    assert torch.allclose(a[31:33, 31:33], torch.full((2, 2), peak, dtype=torch.float64), atol=1e-5)
+    yy, xx = torch.meshgrid(torch.arange(H) + 0.5 - H / 2, torch.arange(W) + 0.5 - W / 2, indexing="ij")
+    r2 = (xx**2 + yy**2).double()
+    model = o * torch.exp(-0.5 * r2 / var)
+    radius = math.ceil(min(3.33, math.sqrt(2 * math.log(255 * o))) * math.sqrt(var))
+    assert meta["radii"].cpu().tolist() == [[radius, radius]]
+    inside = model >= 1 / 255
+    assert torch.allclose(a[inside], model[inside], atol=1e-5)
+    assert (a[~inside] == 0).all()
+    # Footprint: the disc where alpha >= 1/255, of area about 2 pi var ln(255 o).
+    area = 2 * math.pi * var * math.log(255 * o)
+    assert abs(inside.sum().item() - area) < 0.08 * area
+    assert torch.allclose(img[0, ..., 0].cpu().double(), a, atol=1e-6)  # colour 1 gives alpha
+
+
+def test_empty_and_fully_culled_scenes_render_background(device):
+    bg = torch.tensor([[0.2, 0.4, 0.6]], device=device)
+    K = torch.tensor([[[50.0, 0, 16], [0, 50.0, 16], [0, 0, 1]]], device=device)
+    vm = torch.eye(4, device=device)[None]
+    e = lambda *s: torch.zeros(*s, device=device)
+    img, alpha, meta = splatkit.rasterization(e(0, 3), e(0, 4), e(0, 3), e(0), e(0, 3), vm, K, 32, 32, backgrounds=bg)
+    assert torch.equal(img, bg.view(1, 1, 1, 3).expand(1, 32, 32, 3)) and (alpha == 0).all()
+    assert meta["isect_ids"].numel() == 0
+    behind = torch.tensor([[0.0, 0.0, -1.0]], device=device)
+    q = torch.tensor([[1.0, 0, 0, 0]], device=device)
+    img, alpha, _ = splatkit.rasterization(behind, q, e(1, 3) + 0.1, e(1) + 0.9, e(1, 3), vm, K, 32, 32, backgrounds=bg,
+                                           render_mode="RGB+ED")
+    assert torch.allclose(img[..., :3], bg.view(1, 1, 1, 3).expand(1, 32, 32, 3)) and (img[..., 3] == 0).all()
+    assert (alpha == 0).all()
+
+
+def test_odd_image_sizes_and_tile_sizes(device):
+    sc = random_scene(80, n=120, cameras=1, width=37, height=21)
+    d = to(sc, device)
+    for ts in (4, 16):
+        img, alpha, _ = splatkit.rasterization(**d, tile_size=ts, render_mode="RGB+D")
+        r_img, r_alpha, _ = ref.render(**sc, tile_size=ts, render_mode="RGB+D")
+        assert img.shape == (1, 21, 37, 4)
+        assert (img.cpu().double() - r_img).abs().max() < 1e-4
