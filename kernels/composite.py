@@ -143,4 +143,131 @@ def composite_kernels(CH: int):
             elif depth_mode == 2:
                 render[pix * out_stride + n_feat] = depth_acc / wp.max(a, ED_EPS)
 
-    return composite_fwd
+    @wp.kernel(module="unique", enable_backward=False)
+    def composite_bwd(
+        means2d: wp.array(dtype=wp.vec2),
+        conics: wp.array(dtype=wp.vec3),
+        opacities: wp.array(dtype=float),
+        colors: wp.array2d(dtype=vec_t),
+        color_mode: int,
+        n_mod: int,
+        color_rows: wp.array(dtype=wp.int64),
+        depths: wp.array(dtype=float),
+        backgrounds: wp.array2d(dtype=vec_t),
+        has_bg: int,
+        tile_offsets: wp.array(dtype=wp.int32),
+        flatten_ids: wp.array(dtype=wp.int32),
+        n_isects: int,
+        width: int,
+        height: int,
+        tile_size: int,
+        tile_width: int,
+        n_tiles: int,
+        n_chunks: int,
+        n_feat: int,
+        out_stride: int,
+        depth_mode: int,
+        tid_offset: int,
+        # forward results
+        render: wp.array(dtype=float),
+        alphas: wp.array(dtype=float),
+        last_ids: wp.array(dtype=wp.int32),
+        # incoming gradients
+        v_render: wp.array(dtype=float),
+        v_alphas: wp.array(dtype=float),
+        # outgoing gradients (accumulated)
+        v_means2d: wp.array(dtype=wp.vec2),
+        v_conics: wp.array(dtype=wp.vec3),
+        v_opacities: wp.array(dtype=float),
+        v_colors: wp.array2d(dtype=vec_t),
+        v_depths: wp.array(dtype=float),
+        v_means2d_abs: wp.array(dtype=wp.vec2),
+        want_abs: int,
+    ):
+        """Back to front over the contributors of one pixel, undoing T by division by (1 - alpha)."""
+        tid = wp.tid() + tid_offset
+        loc = pixel_of(tid, tile_size, tile_width, n_tiles, n_chunks)
+        image = loc[0]
+        tile = loc[1]
+        chunk = loc[2]
+        i = (tile // tile_width) * tile_size + loc[3] // tile_size
+        j = (tile % tile_width) * tile_size + loc[3] % tile_size
+        if i >= height or j >= width:
+            return
+        pix = (image * height + i) * width + j
+        last = int(last_ids[pix])
+        flat_tile = image * n_tiles + tile
+        start = int(tile_offsets[flat_tile])
+        if last < start:
+            return
+        px = float(j) + 0.5
+        py = float(i) + 0.5
+
+        v_c = vec_t()
+        base = pix * out_stride + chunk * CH
+        for c in range(CH):
+            if chunk * CH + c < n_feat:
+                v_c[c] = v_render[base + c]
+        a_final = alphas[pix]
+        T_final = 1.0 - a_final
+        v_a = float(0.0)
+        v_d = float(0.0)
+        if chunk == 0:
+            v_a = v_alphas[pix]
+            if depth_mode == 1:
+                v_d = v_render[pix * out_stride + n_feat]
+            elif depth_mode == 2:
+                v_ed = v_render[pix * out_stride + n_feat]
+                v_d = v_ed / wp.max(a_final, ED_EPS)
+                if a_final > ED_EPS:
+                    v_a = v_a - v_ed * render[pix * out_stride + n_feat] / a_final
+        bg_dot = float(0.0)
+        if has_bg == 1:
+            bg_dot = wp.dot(backgrounds[image, chunk], v_c)
+
+        T = T_final
+        buf = vec_t()
+        dbuf = float(0.0)
+        for kk in range(last - start + 1):
+            k = last - kk
+            g = int(flatten_ids[k])
+            xy = means2d[g]
+            co = conics[g]
+            dx = xy[0] - px
+            dy = xy[1] - py
+            sigma = 0.5 * (co[0] * dx * dx + co[2] * dy * dy) + co[1] * dx * dy
+            opac = opacities[g]
+            vis = wp.exp(-sigma)
+            alpha = wp.min(MAX_ALPHA, opac * vis)
+            if sigma < 0.0 or alpha < ALPHA_THRESHOLD:
+                continue
+            ra = 1.0 / (1.0 - alpha)
+            T = T * ra
+            fac = alpha * T
+            v_alpha = float(0.0)
+            if n_feat > 0:
+                row = g
+                if color_mode == 1:
+                    row = g % n_mod
+                elif color_mode == 2:
+                    row = int(color_rows[g])
+                col = colors[row, chunk]
+                wp.atomic_add(v_colors, row, chunk, fac * v_c)
+                v_alpha = wp.dot(col * T - buf * ra, v_c)
+                buf = buf + fac * col
+            v_alpha = v_alpha + T_final * ra * (v_a - bg_dot)
+            if depth_mode > 0 and chunk == 0:
+                z = depths[g]
+                wp.atomic_add(v_depths, g, fac * v_d)
+                v_alpha = v_alpha + (z * T - dbuf * ra) * v_d
+                dbuf = dbuf + fac * z
+            if opac * vis <= MAX_ALPHA:
+                v_sigma = -opac * vis * v_alpha
+                v_xy = wp.vec2(v_sigma * (co[0] * dx + co[1] * dy), v_sigma * (co[1] * dx + co[2] * dy))
+                wp.atomic_add(v_conics, g, wp.vec3(0.5 * v_sigma * dx * dx, v_sigma * dx * dy, 0.5 * v_sigma * dy * dy))
+                wp.atomic_add(v_means2d, g, v_xy)
+                wp.atomic_add(v_opacities, g, vis * v_alpha)
+                if want_abs == 1:
+                    wp.atomic_add(v_means2d_abs, g, wp.vec2(wp.abs(v_xy[0]), wp.abs(v_xy[1])))
+
+    return composite_fwd, composite_bwd

@@ -69,23 +69,27 @@ def cpu_threads() -> int:
 _POOL: ThreadPoolExecutor | None = None
 
 
-def parallel_ranges(total: int, launch: Callable[[int, int], None], device: wp.context.Device, min_per_thread: int = 4096) -> None:
-    """Runs ``launch(offset, count)`` over ``[0, total)``.
-
-    Warp's CPU backend runs a launch on one thread but releases the GIL, so on CPU the range is
-    split into contiguous pieces launched from a thread pool. Callers must make pieces write
-    disjoint outputs (or per-thread buffers). On CUDA this is a single launch.
-    """
-    global _POOL
+def split_range(total: int, device: wp.context.Device, min_per_thread: int = 4096) -> list[tuple[int, int]]:
+    """Contiguous (offset, count) pieces of ``[0, total)``: one per CPU thread, one on CUDA."""
     n = cpu_threads() if device.is_cpu else 1
     n = max(1, min(n, total // max(1, min_per_thread)))
-    if n <= 1:
-        if total > 0:
-            launch(0, total)
+    step = (total + n - 1) // n if total else 0
+    return [(s, min(step, total - s)) for s in range(0, total, step)] if total else []
+
+
+def run_pieces(launch: Callable[[int, int, int], None], pieces: list[tuple[int, int]]) -> None:
+    """Runs ``launch(piece, offset, count)`` for every piece.
+
+    Warp's CPU backend runs a launch on one thread but releases the GIL, so on CPU the pieces are
+    launched from a thread pool. Pieces must write disjoint outputs or per-piece buffers.
+    """
+    global _POOL
+    if len(pieces) <= 1:
+        for p, (o, c) in enumerate(pieces):
+            launch(p, o, c)
         return
     if _POOL is None:
         _POOL = ThreadPoolExecutor(max_workers=max(2, cpu_threads()))
-    step = (total + n - 1) // n
-    futures = [_POOL.submit(launch, s, min(step, total - s)) for s in range(0, total, step)]
+    futures = [_POOL.submit(launch, p, o, c) for p, (o, c) in enumerate(pieces)]
     for f in futures:
         f.result()

@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import math
-from typing import Optional
+from typing import Callable, Optional
 
 import torch
 import warp as wp
 from torch import Tensor
 
 from splatkit import _checks
-from splatkit._warp import dummy, launch_scope, parallel_ranges, wview
+from splatkit._warp import dummy, launch_scope, run_pieces, split_range, wview
 from splatkit.kernels import composite as K
 
 DEPTH_MODES = {None: 0, "D": 1, "ED": 2}
@@ -31,43 +31,103 @@ def _chunked(x: Tensor, ch: int, n_chunks: int) -> Tensor:
     return out
 
 
-def _launch_forward(
-    means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds,
-    tile_offsets, flatten_ids, width, height, tile_size, depth_mode, max_chunk,
-):
-    I, th, tw = tile_offsets.shape
-    n_feat = colors.shape[-1] if colors is not None else 0
-    ch, n_chunks = _chunking(n_feat, max_chunk)
-    out_stride = n_feat + (1 if depth_mode else 0)
-    dev_t = means2d.device
-    render = torch.empty((I, height, width, out_stride), dtype=torch.float32, device=dev_t)
-    alphas = torch.empty((I, height, width, 1), dtype=torch.float32, device=dev_t)
-    last_ids = torch.empty((I, height, width), dtype=torch.int32, device=dev_t)
-    kernel = K.composite_kernels(ch)
-    vec_t = kernel.adj.args[3].type.dtype
-    with launch_scope(means2d) as dev:
-        colors_w = wview(_chunked(colors, ch, n_chunks).reshape(-1, n_chunks, ch), vec_t, flat=False) if n_feat else dummy(vec_t, dev, 2)
-        bg_w = wview(_chunked(backgrounds, ch, n_chunks).reshape(I, n_chunks, ch), vec_t, flat=False) if backgrounds is not None else dummy(vec_t, dev, 2)
+class _Layout:
+    """Kernel arguments shared by the forward and backward launches of one compositing call."""
+
+    def __init__(self, means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds,
+                 tile_offsets, flatten_ids, width, height, tile_size, depth_mode, max_chunk, dev):
+        I, th, tw = tile_offsets.shape
+        self.I, self.width, self.height, self.tile_size = I, width, height, tile_size
+        self.n_feat = colors.shape[-1] if colors is not None else 0
+        self.ch, self.n_chunks = _chunking(self.n_feat, max_chunk)
+        self.out_stride = self.n_feat + (1 if depth_mode else 0)
+        self.fwd, self.bwd = K.composite_kernels(self.ch)
+        self.vec_t = self.fwd.adj.args[3].type.dtype
+        self.dev = dev
+        self.rows = colors.shape[0] if colors is not None else 0
+        colors_w = (wview(_chunked(colors, self.ch, self.n_chunks).reshape(-1, self.n_chunks, self.ch), self.vec_t, flat=False)
+                    if self.n_feat else dummy(self.vec_t, dev, 2))
+        bg_w = (wview(_chunked(backgrounds, self.ch, self.n_chunks).reshape(I, self.n_chunks, self.ch), self.vec_t, flat=False)
+                if backgrounds is not None else dummy(self.vec_t, dev, 2))
         color_mode = 2 if color_rows is not None else (1 if color_mod > 0 else 0)
-        args = [
+        self.args = [
             wview(means2d, wp.vec2), wview(conics, wp.vec3), wview(opacities), colors_w, color_mode, max(color_mod, 1),
             wview(color_rows) if color_rows is not None else dummy(wp.int64, dev),
             wview(depths) if depth_mode else dummy(float, dev), bg_w, int(backgrounds is not None),
-            wview(tile_offsets.reshape(-1)), wview(flatten_ids) if flatten_ids.numel() else dummy(wp.int32, dev),
-            flatten_ids.shape[0], width, height, tile_size, tw, th * tw, n_chunks, n_feat, out_stride, depth_mode,
+            wview(tile_offsets), wview(flatten_ids) if flatten_ids.numel() else dummy(wp.int32, dev),
+            flatten_ids.shape[0], width, height, tile_size, tw, th * tw, self.n_chunks, self.n_feat, self.out_stride,
+            depth_mode,
         ]
-        outs = [wview(render.reshape(-1)), wview(alphas.reshape(-1)), wview(last_ids.reshape(-1))]
-        if dev.is_cuda:
-            wp.load_module(kernel.module, device=dev, block_dim=tile_size * tile_size)
-        else:
-            wp.load_module(kernel.module, device=dev)
+        self.threads = I * th * tw * self.n_chunks * tile_size * tile_size
 
-        def launch(offset: int, count: int) -> None:
-            wp.launch(kernel, dim=count, inputs=args + [offset], outputs=outs, device=dev,
-                      block_dim=tile_size * tile_size if dev.is_cuda else None)
+    def run(self, kernel, outputs_for: Callable[[int], list]) -> int:
+        """Launches over all pixels; on CPU split over threads, piece p writing ``outputs_for(p)``.
 
-        parallel_ranges(I * th * tw * n_chunks * tile_size * tile_size, launch, dev)
+        Returns the number of pieces.
+        """
+        dev, block = self.dev, self.tile_size * self.tile_size
+        wp.load_module(kernel.module, device=dev, block_dim=block if dev.is_cuda else None)
+        pieces = split_range(self.threads, dev)
+        outs = [outputs_for(p) for p in range(len(pieces))]  # allocate before the threads start
+
+        def launch(p: int, offset: int, count: int) -> None:
+            wp.launch(kernel, dim=count, inputs=self.args + [offset] + outs[p], device=dev,
+                      block_dim=block if dev.is_cuda else None)
+
+        run_pieces(launch, pieces)
+        return len(pieces)
+
+
+def _launch_forward(means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds,
+                    tile_offsets, flatten_ids, width, height, tile_size, depth_mode, max_chunk):
+    with launch_scope(means2d) as dev:
+        L = _Layout(means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds,
+                    tile_offsets, flatten_ids, width, height, tile_size, depth_mode, max_chunk, dev)
+        dev_t = means2d.device
+        render = torch.empty((L.I, height, width, L.out_stride), dtype=torch.float32, device=dev_t)
+        alphas = torch.empty((L.I, height, width, 1), dtype=torch.float32, device=dev_t)
+        last_ids = torch.empty((L.I, height, width), dtype=torch.int32, device=dev_t)
+        outs = [wview(render), wview(alphas), wview(last_ids)]
+        L.run(L.fwd, lambda p: outs)
     return render, alphas, last_ids
+
+
+def _launch_backward(ctx_tensors, scalars, v_render, v_alphas, want_abs):
+    (means2d, conics, opacities, colors, color_rows, depths, backgrounds, tile_offsets, flatten_ids,
+     render, alphas, last_ids) = ctx_tensors
+    color_mod, width, height, tile_size, depth_mode, max_chunk = scalars
+    dev_t = means2d.device
+    G = means2d.shape[0]
+    with launch_scope(means2d) as dev:
+        L = _Layout(means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds,
+                    tile_offsets, flatten_ids, width, height, tile_size, depth_mode, max_chunk, dev)
+        pad = L.n_chunks * L.ch
+        fixed = [wview(render), wview(alphas), wview(last_ids), wview(v_render), wview(v_alphas)]
+        grads: list[list[Tensor]] = []
+
+        def outputs_for(p: int) -> list:
+            # CPU atomics are plain read-modify-writes: each thread gets its own buffers.
+            while len(grads) <= p:
+                grads.append([
+                    torch.zeros((G, 2), device=dev_t), torch.zeros((G, 3), device=dev_t), torch.zeros(G, device=dev_t),
+                    torch.zeros((max(L.rows, 1), pad), device=dev_t), torch.zeros(G if depth_mode else 1, device=dev_t),
+                    torch.zeros((G, 2) if want_abs else (1, 2), device=dev_t),
+                ])
+            g = grads[p]
+            return fixed + [wview(g[0], wp.vec2), wview(g[1], wp.vec3), wview(g[2]),
+                            wview(g[3].reshape(-1, L.n_chunks, L.ch), L.vec_t, flat=False), wview(g[4]),
+                            wview(g[5], wp.vec2), int(want_abs)]
+
+        L.run(L.bwd, outputs_for)
+    if not grads:
+        outputs_for(0)
+    total = grads[0]
+    for extra in grads[1:]:  # fixed order: deterministic sums
+        for a, b in zip(total, extra):
+            a += b
+    v_means2d, v_conics, v_opac, v_colors, v_depths, v_abs = total
+    v_colors = v_colors[:, : L.n_feat] if colors is not None else None
+    return v_means2d, v_conics, v_opac, v_colors, (v_depths if depth_mode else None), (v_abs if want_abs else None)
 
 
 @torch.library.custom_op("splatkit::composite", mutates_args=())
@@ -87,6 +147,7 @@ def _composite_op(
     tile_size: int,
     depth_mode: int,
     max_chunk: int,
+    absgrad_sink: Optional[Tensor],
 ) -> tuple[Tensor, Tensor, Tensor]:
     return _launch_forward(
         means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds,
@@ -95,11 +156,40 @@ def _composite_op(
 
 
 @_composite_op.register_fake
-def _(means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds, tile_offsets, flatten_ids, width, height, tile_size, depth_mode, max_chunk):
+def _(means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds, tile_offsets, flatten_ids,
+      width, height, tile_size, depth_mode, max_chunk, absgrad_sink):
     I = tile_offsets.shape[0]
     d = (colors.shape[-1] if colors is not None else 0) + (1 if depth_mode else 0)
     f = means2d.new_empty
     return f((I, height, width, d)), f((I, height, width, 1)), f((I, height, width), dtype=torch.int32)
+
+
+def _composite_setup(ctx, inputs, output):
+    (means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds, tile_offsets, flatten_ids,
+     width, height, tile_size, depth_mode, max_chunk, absgrad_sink) = inputs
+    ctx.scalars = (color_mod, width, height, tile_size, depth_mode, max_chunk)
+    ctx.want_abs = absgrad_sink is not None
+    ctx.save_for_backward(means2d, conics, opacities, colors, color_rows, depths, backgrounds, tile_offsets,
+                          flatten_ids, *output)
+
+
+def _composite_backward(ctx, v_render, v_alphas, v_last_ids):
+    saved = ctx.saved_tensors
+    render, alphas = saved[9], saved[10]
+    v_render = torch.zeros_like(render) if v_render is None else v_render.contiguous()
+    v_alphas = torch.zeros_like(alphas) if v_alphas is None else v_alphas.contiguous()
+    v_means2d, v_conics, v_opac, v_colors, v_depths, v_abs = _launch_backward(
+        saved, ctx.scalars, v_render, v_alphas, ctx.want_abs)
+    backgrounds = saved[6]
+    v_bg = None
+    if backgrounds is not None and ctx.needs_input_grad[7]:
+        n_feat = backgrounds.shape[-1]
+        v_bg = (v_render[..., :n_feat] * (1.0 - alphas)).sum(dim=(1, 2))
+    return (v_means2d, v_conics, v_opac, v_colors, None, None, v_depths, v_bg,
+            None, None, None, None, None, None, None, v_abs)
+
+
+_composite_op.register_autograd(_composite_backward, setup_context=_composite_setup)
 
 
 def composite(
@@ -130,6 +220,16 @@ def composite(
 
     Returns (render [I,H,W,D(+1)], alphas [I,H,W,1]).
     """
+    sink = None
+    if absgrad_of is not None and torch.is_grad_enabled():
+        # The op reports |d loss / d means2d| as the "gradient" of this leaf; a hook moves it onto
+        # the caller's tensor as ``.absgrad``, where gsplat's densification strategies read it.
+        sink = torch.zeros(means2d.shape, device=means2d.device, requires_grad=True)
+
+        def _store(g: Tensor, target: Tensor = absgrad_of) -> None:
+            target.absgrad = g.reshape(target.shape)
+
+        sink.register_hook(_store)
     render, alphas, _ = _composite_op(
         means2d.contiguous(), conics.contiguous(), opacities.contiguous(),
         None if colors is None or colors.shape[-1] == 0 else colors.contiguous(),
@@ -137,7 +237,7 @@ def composite(
         None if depths is None else depths.contiguous(),
         None if backgrounds is None else backgrounds.contiguous(),
         tile_offsets.contiguous(), flatten_ids.contiguous(), int(width), int(height), int(tile_size),
-        DEPTH_MODES[depth_mode], int(max_chunk),
+        DEPTH_MODES[depth_mode], int(max_chunk), sink,
     )
     return render, alphas
 
@@ -198,5 +298,6 @@ def rasterize_to_pixels(
         means2d.reshape(-1, 2), conics.reshape(-1, 3), opacities.reshape(-1), colors.reshape(-1, d),
         isect_offsets.reshape(I, th, tw), flatten_ids, image_width, image_height, tile_size,
         backgrounds=None if backgrounds is None else backgrounds.reshape(I, d),
+        absgrad_of=means2d if absgrad else None,
     )
     return render.reshape(*image_dims, image_height, image_width, d), alphas.reshape(*image_dims, image_height, image_width, 1)

@@ -1,0 +1,168 @@
+"""The representation model: PTv3 encoder -> PL-VAE -> PTv3 decoder, plus its heads.
+
+    P_raw (xyz, rgb) [N] --normalise, grid-sample--> voxels [M0] --serialize--> PTv3 encoder
+      --> P_sparse [M, C] --PL-VAE--> z_vae = (z_f, z_p) --Psi_dec--> P^_sparse
+      --> PTv3 decoder --> voxels [M0, D] --gather--> P_dense [N, D] --> Rec head (xyz^, rgb^)
+
+Coordinates: each batch element is normalised into [-1, 1]^3 (bounding-box centre, half the largest
+extent; see `point.normalize_coords`). `grid_size`, the PL-VAE coordinates, `recon_xyz` and
+`sparse_coord` are in those units; world = coord_norm * scale[batch] + center[batch]. Colours are
+expected in [0, 1]. Points that share a voxel share their dense features.
+
+Geometry reasoning (G_theta), rasterization and the teacher live outside this module; the
+pipeline renders `splat_feat` with the Gaussians and applies `render_heads` to the result.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor, nn
+
+from .heads import ColorHead, ReconstructionHead, RenderHeads
+from .plvae import PLVAE
+from .point import Point, check_batch, grid_sample, normalize_coords, offset_to_batch
+from .ptv3 import PTv3Config, PTv3Decoder, PTv3Encoder
+from .serialization import serialize
+
+
+@dataclass
+class ModelConfig:
+    """Everything `StructuralLatentModel` needs; the registry fills it by name.
+
+    Ablation switches: `plvae` (False: the decoder reads P_sparse directly), `reasoned_geometry`
+    (False: the pipeline should use `fixed_gaussians` instead of G_theta), `splat_color` (True: the
+    colour+feature splatting baseline, colours splatted beside the features).
+    """
+
+    backbone: PTv3Config = field(default_factory=PTv3Config)
+    plvae: bool = True
+    latent_dim: int = 64
+    vae_hidden: int | None = None
+    vae_pool_heads: int = 4
+    coord_residual: bool = True
+    semantic_dim: int = 64
+    head_hidden: int = 64
+    splat_color: bool = False
+    reasoned_geometry: bool = True
+    fixed_scale: float = 0.001  # world units, for the no-reasoned-geometry ablation
+
+
+def fixed_gaussians(means: Tensor, scale: float = 0.001) -> dict[str, Tensor]:
+    """The no-reasoned-geometry ablation: opacity 1, scale (s, s, s), rotation (1, 0, 0, 0).
+
+    means [N, 3] -> dict(means [N, 3], quats [N, 4] wxyz, scales [N, 3], opacities [N]).
+    """
+    n = means.shape[0]
+    quats = means.new_zeros(n, 4)
+    quats[:, 0] = 1.0
+    return {"means": means, "quats": quats, "scales": means.new_full((n, 3), scale),
+            "opacities": means.new_ones(n)}
+
+
+def _points_from_input(points: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+    if not isinstance(points, dict) or "coord" not in points:
+        raise ValueError("points: expected a dict with 'coord' [N, 3] and 'color' [N, 3]")
+    coord = points["coord"]
+    if coord.dim() != 2 or coord.shape[1] != 3 or not coord.is_floating_point():
+        raise ValueError(f"points['coord']: expected float [N, 3], got {coord.dtype} {list(coord.shape)}")
+    n = coord.shape[0]
+    color = points.get("color")
+    if color is None or color.shape != (n, 3) or not color.is_floating_point():
+        raise ValueError(f"points['color']: expected float [{n}, 3] in [0, 1]")
+    if "batch" in points:
+        batch = check_batch(points["batch"], n, coord.device)
+    elif "offset" in points:
+        batch = check_batch(offset_to_batch(points["offset"].long()), n, coord.device)
+    else:
+        batch = check_batch(None, n, coord.device)
+    feat = points.get("feat")
+    if feat is not None and (feat.dim() != 2 or feat.shape[0] != n):
+        raise ValueError(f"points['feat']: expected [{n}, C_in], got {list(feat.shape)}")
+    return coord, color.to(coord.dtype), batch, feat
+
+
+class StructuralLatentModel(nn.Module):
+    """PTv3 U-Net with the PL-VAE in its latent space, the reconstruction head and the render heads."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        cfg.backbone.validate()
+        self.cfg = cfg
+        self.encoder = PTv3Encoder(cfg.backbone)
+        c = self.encoder.out_channels
+        self.plvae = (PLVAE(c, cfg.latent_dim, cfg.vae_hidden, cfg.vae_pool_heads, cfg.coord_residual)
+                      if cfg.plvae else None)
+        self.decoder = PTv3Decoder(cfg.backbone)
+        d = self.decoder.out_channels
+        self.recon_head = ReconstructionHead(d, cfg.head_hidden)
+        self.color_head = ColorHead(d) if cfg.splat_color else None
+        self.render_heads = RenderHeads(d, cfg.semantic_dim, cfg.head_hidden, cfg.splat_color)
+
+    @property
+    def feat_dim(self) -> int:
+        """D, channels of P_dense."""
+        return self.decoder.out_channels
+
+    @property
+    def splat_dim(self) -> int:
+        """Channels of `splat_feat` (what the rasterizer renders): D, or D + 3 with colour splatting."""
+        return self.render_heads.in_dim
+
+    def _encode(self, points: dict[str, Tensor]) -> tuple[dict[str, Tensor], Point, Tensor]:
+        coord, color, batch, feat = _points_from_input(points)
+        coord_norm, center, scale = normalize_coords(coord, batch)
+        if feat is None:
+            feat = torch.cat([coord_norm, color * 2.0 - 1.0], dim=1)  # Pointcept: colour in [-1, 1]
+        bb = self.cfg.backbone
+        voxels, inverse = grid_sample(coord_norm, feat, batch, bb.grid_size)
+        voxels = serialize(voxels, bb.order, shuffle=bb.shuffle_orders and self.training)
+        sparse = self.encoder(voxels)
+        out = {"coord": coord, "color": color, "batch": batch, "coord_norm": coord_norm,
+               "center": center, "scale": scale, "voxel_inverse": inverse,
+               "sparse_coord": sparse.coord, "sparse_feat": sparse.feat, "sparse_batch": sparse.batch}
+        if self.plvae is not None:
+            vae = self.plvae(sparse.feat, sparse.coord, sparse.batch)
+            out.update({k: vae[k] for k in ("mu_f", "logvar_f", "mu_p", "logvar_p", "z_f", "z_p")})
+            out["sparse_coord_hat"], out["sparse_feat_hat"] = vae["coord_hat"], vae["feat_hat"]
+        return out, sparse, inverse
+
+    def forward(self, points: dict[str, Tensor]) -> dict[str, Tensor]:
+        """Run the whole U-Net.
+
+        Args:
+            points: {"coord": [N, 3] float world xyz, "color": [N, 3] float in [0, 1],
+                "batch": [N] int64 or "offset": [B] int64 (optional, default one cloud),
+                "feat": [N, C_in] (optional input features replacing [coord_norm, 2 color - 1])}.
+        Returns:
+            feat [N, D] (P_dense), splat_feat [N, splat_dim], recon_xyz [N, 3] (normalised),
+            recon_rgb [N, 3]; inputs coord, color, batch, coord_norm [N, 3], center [B, 3], scale [B],
+            voxel_inverse [N]; P_sparse as sparse_coord [M, 3], sparse_feat [M, C], sparse_batch [M];
+            with the PL-VAE also mu_f, logvar_f, z_f [M, L], mu_p, logvar_p, z_p [M, 3],
+            sparse_coord_hat [M, 3], sparse_feat_hat [M, C]; with colour splatting color_splat [N, 3].
+        """
+        out, sparse, inverse = self._encode(points)
+        if self.plvae is not None:
+            sparse = sparse.with_feat(out["sparse_feat_hat"])
+        dense = self.decoder(sparse).feat[inverse]
+        out["feat"] = dense
+        out["recon_xyz"], out["recon_rgb"] = self.recon_head(dense)
+        if self.color_head is not None:
+            out["color_splat"] = self.color_head(dense)
+            out["splat_feat"] = torch.cat([dense, out["color_splat"]], dim=1)
+        else:
+            out["splat_feat"] = dense
+        return out
+
+    def encode(self, points: dict[str, Tensor]) -> dict[str, Tensor]:
+        """The representation z_vae for downstream use (encoder + PL-VAE only).
+
+        z_f/z_p are mu in eval mode (call `.eval()`), samples in training mode. Returns z_f [M, L],
+        z_p [M, 3] (normalised coordinates), batch [M], center [B, 3], scale [B]. Without the
+        PL-VAE (ablation) z_f is P_sparse's features and z_p its coordinates.
+        """
+        out, sparse, _ = self._encode(points)
+        z_f = out.get("z_f", sparse.feat)
+        z_p = out.get("z_p", sparse.coord)
+        return {"z_f": z_f, "z_p": z_p, "batch": sparse.batch, "center": out["center"], "scale": out["scale"]}

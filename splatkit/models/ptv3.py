@@ -1,0 +1,325 @@
+"""Point Transformer V3 encoder and decoder in plain PyTorch (no spconv, torch_scatter, flash-attn).
+
+The layout follows Pointcept's PT-v3m1: a sparse-conv stem, stages of blocks (xCPE through a
+submanifold conv, serialized patch attention, MLP) separated by serialized pooling, and a decoder
+of unpooling plus blocks with skip connections. Attention runs per patch of K consecutive points in
+a curve order via `F.scaled_dot_product_attention`, with Pointcept's padding: a batch element whose
+length is not a multiple of K repeats points of its previous patch to fill the last one. A batch
+element shorter than K gets one patch whose empty slots are masked out (flash-attn's varlen case).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .point import Point
+from .serialization import ORDERS, invert_permutation
+from .sparse_conv import SubMConv3d
+
+
+@dataclass
+class PTv3Config:
+    """Hyper-parameters of the U-Net; defaults are Pointcept's PT-v3m1 base (ScanNet semseg)."""
+
+    in_channels: int = 6
+    order: tuple[str, ...] = ORDERS
+    stride: tuple[int, ...] = (2, 2, 2, 2)
+    enc_depths: tuple[int, ...] = (2, 2, 2, 6, 2)
+    enc_channels: tuple[int, ...] = (32, 64, 128, 256, 512)
+    enc_num_head: tuple[int, ...] = (2, 4, 8, 16, 32)
+    enc_patch_size: tuple[int, ...] = (1024, 1024, 1024, 1024, 1024)
+    dec_depths: tuple[int, ...] = (2, 2, 2, 2)
+    dec_channels: tuple[int, ...] = (64, 64, 128, 256)
+    dec_num_head: tuple[int, ...] = (4, 4, 8, 16)
+    dec_patch_size: tuple[int, ...] = (1024, 1024, 1024, 1024)
+    mlp_ratio: float = 4.0
+    qkv_bias: bool = True
+    attn_drop: float = 0.0
+    proj_drop: float = 0.0
+    drop_path: float = 0.3
+    pre_norm: bool = True
+    shuffle_orders: bool = True
+    stem_kernel: int = 5
+    cpe_kernel: int = 3
+    grid_size: float = 0.01  # voxel edge in normalised coordinates ([-1, 1]^3 scenes)
+
+    def validate(self) -> None:
+        s = len(self.enc_depths)
+        enc = (self.enc_channels, self.enc_num_head, self.enc_patch_size)
+        dec = (self.dec_depths, self.dec_channels, self.dec_num_head, self.dec_patch_size)
+        if len(self.stride) != s - 1 or any(len(t) != s for t in enc) or any(len(t) != s - 1 for t in dec):
+            raise ValueError("PTv3Config: stride and dec_* need one entry fewer than enc_* (stages)")
+        for c, h in zip(self.enc_channels + self.dec_channels, self.enc_num_head + self.dec_num_head):
+            if c % h:
+                raise ValueError(f"PTv3Config: channels {c} not divisible by heads {h}")
+        if any(st not in (2, 4, 8) for st in self.stride):
+            raise ValueError(f"PTv3Config.stride: expected entries in (2, 4, 8), got {self.stride}")
+        bad = [o for o in self.order if o not in ORDERS]
+        if not self.order or bad:
+            raise ValueError(f"PTv3Config.order: expected a subset of {ORDERS}, got {self.order}")
+
+
+def _bn(channels: int) -> nn.BatchNorm1d:
+    return nn.BatchNorm1d(channels, eps=1e-3, momentum=0.01)  # Pointcept's BN settings
+
+
+class DropPath(nn.Module):
+    """Stochastic depth per point row (timm's DropPath applied to [N, C] point features)."""
+
+    def __init__(self, p: float = 0.0):
+        super().__init__()
+        self.p = p
+
+    def forward(self, x: Tensor) -> Tensor:
+        if not self.training or self.p == 0.0:
+            return x
+        keep = x.new_empty(x.shape[0], 1).bernoulli_(1.0 - self.p)
+        return x * keep / (1.0 - self.p)
+
+
+class MLP(nn.Sequential):
+    def __init__(self, channels: int, hidden: int, drop: float = 0.0):
+        super().__init__(nn.Linear(channels, hidden), nn.GELU(), nn.Dropout(drop),
+                         nn.Linear(hidden, channels), nn.Dropout(drop))
+
+
+def patch_tables(batch: Tensor, patch_size: int) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Padding of serialized sequences into patches of `patch_size` (Pointcept's scheme).
+
+    Args:
+        batch: [N] int64 batch index (only the counts per batch element matter).
+        patch_size: K.
+    Returns:
+        pad [P*K] int64: for every padded slot, the position in the serialized sequence it reads;
+        unpad [N] int64: the padded slot of every sequence position;
+        key_valid [P, K] bool (False for masked slots) or None when no slot needs a mask.
+    """
+    k = patch_size
+    counts = torch.bincount(batch)
+    counts = counts[counts > 0]
+    padded = torch.where(counts > k, (counts + k - 1) // k * k, torch.full_like(counts, k))
+    start = torch.cumsum(counts, 0) - counts
+    start_pad = torch.cumsum(padded, 0) - padded
+    total = int(padded.sum().item())
+    slot = torch.arange(total, device=batch.device)
+    seg = torch.repeat_interleave(torch.arange(len(counts), device=batch.device), padded)
+    local = slot - start_pad[seg]
+    n = counts[seg]
+    # Slots past the end reuse the slot one patch earlier; short elements (n < K) read their first
+    # point and are masked.
+    local_src = torch.where(local < n, local, torch.where(n > k, local - k, torch.zeros_like(local)))
+    pad = start[seg] + local_src
+    seq_seg = torch.repeat_interleave(torch.arange(len(counts), device=batch.device), counts)
+    unpad = torch.arange(int(counts.sum().item()), device=batch.device) - start[seq_seg] + start_pad[seq_seg]
+    masked = (local >= n) & (n < k)
+    key_valid = (~masked).reshape(-1, k) if bool(masked.any()) else None
+    return pad, unpad, key_valid
+
+
+class SerializedAttention(nn.Module):
+    """Multi-head self-attention inside patches of K points consecutive along one curve order."""
+
+    def __init__(self, channels: int, num_heads: int, patch_size: int, qkv_bias: bool = True,
+                 attn_drop: float = 0.0, proj_drop: float = 0.0, order_index: int = 0):
+        super().__init__()
+        self.channels, self.num_heads, self.patch_size = channels, num_heads, patch_size
+        self.order_index = order_index
+        self.attn_drop = attn_drop
+        self.qkv = nn.Linear(channels, 3 * channels, bias=qkv_bias)
+        self.proj = nn.Linear(channels, channels)
+        self.proj_drop = nn.Dropout(proj_drop)
+
+    def forward(self, feat: Tensor, point: Point) -> Tensor:
+        """feat [N, C] -> [N, C]."""
+        key = ("patch", self.patch_size)
+        if key not in point.cache:
+            point.cache[key] = patch_tables(point.batch, self.patch_size)
+        pad, unpad, key_valid = point.cache[key]
+        i = self.order_index % point.serialized_order.shape[0]
+        order = point.serialized_order[i][pad]
+        inverse = unpad[point.serialized_inverse[i]]
+        h, k, c = self.num_heads, self.patch_size, self.channels
+        q, kk, v = self.qkv(feat)[order].reshape(-1, k, 3, h, c // h).permute(2, 0, 3, 1, 4).unbind(0)
+        mask = None if key_valid is None else key_valid[:, None, None, :]
+        out = F.scaled_dot_product_attention(q, kk, v, attn_mask=mask,
+                                             dropout_p=self.attn_drop if self.training else 0.0)
+        out = out.transpose(1, 2).reshape(-1, c)[inverse]
+        return self.proj_drop(self.proj(out))
+
+
+class Block(nn.Module):
+    """xCPE (sparse conv + linear + LN) -> serialized attention -> MLP, each with a residual."""
+
+    def __init__(self, channels: int, num_heads: int, patch_size: int, mlp_ratio: float = 4.0,
+                 qkv_bias: bool = True, attn_drop: float = 0.0, proj_drop: float = 0.0,
+                 drop_path: float = 0.0, pre_norm: bool = True, order_index: int = 0,
+                 cpe_kernel: int = 3):
+        super().__init__()
+        self.pre_norm = pre_norm
+        self.cpe_conv = SubMConv3d(channels, channels, cpe_kernel, bias=True)
+        self.cpe_linear = nn.Linear(channels, channels)
+        self.cpe_norm = nn.LayerNorm(channels)
+        self.norm1 = nn.LayerNorm(channels)
+        self.attn = SerializedAttention(channels, num_heads, patch_size, qkv_bias, attn_drop,
+                                        proj_drop, order_index)
+        self.norm2 = nn.LayerNorm(channels)
+        self.mlp = MLP(channels, int(channels * mlp_ratio), proj_drop)
+        self.drop_path = DropPath(drop_path)
+
+    def forward(self, point: Point) -> Point:
+        x = point.feat
+        x = x + self.cpe_norm(self.cpe_linear(self.cpe_conv(x, point)))
+        if self.pre_norm:
+            x = x + self.drop_path(self.attn(self.norm1(x), point))
+            x = x + self.drop_path(self.mlp(self.norm2(x)))
+        else:
+            x = self.norm1(x + self.drop_path(self.attn(x, point)))
+            x = self.norm2(x + self.drop_path(self.mlp(x)))
+        return point.with_feat(x)
+
+
+class SerializedPooling(nn.Module):
+    """Merge the points that share a parent voxel (code >> 3 per level) and remember the parent."""
+
+    def __init__(self, in_channels: int, out_channels: int, stride: int = 2, reduce: str = "amax",
+                 shuffle_orders: bool = True):
+        super().__init__()
+        if reduce not in ("sum", "mean", "amin", "amax"):
+            raise ValueError(f"reduce: expected sum, mean, amin or amax, got {reduce!r}")
+        self.depth = (stride - 1).bit_length()  # levels merged: stride 2 -> 1, 4 -> 2, 8 -> 3
+        self.reduce, self.shuffle_orders = reduce, shuffle_orders
+        self.proj = nn.Linear(in_channels, out_channels)
+        self.norm = _bn(out_channels)
+        self.act = nn.GELU()
+
+    def forward(self, point: Point) -> Point:
+        if point.serialized_code is None:
+            raise ValueError("point: serialize() it before pooling")
+        depth = self.depth if self.depth <= point.serialized_depth else 0
+        code = point.serialized_code >> (3 * depth)
+        _, cluster, _ = torch.unique(code[0], sorted=True, return_inverse=True, return_counts=True)
+        m = int(cluster.max().item()) + 1
+        rows = torch.arange(point.num_points, device=code.device)
+        head = torch.full((m,), point.num_points, dtype=torch.long, device=code.device).scatter_reduce(
+            0, cluster, rows, "amin")  # one representative per cluster; all share code and parent voxel
+        code = code[:, head]
+        order = torch.argsort(code, dim=1, stable=True)
+        inverse = invert_permutation(order)
+        if self.shuffle_orders and self.training:
+            perm = torch.randperm(code.shape[0]).to(code.device)
+            code, order, inverse = code[perm], order[perm], inverse[perm]
+        x = self.proj(point.feat)
+        feat = x.new_zeros(m, x.shape[1]).scatter_reduce(
+            0, cluster[:, None].expand_as(x), x, self.reduce, include_self=False)
+        counts = torch.bincount(cluster, minlength=m).to(point.coord.dtype)[:, None]
+        coord = point.coord.new_zeros(m, 3).index_add_(0, cluster, point.coord) / counts
+        feat = self.act(self.norm(feat))
+        return Point(coord=coord, feat=feat, batch=point.batch[head], grid_coord=point.grid_coord[head] >> depth,
+                     serialized_code=code, serialized_order=order, serialized_inverse=inverse,
+                     serialized_depth=point.serialized_depth - depth, pooling_parent=point,
+                     pooling_inverse=cluster)
+
+
+class SerializedUnpooling(nn.Module):
+    """Back to the parent points: proj(skip) + proj(coarse)[pooling_inverse]."""
+
+    def __init__(self, in_channels: int, skip_channels: int, out_channels: int):
+        super().__init__()
+        self.proj = nn.Sequential(nn.Linear(in_channels, out_channels), _bn(out_channels), nn.GELU())
+        self.proj_skip = nn.Sequential(nn.Linear(skip_channels, out_channels), _bn(out_channels), nn.GELU())
+
+    def forward(self, point: Point) -> Point:
+        parent, inverse = point.pooling_parent, point.pooling_inverse
+        if parent is None or inverse is None:
+            raise ValueError("point: expected a pooled Point (pooling_parent and pooling_inverse set)")
+        return parent.with_feat(self.proj_skip(parent.feat) + self.proj(point.feat)[inverse])
+
+
+class Embedding(nn.Module):
+    """Stem: submanifold conv (Pointcept: kernel 5, no bias) + BN + GELU."""
+
+    def __init__(self, in_channels: int, channels: int, kernel_size: int = 5):
+        super().__init__()
+        self.conv = SubMConv3d(in_channels, channels, kernel_size, bias=False)
+        self.norm = _bn(channels)
+        self.act = nn.GELU()
+
+    def forward(self, point: Point) -> Point:
+        return point.with_feat(self.act(self.norm(self.conv(point.feat, point))))
+
+
+def _blocks(cfg: PTv3Config, channels: int, heads: int, patch: int, depth: int,
+            drop_paths: list[float]) -> nn.ModuleList:
+    return nn.ModuleList(
+        Block(channels, heads, patch, cfg.mlp_ratio, cfg.qkv_bias, cfg.attn_drop, cfg.proj_drop,
+              drop_paths[i], cfg.pre_norm, order_index=i % len(cfg.order), cpe_kernel=cfg.cpe_kernel)
+        for i in range(depth))
+
+
+class PTv3Encoder(nn.Module):
+    """Stem + stages; maps a serialized `Point` to the coarsest one (P_sparse), parents chained."""
+
+    def __init__(self, cfg: PTv3Config):
+        super().__init__()
+        cfg.validate()
+        self.cfg = cfg
+        self.embedding = Embedding(cfg.in_channels, cfg.enc_channels[0], cfg.stem_kernel)
+        dp = torch.linspace(0, cfg.drop_path, sum(cfg.enc_depths)).tolist()
+        self.down = nn.ModuleList()
+        self.stages = nn.ModuleList()
+        for s, depth in enumerate(cfg.enc_depths):
+            if s > 0:
+                self.down.append(SerializedPooling(cfg.enc_channels[s - 1], cfg.enc_channels[s],
+                                                   cfg.stride[s - 1], shuffle_orders=cfg.shuffle_orders))
+            start = sum(cfg.enc_depths[:s])
+            self.stages.append(_blocks(cfg, cfg.enc_channels[s], cfg.enc_num_head[s],
+                                       cfg.enc_patch_size[s], depth, dp[start:start + depth]))
+
+    @property
+    def out_channels(self) -> int:
+        return self.cfg.enc_channels[-1]
+
+    def forward(self, point: Point) -> Point:
+        if point.feat.shape[1] != self.cfg.in_channels:
+            raise ValueError(f"point.feat: expected {self.cfg.in_channels} channels, got {point.feat.shape[1]}")
+        point = self.embedding(point)
+        for s, blocks in enumerate(self.stages):
+            if s > 0:
+                point = self.down[s - 1](point)
+            for block in blocks:
+                point = block(point)
+        return point
+
+
+class PTv3Decoder(nn.Module):
+    """Unpooling + blocks from the coarsest `Point` back to the finest (stage-0 voxels)."""
+
+    def __init__(self, cfg: PTv3Config):
+        super().__init__()
+        cfg.validate()
+        self.cfg = cfg
+        dec_channels = list(cfg.dec_channels) + [cfg.enc_channels[-1]]
+        dp = torch.linspace(0, cfg.drop_path, sum(cfg.dec_depths)).tolist()
+        self.up = nn.ModuleList()
+        self.stages = nn.ModuleList()
+        for s in reversed(range(len(cfg.dec_depths))):
+            start, depth = sum(cfg.dec_depths[:s]), cfg.dec_depths[s]
+            self.up.append(SerializedUnpooling(dec_channels[s + 1], cfg.enc_channels[s], dec_channels[s]))
+            self.stages.append(_blocks(cfg, dec_channels[s], cfg.dec_num_head[s], cfg.dec_patch_size[s],
+                                       depth, dp[start:start + depth][::-1]))
+
+    @property
+    def out_channels(self) -> int:
+        return self.cfg.dec_channels[0]
+
+    def forward(self, point: Point) -> Point:
+        for up, blocks in zip(self.up, self.stages):
+            point = up(point)
+            for block in blocks:
+                point = block(point)
+        return point

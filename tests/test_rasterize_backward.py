@@ -1,0 +1,168 @@
+"""Backward rasterizer: hand-written adjoints against float64 autograd through ``reference.py``."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import splatkit
+from conftest import random_scene, to
+import reference as ref
+
+DIFF = ("means", "quats", "scales", "opacities", "colors", "viewmats")
+
+
+def _weights(shape, seed):
+    return torch.rand(shape, generator=torch.Generator().manual_seed(seed), dtype=torch.float64) - 0.3
+
+
+def _grads(fn, inputs: dict, names, w_img, w_alpha):
+    leaves = {k: (v.detach().clone().requires_grad_(True) if k in names and v is not None else v) for k, v in inputs.items()}
+    img, alpha = fn(leaves)[:2]
+    loss = (img.double() * w_img.to(img.device)).sum() + (alpha.double() * w_alpha.to(img.device)).sum()
+    loss.backward()
+    return {k: leaves[k].grad.detach().cpu().double() for k in names}
+
+
+def _compare(ours, want, tol=1e-4):
+    worst = {}
+    num = den = 0.0
+    for k in want:
+        assert ours[k] is not None, k
+        err = (ours[k] - want[k]).norm().item()
+        scale = want[k].norm().item()
+        worst[k] = err / max(scale, 1e-12)
+        num, den = num + err**2, den + scale**2
+        assert worst[k] < 10 * tol, (k, worst)  # per tensor
+    assert (num / den) ** 0.5 < tol, worst  # aggregate
+
+
+def _check(sc, device, names=DIFF, packed=True, **kw):
+    W, H = sc["width"], sc["height"]
+    img, _, _ = ref.render(**sc, **kw)
+    w_img = _weights(img.shape, 1)
+    w_alpha = _weights((img.shape[0], H, W, 1), 2)
+    ours = _grads(lambda d: splatkit.rasterization(**d, packed=packed, **kw), to(sc, device), names, w_img, w_alpha)
+    want = _grads(lambda d: ref.render(**d, **kw), {k: (v.double() if isinstance(v, torch.Tensor) else v) for k, v in sc.items()},
+                  names, w_img, w_alpha)
+    _compare(ours, want)
+
+
+def test_reference_gradients_match_finite_differences():
+    """The reference itself: float64 autograd equals central differences on a small smooth scene."""
+    sc = random_scene(3, n=12, cameras=1, width=24, height=16, awkward=False)
+    base = {k: (v.double() if isinstance(v, torch.Tensor) else v) for k, v in sc.items()}
+    base["scales"] = base["scales"] * 3
+
+    def f(means, quats, scales, opacities, colors, viewmats):
+        img, alpha, _ = ref.render(means, quats, scales, opacities, colors, viewmats, base["Ks"], 24, 16,
+                                   render_mode="RGB+ED")
+        return img, alpha
+
+    args = tuple(base[k].clone().requires_grad_(True) for k in DIFF)
+    assert torch.autograd.gradcheck(f, args, eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("render_mode", ["RGB", "D", "ED", "RGB+D", "RGB+ED"])
+@pytest.mark.parametrize("packed", [True, False])
+def test_gradients_all_render_modes(device, render_mode, packed):
+    sc = random_scene(100, n=120, cameras=2, channels=3)
+    names = DIFF if "RGB" in render_mode else tuple(k for k in DIFF if k != "colors")
+    _check(sc, device, names=names, render_mode=render_mode, packed=packed)
+
+
+@pytest.mark.parametrize("channels,cameras", [(32, 1), (129, 3)])
+def test_gradients_wide_features(device, channels, cameras):
+    sc = random_scene(110 + channels, n=100, cameras=cameras, channels=channels, per_camera_colors=cameras == 3)
+    _check(sc, device, render_mode="RGB+ED", packed=channels == 32)
+
+
+@pytest.mark.parametrize("packed", [True, False])
+def test_gradients_antialiased_with_backgrounds(device, packed):
+    sc = random_scene(120, n=120, cameras=3, channels=3)
+    sc["backgrounds"] = torch.rand(3, 3, generator=torch.Generator().manual_seed(3))
+    _check(sc, device, names=DIFF + ("backgrounds",), rasterize_mode="antialiased", packed=packed)
+
+
+def test_gradients_sh_colors(device):
+    sc = random_scene(130, n=100, cameras=2)
+    sc["colors"] = torch.randn(100, 16, 3, generator=torch.Generator().manual_seed(4)) * 0.3
+    _check(sc, device, sh_degree=3)
+
+
+def test_gradients_covars_input(device):
+    """Like gsplat, only the upper triangle of ``covars`` is read; compare symmetrised gradients."""
+    sc = random_scene(140, n=100, cameras=2)
+    cov, _ = ref.covar_preci(sc["quats"].double(), sc["scales"].double())
+    sc = {**sc, "quats": None, "scales": None, "covars": cov.float()}
+    w, wa = _weights((2, 48, 64, 3), 1), _weights((2, 48, 64, 1), 2)
+    names = ("means", "covars", "opacities", "colors")
+    ours = _grads(lambda d: splatkit.rasterization(**d), to(sc, device), names, w, wa)
+    want = _grads(lambda d: ref.render(**d), {k: (v.double() if isinstance(v, torch.Tensor) else v) for k, v in sc.items()},
+                  names, w, wa)
+    sym = lambda g: g + g.transpose(-1, -2) - torch.diag_embed(torch.diagonal(g, dim1=-2, dim2=-1))
+    assert (ours["covars"].tril(-1) == 0).all()
+    ours["covars"], want["covars"] = sym(ours["covars"]), sym(want["covars"])
+    _compare(ours, want)
+
+
+def test_low_level_gradients(device):
+    """quat_scale_to_covar_preci and rasterize_to_pixels on their own, against the reference."""
+    g = torch.Generator().manual_seed(9)
+    q, s = torch.randn(30, 4, generator=g), torch.rand(30, 3, generator=g) + 0.2
+    wc, wp_ = torch.randn(30, 3, 3, generator=g), torch.randn(30, 3, 3, generator=g)
+
+    def loss_of(fn, q, s):
+        c, p = fn(q, s)
+        return (c.double() * wc).sum() + (p.double() * wp_).sum() * 1e-2
+
+    qa, sa = q.clone().to(device).requires_grad_(), s.clone().to(device).requires_grad_()
+    loss_of(splatkit.quat_scale_to_covar_preci, qa, sa).backward()
+    qr, sr = q.double().requires_grad_(), s.double().requires_grad_()
+    loss_of(ref.covar_preci, qr, sr).backward()
+    _compare({"q": qa.grad.cpu().double(), "s": sa.grad.cpu().double()}, {"q": qr.grad, "s": sr.grad})
+
+
+def test_gradients_are_deterministic_on_cpu():
+    sc = random_scene(150, n=200, cameras=2, channels=32)
+    w = _weights((2, 48, 64, 33), 5)
+    runs = [_grads(lambda d: splatkit.rasterization(**d, render_mode="RGB+ED"), sc, DIFF, w, _weights((2, 48, 64, 1), 6))
+            for _ in range(2)]
+    for k in DIFF:
+        assert torch.equal(runs[0][k], runs[1][k]), k
+
+
+@pytest.mark.parametrize("packed", [True, False])
+def test_absgrad(device, packed):
+    sc = to(random_scene(160, n=150, cameras=2), device)
+    leaves = {k: (v.clone().requires_grad_(True) if k == "means" else v) for k, v in sc.items()}
+    img, _, meta = splatkit.rasterization(**leaves, absgrad=True, packed=packed)
+    meta["means2d"].retain_grad()
+    # A loss on one pixel: each Gaussian's |gradient| sum over pixels is the |gradient| itself.
+    img[1, 20, 30].sum().backward()
+    assert meta["means2d"].absgrad.shape == meta["means2d"].shape
+    torch.testing.assert_close(meta["means2d"].absgrad, meta["means2d"].grad.abs(), atol=1e-7, rtol=0)
+    assert meta["means2d"].absgrad.abs().sum() > 0
+    # Over many pixels the absolute sum dominates the signed one.
+    img, _, meta = splatkit.rasterization(**leaves, absgrad=True, packed=packed)
+    meta["means2d"].retain_grad()
+    (img * torch.randn(img.shape, generator=torch.Generator().manual_seed(0)).to(device)).sum().backward()
+    assert (meta["means2d"].absgrad >= meta["means2d"].grad.abs() - 1e-6).all()
+    assert (meta["means2d"].absgrad > meta["means2d"].grad.abs() + 1e-6).any()
+
+
+def test_sparse_grad_gives_dense_result(device):
+    sc = random_scene(170, n=100, cameras=2)
+    w, wa = _weights((2, 48, 64, 3), 7), _weights((2, 48, 64, 1), 8)
+    a = _grads(lambda d: splatkit.rasterization(**d), to(sc, device), DIFF, w, wa)
+    b = _grads(lambda d: splatkit.rasterization(**d, sparse_grad=True), to(sc, device), DIFF, w, wa)
+    for k in DIFF:
+        assert torch.equal(a[k], b[k])
+
+
+def test_custom_ops_pass_opcheck():
+    sc = random_scene(180, n=40, cameras=1, width=32, height=32)
+    from splatkit.projection import _projection_op
+    args = (sc["means"].requires_grad_(), None, sc["quats"].requires_grad_(), sc["scales"].requires_grad_(),
+            sc["opacities"], sc["viewmats"], sc["Ks"], 32, 32, 0.3, 0.01, 1e10, 0.0, False)
+    torch.library.opcheck(_projection_op, args, test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
