@@ -20,6 +20,9 @@ ALPHA_THRESHOLD = wp.constant(1.0 / 255.0)
 T_EPS = wp.constant(1e-4)
 MAX_ALPHA = wp.constant(0.999)
 ED_EPS = wp.constant(1e-10)
+# exp(-5.55) < 1/255: beyond this sigma no opacity <= 1 can reach the alpha threshold, so the
+# exp is skipped (the result is the same skip the threshold test would make).
+SIGMA_CUTOFF = wp.constant(5.55)
 
 # Channel-chunk widths with a compiled variant: exact for D <= 4, padded above.
 CHUNK_SIZES = (1, 2, 3, 4, 8, 16, 32, 64)
@@ -108,6 +111,8 @@ def composite_kernels(CH: int):
             dx = xy[0] - px
             dy = xy[1] - py
             sigma = 0.5 * (co[0] * dx * dx + co[2] * dy * dy) + co[1] * dx * dy
+            if sigma > SIGMA_CUTOFF:
+                continue
             alpha = wp.min(MAX_ALPHA, opacities[g] * wp.exp(-sigma))
             if sigma < 0.0 or alpha < ALPHA_THRESHOLD:
                 continue
@@ -236,6 +241,8 @@ def composite_kernels(CH: int):
             dx = xy[0] - px
             dy = xy[1] - py
             sigma = 0.5 * (co[0] * dx * dx + co[2] * dy * dy) + co[1] * dx * dy
+            if sigma > SIGMA_CUTOFF:
+                continue
             opac = opacities[g]
             vis = wp.exp(-sigma)
             alpha = wp.min(MAX_ALPHA, opac * vis)

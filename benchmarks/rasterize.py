@@ -1,0 +1,180 @@
+"""Rasterizer benchmark: splatkit vs gsplat 1.5.3 on tabletop scenes, forward and forward+backward.
+
+    python benchmarks/rasterize.py --device cpu --suite cpu --out cpu.json
+    python benchmarks/rasterize.py --device cuda --suite workload --gsplat --out cuda.json
+
+Suites:
+    cpu       20k Gaussians, one 256x256 view, D=32, RGB+ED (the CPU target), vs gsplat's pure-PyTorch path
+    workload  100k Gaussians, 8 views at 256x256, D in {3, 32, 64, 128}, RGB+ED (the CUDA target)
+    sweep     N, cameras, resolution and D varied one at a time around the workload
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import statistics
+import time
+
+import torch
+
+import splatkit
+
+
+def look_at(eye, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> torch.Tensor:
+    eye = torch.tensor(eye, dtype=torch.float64)
+    f = torch.tensor(target, dtype=torch.float64) - eye
+    f = f / f.norm()
+    r = torch.linalg.cross(f, torch.tensor(up, dtype=torch.float64))
+    r = r / r.norm()
+    R = torch.stack([r, torch.linalg.cross(f, r), f])
+    m = torch.eye(4, dtype=torch.float64)
+    m[:3, :3] = R
+    m[:3, 3] = -R @ eye
+    return m.float()
+
+
+def tabletop_scene(n: int, cameras: int, size: int, channels: int, device: str, seed: int = 0) -> dict:
+    """A 1 m table (flat Gaussians) with objects on it, seen from 1.3 m by cameras on a ring."""
+    g = torch.Generator().manual_seed(seed)
+    n_table = n // 2
+    n_obj = n - n_table
+    table = torch.cat([(torch.rand(n_table, 2, generator=g) - 0.5), torch.zeros(n_table, 1)], 1)
+    centres = (torch.rand(8, 3, generator=g) - 0.5) * torch.tensor([0.7, 0.7, 0.0]) + torch.tensor([0, 0, 0.08])
+    which = torch.randint(0, 8, (n_obj,), generator=g)
+    obj = centres[which] + torch.randn(n_obj, 3, generator=g) * 0.04
+    means = torch.cat([table, obj])
+    scales = torch.cat([
+        torch.cat([torch.full((n_table, 2), 1.0 / math.sqrt(n_table)), torch.full((n_table, 1), 1e-3)], 1),
+        torch.full((n_obj, 3), 0.006) * torch.exp(torch.randn(n_obj, 3, generator=g) * 0.3),
+    ])
+    quats = torch.cat([torch.tensor([[1.0, 0, 0, 0]]).expand(n_table, 4), torch.randn(n_obj, 4, generator=g)])
+    opacities = torch.rand(n, generator=g) * 0.5 + 0.5
+    colors = torch.rand(n, channels, generator=g)
+    viewmats = torch.stack([
+        look_at((1.3 * math.cos(2 * math.pi * c / cameras) * 0.6, 1.3 * math.sin(2 * math.pi * c / cameras) * 0.6, 1.3 * 0.8))
+        for c in range(cameras)
+    ])
+    f = size / (2 * math.tan(math.radians(50) / 2))
+    Ks = torch.tensor([[f, 0, size / 2], [0, f, size / 2], [0, 0, 1]]).expand(cameras, 3, 3).contiguous()
+    d = dict(means=means, quats=quats, scales=scales, opacities=opacities, colors=colors, viewmats=viewmats, Ks=Ks)
+    d = {k: v.to(device) for k, v in d.items()}
+    d.update(width=size, height=size)
+    return d
+
+
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def time_call(fn, device: str, repeats: int, warmup: int = 2) -> float:
+    for _ in range(warmup):
+        fn()
+    _sync(device)
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        _sync(device)
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
+def bench_one(impl: str, scene: dict, device: str, repeats: int, backward: bool) -> dict:
+    if impl == "splatkit":
+        raster = splatkit.rasterization
+    elif impl == "gsplat":
+        from gsplat import rasterization as raster
+    else:
+        raise ValueError(impl)
+    kwargs = dict(render_mode="RGB+ED")
+
+    def fwd():
+        with torch.no_grad():
+            raster(**scene, **kwargs)
+
+    leaves = {k: (v.detach().clone().requires_grad_(True) if k in ("means", "quats", "scales", "opacities", "colors") else v)
+              for k, v in scene.items()}
+
+    def fwd_bwd():
+        img, alpha, _ = raster(**leaves, **kwargs)
+        (img.sum() + alpha.sum()).backward()
+
+    out = {"impl": impl}
+    if device.startswith("cuda"):
+        torch.cuda.reset_peak_memory_stats()
+        base = torch.cuda.memory_allocated()
+    out["forward_s"] = time_call(fwd, device, repeats)
+    if device.startswith("cuda"):
+        out["forward_peak_mib"] = (torch.cuda.max_memory_allocated() - base) / 2**20
+    if backward:
+        if device.startswith("cuda"):
+            torch.cuda.reset_peak_memory_stats()
+        out["fwd_bwd_s"] = time_call(fwd_bwd, device, repeats)
+        if device.startswith("cuda"):
+            out["fwd_bwd_peak_mib"] = (torch.cuda.max_memory_allocated() - base) / 2**20
+    return out
+
+
+def configs(suite: str):
+    if suite == "cpu":
+        yield dict(n=20_000, cameras=1, size=256, channels=32)
+    elif suite == "workload":
+        for d in (3, 32, 64, 128):
+            yield dict(n=100_000, cameras=8, size=256, channels=d)
+    elif suite == "sweep":
+        base = dict(n=100_000, cameras=8, size=256, channels=32)
+        for n in (10_000, 300_000, 1_000_000):
+            yield {**base, "n": n}
+        for c in (1, 4, 16):
+            yield {**base, "cameras": c}
+        for s in (128, 512):
+            yield {**base, "size": s}
+        for d in (1, 256):
+            yield {**base, "channels": d}
+    else:
+        raise ValueError(suite)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--suite", default="cpu", choices=["cpu", "workload", "sweep"])
+    ap.add_argument("--gsplat", action="store_true", help="also time gsplat.rasterization (needs CUDA: its PyTorch path still calls CUDA kernels)")
+    ap.add_argument("--no-backward", action="store_true")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--out", default=None, help="write results as JSON here")
+    args = ap.parse_args()
+    impls = ["splatkit"]
+    if args.gsplat:
+        impls.append("gsplat")
+    results = []
+    for cfg in configs(args.suite):
+        scene = tabletop_scene(device=args.device, **cfg)
+        for impl in impls:
+            r = bench_one(impl, scene, args.device, args.repeats, not args.no_backward)
+            r.update(cfg)
+            results.append(r)
+            print(json.dumps(r), flush=True)
+    import warp as wp
+    info = {
+        "date": time.strftime("%Y-%m-%d"),
+        "device": torch.cuda.get_device_name() if args.device.startswith("cuda") else platform.processor() or platform.machine(),
+        "torch": torch.__version__, "warp": wp.__version__, "splatkit": splatkit.__version__,
+        "cpu_threads": __import__("splatkit._warp", fromlist=["cpu_threads"]).cpu_threads(),
+    }
+    try:
+        import gsplat
+        info["gsplat"] = gsplat.__version__
+    except ImportError:
+        pass
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump({"info": info, "results": results}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
