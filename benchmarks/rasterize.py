@@ -70,7 +70,8 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def time_call(fn, device: str, repeats: int, warmup: int = 2) -> float:
+def time_call(fn, device: str, repeats: int, warmup: int = 2) -> tuple[float, float]:
+    """(median, min) wall seconds over ``repeats`` calls after ``warmup`` calls."""
     for _ in range(warmup):
         fn()
     _sync(device)
@@ -80,7 +81,7 @@ def time_call(fn, device: str, repeats: int, warmup: int = 2) -> float:
         fn()
         _sync(device)
         ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
+    return statistics.median(ts), min(ts)
 
 
 def bench_one(impl: str, scene: dict, device: str, repeats: int, backward: bool) -> dict:
@@ -107,13 +108,13 @@ def bench_one(impl: str, scene: dict, device: str, repeats: int, backward: bool)
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
         base = torch.cuda.memory_allocated()
-    out["forward_s"] = time_call(fwd, device, repeats)
+    out["forward_s"], out["forward_min_s"] = time_call(fwd, device, repeats)
     if device.startswith("cuda"):
         out["forward_peak_mib"] = (torch.cuda.max_memory_allocated() - base) / 2**20
     if backward:
         if device.startswith("cuda"):
             torch.cuda.reset_peak_memory_stats()
-        out["fwd_bwd_s"] = time_call(fwd_bwd, device, repeats)
+        out["fwd_bwd_s"], out["fwd_bwd_min_s"] = time_call(fwd_bwd, device, repeats)
         if device.startswith("cuda"):
             out["fwd_bwd_peak_mib"] = (torch.cuda.max_memory_allocated() - base) / 2**20
     return out

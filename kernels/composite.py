@@ -49,6 +49,53 @@ def pixel_of(tid: int, tile_size: int, tile_width: int, n_tiles: int, n_chunks: 
     return wp.vec4i(image, tile, chunk, local)
 
 
+# Warp-level (32-lane) helpers for the backward pass. On CUDA they reduce across the lanes of a
+# warp so that one lane issues the atomics for all 32 pixels (as gsplat does); on the CPU a
+# "warp" is a single thread and they are the identity.
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return (int)(threadIdx.x & 31);
+#else
+    return 0;
+#endif
+""")
+def lane_id() -> int: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    float v = x;
+    for (int o = 16; o > 0; o >>= 1) v += __shfl_xor_sync(0xffffffff, v, o);
+    return v;
+#else
+    return x;
+#endif
+""")
+def warp_sum(x: float) -> float: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    int v = x;
+    for (int o = 16; o > 0; o >>= 1) v = max(v, __shfl_xor_sync(0xffffffff, v, o));
+    return v;
+#else
+    return x;
+#endif
+""")
+def warp_max(x: int) -> int: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __any_sync(0xffffffff, x != 0) ? 1 : 0;
+#else
+    return x != 0 ? 1 : 0;
+#endif
+""")
+def warp_any(x: int) -> int: ...
+
+
 @functools.cache
 def composite_kernels(CH: int):
     """Forward (and backward) compositing kernels for a channel chunk of width ``CH``."""
@@ -189,7 +236,12 @@ def composite_kernels(CH: int):
         v_means2d_abs: wp.array(dtype=wp.vec2),
         want_abs: int,
     ):
-        """Back to front over the contributors of one pixel, undoing T by division by (1 - alpha)."""
+        """Back to front over the contributors of one pixel, undoing T by division by (1 - alpha).
+
+        The 32 lanes of a warp (pixels of one tile) walk the same intersections in lock step, from
+        the warp's last contributor down, so that their gradients can be summed across lanes and
+        written with one set of atomics per warp. Lanes therefore never leave the loop early.
+        """
         tid = wp.tid() + tid_offset
         loc = pixel_of(tid, tile_size, tile_width, n_tiles, n_chunks)
         image = loc[0]
@@ -197,84 +249,116 @@ def composite_kernels(CH: int):
         chunk = loc[2]
         i = (tile // tile_width) * tile_size + loc[3] // tile_size
         j = (tile % tile_width) * tile_size + loc[3] % tile_size
-        if i >= height or j >= width:
-            return
-        pix = (image * height + i) * width + j
-        last = int(last_ids[pix])
+        inside = i < height and j < width
         flat_tile = image * n_tiles + tile
         start = int(tile_offsets[flat_tile])
-        if last < start:
+        pix = (image * height + wp.min(i, height - 1)) * width + wp.min(j, width - 1)
+        last = start - 1
+        if inside:
+            last = int(last_ids[pix])
+        warp_last = warp_max(last)
+        if warp_last < start:
             return
         px = float(j) + 0.5
         py = float(i) + 0.5
 
         v_c = vec_t()
-        base = pix * out_stride + chunk * CH
-        for c in range(CH):
-            if chunk * CH + c < n_feat:
-                v_c[c] = v_render[base + c]
-        a_final = alphas[pix]
-        T_final = 1.0 - a_final
         v_a = float(0.0)
         v_d = float(0.0)
-        if chunk == 0:
-            v_a = v_alphas[pix]
-            if depth_mode == 1:
-                v_d = v_render[pix * out_stride + n_feat]
-            elif depth_mode == 2:
-                v_ed = v_render[pix * out_stride + n_feat]
-                v_d = v_ed / wp.max(a_final, ED_EPS)
-                if a_final > ED_EPS:
-                    v_a = v_a - v_ed * render[pix * out_stride + n_feat] / a_final
+        a_final = float(0.0)
         bg_dot = float(0.0)
-        if has_bg == 1:
-            bg_dot = wp.dot(backgrounds[image, chunk], v_c)
+        if inside:
+            base = pix * out_stride + chunk * CH
+            for c in range(CH):
+                if chunk * CH + c < n_feat:
+                    v_c[c] = v_render[base + c]
+            a_final = alphas[pix]
+            if chunk == 0:
+                v_a = v_alphas[pix]
+                if depth_mode == 1:
+                    v_d = v_render[pix * out_stride + n_feat]
+                elif depth_mode == 2:
+                    v_ed = v_render[pix * out_stride + n_feat]
+                    v_d = v_ed / wp.max(a_final, ED_EPS)
+                    if a_final > ED_EPS:
+                        v_a = v_a - v_ed * render[pix * out_stride + n_feat] / a_final
+            if has_bg == 1:
+                bg_dot = wp.dot(backgrounds[image, chunk], v_c)
+        T_final = 1.0 - a_final
+        lane = lane_id()
 
         T = T_final
         buf = vec_t()
         dbuf = float(0.0)
-        for kk in range(last - start + 1):
-            k = last - kk
+        for kk in range(warp_last - start + 1):
+            k = warp_last - kk
             g = int(flatten_ids[k])
             xy = means2d[g]
             co = conics[g]
             dx = xy[0] - px
             dy = xy[1] - py
             sigma = 0.5 * (co[0] * dx * dx + co[2] * dy * dy) + co[1] * dx * dy
-            if sigma > SIGMA_CUTOFF:
-                continue
             opac = opacities[g]
-            vis = wp.exp(-sigma)
-            alpha = wp.min(MAX_ALPHA, opac * vis)
-            if sigma < 0.0 or alpha < ALPHA_THRESHOLD:
+            valid = int(0)
+            vis = float(0.0)
+            alpha = float(0.0)
+            if inside and k <= last and sigma >= 0.0 and sigma <= SIGMA_CUTOFF:
+                vis = wp.exp(-sigma)
+                alpha = wp.min(MAX_ALPHA, opac * vis)
+                if alpha >= ALPHA_THRESHOLD:
+                    valid = 1
+            if warp_any(valid) == 0:
                 continue
-            ra = 1.0 / (1.0 - alpha)
-            T = T * ra
-            fac = alpha * T
-            v_alpha = float(0.0)
+            row = g
+            if color_mode == 1:
+                row = g % n_mod
+            elif color_mode == 2:
+                row = int(color_rows[g])
+            v_rgb = vec_t()
+            v_xy = wp.vec2()
+            v_conic = wp.vec3()
+            v_op = float(0.0)
+            v_z = float(0.0)
+            if valid == 1:
+                ra = 1.0 / (1.0 - alpha)
+                T = T * ra
+                fac = alpha * T
+                v_alpha = float(0.0)
+                if n_feat > 0:
+                    col = colors[row, chunk]
+                    v_rgb = fac * v_c
+                    v_alpha = wp.dot(col * T - buf * ra, v_c)
+                    buf = buf + fac * col
+                v_alpha = v_alpha + T_final * ra * (v_a - bg_dot)
+                if depth_mode > 0 and chunk == 0:
+                    z = depths[g]
+                    v_z = fac * v_d
+                    v_alpha = v_alpha + (z * T - dbuf * ra) * v_d
+                    dbuf = dbuf + fac * z
+                if opac * vis <= MAX_ALPHA:
+                    v_sigma = -opac * vis * v_alpha
+                    v_xy = wp.vec2(v_sigma * (co[0] * dx + co[1] * dy), v_sigma * (co[1] * dx + co[2] * dy))
+                    v_conic = wp.vec3(0.5 * v_sigma * dx * dx, v_sigma * dx * dy, 0.5 * v_sigma * dy * dy)
+                    v_op = vis * v_alpha
+            # Sum over the warp's lanes (all of them reach this point), then one lane writes.
             if n_feat > 0:
-                row = g
-                if color_mode == 1:
-                    row = g % n_mod
-                elif color_mode == 2:
-                    row = int(color_rows[g])
-                col = colors[row, chunk]
-                wp.atomic_add(v_colors, row, chunk, fac * v_c)
-                v_alpha = wp.dot(col * T - buf * ra, v_c)
-                buf = buf + fac * col
-            v_alpha = v_alpha + T_final * ra * (v_a - bg_dot)
-            if depth_mode > 0 and chunk == 0:
-                z = depths[g]
-                wp.atomic_add(v_depths, g, fac * v_d)
-                v_alpha = v_alpha + (z * T - dbuf * ra) * v_d
-                dbuf = dbuf + fac * z
-            if opac * vis <= MAX_ALPHA:
-                v_sigma = -opac * vis * v_alpha
-                v_xy = wp.vec2(v_sigma * (co[0] * dx + co[1] * dy), v_sigma * (co[1] * dx + co[2] * dy))
-                wp.atomic_add(v_conics, g, wp.vec3(0.5 * v_sigma * dx * dx, v_sigma * dx * dy, 0.5 * v_sigma * dy * dy))
+                for c in range(CH):
+                    v_rgb[c] = warp_sum(v_rgb[c])
+            v_abs = wp.vec2(warp_sum(wp.abs(v_xy[0])), warp_sum(wp.abs(v_xy[1])))
+            v_xy = wp.vec2(warp_sum(v_xy[0]), warp_sum(v_xy[1]))
+            v_conic = wp.vec3(warp_sum(v_conic[0]), warp_sum(v_conic[1]), warp_sum(v_conic[2]))
+            v_op = warp_sum(v_op)
+            if depth_mode > 0:
+                v_z = warp_sum(v_z)
+            if lane == 0:
+                if n_feat > 0:
+                    wp.atomic_add(v_colors, row, chunk, v_rgb)
                 wp.atomic_add(v_means2d, g, v_xy)
-                wp.atomic_add(v_opacities, g, vis * v_alpha)
+                wp.atomic_add(v_conics, g, v_conic)
+                wp.atomic_add(v_opacities, g, v_op)
+                if depth_mode > 0 and chunk == 0:
+                    wp.atomic_add(v_depths, g, v_z)
                 if want_abs == 1:
-                    wp.atomic_add(v_means2d_abs, g, wp.vec2(wp.abs(v_xy[0]), wp.abs(v_xy[1])))
+                    wp.atomic_add(v_means2d_abs, g, v_abs)
 
     return composite_fwd, composite_bwd
