@@ -8,7 +8,7 @@
 from .heads import ColorHead, ReconstructionHead, RenderHeads
 from .losses import (AnnealSchedule, kl_loss, kl_standard_normal, recon_loss, render_loss, total_loss,
                      vae_loss)
-from .model import ModelConfig, StructuralLatentModel, fixed_gaussians
+from .model import ModelConfig, StructuralLatentModel
 from .plvae import PLVAE
 from .point import Point, grid_sample, normalize_coords
 from .ptv3 import PTv3Config, PTv3Decoder, PTv3Encoder
@@ -21,7 +21,7 @@ __all__ = [
     "AnnealSchedule", "ColorHead", "ModelConfig", "ModuleTeacher", "ORDERS", "PLVAE", "PTv3Config",
     "PTv3Decoder", "PTv3Encoder", "Point", "ReconstructionHead", "RenderHeads",
     "SegmentationEmbeddingTeacher", "SemanticTeacher", "StructuralLatentModel", "SubMConv3d",
-    "available_configs", "build_model", "fixed_gaussians", "grid_sample", "kl_loss",
+    "available_configs", "build_model", "grid_sample", "kl_loss",
     "kl_standard_normal", "load_teacher", "model_config", "neighbor_table", "normalize_coords",
     "recon_loss", "register_config", "render_loss", "serialize", "submanifold_conv", "total_loss",
     "vae_loss",

@@ -138,8 +138,8 @@ class AnnealSchedule:
 
 def total_loss(outputs: dict[str, Tensor], renders: dict[str, Tensor] | None, targets: dict[str, Tensor],
                w: float, beta: tuple[float, float, float] = RENDER_BETA,
-               omega: tuple[float, float] = VAE_OMEGA) -> dict[str, Tensor]:
-    """L_total = (1 - w) L_render + w L_recon + L_vae + L_KL.
+               omega: tuple[float, float] = VAE_OMEGA, kl_weight: float = 1.0) -> dict[str, Tensor]:
+    """L_total = (1 - w) L_render + w L_recon + L_vae + kl_weight * L_KL (paper: kl_weight = 1).
 
     Args:
         outputs: the model's output dict (`StructuralLatentModel.forward`): recon_xyz, recon_rgb,
@@ -148,6 +148,9 @@ def total_loss(outputs: dict[str, Tensor], renders: dict[str, Tensor] | None, ta
             rasterizer and `RenderHeads`, or None to skip L_render (e.g. reconstruction warm-up).
         targets: {"rgb", "depth", "semantic" (optional), "depth_valid" (optional)} matching renders.
         w: the annealing weight w(t) in [0, 1].
+        beta, omega: the paper's weights of L_render and L_vae.
+        kl_weight: 1 is the paper's sum; smaller values (beta-VAE style) keep more information in
+            z_vae if the posteriors collapse onto the prior.
     Returns:
         dict with "total" and every term ("render", "rgb", "depth", "semantic", "recon", "vae", "kl").
     """
@@ -168,5 +171,5 @@ def total_loss(outputs: dict[str, Tensor], renders: dict[str, Tensor] | None, ta
         out["kl"] = kl_loss(outputs["mu_f"], outputs["logvar_f"], outputs["mu_p"], outputs["logvar_p"])
     else:
         out["vae"], out["kl"] = zero, zero
-    out["total"] = (1.0 - w) * out["render"] + w * out["recon"] + out["vae"] + out["kl"]
+    out["total"] = (1.0 - w) * out["render"] + w * out["recon"] + out["vae"] + kl_weight * out["kl"]
     return out

@@ -9,8 +9,9 @@ extent; see `point.normalize_coords`). `grid_size`, the PL-VAE coordinates, `rec
 `sparse_coord` are in those units; world = coord_norm * scale[batch] + center[batch]. Colours are
 expected in [0, 1]. Points that share a voxel share their dense features.
 
-Geometry reasoning (G_theta), rasterization and the teacher live outside this module; the
-pipeline renders `splat_feat` with the Gaussians and applies `render_heads` to the result.
+G_theta (`reasoning.GeometricReasoning`), rasterization and the teacher live outside this module:
+the pipeline builds G_theta (`model.build_reasoning()` applies the config's ablation switch),
+renders `splat_feat` with its Gaussians and applies `render_heads` to the rendered maps.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from .heads import ColorHead, ReconstructionHead, RenderHeads
 from .plvae import PLVAE
 from .point import Point, check_batch, grid_sample, normalize_coords, offset_to_batch
 from .ptv3 import PTv3Config, PTv3Decoder, PTv3Encoder
+from .reasoning import GeometricReasoning
 from .serialization import serialize
 
 
@@ -32,8 +34,9 @@ class ModelConfig:
     """Everything `StructuralLatentModel` needs; the registry fills it by name.
 
     Ablation switches: `plvae` (False: the decoder reads P_sparse directly), `reasoned_geometry`
-    (False: the pipeline should use `fixed_gaussians` instead of G_theta), `splat_color` (True: the
-    colour+feature splatting baseline, colours splatted beside the features).
+    (False: G_theta from `build_reasoning` returns fixed Gaussians, opacity 1, scale `fixed_scale`,
+    identity rotation), `splat_color` (True: the colour+feature splatting baseline, colours splatted
+    beside the features).
     """
 
     backbone: PTv3Config = field(default_factory=PTv3Config)
@@ -47,18 +50,6 @@ class ModelConfig:
     splat_color: bool = False
     reasoned_geometry: bool = True
     fixed_scale: float = 0.001  # world units, for the no-reasoned-geometry ablation
-
-
-def fixed_gaussians(means: Tensor, scale: float = 0.001) -> dict[str, Tensor]:
-    """The no-reasoned-geometry ablation: opacity 1, scale (s, s, s), rotation (1, 0, 0, 0).
-
-    means [N, 3] -> dict(means [N, 3], quats [N, 4] wxyz, scales [N, 3], opacities [N]).
-    """
-    n = means.shape[0]
-    quats = means.new_zeros(n, 4)
-    quats[:, 0] = 1.0
-    return {"means": means, "quats": quats, "scales": means.new_full((n, 3), scale),
-            "opacities": means.new_ones(n)}
 
 
 def _points_from_input(points: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
@@ -80,7 +71,7 @@ def _points_from_input(points: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tenso
     feat = points.get("feat")
     if feat is not None and (feat.dim() != 2 or feat.shape[0] != n):
         raise ValueError(f"points['feat']: expected [{n}, C_in], got {list(feat.shape)}")
-    return coord, color.to(coord.dtype), batch, feat
+    return coord, color, batch, feat
 
 
 class StructuralLatentModel(nn.Module):
@@ -112,6 +103,9 @@ class StructuralLatentModel(nn.Module):
 
     def _encode(self, points: dict[str, Tensor]) -> tuple[dict[str, Tensor], Point, Tensor]:
         coord, color, batch, feat = _points_from_input(points)
+        dtype = self.encoder.embedding.conv.weight.dtype
+        coord, color = coord.to(dtype), color.to(dtype)
+        feat = None if feat is None else feat.to(dtype)
         coord_norm, center, scale = normalize_coords(coord, batch)
         if feat is None:
             feat = torch.cat([coord_norm, color * 2.0 - 1.0], dim=1)  # Pointcept: colour in [-1, 1]
@@ -145,7 +139,7 @@ class StructuralLatentModel(nn.Module):
         out, sparse, inverse = self._encode(points)
         if self.plvae is not None:
             sparse = sparse.with_feat(out["sparse_feat_hat"])
-        dense = self.decoder(sparse).feat[inverse]
+        dense = self.decoder(sparse).feat.index_select(0, inverse)
         out["feat"] = dense
         out["recon_xyz"], out["recon_rgb"] = self.recon_head(dense)
         if self.color_head is not None:
@@ -166,3 +160,11 @@ class StructuralLatentModel(nn.Module):
         z_f = out.get("z_f", sparse.feat)
         z_p = out.get("z_p", sparse.coord)
         return {"z_f": z_f, "z_p": z_p, "batch": sparse.batch, "center": out["center"], "scale": out["scale"]}
+
+    def build_reasoning(self, **kwargs) -> GeometricReasoning:
+        """A G_theta for this model's P_dense (`GeometricReasoning(feat_dim, ...)`) honouring the
+        config's `reasoned_geometry` / `fixed_scale`; `kwargs` go to `GeometricReasoning`. It is
+        not a submodule: the caller owns (and optimises) it."""
+        kwargs.setdefault("reasoned_geometry", self.cfg.reasoned_geometry)
+        kwargs.setdefault("ablation_scale", self.cfg.fixed_scale)
+        return GeometricReasoning(self.feat_dim, **kwargs)

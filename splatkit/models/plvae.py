@@ -36,9 +36,9 @@ def segment_softmax(scores: Tensor, batch: Tensor, num_segments: int) -> Tensor:
     idx = batch[:, None].expand_as(scores)
     peak = scores.new_full((num_segments, scores.shape[1]), float("-inf")).scatter_reduce(
         0, idx, scores, "amax")
-    e = torch.exp(scores - peak[batch])
+    e = torch.exp(scores - peak.index_select(0, batch))
     total = e.new_zeros(num_segments, scores.shape[1]).index_add_(0, batch, e)
-    return e / total[batch]
+    return e / total.index_select(0, batch)
 
 
 class AttentionPooling(nn.Module):
@@ -92,7 +92,7 @@ class PLVAE(nn.Module):
             raise ValueError(f"coord: expected [{feat.shape[0]}, 3], got {list(coord.shape)}")
         g = self.psi(torch.cat([coord, feat], dim=1))
         num_segments = int(batch.max().item()) + 1
-        h = torch.cat([self.agg(g, batch, num_segments)[batch], self.local(g)], dim=1)
+        h = torch.cat([self.agg(g, batch, num_segments).index_select(0, batch), self.local(g)], dim=1)
         mu_f, logvar_f = self.phi_f(h).chunk(2, dim=1)
         mu_p, logvar_p = self.phi_p(h).chunk(2, dim=1)
         if self.coord_residual:

@@ -6,12 +6,14 @@ of unpooling plus blocks with skip connections. Attention runs per patch of K co
 a curve order via `F.scaled_dot_product_attention`, with Pointcept's padding: a batch element whose
 length is not a multiple of K repeats points of its previous patch to fill the last one. A batch
 element shorter than K gets one patch whose empty slots are masked out (flash-attn's varlen case).
+
+Row gathers use `index_select`: the backward of `x[idx]` accumulates with parallel atomics on the
+CPU and is not bitwise reproducible; `index_select`'s backward (`index_add_`) is.
 """
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -43,7 +45,7 @@ class PTv3Config:
     proj_drop: float = 0.0
     drop_path: float = 0.3
     pre_norm: bool = True
-    shuffle_orders: bool = True
+    shuffle_orders: bool = True  # permute the orders at serialization and each pooling (training only)
     stem_kernel: int = 5
     cpe_kernel: int = 3
     grid_size: float = 0.01  # voxel edge in normalised coordinates ([-1, 1]^3 scenes)
@@ -54,7 +56,10 @@ class PTv3Config:
         dec = (self.dec_depths, self.dec_channels, self.dec_num_head, self.dec_patch_size)
         if len(self.stride) != s - 1 or any(len(t) != s for t in enc) or any(len(t) != s - 1 for t in dec):
             raise ValueError("PTv3Config: stride and dec_* need one entry fewer than enc_* (stages)")
-        for c, h in zip(self.enc_channels + self.dec_channels, self.enc_num_head + self.dec_num_head):
+        if not self.grid_size > 0:
+            raise ValueError(f"PTv3Config.grid_size: expected a positive float, got {self.grid_size}")
+        for c, h in zip(tuple(self.enc_channels) + tuple(self.dec_channels),
+                        tuple(self.enc_num_head) + tuple(self.dec_num_head)):
             if c % h:
                 raise ValueError(f"PTv3Config: channels {c} not divisible by heads {h}")
         if any(st not in (2, 4, 8) for st in self.stride):
@@ -136,6 +141,8 @@ class SerializedAttention(nn.Module):
 
     def forward(self, feat: Tensor, point: Point) -> Tensor:
         """feat [N, C] -> [N, C]."""
+        if point.serialized_order is None:
+            raise ValueError("point: serialize() it before attention")
         key = ("patch", self.patch_size)
         if key not in point.cache:
             point.cache[key] = patch_tables(point.batch, self.patch_size)
@@ -144,11 +151,11 @@ class SerializedAttention(nn.Module):
         order = point.serialized_order[i][pad]
         inverse = unpad[point.serialized_inverse[i]]
         h, k, c = self.num_heads, self.patch_size, self.channels
-        q, kk, v = self.qkv(feat)[order].reshape(-1, k, 3, h, c // h).permute(2, 0, 3, 1, 4).unbind(0)
+        q, kk, v = self.qkv(feat).index_select(0, order).reshape(-1, k, 3, h, c // h).permute(2, 0, 3, 1, 4).unbind(0)
         mask = None if key_valid is None else key_valid[:, None, None, :]
         out = F.scaled_dot_product_attention(q, kk, v, attn_mask=mask,
                                              dropout_p=self.attn_drop if self.training else 0.0)
-        out = out.transpose(1, 2).reshape(-1, c)[inverse]
+        out = out.transpose(1, 2).reshape(-1, c).index_select(0, inverse)
         return self.proj_drop(self.proj(out))
 
 
@@ -237,7 +244,7 @@ class SerializedUnpooling(nn.Module):
         parent, inverse = point.pooling_parent, point.pooling_inverse
         if parent is None or inverse is None:
             raise ValueError("point: expected a pooled Point (pooling_parent and pooling_inverse set)")
-        return parent.with_feat(self.proj_skip(parent.feat) + self.proj(point.feat)[inverse])
+        return parent.with_feat(self.proj_skip(parent.feat) + self.proj(point.feat).index_select(0, inverse))
 
 
 class Embedding(nn.Module):

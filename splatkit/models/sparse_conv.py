@@ -4,7 +4,7 @@ Outputs live on the input sites. A neighbour table lists, for every site, the ro
 each of the k^3 offsets (or a sentinel for an empty voxel); it is built from sorted voxel keys with
 one `searchsorted` over all offsets. Its valid entries, grouped by offset, form a rulebook of
 (output, input) pairs: the convolution gathers the inputs of all pairs once, multiplies each
-offset's slice by its k x k weight and scatter-adds into the outputs. Point clouds are surfaces,
+offset's slice by its Cin x Cout weight and scatter-adds into the outputs. Point clouds are surfaces,
 so only ~10-30 % of the k^3 neighbours exist; working on pairs skips the empty ones.
 
 The backward is hand-written: the input gradient is the transposed convolution over the same
@@ -25,7 +25,7 @@ Rulebook = tuple[Tensor, Tensor, tuple[int, ...]]
 
 
 def kernel_offsets(kernel_size: int, device: torch.device | None = None) -> Tensor:
-    """[k^3, 3] int64 offsets in (-r..r)^3, x slowest (conv3d weight order); offset mirror(k) = -offset k."""
+    """[k^3, 3] int64 offsets in (-r..r)^3 with x slowest, z fastest (conv3d's kernel order)."""
     if kernel_size < 1 or kernel_size % 2 == 0:
         raise ValueError(f"kernel_size: expected an odd positive int, got {kernel_size}")
     r = kernel_size // 2
@@ -42,7 +42,7 @@ def neighbor_table(grid_coord: Tensor, batch: Tensor, kernel_size: int) -> Tenso
         kernel_size: odd k.
     Returns:
         [N, k^3] int64: row of the site at grid_coord + offset (same batch element), or N where that
-        voxel is empty (N indexes an appended zero row).
+        voxel is empty.
     """
     if grid_coord.dim() != 2 or grid_coord.shape[1] != 3:
         raise ValueError(f"grid_coord: expected shape [N, 3], got {list(grid_coord.shape)}")
@@ -151,7 +151,8 @@ def submanifold_conv(x: Tensor, weight: Tensor, table: Tensor | Rulebook, bias: 
     out_rows, in_rows, counts = table
     if len(counts) != weight.shape[0]:
         raise ValueError(f"table: rulebook has {len(counts)} offsets, weight has {weight.shape[0]}")
-    out = _SubmanifoldConvFn.apply(x.contiguous(), weight, out_rows, in_rows, counts)
+    # weight follows x's dtype so autocast-produced half features work (a no-op otherwise)
+    out = _SubmanifoldConvFn.apply(x.contiguous(), weight.to(x.dtype), out_rows, in_rows, counts)
     return out if bias is None else out + bias
 
 

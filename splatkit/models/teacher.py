@@ -90,9 +90,19 @@ class ModuleTeacher(nn.Module):
                  mean: tuple[float, float, float] = (0.485, 0.456, 0.406),
                  std: tuple[float, float, float] = (0.229, 0.224, 0.225)):
         super().__init__()
-        self.net, self.dim, self.input_size = net.eval(), dim, input_size
+        self.net, self.dim, self.input_size = net, dim, input_size
         self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1))
         self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1))
+        self.train(False)
+
+    def train(self, mode: bool = True) -> "ModuleTeacher":
+        """The wrapped network stays in eval mode: a teacher is frozen."""
+        self.training = mode
+        try:
+            self.net.eval()
+        except NotImplementedError:  # torch.export programs fix their mode at export time
+            pass
+        return self
 
     @torch.no_grad()
     def forward(self, images: Tensor, segmentation: Tensor | None = None) -> Tensor:
@@ -109,18 +119,31 @@ class ModuleTeacher(nn.Module):
         return feat.permute(0, 2, 3, 1).contiguous()
 
 
-def load_teacher(spec: str, dim: int = 64, **kwargs) -> SemanticTeacher:
+def load_teacher(spec: str, dim: int = 64, net: nn.Module | None = None, **kwargs) -> SemanticTeacher:
     """Build a teacher from a spec string.
 
     - "segmentation": `SegmentationEmbeddingTeacher(dim, **kwargs)`, the offline default.
-    - a path to a TorchScript file (.pt / .pth / .ts) saved with `torch.jit.save`, mapping
-      [V, 3, h, w] to [V, dim, h', w']: wrapped in `ModuleTeacher(net, dim, **kwargs)`. Export a
-      real teacher (RADIO, DINOv2) to TorchScript on a machine that has its weights.
+    - a local checkpoint of a network mapping [V, 3, h, w] to [V, dim, h', w'], wrapped in
+      `ModuleTeacher(net, dim, **kwargs)`:
+        * with `net` (the architecture, e.g. RADIO or DINOv2 built from its own package): a
+          state dict in ``.safetensors`` or ``.pt`` / ``.pth`` (loaded with weights_only=True);
+        * without `net`: a ``.pt2`` program saved by `torch.export.save`, or a TorchScript file
+          (``.pt`` / ``.ts`` / ``.pth``, `torch.jit.save`).
     """
     if spec == "segmentation":
         return SegmentationEmbeddingTeacher(dim, **kwargs)
     path = Path(spec)
     if not path.is_file():
-        raise ValueError(f"spec: expected 'segmentation' or a local TorchScript checkpoint, got {spec!r}")
-    net = torch.jit.load(str(path), map_location="cpu")
+        raise ValueError(f"spec: expected 'segmentation' or a local checkpoint file, got {spec!r}")
+    if net is not None:
+        if path.suffix == ".safetensors":
+            from safetensors.torch import load_file
+            state = load_file(str(path))
+        else:
+            state = torch.load(str(path), map_location="cpu", weights_only=True)
+        net.load_state_dict(state)
+    elif path.suffix == ".pt2":
+        net = torch.export.load(str(path)).module()
+    else:
+        net = torch.jit.load(str(path), map_location="cpu")
     return ModuleTeacher(net, dim, **kwargs)
