@@ -24,6 +24,16 @@ from concurrent.futures import ThreadPoolExecutor
 import torch
 import warp as wp
 
+# Tuning (measured with benchmarks/knn.py on the CPU): cell width and first radius relative to
+# the median k-th neighbour distance of a pilot sample, and the least growth of a retry.
+CELL_FACTOR = 1.6
+R0_FACTOR = 1.15
+GROWTH = 1.5
+PILOT_QUERIES = 256
+SORT_POINTS = True  # reorder points by grid cell before the final build
+HINT_STRIDE = 32  # self-queries: one hint query per this many points of the sorted copy
+MIN_CHUNK = 8192  # queries per CPU thread chunk below which threading does not pay
+
 # The grid's cell indices are computed in float32 by Warp; pad the enumeration cube a little
 # so that a point whose exact distance is <= r can never fall just outside it.
 _REL_PAD = 1.0e-5
@@ -85,6 +95,9 @@ def _make_knn_kernel(grouped: bool):
         qsel: wp.array(dtype=wp.int32),
         box_lo: wp.array(dtype=wp.vec3),
         box_hi: wp.array(dtype=wp.vec3),
+        hint: wp.array(dtype=wp.float32),
+        hint_stride: int,
+        hint_scale: float,
         k: int,
         r0: float,
         growth: float,
@@ -109,6 +122,11 @@ def _make_knn_kernel(grouped: bool):
         lo = box_lo[b]
         hi = box_hi[b]
         r = r0
+        if hint_stride > 0:
+            # start from the k-th distance of a nearby query (same stretch of cell order)
+            h = hint[qi / hint_stride]
+            if h < wp.inf:
+                r = wp.max(h * hint_scale, 0.1 * r0)
         r2_prev = float(-1.0)
         count = int(0)
         within = int(0)
@@ -152,10 +170,52 @@ def _make_knn_kernel(grouped: bool):
 
 
 @wp.kernel(enable_backward=False)
-def grid_order(grid: wp.uint64, order: wp.array(dtype=wp.int32)):
-    """order[t] = the point at position t of the grid's cell-sorted order."""
+def grid_order(
+    grid: wp.uint64,
+    points: wp.array(dtype=wp.vec3),
+    groups: wp.array(dtype=wp.int32),
+    grouped: int,
+    order: wp.array(dtype=wp.int32),
+    points_sorted: wp.array(dtype=wp.vec3),
+    groups_sorted: wp.array(dtype=wp.int32),
+):
+    """Copy the points (and groups) into the grid's cell-sorted order; order[t] = source index."""
     t = wp.tid()
-    order[t] = wp.hash_grid_point_id(grid, t)
+    i = wp.hash_grid_point_id(grid, t)
+    order[t] = i
+    points_sorted[t] = points[i]
+    if grouped != 0:
+        groups_sorted[t] = groups[i]
+
+
+@wp.kernel(enable_backward=False)
+def cloud_stats_kernel(
+    points: wp.array(dtype=wp.vec3),
+    batch: wp.array(dtype=wp.int32),
+    grouped: int,
+    lo: wp.array2d(dtype=wp.float32),
+    hi: wp.array2d(dtype=wp.float32),
+    count: wp.array(dtype=wp.int32),
+    flags: wp.array(dtype=wp.float32),
+):
+    """Per-cloud bounding boxes and sizes, the largest |coordinate| and a finiteness flag.
+
+    lo/hi start at +inf/-inf, count and flags at 0; flags = [max |coordinate|, non-finite count].
+    (One Warp pass: many small torch reductions cost more than the search on small clouds.)
+    """
+    i = wp.tid()
+    p = points[i]
+    b = int(0)
+    if grouped != 0:
+        b = batch[i]
+    if wp.isfinite(p):
+        for c in range(3):
+            wp.atomic_min(lo, b, c, p[c])
+            wp.atomic_max(hi, b, c, p[c])
+        wp.atomic_max(flags, 0, wp.max(wp.max(wp.abs(p[0]), wp.abs(p[1])), wp.abs(p[2])))
+    else:
+        wp.atomic_add(flags, 1, 1.0)
+    wp.atomic_add(count, b, 1)
 
 
 knn_hashgrid_flat = _make_knn_kernel(False)
@@ -169,15 +229,6 @@ def knn_kernel(grouped: bool) -> wp.Kernel:
 
 # ------------------------------------------------------------------------------------------
 # launcher (torch in, torch out)
-
-# Tuning (measured with benchmarks/knn.py on the CPU): cell width and first radius relative to
-# the median k-th neighbour distance of a pilot sample, and the least growth of a retry.
-CELL_FACTOR = 1.6
-R0_FACTOR = 1.15
-GROWTH = 1.5
-PILOT_QUERIES = 256
-SORT_POINTS = True  # reorder points by grid cell before the final build
-MIN_CHUNK = 8192  # queries per CPU thread chunk below which threading does not pay
 
 _executor: ThreadPoolExecutor | None = None
 
@@ -214,6 +265,49 @@ def _grid_dims(extent: list[float], cell: float, max_cells: int) -> tuple[int, i
     return dims[0], dims[1], dims[2]
 
 
+def cloud_stats(
+    points: torch.Tensor, batch: torch.Tensor | None, nb: int, use_warp: bool | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-cloud boxes lo/hi [nb, 3] (+inf/-inf when empty), counts [nb] and flags [2] =
+    (largest |finite coordinate|, number of non-finite points), on the points' device.
+
+    On the CPU one Warp pass (torch's many small threaded reductions cost more than the whole
+    search on small clouds); on CUDA torch reductions (no contended atomics).
+    """
+    dev = points.device
+    n = points.shape[0]
+    if use_warp is None:
+        use_warp = dev.type == "cpu"
+    if use_warp:
+        lo = torch.full((nb, 3), math.inf, device=dev)
+        hi = torch.full((nb, 3), -math.inf, device=dev)
+        counts = torch.zeros(nb, dtype=torch.int32, device=dev)
+        flags = torch.zeros(2, device=dev)
+        b = batch if batch is not None else torch.zeros(1, dtype=torch.int32, device=dev)
+        wp.launch(
+            cloud_stats_kernel,
+            dim=n,
+            inputs=[_wp(points, wp.vec3), _wp(b, wp.int32), int(batch is not None)],
+            outputs=[_wp(lo, wp.float32), _wp(hi, wp.float32), _wp(counts, wp.int32), _wp(flags, wp.float32)],
+            device=wp.device_from_torch(dev),
+        )
+        return lo, hi, counts, flags
+    finite = torch.isfinite(points).all(1)
+    b = batch.long() if batch is not None else torch.zeros(n, dtype=torch.long, device=dev)
+    idx3 = b.unsqueeze(1).expand(n, 3)
+    fin = finite.unsqueeze(1)
+    lo = torch.full((nb, 3), math.inf, device=dev).scatter_reduce(
+        0, idx3, torch.where(fin, points, math.inf), "amin"
+    )
+    hi = torch.full((nb, 3), -math.inf, device=dev).scatter_reduce(
+        0, idx3, torch.where(fin, points, -math.inf), "amax"
+    )
+    counts = torch.bincount(b, minlength=nb).to(torch.int32)
+    max_abs = torch.where(fin, points.abs(), 0.0).amax() if n else torch.zeros((), device=dev)
+    flags = torch.stack([max_abs, (~finite).sum().float()])
+    return lo, hi, counts, flags
+
+
 def knn_search(
     points: torch.Tensor,
     queries: torch.Tensor,
@@ -241,64 +335,65 @@ def knn_search(
     grouped = point_batch is not None
     nb = num_batches if grouped else 1
 
-    # per-cloud boxes (empty clouds get lo > hi, which the kernel treats as reach 0)
-    if grouped:
-        idx3 = point_batch.unsqueeze(1).expand(n, 3)
-        lo = torch.full((nb, 3), math.inf, device=dev).scatter_reduce(0, idx3, points, "amin")
-        hi = torch.full((nb, 3), -math.inf, device=dev).scatter_reduce(0, idx3, points, "amax")
-        counts = torch.bincount(point_batch, minlength=nb)
-    else:
-        lo, hi = points.min(0, keepdim=True).values, points.max(0, keepdim=True).values
-        counts = torch.full((1,), n, device=dev, dtype=torch.long)
-    empty = counts == 0
-    lo = torch.where(empty[:, None], torch.ones_like(lo), lo)
-    hi = torch.where(empty[:, None], -torch.ones_like(hi), hi)
-    ext = (hi - lo).clamp_min(0.0)
+    wpdev = wp.device_from_torch(dev)
+    dummy_i32 = torch.zeros(1, dtype=torch.int32, device=dev)
+    dummy_f32 = torch.zeros(1, dtype=torch.float32, device=dev)
+    pb32 = point_batch.to(torch.int32) if grouped else None
+    qb32 = query_batch.to(torch.int32) if grouped else dummy_i32
+    stream = wp.ScopedStream(wp.stream_from_torch(dev)) if dev.type == "cuda" else _null()
+
+    with stream:
+        lo, hi, counts, flags = cloud_stats(points, pb32, nb)
+        qflags = flags if self_query else cloud_stats(queries, None, 1)[3]
+    # the one host read of the setup: [B, 3] boxes, [B] counts, flags (B is small)
+    stats = torch.cat([lo.flatten(), hi.flatten(), counts.float(), flags, qflags]).cpu()
+    lo_h, hi_h = stats[: 3 * nb].view(nb, 3), stats[3 * nb : 6 * nb].view(nb, 3)
+    counts_h = stats[6 * nb : 7 * nb]
+    max_abs, bad_p, bad_q = float(stats[7 * nb]), float(stats[7 * nb + 1]), float(stats[7 * nb + 3])
+    if bad_p:
+        raise ValueError("points must be finite")
+    if bad_q:
+        raise ValueError("queries must be finite")
+    empty = counts_h == 0
+    # empty clouds get lo > hi, which the kernel treats as "nothing to find"
+    lo_h[empty], hi_h[empty] = 1.0, -1.0
+    ext = (hi_h - lo_h).clamp_min(0.0)
     # volume-based spacing guess per cloud; flat/linear clouds get their thin axes padded
     ext_max = ext.max(1).values
     vol = ext.clamp_min((ext_max * 1e-3)[:, None]).prod(1)
-    r_vol = (k * vol / (counts.clamp_min(1) * (4.0 / 3.0 * math.pi))).pow(1.0 / 3.0)
-    r_vol = torch.where(empty, torch.zeros_like(r_vol), r_vol)
-    stats = torch.cat(
-        [
-            torch.stack([lo[~empty].min(0).values, hi[~empty].max(0).values]).flatten(),
-            r_vol.max().reshape(1),
-            points.abs().max().reshape(1),
-            torch.isfinite(queries).all().reshape(1).float(),
-        ]
-    ).cpu().tolist()  # the one host read of the setup
-    g_lo, g_hi, rv, max_abs, finite_q = stats[0:3], stats[3:6], stats[6], stats[7], stats[8]
-    if not finite_q:
-        raise ValueError("queries must be finite")
+    r_vol = (k * vol / (counts_h.clamp_min(1) * (4.0 / 3.0 * math.pi))).pow(1.0 / 3.0)
+    rv = float(r_vol[~empty].max())
+    g_lo = lo_h[~empty].min(0).values.tolist()
+    g_hi = hi_h[~empty].max(0).values.tolist()
+    lo, hi = lo_h.to(dev), hi_h.to(dev)
     extent = [b - a for a, b in zip(g_lo, g_hi)]
     scale = max(max(extent), 1e-6 * max_abs, 1e-30)
     r_floor = scale * 1e-6
     abs_pad = 1e-6 * max_abs
     max_cells = max(2 * n, 4096)
 
-    dummy_i32 = torch.zeros(1, dtype=torch.int32, device=dev)
-    wpdev = wp.device_from_torch(dev)
-    lo_wp, hi_wp = _wp(lo.float(), wp.vec3), _wp(hi.float(), wp.vec3)
+    lo_wp, hi_wp = _wp(lo, wp.vec3), _wp(hi, wp.vec3)
     kernel = knn_kernel(grouped)
-    pb32 = point_batch.to(torch.int32) if grouped else None
-    qb32 = query_batch.to(torch.int32) if grouped else dummy_i32
+
+    grids = []  # keep every grid alive until the end: freeing one waits for queued device work
 
     def build(pts: torch.Tensor, groups: torch.Tensor | None, cell: float) -> wp.HashGrid:
         grid = wp.HashGrid(*_grid_dims(extent, cell, max_cells), device=wpdev)
         grid.build(_wp(pts, wp.vec3), cell, groups=None if groups is None else _wp(groups, wp.int32))
+        grids.append(grid)
         return grid
 
-    def launch(grid, pts, perm, qs, qb, dim, r0, mode, t_start, qsel, od, oi):
+    def launch(grid, pts, perm, qs, qb, dim, r0, mode, t_start, qsel, od, oi, hint=None, stride=0):
         wp.launch(
             kernel,
             dim=dim,
             inputs=[grid.id, _wp(pts, wp.vec3), _wp(perm, wp.int32), _wp(qs, wp.vec3), _wp(qb, wp.int32),
-                    _wp(qsel, wp.int32), lo_wp, hi_wp, k, r0, GROWTH, abs_pad, mode, t_start],
+                    _wp(qsel, wp.int32), lo_wp, hi_wp, _wp(dummy_f32 if hint is None else hint, wp.float32),
+                    stride, R0_FACTOR, k, r0, GROWTH, abs_pad, mode, t_start],
             outputs=[_wp(od, wp.float32), _wp(oi, wp.int64)],
             device=wpdev,
         )
 
-    stream = wp.ScopedStream(wp.stream_from_torch(dev)) if dev.type == "cuda" else _null()
     with stream:
         cell = max(rv, r_floor)
         grid = build(points, pb32, cell)
@@ -319,12 +414,19 @@ def knn_search(
             # reorder the points by grid cell (memory locality of the candidate loads), then
             # build the final grid on the reordered copy
             if SORT_POINTS:
-                order = torch.empty(n, dtype=torch.int32, device=dev)
-                wp.launch(grid_order, dim=n, inputs=[grid.id], outputs=[_wp(order, wp.int32)], device=wpdev)
-                perm = order
-                points = points[order.long()]
+                perm = torch.empty(n, dtype=torch.int32, device=dev)
+                p_sorted = torch.empty_like(points)
+                g_sorted = torch.empty(n if grouped else 1, dtype=torch.int32, device=dev)
+                wp.launch(
+                    grid_order,
+                    dim=n,
+                    inputs=[grid.id, _wp(points, wp.vec3), _wp(pb32 if grouped else dummy_i32, wp.int32), int(grouped)],
+                    outputs=[_wp(perm, wp.int32), _wp(p_sorted, wp.vec3), _wp(g_sorted, wp.int32)],
+                    device=wpdev,
+                )
+                points = p_sorted
                 if grouped:
-                    pb32 = pb32[order.long()]
+                    pb32 = g_sorted
             cell_new = max(r_est * CELL_FACTOR, r_floor)
             if SORT_POINTS or not 0.8 < cell_new / cell < 1.25:
                 grid, cell = build(points, pb32, cell_new), cell_new
@@ -333,6 +435,15 @@ def knn_search(
             qs, qb, mode = points, (pb32 if grouped else dummy_i32), MODE_GRID_ORDER
         else:
             qs, qb, mode = queries, qb32, MODE_IDENTITY
+        hint, stride = None, 0
+        if self_query and SORT_POINTS and nq > PILOT_QUERIES and HINT_STRIDE > 0:
+            # hint pass: exact k-th distance of every HINT_STRIDE-th point of the cell-sorted
+            # copy; each query then starts near its own local density, not the global median
+            hsel = torch.arange(0, n, HINT_STRIDE, device=dev, dtype=torch.int32)
+            hd = torch.empty(hsel.numel(), k, dtype=torch.float32, device=dev)
+            hi_ = torch.empty(hsel.numel(), k, dtype=torch.int64, device=dev)
+            launch(grid, points, perm, qs, qb, hsel.numel(), r0, MODE_SELECTED, 0, hsel, hd, hi_)
+            hint, stride = hd[:, -1].sqrt().contiguous(), HINT_STRIDE
         threads = cpu_threads() if dev.type == "cpu" else 1
         args = (grid, points, perm, qs, qb)
         if threads > 1 and nq >= 2 * MIN_CHUNK:
@@ -341,13 +452,13 @@ def knn_search(
             nchunks = min(4 * threads, max(1, nq // MIN_CHUNK))
             bounds = [nq * c // nchunks for c in range(nchunks + 1)]
             futs = [
-                _pool(threads).submit(launch, *args, b1 - b0, r0, mode, b0, dummy_i32, out_d, out_i)
+                _pool(threads).submit(launch, *args, b1 - b0, r0, mode, b0, dummy_i32, out_d, out_i, hint, stride)
                 for b0, b1 in zip(bounds[:-1], bounds[1:])
             ]
             for f in futs:
                 f.result()
         else:
-            launch(*args, nq, r0, mode, 0, dummy_i32, out_d, out_i)
+            launch(*args, nq, r0, mode, 0, dummy_i32, out_d, out_i, hint, stride)
     return out_d, out_i
 
 

@@ -7,6 +7,7 @@ cumulative end index of cloud ``b`` (so ``offsets[-1] == N``).
 
 from __future__ import annotations
 
+import operator
 from typing import NamedTuple
 
 import torch
@@ -64,7 +65,10 @@ def offsets_to_batch(offsets: Tensor, n: int | None = None) -> Tensor:
         [N] int64 batch index of every point.
     """
     n = int(offsets[-1]) if n is None else n
-    off = _check_offsets(offsets, n)
+    return _batch_from_offsets(_check_offsets(offsets, n), n)
+
+
+def _batch_from_offsets(off: Tensor, n: int) -> Tensor:
     counts = torch.diff(off, prepend=off.new_zeros(1))
     return torch.repeat_interleave(torch.arange(off.numel(), device=off.device), counts, output_size=n)
 
@@ -234,8 +238,8 @@ def voxel_downsample(
             raise ValueError("reduce='mean' needs floating-point features")
     dev = points.device
     if offsets is not None:
-        offsets = _check_offsets(offsets.to(dev), n)
-        batch = offsets_to_batch(offsets, n)
+        offsets = _check_offsets(torch.as_tensor(offsets, device=dev), n)
+        batch = _batch_from_offsets(offsets, n)
         nb = offsets.numel()
     else:
         batch = torch.zeros(n, dtype=torch.long, device=dev)
@@ -288,6 +292,16 @@ def voxel_downsample(
 # exact kNN
 
 
+def _check_int(v, name: str, lo: int, hi: int) -> int:
+    try:
+        iv = operator.index(v)
+    except TypeError:
+        iv = None
+    if iv is None or isinstance(v, bool) or not lo <= iv <= hi:
+        raise ValueError(f"{name} must be an int in [{lo}, {hi}], got {v!r}")
+    return iv
+
+
 def _check_xyz(t, name: str) -> Tensor:
     if not isinstance(t, Tensor) or t.dim() != 2 or t.shape[1] != 3 or not t.is_floating_point():
         raise ValueError(f"{name} must be an [N, 3] float tensor, got {getattr(t, 'shape', type(t).__name__)}")
@@ -312,20 +326,23 @@ def knn(
             lower index exist: ties are broken by lower index).
         offsets: [B] int cumulative end indices of batched clouds (points sorted by cloud).
             Neighbours of a query come only from its own cloud.
-        query_offsets: [B] int cumulative end indices of the queries per cloud; required when both
-            ``queries`` and ``offsets`` are given, ignored (taken equal to ``offsets``) otherwise.
+        query_offsets: [B] int cumulative end indices of the queries per cloud (queries sorted by
+            cloud); required when both ``queries`` and ``offsets`` are given. With ``queries=None``
+            it is ignored (the queries are the points, batched by ``offsets``).
 
     Returns:
         ``(sqdist, idx)``: sqdist [Q, k] float32 squared distances in ascending order, idx [Q, k]
         int64 indices into ``points`` (global, not per cloud). Ties are ordered by lower index.
         When a query's cloud has fewer than k points, the missing columns hold sqdist ``inf``
         and idx ``-1``. No gradient flows (recompute distances from ``idx`` for one).
+
+    The result is exact for any input (duplicates, planes, lines, outliers). On the CPU the
+    search runs on ``SPLATKIT_CPU_THREADS`` threads (default: the available cores, at most 8).
     """
     from splatkit.kernels.knn import knn_search
 
     _check_xyz(points, "points")
-    if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= MAX_K:
-        raise ValueError(f"k must be an int in [1, {MAX_K}], got {k!r}")
+    k = _check_int(k, "k", 1, MAX_K)
     self_query = queries is None
     if not self_query:
         _check_xyz(queries, "queries")
@@ -334,23 +351,21 @@ def knn(
     n = points.shape[0]
     pts = points.detach().to(torch.float32).contiguous()
     qs = pts if self_query else queries.detach().to(torch.float32).contiguous()
-    if n and not bool(torch.isfinite(pts).all()):
-        raise ValueError("points must be finite")
     pb = qb = None
     nb = 1
     if offsets is not None:
-        off = _check_offsets(offsets.to(points.device), n)
+        off = _check_offsets(torch.as_tensor(offsets, device=points.device), n)
         nb = off.numel()
-        pb = offsets_to_batch(off, n)
+        pb = _batch_from_offsets(off, n)
         if self_query:
             qb = pb
         else:
             if query_offsets is None:
                 raise ValueError("query_offsets is required when queries and offsets are both given")
-            qoff = _check_offsets(query_offsets.to(points.device), qs.shape[0], "query_offsets")
+            qoff = _check_offsets(torch.as_tensor(query_offsets, device=points.device), qs.shape[0], "query_offsets")
             if qoff.numel() != nb:
                 raise ValueError(f"query_offsets must have one entry per cloud ({nb}), got {qoff.numel()}")
-            qb = offsets_to_batch(qoff, qs.shape[0])
+            qb = _batch_from_offsets(qoff, qs.shape[0])
     elif query_offsets is not None:
         raise ValueError("query_offsets needs offsets")
     return knn_search(pts, qs, k, pb, qb, nb, self_query)
@@ -412,10 +427,8 @@ def local_geometry(
     from splatkit.kernels.geometry import local_pca
 
     _check_xyz(points, "points")
-    if isinstance(k, bool) or not isinstance(k, int) or not 2 <= k <= MAX_K:
-        raise ValueError(f"k must be an int in [2, {MAX_K}], got {k!r}")
-    if not isinstance(spacing_k, int) or not 1 <= spacing_k < k:
-        raise ValueError(f"spacing_k must be an int in [1, k), got {spacing_k!r}")
+    k = _check_int(k, "k", 2, MAX_K)
+    spacing_k = _check_int(spacing_k, "spacing_k", 1, k - 1)
     dev = points.device
     n = points.shape[0]
     vp = (0.0, 0.0, 0.0)
@@ -471,8 +484,7 @@ def mean_neighbor_distance(points: Tensor, k: int = 3, offsets: Tensor | None = 
         [N] float32 distances (same units as points); 0 for a point alone in its cloud, and the
         average over the available points in clouds with at most k points.
     """
-    if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k < MAX_K:
-        raise ValueError(f"k must be an int in [1, {MAX_K - 1}], got {k!r}")
+    k = _check_int(k, "k", 1, MAX_K - 1)
     sqd, idx = knn(points, k + 1, offsets=offsets)
     # column 0 is the point itself (or an exact duplicate: distance 0 either way)
     d, valid = sqd[:, 1:], idx[:, 1:] >= 0
