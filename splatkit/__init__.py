@@ -1,6 +1,8 @@
 """splatkit: Warp-accelerated differentiable Gaussian rasterization for 3D-aware robot pretraining."""
 
 from splatkit.compositing import rasterize_to_pixels
+from splatkit.geometry import (LocalGeometry, curve_codes, knn, local_covariance, local_geometry,
+                               mean_neighbor_distance, pca_normals, principal_frames, voxel_downsample)
 from splatkit.projection import fully_fused_projection, quat_scale_to_covar_preci
 from splatkit.rendering import rasterization
 from splatkit.sh import spherical_harmonics
@@ -9,6 +11,7 @@ from splatkit.tiles import isect_offset_encode, isect_tiles
 __version__ = "0.1.0"
 
 __all__ = [
+    # rasterizer (gsplat 1.5.3 API)
     "rasterization",
     "quat_scale_to_covar_preci",
     "fully_fused_projection",
@@ -16,4 +19,14 @@ __all__ = [
     "isect_offset_encode",
     "rasterize_to_pixels",
     "spherical_harmonics",
+    # geometry
+    "knn",
+    "curve_codes",
+    "voxel_downsample",
+    "local_geometry",
+    "LocalGeometry",
+    "mean_neighbor_distance",
+    "local_covariance",
+    "pca_normals",
+    "principal_frames",
 ]

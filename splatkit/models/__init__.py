@@ -12,13 +12,14 @@ from .model import ModelConfig, StructuralLatentModel
 from .plvae import PLVAE
 from .point import Point, grid_sample, normalize_coords
 from .ptv3 import PTv3Config, PTv3Decoder, PTv3Encoder
+from .reasoning import Gaussians, GeometricReasoning
 from .registry import available_configs, build_model, model_config, register_config
 from .serialization import ORDERS, serialize
 from .sparse_conv import SubMConv3d, neighbor_table, submanifold_conv
 from .teacher import ModuleTeacher, SegmentationEmbeddingTeacher, SemanticTeacher, load_teacher
 
 __all__ = [
-    "AnnealSchedule", "ColorHead", "ModelConfig", "ModuleTeacher", "ORDERS", "PLVAE", "PTv3Config",
+    "AnnealSchedule", "ColorHead", "Gaussians", "GeometricReasoning", "ModelConfig", "ModuleTeacher", "ORDERS", "PLVAE", "PTv3Config",
     "PTv3Decoder", "PTv3Encoder", "Point", "ReconstructionHead", "RenderHeads",
     "SegmentationEmbeddingTeacher", "SemanticTeacher", "StructuralLatentModel", "SubMConv3d",
     "available_configs", "build_model", "grid_sample", "kl_loss",

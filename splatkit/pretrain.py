@@ -1,0 +1,406 @@
+"""End-to-end pretraining: dataset -> PTv3 + PL-VAE -> G_theta -> rasterizer -> heads -> losses.
+
+One step takes a batch of multi-view samples (``splatkit.data.TabletopDataset``), encodes and
+decodes the fused input cloud ``P_raw``, turns the dense points into Gaussians with G_theta,
+splats the dense features (and depth) into the held-out target views with
+``splatkit.rasterization`` and scores the projected RGB / semantic maps and the depth against the
+views, plus the reconstruction, VAE and KL terms (``splatkit.models.total_loss``).
+
+Determinism and exact resume: the sample order is a pure function of (seed, step), every random
+draw comes from torch's global generator, and checkpoints hold the model, optimiser, scheduler and
+RNG states. Under ``torchrun`` each rank takes its own samples and DDP averages the gradients.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import random
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Optional
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from safetensors.torch import load_file, save_file
+from torch import Tensor, nn
+
+from splatkit.cameras import backproject
+from splatkit.models import AnnealSchedule, build_model, total_loss
+from splatkit.models.teacher import SegmentationEmbeddingTeacher
+from splatkit.rendering import rasterization
+
+
+@dataclass
+class PretrainConfig:
+    """Command-line configurable settings of a pretraining run (see ``examples/pretrain.py``)."""
+
+    data_dir: str = "data/pretrain"
+    out_dir: str = "runs/pretrain"
+    model: str = "tiny"
+    steps: int = 800
+    batch_size: int = 1
+    lr: float = 3e-3
+    weight_decay: float = 0.01
+    warmup_steps: int = 20
+    w_start: float = 1.0  # w(t): reconstruction weight, annealed to w_end (paper: 1 -> 0.1)
+    w_end: float = 0.1
+    w_steps: int = 0  # 0: anneal over the whole run
+    w_kind: str = "cosine"
+    semantic_dim: int = 16
+    voxel_size: float = 0.01  # P_raw downsampling (metres)
+    max_points: int = 6000  # random subset of P_raw per sample (0: all)
+    render_scale: float = 1.0  # render the target views at this fraction of the dataset resolution
+    plvae: bool = True  # ablation: False removes the PL-VAE
+    reasoned_geometry: bool = True  # ablation: False uses opacity 1, scale 0.001, identity rotation
+    splat_color: bool = False  # ablation: splat colour beside the features
+    seed: int = 0
+    device: str = "cpu"
+    # torch intra-op threads on CPU. Warp's kernels already use the cores (SPLATKIT_CPU_THREADS);
+    # a second OpenMP pool spinning beside them made steps several times slower on 2 cores.
+    torch_threads: int = 1
+    log_every: int = 10
+    image_every: int = 100
+    ckpt_every: int = 100
+    progress: bool = True
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+
+class Pretrainer(nn.Module):
+    """The trainable parts of the pipeline in one module (so DDP sees every parameter)."""
+
+    def __init__(self, cfg: PretrainConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.model = build_model(cfg.model, plvae=cfg.plvae, splat_color=cfg.splat_color,
+                                 reasoned_geometry=cfg.reasoned_geometry, semantic_dim=cfg.semantic_dim)
+        self.reasoning = self.model.build_reasoning()
+        self.teacher = SegmentationEmbeddingTeacher(dim=cfg.semantic_dim, seed=cfg.seed)
+
+    def forward(self, sample: dict[str, Tensor], w: float) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        """Losses and renders of one sample (``TabletopDataset`` item, tensors on the device)."""
+        points, colors = sample["points"], sample["colors"]
+        out = self.model({"coord": points, "color": colors})
+        g = self.reasoning(points, out["feat"])
+        views = sample["target_views"]
+        Ks, viewmats = sample["Ks"][views], sample["viewmats"][views]
+        H, W = sample["depths"].shape[-2:]
+        h, w_px = max(1, round(H * self.cfg.render_scale)), max(1, round(W * self.cfg.render_scale))
+        Ks = Ks_at(Ks, (H, W), (h, w_px))
+        feats, alphas, _ = rasterization(g.means, g.quats, g.scales, g.opacities, out["splat_feat"], viewmats, Ks,
+                                         w_px, h, render_mode="RGB+ED", packed=False)
+        heads = self.model.render_heads(feats[..., :-1])
+        renders = {"rgb": heads["rgb"], "semantic": heads["semantic"], "depth": feats[..., -1],
+                   "feat": feats[..., :-1], "alpha": alphas[..., 0]}
+        targets = self.targets(sample, views, (h, w_px))
+        losses = total_loss(out, renders, targets, w)
+        return losses, {**renders, **{f"gt_{k}": v for k, v in targets.items()}}
+
+    def targets(self, sample: dict[str, Tensor], views: Tensor, size: tuple[int, int]) -> dict[str, Tensor]:
+        rgb = sample["images"][views]
+        depth = sample["depths"][views]
+        seg = sample["segmentation"][views]
+        if tuple(depth.shape[-2:]) != size:
+            # Nearest for depth and ids (no mixing across edges), area for colour.
+            rgb = torch.nn.functional.interpolate(rgb.permute(0, 3, 1, 2), size=size, mode="area").permute(0, 2, 3, 1)
+            depth = torch.nn.functional.interpolate(depth[:, None], size=size, mode="nearest")[:, 0]
+            seg = torch.nn.functional.interpolate(seg[:, None].float(), size=size, mode="nearest")[:, 0].long()
+        semantic = self.teacher(rgb, seg)
+        return {"rgb": rgb, "depth": depth, "semantic": semantic,
+                "depth_valid": in_workspace(depth, Ks_at(sample["Ks"][views], sample["depths"].shape[-2:], size),
+                                            sample["viewmats"][views], sample["workspace"])}
+
+
+def Ks_at(Ks: Tensor, size: tuple[int, int], new_size: tuple[int, int]) -> Tensor:
+    """Intrinsics [..., 3, 3] of images resized from ``size`` to ``new_size`` (both (H, W))."""
+    if tuple(size) == tuple(new_size):
+        return Ks
+    Ks = Ks.clone()
+    Ks[..., 0, :] *= new_size[1] / size[1]
+    Ks[..., 1, :] *= new_size[0] / size[0]
+    return Ks
+
+
+def in_workspace(depth: Tensor, Ks: Tensor, viewmats: Tensor, workspace: Tensor) -> Tensor:
+    """[V, H, W] bool: pixels with depth whose surface point lies in the workspace box [2, 3].
+
+    ``P_raw`` is cropped to the workspace, so nothing can be rendered outside it; depth is supervised
+    and scored only inside.
+    """
+    pts = backproject(depth, Ks, viewmats)  # [V, H*W, 3]
+    inside = ((pts >= workspace[0]) & (pts <= workspace[1])).all(-1).reshape(depth.shape)
+    return inside & (depth > 0)
+
+
+# ------------------------------------------------------------------------------------------------
+# data order, RNG, checkpoints
+# ------------------------------------------------------------------------------------------------
+
+
+def sample_indices(step: int, batch_size: int, n: int, seed: int, rank: int = 0, world: int = 1) -> list[int]:
+    """Dataset indices of one rank's batch at ``step``: epochs are seeded permutations, so the
+    order depends only on (seed, step) and a resumed run sees exactly the same samples."""
+    per_step = batch_size * world
+    first = step * per_step + rank * batch_size
+    out = []
+    for pos in range(first, first + batch_size):
+        epoch, i = divmod(pos, n)
+        perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed * 100_003 + epoch))
+        out.append(int(perm[i]))
+    return out
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _flatten_optimizer(state: dict) -> tuple[dict[str, Tensor], dict]:
+    tensors, meta = {}, {"param_groups": state["param_groups"], "state": {}}
+    for pid, st in state["state"].items():
+        meta["state"][str(pid)] = {}
+        for k, v in st.items():
+            if isinstance(v, torch.Tensor):
+                tensors[f"optim.{pid}.{k}"] = v.detach().cpu().contiguous()
+            else:
+                meta["state"][str(pid)][k] = v
+    return tensors, meta
+
+
+def _unflatten_optimizer(tensors: dict[str, Tensor], meta: dict) -> dict:
+    state: dict[int, dict[str, Any]] = {int(pid): dict(st) for pid, st in meta["state"].items()}
+    for name, t in tensors.items():
+        if name.startswith("optim."):
+            _, pid, k = name.split(".", 2)
+            state.setdefault(int(pid), {})[k] = t
+    return {"state": state, "param_groups": meta["param_groups"]}
+
+
+def save_checkpoint(path: str | os.PathLike, module: Pretrainer, optimizer: torch.optim.Optimizer,
+                    scheduler: torch.optim.lr_scheduler.LRScheduler, step: int) -> None:
+    """safetensors file: weights, optimiser tensors, RNG states; JSON metadata for the rest.
+
+    Written to a temporary file and renamed, so a crash never leaves a half-written checkpoint.
+    """
+    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in module.state_dict().items()}
+    opt_tensors, opt_meta = _flatten_optimizer(optimizer.state_dict())
+    tensors.update(opt_tensors)
+    tensors["rng.torch"] = torch.get_rng_state()
+    meta = {
+        "step": str(step),
+        "config": module.cfg.to_json(),
+        "optimizer": json.dumps(opt_meta),
+        "scheduler": json.dumps(scheduler.state_dict()),
+        "rng.python": json.dumps(random.getstate()),
+        "rng.numpy": json.dumps([np.random.get_state()[0], np.random.get_state()[1].tolist(),
+                                 *np.random.get_state()[2:]]),
+    }
+    path = Path(path)
+    tmp = path.with_suffix(".tmp")
+    save_file(tensors, str(tmp), metadata=meta)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | os.PathLike, module: Pretrainer, optimizer: Optional[torch.optim.Optimizer] = None,
+                    scheduler: Optional[torch.optim.lr_scheduler.LRScheduler] = None, restore_rng: bool = True) -> int:
+    """Restores what ``save_checkpoint`` wrote; returns the step to continue from."""
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata()
+    tensors = load_file(str(path))
+    module.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    if optimizer is not None:
+        optimizer.load_state_dict(_unflatten_optimizer(tensors, json.loads(meta["optimizer"])))
+    if scheduler is not None:
+        scheduler.load_state_dict(json.loads(meta["scheduler"]))
+    if restore_rng:
+        torch.set_rng_state(tensors["rng.torch"])
+        py = json.loads(meta["rng.python"])
+        random.setstate((py[0], tuple(py[1]), py[2]))
+        npst = json.loads(meta["rng.numpy"])
+        np.random.set_state((npst[0], np.array(npst[1], dtype=np.uint32), *npst[2:]))
+    return int(meta["step"])
+
+
+def config_from_checkpoint(path: str | os.PathLike) -> PretrainConfig:
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        return PretrainConfig(**json.loads(f.metadata()["config"]))
+
+
+# ------------------------------------------------------------------------------------------------
+# the loop
+# ------------------------------------------------------------------------------------------------
+
+
+def _to(sample: dict, device: torch.device) -> dict:
+    return {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in sample.items()}
+
+
+def subsample(sample: dict, max_points: int, generator: torch.Generator) -> dict:
+    """A random subset of P_raw (the cloud sizes vary; this bounds the cost of a step)."""
+    n = sample["points"].shape[0]
+    if max_points <= 0 or n <= max_points:
+        return sample
+    keep = torch.randperm(n, generator=generator)[:max_points].sort().values
+    return {**sample, "points": sample["points"][keep], "colors": sample["colors"][keep]}
+
+
+def make_optimizer(module: nn.Module, cfg: PretrainConfig):
+    opt = torch.optim.AdamW(module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+    def lr_lambda(step: int) -> float:  # linear warm-up, then cosine to 5%
+        if step < cfg.warmup_steps:
+            return (step + 1) / cfg.warmup_steps
+        t = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps))
+        return 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * t))
+
+    return opt, torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda)
+
+
+@dataclass
+class TrainResult:
+    history: list[dict[str, float]] = field(default_factory=list)
+    checkpoint: Optional[str] = None
+    seconds: float = 0.0
+
+
+def train(cfg: PretrainConfig, dataset, resume: bool = True, stop_at: Optional[int] = None,
+          writer: Any = None) -> TrainResult:
+    """Runs (or resumes) pretraining; returns the per-step loss history of this process.
+
+    ``stop_at`` ends the run early at that step (tests use it to simulate an interruption).
+    """
+    distributed = dist.is_available() and dist.is_initialized()
+    rank, world = (dist.get_rank(), dist.get_world_size()) if distributed else (0, 1)
+    device = torch.device(cfg.device)
+    if device.type == "cpu" and cfg.torch_threads > 0:
+        torch.set_num_threads(cfg.torch_threads)
+    seed_everything(cfg.seed)
+    module = Pretrainer(cfg).to(device)
+    opt, sched = make_optimizer(module, cfg)
+    out_dir = Path(cfg.out_dir)
+    ckpt = out_dir / "checkpoint.safetensors"
+    start = 0
+    if resume and ckpt.exists():
+        start = load_checkpoint(ckpt, module, opt, sched)
+    net: nn.Module = module
+    if distributed:
+        net = nn.parallel.DistributedDataParallel(module, device_ids=[device.index] if device.type == "cuda" else None)
+    schedule = AnnealSchedule(cfg.w_start, cfg.w_end, cfg.w_steps or cfg.steps, cfg.w_kind)
+    if rank == 0:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "config.json").write_text(cfg.to_json())
+        if writer is None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            writer = SummaryWriter(str(out_dir / "tb"))
+    from tqdm import tqdm
+
+    result = TrainResult()
+    t0 = time.perf_counter()
+    end = cfg.steps if stop_at is None else min(cfg.steps, stop_at)
+    bar = tqdm(range(start, end), desc="pretrain", initial=start, total=cfg.steps,
+               disable=not (cfg.progress and rank == 0))
+    for step in bar:
+        tic = time.perf_counter()
+        w = schedule(step)
+        idx = sample_indices(step, cfg.batch_size, len(dataset), cfg.seed, rank, world)
+        gen = torch.Generator().manual_seed(cfg.seed * 7919 + step * 131 + rank)
+        opt.zero_grad(set_to_none=True)
+        logs: dict[str, float] = {}
+        for i in idx:
+            sample = _to(subsample(dataset[i], cfg.max_points, gen), device)
+            losses, renders = net(sample, w)
+            (losses["total"] / len(idx)).backward()
+            for k, v in losses.items():
+                logs[k] = logs.get(k, 0.0) + float(v.detach()) / len(idx)
+        opt.step()
+        sched.step()
+        logs.update(step=step, w=w, lr=sched.get_last_lr()[0], seconds=time.perf_counter() - tic)
+        result.history.append(logs)
+        if rank == 0:
+            bar.set_postfix(total=f"{logs['total']:.4f}", render=f"{logs['render']:.4f}")
+            if step % cfg.log_every == 0 or step == end - 1:
+                for k, v in logs.items():
+                    if k != "step":
+                        writer.add_scalar(f"train/{k}", v, step)
+                writer.add_scalar("train/steps_per_s", 1.0 / max(logs["seconds"], 1e-9), step)
+            if cfg.image_every and (step % cfg.image_every == 0 or step == end - 1):
+                from splatkit.visualize import render_grid
+
+                render_grid(renders, out_dir / "images" / f"step_{step:06d}.png")
+            if (step + 1) % cfg.ckpt_every == 0 or step == end - 1:
+                save_checkpoint(ckpt, module, opt, sched, step + 1)
+                result.checkpoint = str(ckpt)
+    if rank == 0 and writer is not None:
+        writer.flush()
+    result.seconds = time.perf_counter() - t0
+    return result
+
+
+# ------------------------------------------------------------------------------------------------
+# evaluation and the representation
+# ------------------------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def evaluate(module: Pretrainer, dataset, indices: Optional[Iterable[int]] = None, max_points: int = 0) -> dict[str, float]:
+    """Metrics on the held-out target views, over the pixels whose surface lies in the workspace
+    (what the input cloud covers): depth L1 (m), RGB L1, and the RGB L1 of predicting each view's
+    mean colour there (the baseline). ``*_all`` variants score every pixel with depth / every pixel."""
+    module.eval()
+    sums = dict(depth=0.0, rgb=0.0, base=0.0, rgb_all=0.0, base_all=0.0)
+    n_valid = n_all = 0
+    gen = torch.Generator().manual_seed(0)
+    device = next(module.parameters()).device
+    for i in (range(len(dataset)) if indices is None else indices):
+        sample = _to(subsample(dataset[i], max_points or module.cfg.max_points, gen), device)
+        _, r = module(sample, 0.0)
+        valid = r["gt_depth_valid"]
+        gt, pred = r["gt_rgb"], r["rgb"]
+        sums["depth"] += float((r["depth"] - r["gt_depth"]).abs()[valid].sum())
+        sums["rgb"] += float((pred - gt).abs()[valid].sum())
+        for v in range(gt.shape[0]):
+            m = valid[v]
+            if m.any():
+                sums["base"] += float((gt[v][m] - gt[v][m].mean(0)).abs().sum())
+        sums["rgb_all"] += float((pred - gt).abs().sum())
+        sums["base_all"] += float((gt - gt.mean(dim=(1, 2), keepdim=True)).abs().sum())
+        n_valid += int(valid.sum())
+        n_all += gt.shape[0] * gt.shape[1] * gt.shape[2]
+    module.train()
+    nv, na = max(n_valid, 1), max(n_all, 1)
+    return {"depth_l1_m": sums["depth"] / nv, "rgb_l1": sums["rgb"] / (3 * nv),
+            "rgb_l1_mean_color": sums["base"] / (3 * nv), "rgb_l1_all": sums["rgb_all"] / (3 * na),
+            "rgb_l1_mean_color_all": sums["base_all"] / (3 * na), "valid_fraction": n_valid / na}
+
+
+def load_pretrained(path: str | os.PathLike, device: str = "cpu") -> Pretrainer:
+    """The pretrained pipeline from a checkpoint, in eval mode."""
+    cfg = config_from_checkpoint(path)
+    cfg = dataclasses.replace(cfg, device=device)
+    module = Pretrainer(cfg).to(device)
+    load_checkpoint(path, module, restore_rng=False)
+    return module.eval()
+
+
+@torch.no_grad()
+def encode(module: Pretrainer | nn.Module, points: Tensor, colors: Tensor) -> dict[str, Tensor]:
+    """z_vae of a point cloud: z_f [M, L] and z_p [M, 3] (mu in eval mode), with batch/center/scale.
+
+    Args:
+        module: a ``Pretrainer`` (``load_pretrained``) or its ``.model``.
+        points: [N, 3] world xyz (metres). colors: [N, 3] in [0, 1].
+    """
+    model = module.model if isinstance(module, Pretrainer) else module
+    return model.encode({"coord": points, "color": colors})
