@@ -10,7 +10,7 @@ from typing import Any, Callable, Iterator
 import torch
 import warp as wp
 
-wp.config.quiet = True
+wp.config.log_level = wp.LOG_WARNING  # no init banner or per-module load lines
 wp.init()
 
 _EMPTY: dict[tuple, wp.array] = {}
