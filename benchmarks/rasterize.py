@@ -21,19 +21,7 @@ import time
 import torch
 
 import splatkit
-
-
-def look_at(eye, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> torch.Tensor:
-    eye = torch.tensor(eye, dtype=torch.float64)
-    f = torch.tensor(target, dtype=torch.float64) - eye
-    f = f / f.norm()
-    r = torch.linalg.cross(f, torch.tensor(up, dtype=torch.float64))
-    r = r / r.norm()
-    R = torch.stack([r, torch.linalg.cross(f, r), f])
-    m = torch.eye(4, dtype=torch.float64)
-    m[:3, :3] = R
-    m[:3, 3] = -R @ eye
-    return m.float()
+from splatkit.cameras import look_at
 
 
 def tabletop_scene(n: int, cameras: int, size: int, channels: int, device: str, seed: int = 0) -> dict:
@@ -54,7 +42,8 @@ def tabletop_scene(n: int, cameras: int, size: int, channels: int, device: str, 
     opacities = torch.rand(n, generator=g) * 0.5 + 0.5
     colors = torch.rand(n, channels, generator=g)
     viewmats = torch.stack([
-        look_at((1.3 * math.cos(2 * math.pi * c / cameras) * 0.6, 1.3 * math.sin(2 * math.pi * c / cameras) * 0.6, 1.3 * 0.8))
+        look_at(torch.tensor([1.3 * math.cos(2 * math.pi * c / cameras) * 0.6,
+                              1.3 * math.sin(2 * math.pi * c / cameras) * 0.6, 1.3 * 0.8]), torch.zeros(3))
         for c in range(cameras)
     ])
     f = size / (2 * math.tan(math.radians(50) / 2))

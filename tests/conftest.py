@@ -8,6 +8,8 @@ import os
 import pytest
 import torch
 
+from splatkit import cameras
+
 os.environ.setdefault("SPLATKIT_CPU_THREADS", "2")
 
 CUDA = torch.cuda.is_available()
@@ -15,18 +17,8 @@ devices = ["cpu"] + (["cuda"] if CUDA else [])
 
 
 def look_at(eye, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> torch.Tensor:
-    """OpenCV world-to-camera [4,4] for a camera at ``eye`` looking at ``target`` (z forward, y down)."""
-    eye = torch.tensor(eye, dtype=torch.float64)
-    f = torch.tensor(target, dtype=torch.float64) - eye
-    f = f / f.norm()
-    r = torch.linalg.cross(f, torch.tensor(up, dtype=torch.float64))
-    r = r / r.norm()
-    d = torch.linalg.cross(f, r)
-    R = torch.stack([r, d, f])
-    m = torch.eye(4, dtype=torch.float64)
-    m[:3, :3] = R
-    m[:3, 3] = -R @ eye
-    return m
+    """OpenCV world-to-camera [4,4] (float64) for a camera at ``eye`` looking at ``target``."""
+    return cameras.look_at(torch.tensor(eye, dtype=torch.float64), torch.tensor(target, dtype=torch.float64), up)
 
 
 def random_scene(seed: int, n: int = 160, cameras: int = 2, channels: int = 3, width: int = 64, height: int = 48,
