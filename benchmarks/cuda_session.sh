@@ -17,6 +17,8 @@ for job in "$@"; do
   case "$job" in
     tests) python -m pytest -q -x -k cuda tests/test_rasterize_forward.py tests/test_rasterize_backward.py 2>&1 | tail -25 | tee "$OUT/tests.txt" ;;
     workload) python benchmarks/rasterize.py --device cuda --suite workload --gsplat --repeats 10 --out "$OUT/workload.json" 2>&1 | tail -20 ;;
+    splatkit) python benchmarks/rasterize.py --device cuda --suite workload --impls splatkit --repeats 10 --out "$OUT/workload_splatkit.json" 2>&1 | tail -20 ;;
+    gsplat) python benchmarks/rasterize.py --device cuda --suite workload --impls gsplat --repeats 10 --out "$OUT/workload_gsplat.json" 2>&1 | tail -20 ;;
     sweep) python benchmarks/rasterize.py --device cuda --suite sweep --repeats 5 --out "$OUT/sweep.json" 2>&1 | tail -20 ;;
     knn) python benchmarks/knn.py --device cuda --out "$OUT/knn.json" 2>&1 | tail -20 ;;
     *) echo "unknown job $job" ;;

@@ -134,13 +134,14 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--suite", default="cpu", choices=["cpu", "workload", "sweep"])
     ap.add_argument("--gsplat", action="store_true", help="also time gsplat.rasterization (needs CUDA: its PyTorch path still calls CUDA kernels)")
+    ap.add_argument("--impls", default=None, help="comma-separated subset of splatkit,gsplat (overrides --gsplat)")
     ap.add_argument("--no-backward", action="store_true")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--out", default=None, help="write results as JSON here")
     args = ap.parse_args()
-    impls = ["splatkit"]
-    if args.gsplat:
-        impls.append("gsplat")
+    impls = ["splatkit"] + (["gsplat"] if args.gsplat else [])
+    if args.impls:
+        impls = args.impls.split(",")
     results = []
     for cfg in configs(args.suite):
         scene = tabletop_scene(device=args.device, **cfg)
