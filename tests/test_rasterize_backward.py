@@ -24,7 +24,7 @@ def _grads(fn, inputs: dict, names, w_img, w_alpha):
     return {k: leaves[k].grad.detach().cpu().double() for k in names}
 
 
-def _compare(ours, want, tol=1e-4):
+def _assert_grads_match(ours, want, tol=1e-4):
     worst = {}
     num = den = 0.0
     for k in want:
@@ -45,7 +45,7 @@ def _check(sc, device, names=DIFF, packed=True, **kw):
     ours = _grads(lambda d: splatkit.rasterization(**d, packed=packed, **kw), to(sc, device), names, w_img, w_alpha)
     want = _grads(lambda d: ref.render(**d, **kw), {k: (v.double() if isinstance(v, torch.Tensor) else v) for k, v in sc.items()},
                   names, w_img, w_alpha)
-    _compare(ours, want)
+    _assert_grads_match(ours, want)
 
 
 def test_reference_gradients_match_finite_differences():
@@ -103,7 +103,7 @@ def test_gradients_covars_input(device):
     sym = lambda g: g + g.transpose(-1, -2) - torch.diag_embed(torch.diagonal(g, dim1=-2, dim2=-1))
     assert (ours["covars"].tril(-1) == 0).all()
     ours["covars"], want["covars"] = sym(ours["covars"]), sym(want["covars"])
-    _compare(ours, want)
+    _assert_grads_match(ours, want)
 
 
 def test_low_level_gradients(device):
@@ -120,7 +120,7 @@ def test_low_level_gradients(device):
     loss_of(splatkit.quat_scale_to_covar_preci, qa, sa).backward()
     qr, sr = q.double().requires_grad_(), s.double().requires_grad_()
     loss_of(ref.covar_preci, qr, sr).backward()
-    _compare({"q": qa.grad.cpu().double(), "s": sa.grad.cpu().double()}, {"q": qr.grad, "s": sr.grad})
+    _assert_grads_match({"q": qa.grad.cpu().double(), "s": sa.grad.cpu().double()}, {"q": qr.grad, "s": sr.grad})
 
 
 def test_gradients_are_deterministic_on_cpu():
