@@ -250,7 +250,7 @@ def test_empty_and_fully_culled_scenes_render_background(device):
 def test_odd_image_sizes_and_tile_sizes(device):
     sc = random_scene(80, n=120, cameras=1, width=37, height=21)
     d = to(sc, device)
-    for ts in (4, 16):
+    for ts in ((4, 16) if device == "cpu" else (8, 16)):  # CUDA needs whole warps per tile
         img, alpha, _ = splatkit.rasterization(**d, tile_size=ts, render_mode="RGB+D")
         r_img, r_alpha, _ = ref.render(**sc, tile_size=ts, render_mode="RGB+D")
         assert img.shape == (1, 21, 37, 4)
