@@ -36,9 +36,13 @@ def chunk_size_for(channels: int, max_chunk: int = 32) -> int:
     return CHUNK_SIZES[-1]
 
 
+vec5i = wp.types.vector(length=5, dtype=wp.int32)
+
+
 @wp.func
-def pixel_of(tid: int, tile_size: int, tile_width: int, n_tiles: int, n_chunks: int) -> wp.vec4i:
-    """(image, tile, chunk, pixel-in-tile) of a thread; tiles are the slowest-moving index."""
+def thread_pixel(tid: int, tile_size: int, tile_width: int, n_tiles: int, n_chunks: int) -> vec5i:
+    """(image, tile, chunk, row, column) of a thread; the pixel within its tile moves fastest, so
+    one block of tile_size**2 threads is one tile of one image and one channel chunk."""
     tile_px = tile_size * tile_size
     local = tid % tile_px
     rest = tid // tile_px
@@ -46,7 +50,9 @@ def pixel_of(tid: int, tile_size: int, tile_width: int, n_tiles: int, n_chunks: 
     rest = rest // n_chunks
     tile = rest % n_tiles
     image = rest // n_tiles
-    return wp.vec4i(image, tile, chunk, local)
+    i = (tile // tile_width) * tile_size + local // tile_size
+    j = (tile % tile_width) * tile_size + local % tile_size
+    return vec5i(image, tile, chunk, i, j)
 
 
 # Warp-level (32-lane) helpers for the backward pass. On CUDA they reduce across the lanes of a
@@ -130,13 +136,12 @@ def composite_kernels(CH: int):
         alphas: wp.array(dtype=float),  # [I * H * W]
         last_ids: wp.array(dtype=wp.int32),  # [I * H * W]
     ):
-        tid = wp.tid() + tid_offset
-        loc = pixel_of(tid, tile_size, tile_width, n_tiles, n_chunks)
+        loc = thread_pixel(wp.tid() + tid_offset, tile_size, tile_width, n_tiles, n_chunks)
         image = loc[0]
         tile = loc[1]
         chunk = loc[2]
-        i = (tile // tile_width) * tile_size + loc[3] // tile_size
-        j = (tile % tile_width) * tile_size + loc[3] % tile_size
+        i = loc[3]
+        j = loc[4]
         if i >= height or j >= width:
             return
         px = float(j) + 0.5
@@ -242,13 +247,12 @@ def composite_kernels(CH: int):
         the warp's last contributor down, so that their gradients can be summed across lanes and
         written with one set of atomics per warp. Lanes therefore never leave the loop early.
         """
-        tid = wp.tid() + tid_offset
-        loc = pixel_of(tid, tile_size, tile_width, n_tiles, n_chunks)
+        loc = thread_pixel(wp.tid() + tid_offset, tile_size, tile_width, n_tiles, n_chunks)
         image = loc[0]
         tile = loc[1]
         chunk = loc[2]
-        i = (tile // tile_width) * tile_size + loc[3] // tile_size
-        j = (tile % tile_width) * tile_size + loc[3] % tile_size
+        i = loc[3]
+        j = loc[4]
         inside = i < height and j < width
         flat_tile = image * n_tiles + tile
         start = int(tile_offsets[flat_tile])
