@@ -11,6 +11,9 @@ import torch
 from splatkit import cameras
 
 os.environ.setdefault("SPLATKIT_CPU_THREADS", "2")
+# torch on one thread: Warp's kernels already use both cores, and OpenMP teams spin-waiting on busy
+# cores ran the small test problems 10-50x slower. The assertions hold for any thread count.
+torch.set_num_threads(1)
 
 CUDA = torch.cuda.is_available()
 devices = ["cpu"] + (["cuda"] if CUDA else [])

@@ -14,16 +14,6 @@ from splatkit.models.teacher import (BACKGROUND_ID, ModuleTeacher, SegmentationE
                                      load_teacher)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # The test machine's cores are shared: OpenMP teams that spin-wait on busy cores run these
-    # small problems 10-50x slower than one thread does; the assertions hold for any thread count.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def test_kl_equals_torch_distributions_closed_form():
     gen = torch.Generator().manual_seed(0)
     mu_f, logvar_f = torch.randn(50, 8, generator=gen), torch.randn(50, 8, generator=gen)

@@ -7,16 +7,6 @@ import torch
 from splatkit.models import available_configs, build_model, model_config, total_loss
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # The test machine's cores are shared: OpenMP teams that spin-wait on busy cores run these
-    # small problems 10-50x slower than one thread does; the assertions hold for any thread count.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def _scene(n=(1200, 800), seed=0):
     """Two clouds (a sphere and a box surface) in world units, colours in [0, 1]."""
     gen = torch.Generator().manual_seed(seed)

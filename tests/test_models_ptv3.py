@@ -11,16 +11,6 @@ from splatkit.models.ptv3 import SerializedAttention, SerializedPooling, Seriali
 from splatkit.models.serialization import ORDERS, serialize
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # The test machine's cores are shared: OpenMP teams that spin-wait on busy cores run these
-    # small problems 10-50x slower than one thread does; the assertions hold for any thread count.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def _cloud(n_per_batch=(300, 170), seed=0):
     gen = torch.Generator().manual_seed(seed)
     coords, batches = [], []

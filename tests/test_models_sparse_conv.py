@@ -11,16 +11,6 @@ from splatkit.models.sparse_conv import (SubMConv3d, kernel_offsets, neighbor_ta
                                          submanifold_conv)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # The test machine's cores are shared: OpenMP teams that spin-wait on busy cores run these
-    # small problems 10-50x slower than one thread does; the assertions hold for any thread count.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def _random_sites(shape, batches, density, seed):
     gen = torch.Generator().manual_seed(seed)
     occ = torch.rand((batches, *shape), generator=gen) < density
