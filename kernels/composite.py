@@ -55,6 +55,24 @@ def thread_pixel(tid: int, tile_size: int, tile_width: int, n_tiles: int, n_chun
     return vec5i(image, tile, chunk, i, j)
 
 
+@wp.func
+def gauss_exponent(xy: wp.vec2, co: wp.vec3, px: float, py: float) -> float:
+    """sigma = 0.5 (a dx^2 + c dy^2) + b dx dy of conic (a, b, c) at pixel centre (px, py)."""
+    dx = xy[0] - px
+    dy = xy[1] - py
+    return 0.5 * (co[0] * dx * dx + co[2] * dy * dy) + co[1] * dx * dy
+
+
+@wp.func
+def color_row(g: int, color_mode: int, n_mod: int, color_rows: wp.array(dtype=wp.int64)) -> int:
+    """Row of entry g in the colour table: g, g % n_mod (shared by cameras) or color_rows[g]."""
+    if color_mode == 1:
+        return g % n_mod
+    if color_mode == 2:
+        return int(color_rows[g])
+    return g
+
+
 # Warp-level (32-lane) helpers for the backward pass. On CUDA they reduce across the lanes of a
 # warp so that one lane issues the atomics for all 32 pixels (as gsplat does); on the CPU a
 # "warp" is a single thread and they are the identity.
@@ -158,11 +176,7 @@ def composite_kernels(CH: int):
         last = int(-1)
         for k in range(start, end):
             g = int(flatten_ids[k])
-            xy = means2d[g]
-            co = conics[g]
-            dx = xy[0] - px
-            dy = xy[1] - py
-            sigma = 0.5 * (co[0] * dx * dx + co[2] * dy * dy) + co[1] * dx * dy
+            sigma = gauss_exponent(means2d[g], conics[g], px, py)
             if sigma > SIGMA_CUTOFF:
                 continue
             alpha = wp.min(MAX_ALPHA, opacities[g] * wp.exp(-sigma))
@@ -173,12 +187,7 @@ def composite_kernels(CH: int):
                 break
             vis = alpha * T
             if n_feat > 0:
-                row = g
-                if color_mode == 1:
-                    row = g % n_mod
-                elif color_mode == 2:
-                    row = int(color_rows[g])
-                acc = acc + vis * colors[row, chunk]
+                acc = acc + vis * colors[color_row(g, color_mode, n_mod, color_rows), chunk]
             if depth_mode > 0:
                 depth_acc = depth_acc + vis * depths[g]
             last = k
@@ -301,7 +310,7 @@ def composite_kernels(CH: int):
             co = conics[g]
             dx = xy[0] - px
             dy = xy[1] - py
-            sigma = 0.5 * (co[0] * dx * dx + co[2] * dy * dy) + co[1] * dx * dy
+            sigma = gauss_exponent(xy, co, px, py)
             opac = opacities[g]
             valid = int(0)
             vis = float(0.0)
@@ -313,11 +322,7 @@ def composite_kernels(CH: int):
                     valid = 1
             if warp_any(valid) == 0:
                 continue
-            row = g
-            if color_mode == 1:
-                row = g % n_mod
-            elif color_mode == 2:
-                row = int(color_rows[g])
+            row = color_row(g, color_mode, n_mod, color_rows)
             v_rgb = vec_t()
             v_xy = wp.vec2()
             v_conic = wp.vec3()

@@ -173,18 +173,22 @@ def fully_fused_projection_kernel(
 
 @wp.kernel
 def compact_kernel(
-    radii: wp.array(dtype=wp.vec2i),  # [C*N]
-    slot: wp.array(dtype=wp.int32),  # inclusive scan of the visibility mask
+    slot: wp.array(dtype=wp.int32),  # [C*N] inclusive scan of the visibility mask
     n_gauss: int,
     camera_ids: wp.array(dtype=wp.int64),
     gaussian_ids: wp.array(dtype=wp.int64),
     src_index: wp.array(dtype=wp.int32),
 ):
-    """Packed mode: the visible (camera, Gaussian) pairs in camera-major order."""
+    """Packed mode: the visible (camera, Gaussian) pairs in camera-major order.
+
+    An entry is visible exactly where the scan steps up.
+    """
     idx = wp.tid()
-    r = radii[idx]
-    if r[0] > 0 and r[1] > 0:
-        k = slot[idx] - 1
+    prev = wp.int32(0)
+    if idx > 0:
+        prev = slot[idx - 1]
+    if slot[idx] > prev:
+        k = prev
         cam = idx // n_gauss
         camera_ids[k] = wp.int64(cam)
         gaussian_ids[k] = wp.int64(idx - cam * n_gauss)

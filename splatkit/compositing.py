@@ -63,11 +63,8 @@ class _Layout:
         ]
         self.threads = I * th * tw * self.n_chunks * tile_size * tile_size
 
-    def run(self, kernel, outputs_for: Callable[[int], list]) -> int:
-        """Launches over all pixels; on CPU split over threads, piece p writing ``outputs_for(p)``.
-
-        Returns the number of pieces.
-        """
+    def run(self, kernel, outputs_for: Callable[[int], list]) -> None:
+        """Launches over all pixels; on CPU split over threads, piece p writing ``outputs_for(p)``."""
         dev, block = self.dev, self.tile_size * self.tile_size
         wp.load_module(kernel.module, device=dev, block_dim=block if dev.is_cuda else None)
         pieces = split_range(self.threads, dev)
@@ -78,7 +75,6 @@ class _Layout:
                       block_dim=block if dev.is_cuda else None)
 
         run_pieces(launch, pieces)
-        return len(pieces)
 
 
 def _launch_forward(means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds,
@@ -108,23 +104,21 @@ def _launch_backward(ctx_tensors, scalars, v_render, v_alphas, want_abs):
         fixed = [wview(render), wview(alphas), wview(last_ids), wview(v_render), wview(v_alphas)]
         grads: list[list[Tensor]] = []
 
-        def outputs_for(p: int) -> list:
-            # CPU atomics are plain read-modify-writes: each thread gets its own buffers.
-            while len(grads) <= p:
-                grads.append([
-                    torch.zeros((G, 2), device=dev_t), torch.zeros((G, 3), device=dev_t), torch.zeros(G, device=dev_t),
+        def new_buffers() -> list[Tensor]:
+            return [torch.zeros((G, 2), device=dev_t), torch.zeros((G, 3), device=dev_t), torch.zeros(G, device=dev_t),
                     torch.zeros((max(L.rows, 1), pad), device=dev_t), torch.zeros(G if depth_mode else 1, device=dev_t),
-                    torch.zeros((G, 2) if want_abs else (1, 2), device=dev_t),
-                ])
+                    torch.zeros((G, 2) if want_abs else (1, 2), device=dev_t)]
+
+        def outputs_for(p: int) -> list:
+            # CPU atomics are plain read-modify-writes: each piece (thread) gets its own buffers.
+            grads.append(new_buffers())
             g = grads[p]
             return fixed + [wview(g[0], wp.vec2), wview(g[1], wp.vec3), wview(g[2]),
                             wview(g[3].reshape(-1, L.n_chunks, L.ch), L.vec_t, flat=False), wview(g[4]),
                             wview(g[5], wp.vec2), int(want_abs)]
 
         L.run(L.bwd, outputs_for)
-    if not grads:
-        outputs_for(0)
-    total = grads[0]
+    total = grads[0] if grads else new_buffers()  # no pixels: zero gradients
     for extra in grads[1:]:  # fixed order: deterministic sums
         for a, b in zip(total, extra):
             a += b

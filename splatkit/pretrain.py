@@ -98,11 +98,14 @@ class Pretrainer(nn.Module):
         heads = self.model.render_heads(feats[..., :-1])
         renders = {"rgb": heads["rgb"], "semantic": heads["semantic"], "depth": feats[..., -1],
                    "feat": feats[..., :-1], "alpha": alphas[..., 0]}
-        targets = self.targets(sample, views, (h, w_px))
+        targets = self.targets(sample, views, (h, w_px), Ks, viewmats)
         losses = total_loss(out, renders, targets, w)
         return losses, {**renders, **{f"gt_{k}": v for k, v in targets.items()}}
 
-    def targets(self, sample: dict[str, Tensor], views: Tensor, size: tuple[int, int]) -> dict[str, Tensor]:
+    def targets(self, sample: dict[str, Tensor], views: Tensor, size: tuple[int, int], Ks: Tensor,
+                viewmats: Tensor) -> dict[str, Tensor]:
+        """GT rgb / depth / teacher semantics of the target views at ``size`` (H, W); ``Ks`` are
+        the intrinsics at that size."""
         rgb = sample["images"][views]
         depth = sample["depths"][views]
         seg = sample["segmentation"][views]
@@ -113,8 +116,7 @@ class Pretrainer(nn.Module):
             seg = torch.nn.functional.interpolate(seg[:, None].float(), size=size, mode="nearest")[:, 0].long()
         semantic = self.teacher(rgb, seg)
         return {"rgb": rgb, "depth": depth, "semantic": semantic,
-                "depth_valid": in_workspace(depth, Ks_at(sample["Ks"][views], sample["depths"].shape[-2:], size),
-                                            sample["viewmats"][views], sample["workspace"])}
+                "depth_valid": in_workspace(depth, Ks, viewmats, sample["workspace"])}
 
 
 def Ks_at(Ks: Tensor, size: tuple[int, int], new_size: tuple[int, int]) -> Tensor:

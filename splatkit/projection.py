@@ -274,7 +274,7 @@ def fully_fused_projection(
     comps = comps if calc_compensations else None
     if not packed:
         return radii, means2d, depths, conics, comps
-    camera_ids, gaussian_ids, src = pack_visible(radii)
+    camera_ids, gaussian_ids, src = pack_visible((radii > 0).all(dim=-1))
     nnz_out = (
         radii.reshape(-1, 2)[src], means2d.reshape(-1, 2)[src], depths.reshape(-1)[src], conics.reshape(-1, 3)[src],
         None if comps is None else comps.reshape(-1)[src],
@@ -283,25 +283,22 @@ def fully_fused_projection(
     return (batch_ids, camera_ids, gaussian_ids) + nnz_out
 
 
-def pack_visible(radii: Tensor, nnz: Optional[int] = None) -> tuple[Tensor, Tensor, Tensor]:
-    """(camera_ids, gaussian_ids, flat source index) of entries with both radii > 0, camera-major.
-
-    ``nnz`` may be passed when already known, to avoid a host read.
+def pack_visible(visible: Tensor, nnz: Optional[int] = None) -> tuple[Tensor, Tensor, Tensor]:
+    """(camera_ids, gaussian_ids, flat source index) of the True entries of ``visible`` [C, N]
+    (both radii > 0), camera-major. ``nnz`` may be passed when already known, to avoid a host read.
     """
-    C, N = radii.shape[0], radii.shape[1]
-    dev_t = radii.device
-    visible = (radii > 0).all(dim=-1).reshape(-1)
-    slot = torch.cumsum(visible, dim=0, dtype=torch.int32)
+    C, N = visible.shape
+    dev_t = visible.device
+    slot = torch.cumsum(visible.reshape(-1), dim=0, dtype=torch.int32)
     if nnz is None:
         nnz = int(slot[-1]) if slot.numel() else 0
     camera_ids = torch.empty(nnz, dtype=torch.int64, device=dev_t)
     gaussian_ids = torch.empty(nnz, dtype=torch.int64, device=dev_t)
     src = torch.empty(nnz, dtype=torch.int32, device=dev_t)
     if nnz:
-        with launch_scope(radii) as dev:
+        with launch_scope(slot) as dev:
             wp.launch(
-                K.compact_kernel, dim=C * N,
-                inputs=[wview(radii.reshape(-1, 2), wp.vec2i), wview(slot), N],
+                K.compact_kernel, dim=C * N, inputs=[wview(slot), N],
                 outputs=[wview(camera_ids), wview(gaussian_ids), wview(src)], device=dev,
             )
     return camera_ids, gaussian_ids, src.long()

@@ -153,6 +153,7 @@ def rasterization(
     tile_height = math.ceil(height / tile_size)
     counts = count_tiles(means2d.reshape(-1, 2), radii.reshape(-1, 2), tile_size, tile_width, tile_height)
     cum = torch.cumsum(counts, dim=0)
+    visible = (radii > 0).all(dim=-1)  # [C, N]
 
     # The one host read per call: intersection count, packed size and the finiteness flags.
     inputs = {"means": means, "quats": quats, "scales": scales, "covars": covars, "opacities": opacities,
@@ -160,7 +161,7 @@ def rasterization(
     inputs = {k: v for k, v in inputs.items() if v is not None}
     stats = [cum[-1] if cum.numel() else torch.zeros((), dtype=torch.int64, device=dev)]
     if packed:
-        stats.append((radii > 0).all(dim=-1).sum())
+        stats.append(visible.sum())
     stats += [(~torch.isfinite(v)).any() for v in inputs.values()]
     host = torch.stack([s.to(torch.int64) for s in stats]).tolist()
     bad = [k for k, flag in zip(inputs, host[-len(inputs):]) if flag]
@@ -170,7 +171,7 @@ def rasterization(
 
     meta: dict[str, Any] = {}
     if packed:
-        camera_ids, gaussian_ids, src = pack_visible(radii, nnz=host[1])
+        camera_ids, gaussian_ids, src = pack_visible(visible, nnz=host[1])
         radii_e = radii.reshape(-1, 2)[src]
         means2d_e = means2d.reshape(-1, 2)[src]
         depths_e = depths.reshape(-1)[src]
@@ -180,7 +181,6 @@ def rasterization(
             opac_e = opac_e * comps.reshape(-1)[src]
         cum_e, image_ids = cum[src], camera_ids
         meta.update(batch_ids=torch.zeros_like(camera_ids), camera_ids=camera_ids, gaussian_ids=gaussian_ids)
-        flat = (radii_e, means2d_e, depths_e, conics_e)
         tiles_per_gauss = counts[src]
     else:
         opac_e = opacities.expand(C, N)
@@ -189,9 +189,9 @@ def rasterization(
         radii_e, means2d_e, depths_e, conics_e = radii, means2d, depths, conics
         cum_e, image_ids = cum, None
         meta.update(batch_ids=None, camera_ids=None, gaussian_ids=None)
-        flat = (radii.reshape(-1, 2), means2d.reshape(-1, 2), depths.reshape(-1), conics.reshape(-1, 3))
         tiles_per_gauss = counts.reshape(C, N)
     meta.update(radii=radii_e, means2d=means2d_e, depths=depths_e, conics=conics_e, opacities=opac_e)
+    flat = (radii_e.reshape(-1, 2), means2d_e.reshape(-1, 2), depths_e.reshape(-1), conics_e.reshape(-1, 3))
 
     # Colours per flat entry: shared rows (no copy), per-camera rows, or SH evaluated per entry.
     color_rows, color_mod, feats = None, 0, None
@@ -212,7 +212,7 @@ def rasterization(
             else:
                 dirs = means[None, :, :] - campos[:, None, :]
                 shs = colors.expand(C, *colors.shape) if colors.dim() == 3 else colors
-                feats = spherical_harmonics(sh_degree, dirs, shs, masks=(radii > 0).all(dim=-1)).reshape(C * N, 3)
+                feats = spherical_harmonics(sh_degree, dirs, shs, masks=visible).reshape(C * N, 3)
             feats = torch.clamp_min(feats + 0.5, 0.0)
 
     isect_ids, flatten_ids = fill_and_sort(

@@ -8,7 +8,6 @@ early termination as the kernels. Autograd through it is the gradient reference.
 from __future__ import annotations
 
 import math
-from typing import Optional
 
 import torch
 import torch.nn.functional as F
