@@ -304,24 +304,34 @@ def test_local_geometry_bad_input():
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_cuda_geometry_matches_cpu():
+def test_cuda_geometry_matches_references():
+    """The CUDA kernels against the same torch references as the CPU tests (no Warp CPU device needed)."""
     g = torch.Generator().manual_seed(14)
-    grid = torch.randint(0, 1 << 10, (2000, 3), generator=g)
-    batch = torch.randint(0, 3, (2000,), generator=g).sort().values
+    grid = torch.randint(0, 1 << 10, (500, 3), generator=g)
     for order in ["z", "z-trans", "hilbert", "hilbert-trans"]:
-        assert torch.equal(curve_codes(grid.cuda(), order, 10, batch.cuda()).cpu(), curve_codes(grid, order, 10, batch))
-    pts = torch.rand(3000, 3, generator=g)
-    feats = torch.randn(3000, 4, generator=g)
-    for reduce in ["mean", "max", "first"]:
-        a = voxel_downsample(pts, 0.1, feats, reduce)
-        b = voxel_downsample(pts.cuda(), 0.1, feats.cuda(), reduce)
-        assert torch.equal(b[2].cpu(), a[2])
-        torch.testing.assert_close(b[0].cpu(), a[0])
-        torch.testing.assert_close(b[1].cpu(), a[1])
-    geo_c = local_geometry(pts, 12)
-    geo_g = local_geometry(pts.cuda(), 12)
-    torch.testing.assert_close(geo_g.covariance.cpu(), geo_c.covariance, atol=1e-6, rtol=1e-4)
-    torch.testing.assert_close(geo_g.spacing.cpu(), geo_c.spacing, atol=1e-6, rtol=1e-4)
-    cos = (geo_g.normals.cpu() * geo_c.normals).sum(1).abs()
-    sep = geo_c.eigenvalues[:, 1] > 1.2 * geo_c.eigenvalues[:, 2]
+        codes = curve_codes(grid.cuda(), order, 10)
+        assert codes.is_cuda and torch.equal(codes.cpu(), _ref_codes(grid, order, 10))
+    batch = torch.randint(0, 3, (500,), generator=g).sort().values
+    codes = curve_codes(grid.cuda(), "hilbert", 10, batch.cuda()).cpu()
+    assert torch.equal(codes >> 30, batch) and torch.equal(codes & ((1 << 30) - 1), _ref_codes(grid, "hilbert", 10))
+    pts = torch.rand(600, 3, generator=g) * 2.0 - 0.7
+    feats = torch.randn(600, 4, generator=g)
+    offsets = torch.tensor([150, 150, 420, 600])
+    batch = torch.repeat_interleave(torch.arange(4), torch.tensor([150, 0, 270, 180]))
+    ref_pts, ref_mean, ref_max, ref_first, ref_inv, _ = _ref_voxel(pts, 0.37, feats, batch)
+    for reduce, ref_f in [("mean", ref_mean), ("max", ref_max), ("first", ref_first)]:
+        vp, vf, inv = voxel_downsample(pts.cuda(), 0.37, feats.cuda(), reduce, offsets=offsets.cuda())
+        assert vp.is_cuda and torch.equal(inv.cpu(), ref_inv)
+        torch.testing.assert_close(vp.cpu().double(), ref_pts, atol=1e-6, rtol=0)
+        torch.testing.assert_close(vf.cpu().double(), ref_f.double(), atol=1e-6, rtol=0)
+    pts = torch.randn(3000, 3, generator=g) * torch.tensor([1.0, 0.5, 0.1])
+    geo = local_geometry(pts.cuda(), 12)
+    sqd, idx = knn(pts.cuda(), 12)
+    nb = pts.double()[idx.cpu()]
+    cen = nb - nb.mean(1, keepdim=True)
+    cov = cen.transpose(1, 2) @ cen / 12
+    torch.testing.assert_close(geo.covariance.cpu().double(), cov, atol=1e-5, rtol=1e-4)
+    evals, evecs = torch.linalg.eigh(cov)
+    sep = (evals[:, 1] - evals[:, 0]) > 0.1 * evals[:, 1]
+    cos = (geo.normals.cpu().double() * evecs[:, :, 0]).sum(1).abs()
     assert torch.all(cos[sep] > 0.999)

@@ -1,0 +1,82 @@
+"""Pretraining throughput: steps per second of the real training loop (model, G_theta, rasterizer, losses, AdamW).
+
+    python benchmarks/pretrain.py --model tiny --device cpu --steps 60 --out cpu.json
+    python benchmarks/pretrain.py --model small --device cuda --steps 200 --out cuda.json
+    python benchmarks/pretrain.py --save-samples samples.pt      # decode the dataset once, here
+    python benchmarks/pretrain.py --samples samples.pt --device cuda ...   # on a machine without cv2
+
+Runs ``splatkit.pretrain.train`` on an existing dataset (default: the one ``examples/pretrain.py`` builds)
+with images and checkpoints off, and reports the median per-step wall time after ``--warmup`` steps
+(kernel compilation and allocator warm-up fall in those).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import tempfile
+
+import torch
+
+from splatkit.data import TabletopDataset
+from splatkit.pretrain import PretrainConfig, train
+
+
+class _NullWriter:
+    def add_scalar(self, *args, **kwargs) -> None:
+        pass
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", default="tiny")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--warmup", type=int, default=10)
+    ap.add_argument("--data-dir", default="data/pretrain")
+    ap.add_argument("--max-points", type=int, default=6000)
+    ap.add_argument("--render-scale", type=float, default=1.0)
+    ap.add_argument("--samples", default=None, help="pre-decoded samples (.pt) to use instead of --data-dir")
+    ap.add_argument("--save-samples", default=None, help="decode --data-dir into this .pt file and exit")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    if args.steps <= args.warmup:
+        ap.error("--steps must exceed --warmup")
+    if args.samples:
+        dataset = torch.load(args.samples)  # a list of sample dicts: len() and [] are all train() needs
+    else:
+        ds = TabletopDataset(args.data_dir)
+        dataset = [ds[i] for i in range(len(ds))]
+    if args.save_samples:
+        torch.save(dataset, args.save_samples)
+        print(f"saved {len(dataset)} samples to {args.save_samples}")
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = PretrainConfig(data_dir=args.data_dir, out_dir=tmp, model=args.model, steps=args.steps,
+                             device=args.device, max_points=args.max_points, render_scale=args.render_scale,
+                             image_every=0, ckpt_every=10**9, progress=False)
+        result = train(cfg, dataset, resume=False, writer=_NullWriter())
+    secs = [h["seconds"] for h in result.history[args.warmup:]]
+    med = statistics.median(secs)
+    row = dict(model=args.model, device=args.device, steps=args.steps, warmup=args.warmup,
+               max_points=args.max_points, median_step_s=med, steps_per_s=1.0 / med,
+               total_s=result.seconds, first_render_loss=result.history[0]["render"],
+               last_render_loss=result.history[-1]["render"])
+    row["machine"] = torch.cuda.get_device_name() if args.device.startswith("cuda") else platform.processor()
+    row["torch"] = torch.__version__
+    print(json.dumps(row, indent=1))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(row, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
