@@ -9,18 +9,27 @@ mkdir -p "$OUT" /tmp/pkg/splatkit
 # The package maps kernels/ and scenes/ into splatkit/: lay that out without pip.
 rm -rf /tmp/pkg/splatkit && cp -r splatkit /tmp/pkg/splatkit && cp -r kernels /tmp/pkg/splatkit/kernels \
   && cp -r scenes /tmp/pkg/splatkit/scenes
-# .gpu/c (optional): pure-Python extras the machine lacks (safetensors, tqdm) and pre-decoded samples.
-export PYTHONPATH=/tmp/pkg:/tmp/site:$PWD/.gpu/c${PYTHONPATH:+:$PYTHONPATH}
+export PYTHONPATH=/tmp/pkg:/tmp/site${PYTHONPATH:+:$PYTHONPATH}
+# .gpu/c (optional): pre-decoded pretraining samples, and in fallback/ pure-Python packages
+# (rich, tqdm, safetensors) used only where the machine lacks them.
+if ! python -c "import rich, tqdm, safetensors" 2>/dev/null && [ -d .gpu/c/fallback ]; then
+  export PYTHONPATH=$PYTHONPATH:$PWD/.gpu/c/fallback
+fi
+# gsplat JIT-compiles its CUDA code on first import (minutes): build it in the background meanwhile.
+case " $* " in *" gsplat "*|*" workload "*|*" sweep "*)
+  (python -c "from gsplat.cuda._backend import _C; print('gsplat _C', _C)" > "$OUT/gsplat_build.log" 2>&1 &) ;;
+esac
 export WARP_CACHE_PATH=/tmp/warpcache
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$OUT/gpu.txt"
 python -c "import torch, warp; print('torch', torch.__version__, 'warp', warp.__version__)" | tee -a "$OUT/gpu.txt"
+wait_gsplat() { while pgrep -f "gsplat.cuda._backend" > /dev/null; do sleep 5; done; cat "$OUT/gsplat_build.log" 2>/dev/null | tail -3; }
 for job in "$@"; do
   case "$job" in
     tests) timeout 300 python -m pytest -q --maxfail=20 -k cuda tests/test_rasterize_forward.py tests/test_rasterize_backward.py tests/test_knn.py tests/test_geometry.py > "$OUT/tests.txt" 2>&1; tail -40 "$OUT/tests.txt" ;;
-    workload) python benchmarks/rasterize.py --device cuda --suite workload --gsplat --repeats 10 --out "$OUT/workload.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
+    workload) wait_gsplat; python benchmarks/rasterize.py --device cuda --suite workload --gsplat --repeats 10 --out "$OUT/workload.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
     splatkit) python benchmarks/rasterize.py --device cuda --suite workload --impls splatkit --repeats 10 --out "$OUT/workload_splatkit.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
-    gsplat) python benchmarks/rasterize.py --device cuda --suite workload --impls gsplat --repeats 10 --out "$OUT/workload_gsplat.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
-    sweep) python benchmarks/rasterize.py --device cuda --suite sweep --repeats 5 --out "$OUT/sweep.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
+    gsplat) wait_gsplat; python benchmarks/rasterize.py --device cuda --suite workload --impls gsplat --repeats 10 --out "$OUT/workload_gsplat.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
+    sweep) wait_gsplat; python benchmarks/rasterize.py --device cuda --suite sweep --repeats 5 --out "$OUT/sweep.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
     knn) python benchmarks/knn.py --device cuda --out "$OUT/knn.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
     pretrain) python benchmarks/pretrain.py --model small --device cuda --steps 150 --warmup 20 --samples "${SAMPLES:-.gpu/c/samples.pt}" --out "$OUT/pretrain_small.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
     *) echo "unknown job $job" ;;
