@@ -11,8 +11,8 @@ rm -rf /tmp/pkg/splatkit && cp -r splatkit /tmp/pkg/splatkit && cp -r kernels /t
   && cp -r scenes /tmp/pkg/splatkit/scenes
 export PYTHONPATH=/tmp/pkg:/tmp/site${PYTHONPATH:+:$PYTHONPATH}
 # .gpu/c (optional): pre-decoded pretraining samples, and in fallback/ pure-Python packages
-# (rich, tqdm, safetensors) used only where the machine lacks them.
-if ! python -c "import rich, tqdm, safetensors" 2>/dev/null && [ -d .gpu/c/fallback ]; then
+# (rich, tqdm, safetensors, pytest) used only where the machine lacks them.
+if ! python -c "import rich, tqdm, safetensors, pytest" 2>/dev/null && [ -d .gpu/c/fallback ]; then
   export PYTHONPATH=$PYTHONPATH:$PWD/.gpu/c/fallback
 fi
 # gsplat JIT-compiles its CUDA code on first import (minutes): build it in the background meanwhile.
