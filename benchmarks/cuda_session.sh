@@ -25,13 +25,13 @@ python -c "import torch, warp; print('torch', torch.__version__, 'warp', warp.__
 wait_gsplat() { while pgrep -f "gsplat.cuda._backend" > /dev/null; do sleep 5; done; cat "$OUT/gsplat_build.log" 2>/dev/null | tail -3; }
 for job in "$@"; do
   case "$job" in
-    tests) timeout 300 python -m pytest -q --maxfail=20 -k cuda tests/test_rasterize_forward.py tests/test_rasterize_backward.py tests/test_knn.py tests/test_geometry.py > "$OUT/tests.txt" 2>&1; tail -40 "$OUT/tests.txt" ;;
-    workload) wait_gsplat; python benchmarks/rasterize.py --device cuda --suite workload --gsplat --repeats 10 --out "$OUT/workload.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
-    splatkit) python benchmarks/rasterize.py --device cuda --suite workload --impls splatkit --repeats 10 --out "$OUT/workload_splatkit.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
-    gsplat) wait_gsplat; python benchmarks/rasterize.py --device cuda --suite workload --impls gsplat --repeats 10 --out "$OUT/workload_gsplat.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
-    sweep) wait_gsplat; python benchmarks/rasterize.py --device cuda --suite sweep --repeats 5 --out "$OUT/sweep.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
-    knn) python benchmarks/knn.py --device cuda --out "$OUT/knn.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
-    pretrain) python benchmarks/pretrain.py --model small --device cuda --steps 150 --warmup 20 --samples "${SAMPLES:-.gpu/c/samples.pt}" --out "$OUT/pretrain_small.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
+    tests) timeout ${JOB_TIMEOUT:-240} python -m pytest -q --maxfail=20 -k cuda tests/test_rasterize_forward.py tests/test_rasterize_backward.py tests/test_knn.py tests/test_geometry.py > "$OUT/tests.txt" 2>&1; tail -40 "$OUT/tests.txt" ;;
+    workload) wait_gsplat; timeout ${JOB_TIMEOUT:-240} python benchmarks/rasterize.py --device cuda --suite workload --gsplat --repeats 10 --out "$OUT/workload.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
+    splatkit) timeout ${JOB_TIMEOUT:-240} python benchmarks/rasterize.py --device cuda --suite workload --impls splatkit --repeats 10 --out "$OUT/workload_splatkit.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
+    gsplat) wait_gsplat; timeout ${JOB_TIMEOUT:-240} python benchmarks/rasterize.py --device cuda --suite workload --impls gsplat --repeats 10 --out "$OUT/workload_gsplat.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
+    sweep) wait_gsplat; timeout ${JOB_TIMEOUT:-240} python benchmarks/rasterize.py --device cuda --suite sweep --repeats 5 --out "$OUT/sweep.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
+    knn) timeout ${JOB_TIMEOUT:-240} python benchmarks/knn.py --device cuda --out "$OUT/knn.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
+    pretrain) timeout ${JOB_TIMEOUT:-240} python benchmarks/pretrain.py --model small --device cuda --steps 150 --warmup 20 --samples "${SAMPLES:-.gpu/c/samples.pt}" --out "$OUT/pretrain_small.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
     *) echo "unknown job $job" ;;
   esac
 done
