@@ -16,7 +16,7 @@ if ! python -c "import rich, tqdm, safetensors, pytest" 2>/dev/null && [ -d .gpu
   export PYTHONPATH=$PYTHONPATH:$PWD/.gpu/c/fallback
 fi
 # gsplat JIT-compiles its CUDA code on first import (minutes): build it in the background meanwhile.
-case " $* " in *" gsplat "*|*" workload "*|*" sweep "*)
+case " $* " in *" gsplat "*|*" workload "*|*" sweep "*|*" profile "*)
   (python -c "from gsplat.cuda._backend import _C; print('gsplat _C', _C)" > "$OUT/gsplat_build.log" 2>&1 &) ;;
 esac
 export WARP_CACHE_PATH=/tmp/warpcache
@@ -25,7 +25,9 @@ python -c "import torch, warp; print('torch', torch.__version__, 'warp', warp.__
 wait_gsplat() { while pgrep -f "gsplat.cuda._backend" > /dev/null; do sleep 5; done; cat "$OUT/gsplat_build.log" 2>/dev/null | tail -3; }
 for job in "$@"; do
   case "$job" in
-    tests) timeout ${JOB_TIMEOUT:-240} python -m pytest -q --maxfail=20 -k cuda tests/test_rasterize_forward.py tests/test_rasterize_backward.py tests/test_knn.py tests/test_geometry.py > "$OUT/tests.txt" 2>&1; tail -40 "$OUT/tests.txt" ;;
+    # From /tmp/pkg: in the repo root, python -m pytest would import the source splatkit/ (no kernels/).
+    tests) rm -rf /tmp/pkg/tests && cp -r tests /tmp/pkg/tests && (cd /tmp/pkg && timeout ${JOB_TIMEOUT:-240} python -m pytest -q -p no:cacheprovider --maxfail=20 -k cuda tests/test_rasterize_forward.py tests/test_rasterize_backward.py tests/test_knn.py tests/test_geometry.py tests/test_reasoning.py) > "$OUT/tests.txt" 2>&1; tail -40 "$OUT/tests.txt" ;;
+    profile) wait_gsplat; timeout ${JOB_TIMEOUT:-240} python benchmarks/profile_rasterize.py --impls splatkit,gsplat --channels 3 32 128 --out "$OUT/profile.txt" > "$OUT/$job.log" 2>&1; tail -5 "$OUT/$job.log" ;;
     workload) wait_gsplat; timeout ${JOB_TIMEOUT:-240} python benchmarks/rasterize.py --device cuda --suite workload --gsplat --repeats 10 --out "$OUT/workload.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
     splatkit) timeout ${JOB_TIMEOUT:-240} python benchmarks/rasterize.py --device cuda --suite workload --impls splatkit --repeats 10 --out "$OUT/workload_splatkit.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
     gsplat) wait_gsplat; timeout ${JOB_TIMEOUT:-240} python benchmarks/rasterize.py --device cuda --suite workload --impls gsplat --repeats 10 --out "$OUT/workload_gsplat.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;

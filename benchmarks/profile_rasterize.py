@@ -1,0 +1,60 @@
+"""Kernel-level profile of one rasterization call (torch.profiler, CUDA activity): where the time goes.
+
+    python benchmarks/profile_rasterize.py --impls splatkit,gsplat --channels 3 32 --out prof.txt
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+from torch.profiler import ProfilerActivity, profile
+
+from rasterize import tabletop_scene
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--impls", default="splatkit")
+    ap.add_argument("--channels", type=int, nargs="+", default=[3, 32, 128])
+    ap.add_argument("--n", type=int, default=100_000)
+    ap.add_argument("--cameras", type=int, default=8)
+    ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args()
+    lines = []
+    for d in args.channels:
+        scene = tabletop_scene(args.n, args.cameras, args.size, d, "cuda")
+        for impl in args.impls.split(","):
+            if impl == "splatkit":
+                from splatkit import rasterization as raster
+            else:
+                from gsplat import rasterization as raster
+            leaves = {k: (v.detach().clone().requires_grad_(True) if k in ("means", "quats", "scales", "opacities", "colors") else v)
+                      for k, v in scene.items()}
+
+            def fwd_bwd():
+                img, alpha, _ = raster(**leaves, render_mode="RGB+ED")
+                (img.sum() + alpha.sum()).backward()
+
+            def fwd():
+                with torch.no_grad():
+                    raster(**scene, render_mode="RGB+ED")
+
+            for name, fn in (("forward", fwd), ("fwd+bwd", fwd_bwd)):
+                for _ in range(3):
+                    fn()
+                torch.cuda.synchronize()
+                with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+                    for _ in range(5):
+                        fn()
+                    torch.cuda.synchronize()
+                table = prof.key_averages().table(sort_by="cuda_time_total", row_limit=25, max_name_column_width=60)
+                lines.append(f"===== {impl} {name} D={d} (5 calls) =====\n{table}\n")
+                print(lines[-1][:3000], flush=True)
+    with open(args.out, "w") as f:
+        f.write("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
