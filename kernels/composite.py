@@ -120,9 +120,66 @@ def warp_max(x: int) -> int: ...
 def warp_any(x: int) -> int: ...
 
 
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __all_sync(0xffffffff, x != 0) ? 1 : 0;
+#else
+    return x != 0 ? 1 : 0;
+#endif
+""")
+def warp_all(x: int) -> int: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return 32;
+#else
+    return 1;
+#endif
+""")
+def warp_width() -> int: ...
+
+
+# Broadcast lane ``src``'s value to the whole warp (the identity on the CPU, where src is 0).
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __shfl_sync(0xffffffff, x, src);
+#else
+    return x;
+#endif
+""")
+def shfl_f(x: float, src: int) -> float: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __shfl_sync(0xffffffff, x, src);
+#else
+    return x;
+#endif
+""")
+def shfl_i(x: int, src: int) -> int: ...
+
+
+@wp.func
+def shfl_vec2(v: wp.vec2, src: int) -> wp.vec2:
+    return wp.vec2(shfl_f(v[0], src), shfl_f(v[1], src))
+
+
+@wp.func
+def shfl_vec3(v: wp.vec3, src: int) -> wp.vec3:
+    return wp.vec3(shfl_f(v[0], src), shfl_f(v[1], src), shfl_f(v[2], src))
+
+
 @functools.cache
-def composite_kernels(CH: int):
-    """Forward (and backward) compositing kernels for a channel chunk of width ``CH``."""
+def composite_kernels(CH: int, lanes: bool = False):
+    """Forward and backward compositing kernels for a channel chunk of width ``CH``.
+
+    With ``lanes`` (used on CUDA) the 32 lanes of a warp load the next 32 intersections of their
+    tile together, one each, and hand them round by shuffles, so that the per-Gaussian loads are
+    issued in parallel instead of as one dependent chain per step. On the CPU a "warp" is one
+    thread: the variant is still correct (tests run it) but slower, so the CPU uses the plain loop.
+    """
     vec_t = wp.types.vector(length=CH, dtype=wp.float32)
 
     @wp.kernel(module="unique", enable_backward=False)
@@ -160,8 +217,10 @@ def composite_kernels(CH: int):
         chunk = loc[2]
         i = loc[3]
         j = loc[4]
-        if i >= height or j >= width:
-            return
+        inside = i < height and j < width
+        if wp.static(not lanes):
+            if not inside:
+                return
         px = float(j) + 0.5
         py = float(i) + 0.5
         flat_tile = image * n_tiles + tile
@@ -174,17 +233,53 @@ def composite_kernels(CH: int):
         depth_acc = float(0.0)
         T = float(1.0)
         last = int(-1)
+        done = int(0)  # lanes variant: this pixel is finished, or outside the image
+        if not inside:
+            done = 1
+        lane = lane_id()
+        gl = int(0)
+        xyl = wp.vec2()
+        cnl = wp.vec3()
+        opl = float(0.0)
         for k in range(start, end):
-            g = int(flatten_ids[k])
-            sigma = gauss_exponent(means2d[g], conics[g], px, py)
+            g = int(0)
+            xy = wp.vec2()
+            co = wp.vec3()
+            op = float(0.0)
+            if wp.static(lanes):
+                s = (k - start) % warp_width()
+                if s == 0:  # uniform across the warp: stop when all lanes are done, else refill
+                    if warp_all(done) == 1:
+                        break
+                    if k + lane < end:
+                        gl = int(flatten_ids[k + lane])
+                        xyl = means2d[gl]
+                        cnl = conics[gl]
+                        opl = opacities[gl]
+                g = shfl_i(gl, s)
+                xy = shfl_vec2(xyl, s)
+                co = shfl_vec3(cnl, s)
+                op = shfl_f(opl, s)
+                if done == 1:
+                    continue
+            else:
+                g = int(flatten_ids[k])
+                xy = means2d[g]
+                co = conics[g]
+                op = opacities[g]
+            sigma = gauss_exponent(xy, co, px, py)
             if sigma > SIGMA_CUTOFF:
                 continue
-            alpha = wp.min(MAX_ALPHA, opacities[g] * wp.exp(-sigma))
+            alpha = wp.min(MAX_ALPHA, op * wp.exp(-sigma))
             if sigma < 0.0 or alpha < ALPHA_THRESHOLD:
                 continue
             next_T = T * (1.0 - alpha)
             if next_T <= T_EPS:
-                break
+                if wp.static(lanes):
+                    done = 1
+                    continue
+                else:
+                    break
             vis = alpha * T
             if n_feat > 0:
                 acc = acc + vis * colors[color_row(g, color_mode, n_mod, color_rows), chunk]
@@ -193,6 +288,9 @@ def composite_kernels(CH: int):
             last = k
             T = next_T
 
+        if wp.static(lanes):
+            if not inside:
+                return
         pix = (image * height + i) * width + j
         if has_bg == 1:
             acc = acc + T * backgrounds[image, chunk]
@@ -303,15 +401,36 @@ def composite_kernels(CH: int):
         T = T_final
         buf = vec_t()
         dbuf = float(0.0)
+        gl = int(0)
+        xyl = wp.vec2()
+        cnl = wp.vec3()
+        opl = float(0.0)
         for kk in range(warp_last - start + 1):
             k = warp_last - kk
-            g = int(flatten_ids[k])
-            xy = means2d[g]
-            co = conics[g]
+            g = int(0)
+            xy = wp.vec2()
+            co = wp.vec3()
+            opac = float(0.0)
+            if wp.static(lanes):
+                s = kk % warp_width()
+                if s == 0:  # uniform: the lanes load the next warp_width() intersections, one each
+                    if k - lane >= start:
+                        gl = int(flatten_ids[k - lane])
+                        xyl = means2d[gl]
+                        cnl = conics[gl]
+                        opl = opacities[gl]
+                g = shfl_i(gl, s)
+                xy = shfl_vec2(xyl, s)
+                co = shfl_vec3(cnl, s)
+                opac = shfl_f(opl, s)
+            else:
+                g = int(flatten_ids[k])
+                xy = means2d[g]
+                co = conics[g]
+                opac = opacities[g]
             dx = xy[0] - px
             dy = xy[1] - py
             sigma = gauss_exponent(xy, co, px, py)
-            opac = opacities[g]
             valid = int(0)
             vis = float(0.0)
             alpha = float(0.0)

@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable, Iterator
 
 import torch
 import warp as wp
+
+try:  # wp.launch takes this ctypes descriptor verbatim; it is not public API, hence the fallback
+    from warp._src.types import array_t
+except ImportError:  # pragma: no cover - other Warp layouts
+    array_t = None
 
 wp.config.log_level = wp.LOG_WARNING  # no init banner or per-module load lines
 wp.init()
@@ -21,30 +27,85 @@ def device_of(t: torch.Tensor) -> wp.context.Device:
     return wp.device_from_torch(t.device)
 
 
+_STREAMS: dict[tuple[int, int], Any] = {}
+
+
+def _torch_stream(t: torch.Tensor) -> Any:
+    """Warp's handle on torch's current stream of ``t``'s device, cached by stream handle."""
+    ts = torch.cuda.current_stream(t.device)
+    key = (t.device.index if t.device.index is not None else torch.cuda.current_device(), ts.cuda_stream)
+    s = _STREAMS.get(key)
+    if s is None:
+        s = _STREAMS[key] = wp.stream_from_torch(ts)
+    return s
+
+
 @contextlib.contextmanager
 def launch_scope(t: torch.Tensor) -> Iterator[Any]:
-    """Yields the Warp device and, on CUDA, runs Warp on torch's current stream."""
+    """Yields the Warp device and, on CUDA, runs Warp on torch's current stream.
+
+    Everything splatkit launches goes on torch's stream, so entering needs no wait on Warp's own
+    stream (``sync_enter=False`` saves an event record and wait per call).
+    """
     dev = device_of(t)
     if dev.is_cuda:
-        with wp.ScopedStream(wp.stream_from_torch(t.device)):
+        with wp.ScopedStream(_torch_stream(t), sync_enter=False):
             yield dev
     else:
         yield dev
 
 
-def wview(t: torch.Tensor, dtype: Any = None, flat: bool = True) -> wp.array:
-    """Zero-copy Warp view of a tensor (no autograd link, no ``.grad`` side effects).
+if array_t is not None:
+
+    class _ArrayArg(array_t):
+        """A kernel-argument descriptor of a tensor; keeps the tensor alive while it is referenced."""
+
+        owner: Any = None
+
+
+_TORCH_ITEMSIZE = {torch.float32: 4, torch.int32: 4, torch.int64: 8, torch.float64: 8}
+_WP_SCALAR = {torch.float32: wp.float32, torch.int32: wp.int32, torch.int64: wp.int64, torch.float64: wp.float64}
+
+
+def wview(t: torch.Tensor, dtype: Any = None, flat: bool = True) -> Any:
+    """Zero-copy view of a tensor as a Warp kernel argument (no autograd link, no ``.grad``).
 
     With ``flat`` the result is 1-D: leading dims are merged, keeping the trailing dims that a
-    vector or matrix ``dtype`` consumes.
+    vector or matrix ``dtype`` consumes. The result is an array descriptor, which ``wp.launch``
+    takes as it is: building a full ``wp.array`` per argument cost more host time than most
+    launches (see :func:`warray` where a ``wp.array`` is needed).
     """
     t = t.detach()
     if not t.is_contiguous():
         t = t.contiguous()
-    if flat:
+    if array_t is None:
         inner = tuple(getattr(dtype, "_shape_", ())) if dtype is not None else ()
-        t = t.reshape((-1,) + inner)
-    return wp.from_torch(t, dtype=dtype, requires_grad=False)
+        return wp.from_torch(t.reshape((-1,) + inner) if flat else t, dtype=dtype, requires_grad=False)
+    inner = tuple(getattr(dtype, "_shape_", ())) if dtype is not None else ()
+    item = _TORCH_ITEMSIZE.get(t.dtype)
+    if item is None:
+        raise TypeError(f"wview: unsupported dtype {t.dtype}")
+    if inner:
+        if tuple(t.shape[t.dim() - len(inner):]) != inner:
+            raise ValueError(f"wview: trailing shape {tuple(t.shape)} does not hold {dtype}")
+        outer = t.shape[: t.dim() - len(inner)]
+    else:
+        outer = t.shape
+    if flat:
+        outer = (math.prod(outer),)
+    elem = item * math.prod(inner)
+    strides, acc = [], elem
+    for n in reversed(outer):
+        strides.append(acc)
+        acc *= n
+    d = _ArrayArg(data=t.data_ptr(), grad=0, ndim=len(outer), shape=tuple(outer), strides=tuple(reversed(strides)))
+    d.owner = t
+    return d
+
+
+def warray(t: torch.Tensor, dtype: Any = None) -> wp.array:
+    """A flat ``wp.array`` view of a contiguous tensor, for Warp APIs that need one (radix sort)."""
+    return wp.from_torch(t.detach().reshape(-1), dtype=dtype, requires_grad=False)
 
 
 def dummy(dtype: Any, device: wp.context.Device, ndim: int = 1) -> wp.array:

@@ -14,6 +14,9 @@ from splatkit._warp import dummy, launch_scope, run_pieces, split_range, wview
 from splatkit.kernels import composite as K
 
 DEPTH_MODES = {None: 0, "D": 1, "ED": 2}
+# Lane-batched compositing loops (see kernels/composite.py): on CUDA by default; tests set this
+# to run that variant on the CPU too.
+FORCE_LANES: Optional[bool] = None
 
 
 def _chunking(n_feat: int, max_chunk: int) -> tuple[int, int]:
@@ -44,7 +47,7 @@ class _Layout:
         self.n_feat = colors.shape[-1] if colors is not None else 0
         self.ch, self.n_chunks = _chunking(self.n_feat, max_chunk)
         self.out_stride = self.n_feat + (1 if depth_mode else 0)
-        self.fwd, self.bwd = K.composite_kernels(self.ch)
+        self.fwd, self.bwd = K.composite_kernels(self.ch, dev.is_cuda if FORCE_LANES is None else FORCE_LANES)
         self.vec_t = self.fwd.adj.args[3].type.dtype
         self.dev = dev
         self.rows = colors.shape[0] if colors is not None else 0

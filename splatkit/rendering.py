@@ -158,13 +158,15 @@ def rasterization(
     # The one host read per call: intersection count, packed size and the finiteness flags.
     inputs = {"means": means, "quats": quats, "scales": scales, "covars": covars, "opacities": opacities,
               "colors": colors, "viewmats": viewmats, "Ks": Ks, "backgrounds": backgrounds}
-    inputs = {k: v for k, v in inputs.items() if v is not None}
-    stats = [cum[-1] if cum.numel() else torch.zeros((), dtype=torch.int64, device=dev)]
+    inputs = {k: v for k, v in inputs.items() if v is not None and v.numel()}
+    stats = [cum[-1:] if cum.numel() else torch.zeros(1, dtype=torch.int64, device=dev)]
     if packed:
-        stats.append(visible.sum())
-    stats += [(~torch.isfinite(v)).any() for v in inputs.values()]
-    host = torch.stack([s.to(torch.int64) for s in stats]).tolist()
-    bad = [k for k, flag in zip(inputs, host[-len(inputs):]) if flag]
+        stats.append(visible.sum().reshape(1))
+    if inputs:  # max |x| is inf or NaN exactly where x holds a non-finite value; one fused launch on CUDA
+        norms = torch.stack(torch._foreach_norm([v.detach() for v in inputs.values()], float("inf")))
+        stats.append((~torch.isfinite(norms)).to(torch.int64))
+    host = torch.cat(stats).tolist()
+    bad = [k for k, flag in zip(inputs, host[len(host) - len(inputs):]) if flag]
     if bad:
         raise ValueError(f"{bad[0]}: contains NaN or infinite values")
     n_isects = host[0]

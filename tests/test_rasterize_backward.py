@@ -114,7 +114,7 @@ def test_low_level_gradients(device):
 
     def loss_of(fn, q, s):
         c, p = fn(q, s)
-        return (c.double() * wc).sum() + (p.double() * wp_).sum() * 1e-2
+        return (c.double() * wc.to(c.device)).sum() + (p.double() * wp_.to(c.device)).sum() * 1e-2
 
     qa, sa = q.clone().to(device).requires_grad_(), s.clone().to(device).requires_grad_()
     loss_of(splatkit.quat_scale_to_covar_preci, qa, sa).backward()
@@ -157,7 +157,29 @@ def test_sparse_grad_gives_dense_result(device):
     a = _grads(lambda d: splatkit.rasterization(**d), to(sc, device), DIFF, w, wa)
     b = _grads(lambda d: splatkit.rasterization(**d, sparse_grad=True), to(sc, device), DIFF, w, wa)
     for k in DIFF:
-        assert torch.equal(a[k], b[k])
+        if device == "cpu":
+            assert torch.equal(a[k], b[k])
+        else:  # CUDA float atomics sum in no fixed order
+            torch.testing.assert_close(a[k], b[k], atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("mode", ["RGB+ED", "RGB+D"])
+def test_lanes_variant_matches_plain_loop(monkeypatch, mode):
+    """The lane-batched compositing loops (CUDA's) run on the CPU too, as one-lane warps: same results."""
+    import splatkit.compositing as comp
+
+    sc = random_scene(190, n=120, cameras=2, channels=5)
+    w, wa = _weights((2, 48, 64, 6), 3), _weights((2, 48, 64, 1), 4)
+    out = {}
+    for lanes in (False, True):
+        monkeypatch.setattr(comp, "FORCE_LANES", lanes)
+        img, alpha, _ = splatkit.rasterization(**sc, render_mode=mode)
+        grads = _grads(lambda d: splatkit.rasterization(**d, render_mode=mode), sc, DIFF, w, wa)
+        out[lanes] = (img, alpha, grads)
+    torch.testing.assert_close(out[True][0], out[False][0], atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(out[True][1], out[False][1], atol=1e-6, rtol=1e-6)
+    for k in DIFF:
+        torch.testing.assert_close(out[True][2][k], out[False][2][k], atol=1e-6, rtol=1e-6)
 
 
 def test_custom_ops_pass_opcheck():

@@ -33,7 +33,7 @@ def test_quat_scale_to_covar_preci(device):
     ct, pt = splatkit.quat_scale_to_covar_preci(q.to(device), s.to(device), triu=True)
     assert ct.shape == (50, 6) and pt.shape == (50, 6)
     torch.testing.assert_close(ct.cpu().double(), rc[:, [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]], atol=1e-5, rtol=1e-5)
-    assert splatkit.quat_scale_to_covar_preci(q, s, compute_preci=False)[1] is None
+    assert splatkit.quat_scale_to_covar_preci(q.to(device), s.to(device), compute_preci=False)[1] is None
 
 
 @pytest.mark.parametrize("calc_comp", [False, True])
