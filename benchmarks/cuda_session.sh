@@ -32,6 +32,7 @@ for job in "$@"; do
     splatkit) timeout ${JOB_TIMEOUT:-240} python benchmarks/rasterize.py --device cuda --suite workload --impls splatkit --repeats 10 --out "$OUT/workload_splatkit.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
     gsplat) wait_gsplat; timeout ${JOB_TIMEOUT:-240} python benchmarks/rasterize.py --device cuda --suite workload --impls gsplat --repeats 10 --out "$OUT/workload_gsplat.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
     sweep) wait_gsplat; timeout ${JOB_TIMEOUT:-240} python benchmarks/rasterize.py --device cuda --suite sweep --repeats 5 --out "$OUT/sweep.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
+    chunk64) timeout ${JOB_TIMEOUT:-240} python benchmarks/rasterize.py --device cuda --suite workload --impls splatkit --channel-chunk 64 --repeats 10 --out "$OUT/workload_chunk64.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
     knn) timeout ${JOB_TIMEOUT:-240} python benchmarks/knn.py --device cuda --out "$OUT/knn.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
     pretrain) timeout ${JOB_TIMEOUT:-240} python benchmarks/pretrain.py --model small --device cuda --steps 150 --warmup 20 --samples "${SAMPLES:-.gpu/c/samples.pt}" --out "$OUT/pretrain_small.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
     *) echo "unknown job $job" ;;

@@ -73,14 +73,14 @@ def time_call(fn, device: str, repeats: int, warmup: int = 2) -> tuple[float, fl
     return statistics.median(ts), min(ts)
 
 
-def bench_one(impl: str, scene: dict, device: str, repeats: int, backward: bool) -> dict:
+def bench_one(impl: str, scene: dict, device: str, repeats: int, backward: bool, channel_chunk: int = 32) -> dict:
     if impl == "splatkit":
         raster = splatkit.rasterization
     elif impl == "gsplat":
         from gsplat import rasterization as raster
     else:
         raise ValueError(impl)
-    kwargs = dict(render_mode="RGB+ED")
+    kwargs = dict(render_mode="RGB+ED", channel_chunk=channel_chunk)
 
     def fwd():
         with torch.no_grad():
@@ -136,6 +136,7 @@ def main() -> None:
     ap.add_argument("--gsplat", action="store_true", help="also time gsplat.rasterization (needs CUDA: its PyTorch path still calls CUDA kernels)")
     ap.add_argument("--impls", default=None, help="comma-separated subset of splatkit,gsplat (overrides --gsplat)")
     ap.add_argument("--no-backward", action="store_true")
+    ap.add_argument("--channel-chunk", type=int, default=32, help="rasterization(channel_chunk=...) for every impl")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--out", default=None, help="write results as JSON here")
     args = ap.parse_args()
@@ -146,8 +147,8 @@ def main() -> None:
     for cfg in configs(args.suite):
         scene = tabletop_scene(device=args.device, **cfg)
         for impl in impls:
-            r = bench_one(impl, scene, args.device, args.repeats, not args.no_backward)
-            r.update(cfg)
+            r = bench_one(impl, scene, args.device, args.repeats, not args.no_backward, args.channel_chunk)
+            r.update(cfg, channel_chunk=args.channel_chunk)
             results.append(r)
             print(json.dumps(r), flush=True)
     import warp as wp

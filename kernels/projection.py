@@ -167,8 +167,13 @@ def fully_fused_projection_kernel(
                     conics[idx] = wp.vec3(c * inv_det, -b * inv_det, a * inv_det)
                     if calc_compensations == 1:
                         compensations[idx] = comp
-    if valid == 0:
+    if valid == 0:  # every output is written, so the caller need not zero-fill them
         radii[idx] = wp.vec2i(0, 0)
+        means2d[idx] = wp.vec2(0.0, 0.0)
+        depths[idx] = 0.0
+        conics[idx] = wp.vec3(0.0, 0.0, 0.0)
+        if calc_compensations == 1:
+            compensations[idx] = 0.0
 
 
 @wp.kernel
@@ -193,3 +198,71 @@ def compact_kernel(
         camera_ids[k] = wp.int64(cam)
         gaussian_ids[k] = wp.int64(idx - cam * n_gauss)
         src_index[k] = wp.int32(idx)
+
+
+@wp.kernel
+def gather_packed_kernel(
+    src: wp.array(dtype=wp.int64),  # [nnz] flat (camera, Gaussian) index of each packed entry
+    gids: wp.array(dtype=wp.int64),  # [nnz] Gaussian index
+    radii: wp.array(dtype=wp.vec2i),  # dense [C*N] inputs
+    means2d: wp.array(dtype=wp.vec2),
+    depths: wp.array(dtype=float),
+    conics: wp.array(dtype=wp.vec3),
+    opacities: wp.array(dtype=float),  # [N]
+    comps: wp.array(dtype=float),  # [C*N], read when use_comps
+    use_comps: int,
+    counts: wp.array(dtype=wp.int32),
+    cum: wp.array(dtype=wp.int64),
+    out_radii: wp.array(dtype=wp.vec2i),
+    out_means2d: wp.array(dtype=wp.vec2),
+    out_depths: wp.array(dtype=float),
+    out_conics: wp.array(dtype=wp.vec3),
+    out_opacities: wp.array(dtype=float),
+    out_counts: wp.array(dtype=wp.int32),
+    out_cum: wp.array(dtype=wp.int64),
+):
+    """Packed mode: every per-entry quantity of the visible entries in one pass."""
+    k = wp.tid()
+    i = int(src[k])
+    op = opacities[int(gids[k])]
+    if use_comps == 1:
+        op = op * comps[i]
+    out_radii[k] = radii[i]
+    out_means2d[k] = means2d[i]
+    out_depths[k] = depths[i]
+    out_conics[k] = conics[i]
+    out_opacities[k] = op
+    out_counts[k] = counts[i]
+    out_cum[k] = cum[i]
+
+
+@wp.kernel
+def scatter_packed_grad_kernel(
+    src: wp.array(dtype=wp.int64),
+    gids: wp.array(dtype=wp.int64),
+    opacities: wp.array(dtype=float),
+    comps: wp.array(dtype=float),
+    use_comps: int,
+    v_means2d_e: wp.array(dtype=wp.vec2),  # [nnz] incoming
+    v_depths_e: wp.array(dtype=float),
+    v_conics_e: wp.array(dtype=wp.vec3),
+    v_opacities_e: wp.array(dtype=float),
+    v_means2d: wp.array(dtype=wp.vec2),  # dense [C*N] outgoing (entries are distinct: plain stores)
+    v_depths: wp.array(dtype=float),
+    v_conics: wp.array(dtype=wp.vec3),
+    v_opacities: wp.array(dtype=float),  # [N], summed over cameras
+    v_comps: wp.array(dtype=float),  # [C*N], written when use_comps
+):
+    """Adjoint of :func:`gather_packed_kernel`."""
+    k = wp.tid()
+    i = int(src[k])
+    g = int(gids[k])
+    v_means2d[i] = v_means2d_e[k]
+    v_depths[i] = v_depths_e[k]
+    v_conics[i] = v_conics_e[k]
+    vo = v_opacities_e[k]
+    if use_comps == 1:
+        wp.atomic_add(v_opacities, g, vo * comps[i])
+        v_comps[i] = vo * opacities[g]
+    else:
+        wp.atomic_add(v_opacities, g, vo)

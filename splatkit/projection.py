@@ -140,11 +140,11 @@ def _projection_op(
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     C, N = viewmats.shape[0], means.shape[0]
     dev_t = means.device
-    radii = torch.zeros((C, N, 2), dtype=torch.int32, device=dev_t)
-    means2d = torch.zeros((C, N, 2), dtype=torch.float32, device=dev_t)
-    depths = torch.zeros((C, N), dtype=torch.float32, device=dev_t)
-    conics = torch.zeros((C, N, 3), dtype=torch.float32, device=dev_t)
-    comps = torch.zeros((C, N) if calc_compensations else (0,), dtype=torch.float32, device=dev_t)
+    radii = torch.empty((C, N, 2), dtype=torch.int32, device=dev_t)  # the kernel writes every entry
+    means2d = torch.empty((C, N, 2), dtype=torch.float32, device=dev_t)
+    depths = torch.empty((C, N), dtype=torch.float32, device=dev_t)
+    conics = torch.empty((C, N, 3), dtype=torch.float32, device=dev_t)
+    comps = torch.empty((C, N) if calc_compensations else (0,), dtype=torch.float32, device=dev_t)
     if C * N:
         with launch_scope(means) as dev:
             wp.launch(
@@ -302,3 +302,92 @@ def pack_visible(visible: Tensor, nnz: Optional[int] = None) -> tuple[Tensor, Te
                 outputs=[wview(camera_ids), wview(gaussian_ids), wview(src)], device=dev,
             )
     return camera_ids, gaussian_ids, src.long()
+
+
+@torch.library.custom_op("splatkit::gather_packed", mutates_args=())
+def _gather_packed_op(
+    src: Tensor,
+    gaussian_ids: Tensor,
+    radii: Tensor,
+    means2d: Tensor,
+    depths: Tensor,
+    conics: Tensor,
+    opacities: Tensor,
+    comps: Optional[Tensor],
+    counts: Tensor,
+    cum: Tensor,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    nnz, dev_t = src.shape[0], src.device
+    out = (torch.empty((nnz, 2), dtype=torch.int32, device=dev_t), torch.empty((nnz, 2), device=dev_t),
+           torch.empty(nnz, device=dev_t), torch.empty((nnz, 3), device=dev_t), torch.empty(nnz, device=dev_t),
+           torch.empty(nnz, dtype=torch.int32, device=dev_t), torch.empty(nnz, dtype=torch.int64, device=dev_t))
+    if nnz:
+        with launch_scope(src) as dev:
+            wp.launch(
+                K.gather_packed_kernel, dim=nnz,
+                inputs=[wview(src), wview(gaussian_ids), wview(radii, wp.vec2i), wview(means2d, wp.vec2), wview(depths),
+                        wview(conics, wp.vec3), wview(opacities),
+                        wview(comps) if comps is not None else dummy(float, dev), int(comps is not None),
+                        wview(counts), wview(cum)],
+                outputs=[wview(out[0], wp.vec2i), wview(out[1], wp.vec2), wview(out[2]), wview(out[3], wp.vec3),
+                         wview(out[4]), wview(out[5]), wview(out[6])],
+                device=dev,
+            )
+    return out
+
+
+@_gather_packed_op.register_fake
+def _(src, gaussian_ids, radii, means2d, depths, conics, opacities, comps, counts, cum):
+    n = src.shape[0]
+    f = means2d.new_empty
+    return (f((n, 2), dtype=torch.int32), f((n, 2)), f(n), f((n, 3)), f(n), f(n, dtype=torch.int32),
+            f(n, dtype=torch.int64))
+
+
+def _gather_setup(ctx, inputs, output):
+    src, gaussian_ids, radii, means2d, depths, conics, opacities, comps, counts, cum = inputs
+    ctx.dense = (means2d.shape, depths.shape, conics.shape)
+    ctx.save_for_backward(src, gaussian_ids, opacities, comps)
+
+
+def _gather_backward(ctx, v_radii, v_means2d, v_depths, v_conics, v_opac, v_counts, v_cum):
+    src, gaussian_ids, opacities, comps = ctx.saved_tensors
+    s_m, s_d, s_c = ctx.dense
+    dev_t = src.device
+    g_means2d = torch.zeros(s_m, device=dev_t)
+    g_depths = torch.zeros(s_d, device=dev_t)
+    g_conics = torch.zeros(s_c, device=dev_t)
+    g_opac = torch.zeros_like(opacities)
+    g_comps = torch.zeros_like(comps) if comps is not None else None
+    nnz = src.shape[0]
+    if nnz:
+        def grad(v, shape):
+            return torch.zeros(shape, device=dev_t) if v is None else v.contiguous()
+
+        with launch_scope(src) as dev:
+            wp.launch(
+                K.scatter_packed_grad_kernel, dim=nnz,
+                inputs=[wview(src), wview(gaussian_ids), wview(opacities),
+                        wview(comps) if comps is not None else dummy(float, dev), int(comps is not None),
+                        wview(grad(v_means2d, (nnz, 2)), wp.vec2), wview(grad(v_depths, (nnz,))),
+                        wview(grad(v_conics, (nnz, 3)), wp.vec3), wview(grad(v_opac, (nnz,)))],
+                outputs=[wview(g_means2d, wp.vec2), wview(g_depths), wview(g_conics, wp.vec3), wview(g_opac),
+                         wview(g_comps) if comps is not None else dummy(float, dev)],
+                device=dev,
+            )
+    return None, None, None, g_means2d, g_depths, g_conics, g_opac, g_comps, None, None
+
+
+_gather_packed_op.register_autograd(_gather_backward, setup_context=_gather_setup)
+
+
+def gather_packed(src: Tensor, gaussian_ids: Tensor, radii: Tensor, means2d: Tensor, depths: Tensor, conics: Tensor,
+                  opacities: Tensor, comps: Optional[Tensor], counts: Tensor, cum: Tensor) -> tuple[Tensor, ...]:
+    """Packed entries [nnz] of the dense [C, N] projection, in one launch (differentiable).
+
+    Returns radii [nnz, 2], means2d [nnz, 2], depths, conics [nnz, 3], opacities (times the
+    compensation when ``comps`` is given), tiles per entry and the inclusive tile-count scan.
+    """
+    return _gather_packed_op(src, gaussian_ids, radii.reshape(-1, 2), means2d.reshape(-1, 2), depths.reshape(-1),
+                             conics.reshape(-1, 3), opacities.contiguous(),
+                             None if comps is None else comps.reshape(-1), counts.reshape(-1), cum.reshape(-1))

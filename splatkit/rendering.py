@@ -10,7 +10,7 @@ from torch import Tensor
 
 from splatkit import _checks
 from splatkit.compositing import composite
-from splatkit.projection import _projection_op, pack_visible
+from splatkit.projection import _projection_op, gather_packed, pack_visible
 from splatkit.sh import spherical_harmonics
 from splatkit.tiles import count_tiles, fill_and_sort, isect_offset_encode
 
@@ -174,16 +174,10 @@ def rasterization(
     meta: dict[str, Any] = {}
     if packed:
         camera_ids, gaussian_ids, src = pack_visible(visible, nnz=host[1])
-        radii_e = radii.reshape(-1, 2)[src]
-        means2d_e = means2d.reshape(-1, 2)[src]
-        depths_e = depths.reshape(-1)[src]
-        conics_e = conics.reshape(-1, 3)[src]
-        opac_e = opacities[gaussian_ids]
-        if comps.numel():
-            opac_e = opac_e * comps.reshape(-1)[src]
-        cum_e, image_ids = cum[src], camera_ids
+        radii_e, means2d_e, depths_e, conics_e, opac_e, tiles_per_gauss, cum_e = gather_packed(
+            src, gaussian_ids, radii, means2d, depths, conics, opacities, comps if comps.numel() else None, counts, cum)
+        image_ids = camera_ids
         meta.update(batch_ids=torch.zeros_like(camera_ids), camera_ids=camera_ids, gaussian_ids=gaussian_ids)
-        tiles_per_gauss = counts[src]
     else:
         opac_e = opacities.expand(C, N)
         if comps.numel():
