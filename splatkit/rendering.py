@@ -121,7 +121,9 @@ def rasterization(
         sparse_grad: accepted; gradients are dense. absgrad: also accumulate
             |d loss / d means2d| per entry into ``meta["means2d"].absgrad``.
         rasterize_mode: "classic" or "antialiased" (opacity times the compensation factor).
-        channel_chunk: widest channel chunk composited per thread (performance only).
+        channel_chunk: widest channel chunk composited per thread, up to 64 (performance only).
+            With D >= 64 chunks are 64 wide whatever it says: one 64-channel pass beat two
+            32-channel passes on both the H100 and the CPU (docs/benchmarks.md).
         covars: [N, 3, 3] covariances used instead of quats and scales.
 
     Returns:
@@ -223,7 +225,7 @@ def rasterization(
     render, alphas = composite(
         flat[1], flat[3], opac_e.reshape(-1), feats, isect_offsets, flatten_ids, width, height, tile_size,
         color_rows=color_rows, color_mod=color_mod, depths=flat[2] if depth_mode else None, depth_mode=depth_mode,
-        backgrounds=backgrounds if n_feat else None, max_chunk=min(channel_chunk, 64),
+        backgrounds=backgrounds if n_feat else None, max_chunk=64 if n_feat >= 64 else min(channel_chunk, 64),
         absgrad_of=means2d_e if absgrad else None,
     )
     return render, alphas, meta
