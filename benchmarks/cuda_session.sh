@@ -33,6 +33,7 @@ for job in "$@"; do
     gsplat) wait_gsplat; timeout ${JOB_TIMEOUT:-240} python benchmarks/rasterize.py --device cuda --suite workload --impls gsplat --repeats 10 --out "$OUT/workload_gsplat.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
     sweep) wait_gsplat; timeout ${JOB_TIMEOUT:-240} python benchmarks/rasterize.py --device cuda --suite sweep --repeats 5 --out "$OUT/sweep.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
     chunk64) timeout ${JOB_TIMEOUT:-240} python benchmarks/rasterize.py --device cuda --suite workload --impls splatkit --channel-chunk 64 --repeats 10 --out "$OUT/workload_chunk64.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
+    knnprof) timeout ${JOB_TIMEOUT:-240} python benchmarks/profile_knn.py --device cuda --out "$OUT/profile_knn.txt" > "$OUT/$job.log" 2>&1; head -3 "$OUT/$job.log"; timeout ${JOB_TIMEOUT:-240} python benchmarks/knn.py --device cuda --sizes 100000 --ks 8 16 32 --out "$OUT/knn_100k.json" 2>&1 | tail -8 ;;
     knn) timeout ${JOB_TIMEOUT:-240} python benchmarks/knn.py --device cuda --out "$OUT/knn.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
     pretrain) timeout ${JOB_TIMEOUT:-240} python benchmarks/pretrain.py --model small --device cuda --steps 150 --warmup 20 --samples "${SAMPLES:-.gpu/c/samples.pt}" --out "$OUT/pretrain_small.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
     *) echo "unknown job $job" ;;

@@ -84,7 +84,7 @@ def check(sqd: torch.Tensor, ref_sqd: torch.Tensor) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--sizes", type=int, nargs="+", default=[10_000, 50_000, 200_000, 1_000_000])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[10_000, 50_000, 100_000, 200_000, 1_000_000])
     ap.add_argument("--ks", type=int, nargs="+", default=[8, 16, 32])
     ap.add_argument("--kinds", nargs="+", default=["uniform", "surface"])
     ap.add_argument("--repeats", type=int, default=3)
