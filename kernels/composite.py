@@ -1,8 +1,9 @@
 """Per-pixel front-to-back compositing of features, depth and alpha (gsplat 1.5.3 semantics).
 
 Threads are laid out so that one CUDA block of ``tile_size**2`` threads is one tile of one image
-and one channel chunk: every thread of a block walks the same depth-sorted Gaussian list, so the
-per-Gaussian loads are shared through the cache. Features are processed in chunks of ``CH``
+and one channel chunk: every thread of a block walks the same depth-sorted Gaussian list. On CUDA
+the 32 lanes of a warp load the next 32 entries of that list together and hand them round by
+shuffles (``lanes`` variant); on the CPU each thread loads its own. Features are processed in chunks of ``CH``
 channels held in registers (a compile-time vector length); images with more channels run several
 chunks side by side in the same launch. Depth (``depth_mode`` 1: accumulated, 2: expected, i.e.
 divided by alpha) is composited by the chunk-0 thread only, together with alpha and the index of
