@@ -183,7 +183,7 @@ def composite_kernels(CH: int, lanes: bool = False):
     """
     vec_t = wp.types.vector(length=CH, dtype=wp.float32)
 
-    @wp.kernel(module="unique", enable_backward=False)
+    @wp.kernel(module="unique", enable_backward=False, module_options={"fast_math": lanes})
     def composite_fwd(
         means2d: wp.array(dtype=wp.vec2),  # [G] projected means, flat over images
         conics: wp.array(dtype=wp.vec3),  # [G]
@@ -308,12 +308,12 @@ def composite_kernels(CH: int, lanes: bool = False):
             elif depth_mode == 2:
                 render[pix * out_stride + n_feat] = depth_acc / wp.max(a, ED_EPS)
 
-    @wp.kernel(module="unique", enable_backward=False)
+    @wp.kernel(module="unique", enable_backward=False, module_options={"fast_math": lanes})
     def composite_bwd(
         means2d: wp.array(dtype=wp.vec2),
         conics: wp.array(dtype=wp.vec3),
         opacities: wp.array(dtype=float),
-        colors: wp.array2d(dtype=vec_t),
+        colors: wp.array(dtype=float),  # [rows * n_chunks * CH]: flat, read one channel at a time
         color_mode: int,
         n_mod: int,
         color_rows: wp.array(dtype=wp.int64),
@@ -344,7 +344,7 @@ def composite_kernels(CH: int, lanes: bool = False):
         v_means2d: wp.array(dtype=wp.vec2),
         v_conics: wp.array(dtype=wp.vec3),
         v_opacities: wp.array(dtype=float),
-        v_colors: wp.array2d(dtype=vec_t),
+        v_colors: wp.array(dtype=float),  # flat like colors
         v_depths: wp.array(dtype=float),
         v_means2d_abs: wp.array(dtype=wp.vec2),
         want_abs: int,
@@ -443,7 +443,8 @@ def composite_kernels(CH: int, lanes: bool = False):
             if warp_any(valid) == 0:
                 continue
             row = color_row(g, color_mode, n_mod, color_rows)
-            v_rgb = vec_t()
+            cbase = (row * n_chunks + chunk) * CH
+            fac = float(0.0)  # this lane's weight of the Gaussian's colour (0 where not valid)
             v_xy = wp.vec2()
             v_conic = wp.vec3()
             v_op = float(0.0)
@@ -454,10 +455,12 @@ def composite_kernels(CH: int, lanes: bool = False):
                 fac = alpha * T
                 v_alpha = float(0.0)
                 if n_feat > 0:
-                    col = colors[row, chunk]
-                    v_rgb = fac * v_c
-                    v_alpha = wp.dot(col * T - buf * ra, v_c)
-                    buf = buf + fac * col
+                    # Channel by channel: no CH-wide temporaries, which made the CH = 32 and 64
+                    # variants spill registers on CUDA.
+                    for c in range(CH):
+                        cc = colors[cbase + c]
+                        v_alpha = v_alpha + (cc * T - buf[c] * ra) * v_c[c]
+                        buf[c] = buf[c] + fac * cc
                 v_alpha = v_alpha + T_final * ra * (v_a - bg_dot)
                 if depth_mode > 0 and chunk == 0:
                     z = depths[g]
@@ -472,16 +475,18 @@ def composite_kernels(CH: int, lanes: bool = False):
             # Sum over the warp's lanes (all of them reach this point), then one lane writes.
             if n_feat > 0:
                 for c in range(CH):
-                    v_rgb[c] = warp_sum(v_rgb[c])
-            v_abs = wp.vec2(warp_sum(wp.abs(v_xy[0])), warp_sum(wp.abs(v_xy[1])))
+                    vc = warp_sum(fac * v_c[c])
+                    if lane == 0:
+                        wp.atomic_add(v_colors, cbase + c, vc)
+            v_abs = wp.vec2()
+            if want_abs == 1:  # uniform across the warp: only when absgrad is asked for
+                v_abs = wp.vec2(warp_sum(wp.abs(v_xy[0])), warp_sum(wp.abs(v_xy[1])))
             v_xy = wp.vec2(warp_sum(v_xy[0]), warp_sum(v_xy[1]))
             v_conic = wp.vec3(warp_sum(v_conic[0]), warp_sum(v_conic[1]), warp_sum(v_conic[2]))
             v_op = warp_sum(v_op)
             if depth_mode > 0:
                 v_z = warp_sum(v_z)
             if lane == 0:
-                if n_feat > 0:
-                    wp.atomic_add(v_colors, row, chunk, v_rgb)
                 wp.atomic_add(v_means2d, g, v_xy)
                 wp.atomic_add(v_conics, g, v_conic)
                 wp.atomic_add(v_opacities, g, v_op)

@@ -51,8 +51,11 @@ class _Layout:
         self.vec_t = self.fwd.adj.args[3].type.dtype
         self.dev = dev
         self.rows = colors.shape[0] if colors is not None else 0
-        colors_w = (wview(_chunked(colors, self.ch, self.n_chunks).reshape(-1, self.n_chunks, self.ch), self.vec_t, flat=False)
+        chunked = _chunked(colors, self.ch, self.n_chunks) if self.n_feat else None
+        colors_w = (wview(chunked.reshape(-1, self.n_chunks, self.ch), self.vec_t, flat=False)
                     if self.n_feat else dummy(self.vec_t, dev, 2))
+        # The backward reads colours one channel at a time from a flat view of the same tensor.
+        self.colors_flat = wview(chunked) if self.n_feat else dummy(float, dev)
         bg_w = (wview(_chunked(backgrounds, self.ch, self.n_chunks).reshape(I, self.n_chunks, self.ch), self.vec_t, flat=False)
                 if backgrounds is not None else dummy(self.vec_t, dev, 2))
         color_mode = 2 if color_rows is not None else (1 if color_mod > 0 else 0)
@@ -117,9 +120,10 @@ def _launch_backward(ctx_tensors, scalars, v_render, v_alphas, want_abs):
             grads.append(new_buffers())
             g = grads[p]
             return fixed + [wview(g[0], wp.vec2), wview(g[1], wp.vec3), wview(g[2]),
-                            wview(g[3].reshape(-1, L.n_chunks, L.ch), L.vec_t, flat=False), wview(g[4]),
+                            wview(g[3]), wview(g[4]),
                             wview(g[5], wp.vec2), int(want_abs)]
 
+        L.args[3] = L.colors_flat
         L.run(L.bwd, outputs_for)
     total = grads[0] if grads else new_buffers()  # no pixels: zero gradients
     for extra in grads[1:]:  # fixed order: deterministic sums
