@@ -64,7 +64,6 @@ if array_t is not None:
 
 
 _TORCH_ITEMSIZE = {torch.float32: 4, torch.int32: 4, torch.int64: 8, torch.float64: 8}
-_WP_SCALAR = {torch.float32: wp.float32, torch.int32: wp.int32, torch.int64: wp.int64, torch.float64: wp.float64}
 
 
 def wview(t: torch.Tensor, dtype: Any = None, flat: bool = True) -> Any:
@@ -78,10 +77,9 @@ def wview(t: torch.Tensor, dtype: Any = None, flat: bool = True) -> Any:
     t = t.detach()
     if not t.is_contiguous():
         t = t.contiguous()
-    if array_t is None:
-        inner = tuple(getattr(dtype, "_shape_", ())) if dtype is not None else ()
-        return wp.from_torch(t.reshape((-1,) + inner) if flat else t, dtype=dtype, requires_grad=False)
     inner = tuple(getattr(dtype, "_shape_", ())) if dtype is not None else ()
+    if array_t is None:
+        return wp.from_torch(t.reshape((-1,) + inner) if flat else t, dtype=dtype, requires_grad=False)
     item = _TORCH_ITEMSIZE.get(t.dtype)
     if item is None:
         raise TypeError(f"wview: unsupported dtype {t.dtype}")
