@@ -103,7 +103,8 @@ def wview(t: torch.Tensor, dtype: Any = None, flat: bool = True) -> Any:
 
 def warray(t: torch.Tensor, dtype: Any = None) -> wp.array:
     """A flat ``wp.array`` view of a contiguous tensor, for Warp APIs that need one (radix sort)."""
-    return wp.from_torch(t.detach().reshape(-1), dtype=dtype, requires_grad=False)
+    inner = tuple(getattr(dtype, "_shape_", ())) if dtype is not None else ()
+    return wp.from_torch(t.detach().reshape((-1,) + inner), dtype=dtype, requires_grad=False)
 
 
 def dummy(dtype: Any, device: wp.context.Device, ndim: int = 1) -> wp.array:
