@@ -172,6 +172,31 @@ def shfl_vec3(v: wp.vec3, src: int) -> wp.vec3:
     return wp.vec3(shfl_f(v[0], src), shfl_f(v[1], src), shfl_f(v[2], src))
 
 
+@wp.func
+def load_entry(
+    k: int,
+    flatten_ids: wp.array(dtype=wp.int32),
+    means2d: wp.array(dtype=wp.vec2),
+    conics: wp.array(dtype=wp.vec3),
+    opacities: wp.array(dtype=float),
+):
+    """(Gaussian, mean, conic, opacity) of sorted intersection k."""
+    g = int(flatten_ids[k])
+    return g, means2d[g], conics[g], opacities[g]
+
+
+@wp.func
+def shfl_entry(g: int, xy: wp.vec2, co: wp.vec3, op: float, src: int):
+    """Lane ``src``'s loaded intersection, broadcast to the warp."""
+    return shfl_i(g, src), shfl_vec2(xy, src), shfl_vec3(co, src), shfl_f(op, src)
+
+
+@functools.cache
+def chunk_vector(CH: int):
+    """The float32 vector type of one channel chunk."""
+    return wp.types.vector(length=CH, dtype=wp.float32)
+
+
 @functools.cache
 def composite_kernels(CH: int, lanes: bool = False):
     """Forward and backward compositing kernels for a channel chunk of width ``CH``.
@@ -181,19 +206,19 @@ def composite_kernels(CH: int, lanes: bool = False):
     issued in parallel instead of as one dependent chain per step. On the CPU a "warp" is one
     thread: the variant is still correct (tests run it) but slower, so the CPU uses the plain loop.
     """
-    vec_t = wp.types.vector(length=CH, dtype=wp.float32)
+    vec_t = chunk_vector(CH)
 
     @wp.kernel(module="unique", enable_backward=False, module_options={"fast_math": lanes})
     def composite_fwd(
         means2d: wp.array(dtype=wp.vec2),  # [G] projected means, flat over images
         conics: wp.array(dtype=wp.vec3),  # [G]
         opacities: wp.array(dtype=float),  # [G]
-        colors: wp.array2d(dtype=vec_t),  # [rows, n_chunks] feature chunks
+        colors: wp.array2d(dtype=vec_t),  # [rows, n_chunks] feature chunks (vector loads)
         color_mode: int,  # 0: row = g, 1: row = g % n_mod, 2: row = color_rows[g]
         n_mod: int,
         color_rows: wp.array(dtype=wp.int64),
         depths: wp.array(dtype=float),  # [G], read when depth_mode > 0
-        backgrounds: wp.array2d(dtype=vec_t),  # [I, n_chunks], read when has_bg
+        backgrounds: wp.array(dtype=float),  # [I * n_chunks * CH], read when has_bg
         has_bg: int,
         tile_offsets: wp.array(dtype=wp.int32),  # [I * n_tiles]
         flatten_ids: wp.array(dtype=wp.int32),  # [n_isects]
@@ -243,31 +268,18 @@ def composite_kernels(CH: int, lanes: bool = False):
         cnl = wp.vec3()
         opl = float(0.0)
         for k in range(start, end):
-            g = int(0)
-            xy = wp.vec2()
-            co = wp.vec3()
-            op = float(0.0)
             if wp.static(lanes):
                 s = (k - start) % warp_width()
                 if s == 0:  # uniform across the warp: stop when all lanes are done, else refill
                     if warp_all(done) == 1:
                         break
                     if k + lane < end:
-                        gl = int(flatten_ids[k + lane])
-                        xyl = means2d[gl]
-                        cnl = conics[gl]
-                        opl = opacities[gl]
-                g = shfl_i(gl, s)
-                xy = shfl_vec2(xyl, s)
-                co = shfl_vec3(cnl, s)
-                op = shfl_f(opl, s)
+                        gl, xyl, cnl, opl = load_entry(k + lane, flatten_ids, means2d, conics, opacities)
+                g, xy, co, op = shfl_entry(gl, xyl, cnl, opl, s)
                 if done == 1:
                     continue
             else:
-                g = int(flatten_ids[k])
-                xy = means2d[g]
-                co = conics[g]
-                op = opacities[g]
+                g, xy, co, op = load_entry(k, flatten_ids, means2d, conics, opacities)
             sigma = gauss_exponent(xy, co, px, py)
             if sigma > SIGMA_CUTOFF:
                 continue
@@ -294,7 +306,8 @@ def composite_kernels(CH: int, lanes: bool = False):
                 return
         pix = (image * height + i) * width + j
         if has_bg == 1:
-            acc = acc + T * backgrounds[image, chunk]
+            for c in range(CH):
+                acc[c] = acc[c] + T * backgrounds[(image * n_chunks + chunk) * CH + c]
         base = pix * out_stride + chunk * CH
         for c in range(CH):
             if chunk * CH + c < n_feat:
@@ -313,12 +326,12 @@ def composite_kernels(CH: int, lanes: bool = False):
         means2d: wp.array(dtype=wp.vec2),
         conics: wp.array(dtype=wp.vec3),
         opacities: wp.array(dtype=float),
-        colors: wp.array(dtype=float),  # [rows * n_chunks * CH]: flat, read one channel at a time
+        colors: wp.array(dtype=float),  # the same table flat, read one channel at a time
         color_mode: int,
         n_mod: int,
         color_rows: wp.array(dtype=wp.int64),
         depths: wp.array(dtype=float),
-        backgrounds: wp.array2d(dtype=vec_t),
+        backgrounds: wp.array(dtype=float),
         has_bg: int,
         tile_offsets: wp.array(dtype=wp.int32),
         flatten_ids: wp.array(dtype=wp.int32),
@@ -344,7 +357,7 @@ def composite_kernels(CH: int, lanes: bool = False):
         v_means2d: wp.array(dtype=wp.vec2),
         v_conics: wp.array(dtype=wp.vec3),
         v_opacities: wp.array(dtype=float),
-        v_colors: wp.array(dtype=float),  # flat like colors
+        v_colors: wp.array(dtype=float),  # like colors
         v_depths: wp.array(dtype=float),
         v_means2d_abs: wp.array(dtype=wp.vec2),
         want_abs: int,
@@ -395,7 +408,8 @@ def composite_kernels(CH: int, lanes: bool = False):
                     if a_final > ED_EPS:
                         v_a = v_a - v_ed * render[pix * out_stride + n_feat] / a_final
             if has_bg == 1:
-                bg_dot = wp.dot(backgrounds[image, chunk], v_c)
+                for c in range(CH):
+                    bg_dot = bg_dot + backgrounds[(image * n_chunks + chunk) * CH + c] * v_c[c]
         T_final = 1.0 - a_final
         lane = lane_id()
 
@@ -408,27 +422,14 @@ def composite_kernels(CH: int, lanes: bool = False):
         opl = float(0.0)
         for kk in range(warp_last - start + 1):
             k = warp_last - kk
-            g = int(0)
-            xy = wp.vec2()
-            co = wp.vec3()
-            opac = float(0.0)
             if wp.static(lanes):
                 s = kk % warp_width()
                 if s == 0:  # uniform: the lanes load the next warp_width() intersections, one each
                     if k - lane >= start:
-                        gl = int(flatten_ids[k - lane])
-                        xyl = means2d[gl]
-                        cnl = conics[gl]
-                        opl = opacities[gl]
-                g = shfl_i(gl, s)
-                xy = shfl_vec2(xyl, s)
-                co = shfl_vec3(cnl, s)
-                opac = shfl_f(opl, s)
+                        gl, xyl, cnl, opl = load_entry(k - lane, flatten_ids, means2d, conics, opacities)
+                g, xy, co, opac = shfl_entry(gl, xyl, cnl, opl, s)
             else:
-                g = int(flatten_ids[k])
-                xy = means2d[g]
-                co = conics[g]
-                opac = opacities[g]
+                g, xy, co, opac = load_entry(k, flatten_ids, means2d, conics, opacities)
             dx = xy[0] - px
             dy = xy[1] - py
             sigma = gauss_exponent(xy, co, px, py)

@@ -48,19 +48,20 @@ class _Layout:
         self.ch, self.n_chunks = _chunking(self.n_feat, max_chunk)
         self.out_stride = self.n_feat + (1 if depth_mode else 0)
         self.fwd, self.bwd = K.composite_kernels(self.ch, dev.is_cuda if FORCE_LANES is None else FORCE_LANES)
-        self.vec_t = self.fwd.adj.args[3].type.dtype
         self.dev = dev
         self.rows = colors.shape[0] if colors is not None else 0
+        # Colours and backgrounds as zero-padded [rows, n_chunks * ch] tables. The forward loads a
+        # chunk as one vector; the backward reads it channel by channel from the flat view, which
+        # keeps CH-wide temporaries (and register spills on CUDA) out of its loop.
         chunked = _chunked(colors, self.ch, self.n_chunks) if self.n_feat else None
-        colors_w = (wview(chunked.reshape(-1, self.n_chunks, self.ch), self.vec_t, flat=False)
-                    if self.n_feat else dummy(self.vec_t, dev, 2))
-        # The backward reads colours one channel at a time from a flat view of the same tensor.
-        self.colors_flat = wview(chunked) if self.n_feat else dummy(float, dev)
-        bg_w = (wview(_chunked(backgrounds, self.ch, self.n_chunks).reshape(I, self.n_chunks, self.ch), self.vec_t, flat=False)
-                if backgrounds is not None else dummy(self.vec_t, dev, 2))
+        vec_t = K.chunk_vector(self.ch)
+        self.colors_fwd = (wview(chunked.reshape(-1, self.n_chunks, self.ch), vec_t, flat=False) if self.n_feat
+                           else dummy(vec_t, dev, 2))
+        self.colors_bwd = wview(chunked) if self.n_feat else dummy(float, dev)
+        bg_w = wview(_chunked(backgrounds, self.ch, self.n_chunks)) if backgrounds is not None else dummy(float, dev)
         color_mode = 2 if color_rows is not None else (1 if color_mod > 0 else 0)
         self.args = [
-            wview(means2d, wp.vec2), wview(conics, wp.vec3), wview(opacities), colors_w, color_mode, max(color_mod, 1),
+            wview(means2d, wp.vec2), wview(conics, wp.vec3), wview(opacities), None, color_mode, max(color_mod, 1),
             wview(color_rows) if color_rows is not None else dummy(wp.int64, dev),
             wview(depths) if depth_mode else dummy(float, dev), bg_w, int(backgrounds is not None),
             wview(tile_offsets), wview(flatten_ids) if flatten_ids.numel() else dummy(wp.int32, dev),
@@ -76,8 +77,11 @@ class _Layout:
         pieces = split_range(self.threads, dev)
         outs = [outputs_for(p) for p in range(len(pieces))]  # allocate before the threads start
 
+        args = list(self.args)
+        args[3] = self.colors_fwd if kernel is self.fwd else self.colors_bwd
+
         def launch(p: int, offset: int, count: int) -> None:
-            wp.launch(kernel, dim=count, inputs=self.args + [offset] + outs[p], device=dev,
+            wp.launch(kernel, dim=count, inputs=args + [offset] + outs[p], device=dev,
                       block_dim=block if dev.is_cuda else None)
 
         run_pieces(launch, pieces)
@@ -119,11 +123,9 @@ def _launch_backward(ctx_tensors, scalars, v_render, v_alphas, want_abs):
             # CPU atomics are plain read-modify-writes: each piece (thread) gets its own buffers.
             grads.append(new_buffers())
             g = grads[p]
-            return fixed + [wview(g[0], wp.vec2), wview(g[1], wp.vec3), wview(g[2]),
-                            wview(g[3]), wview(g[4]),
+            return fixed + [wview(g[0], wp.vec2), wview(g[1], wp.vec3), wview(g[2]), wview(g[3]), wview(g[4]),
                             wview(g[5], wp.vec2), int(want_abs)]
 
-        L.args[3] = L.colors_flat
         L.run(L.bwd, outputs_for)
     total = grads[0] if grads else new_buffers()  # no pixels: zero gradients
     for extra in grads[1:]:  # fixed order: deterministic sums
