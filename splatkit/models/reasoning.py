@@ -17,7 +17,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from splatkit.geometry import LocalGeometry, local_geometry
+from splatkit.geometry import LocalGeometry, local_geometry, offsets_to_batch
 
 __all__ = ["Gaussians", "GeometricReasoning", "quat_multiply", "geometry_descriptor", "GEOMETRY_CHANNELS"]
 
@@ -55,12 +55,14 @@ def quat_multiply(a: Tensor, b: Tensor) -> Tensor:
     )
 
 
-def geometry_descriptor(points: Tensor, geo: LocalGeometry, min_spacing: float = 1e-6) -> Tensor:
+def geometry_descriptor(points: Tensor, geo: LocalGeometry, min_spacing: float = 1e-6,
+                        offsets: Tensor | None = None) -> Tensor:
     """[N, 13] sign- and scale-robust descriptor of each point's neighbourhood.
 
     Channels: normalised eigenvalues (3, sum 1), the upper triangle of n n^T (6, invariant to the
-    normal's sign), log spacing relative to the cloud's mean log spacing (1), and the offset of
-    the point from its neighbourhood centroid in units of its spacing (3).
+    normal's sign), log spacing relative to the mean log spacing of the point's own cloud (1;
+    clouds given by ``offsets``, else all points are one cloud), and the offset of the point from
+    its neighbourhood centroid in units of its spacing (3).
     """
     ev = geo.eigenvalues
     shape = ev / ev.sum(1, keepdim=True).clamp_min(1e-20)
@@ -70,7 +72,13 @@ def geometry_descriptor(points: Tensor, geo: LocalGeometry, min_spacing: float =
     )
     sp = geo.spacing.clamp_min(min_spacing)
     log_sp = sp.log()
-    rel_sp = (log_sp - log_sp.mean()).unsqueeze(1)
+    if offsets is None:
+        mean_log_sp = log_sp.mean()
+    else:  # per cloud: a cloud's descriptor must not depend on the others in the batch
+        batch = offsets_to_batch(offsets, log_sp.shape[0])
+        counts = torch.bincount(batch, minlength=offsets.numel()).clamp_min(1).to(log_sp.dtype)
+        mean_log_sp = (torch.zeros_like(counts).index_add_(0, batch, log_sp) / counts)[batch]
+    rel_sp = (log_sp - mean_log_sp).unsqueeze(1)
     off = (points.detach().to(sp.dtype) - geo.centroid) / sp.unsqueeze(1)
     return torch.cat([shape, nn_t, rel_sp, off], 1)
 
@@ -186,7 +194,7 @@ class GeometricReasoning(nn.Module):
         if geo.spacing.shape != (n,):
             raise ValueError(f"geometry must describe the N={n} points, got spacing {tuple(geo.spacing.shape)}")
         dtype = features.dtype
-        desc = geometry_descriptor(points, geo, self.min_scale).to(dtype)
+        desc = geometry_descriptor(points, geo, self.min_scale, offsets).to(dtype)
         h = self.mlp(torch.cat([features, desc], 1))
         h_off, h_op, h_sc, h_rot = h[:, :3], h[:, 3], h[:, 4:7], h[:, 7:11]
 
