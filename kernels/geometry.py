@@ -1,4 +1,4 @@
-"""Per-point local geometry from a kNN table: covariance, PCA frame, normal and spacing.
+"""Per-point local geometry from a kNN table: covariance, PCA frame and normal.
 
 One thread per point. The neighbourhood of point i is its kNN row (padding ``-1`` skipped),
 which for self-queries includes the point itself.
@@ -27,8 +27,6 @@ def _canonical_sign(v: wp.vec3):
 def local_pca(
     points: wp.array(dtype=wp.vec3),
     nbr: wp.array2d(dtype=wp.int64),
-    sqdist: wp.array2d(dtype=wp.float32),
-    spacing_k: int,
     viewpoint: wp.vec3,
     use_viewpoint: int,
     mean_out: wp.array(dtype=wp.vec3),
@@ -36,7 +34,6 @@ def local_pca(
     evals_out: wp.array(dtype=wp.vec3),
     frame_out: wp.array(dtype=wp.vec4),
     normal_out: wp.array(dtype=wp.vec3),
-    spacing_out: wp.array(dtype=wp.float32),
 ):
     i = wp.tid()
     k = nbr.shape[1]
@@ -97,16 +94,3 @@ def local_pca(
     if w < 0.0:
         sgn = -1.0
     frame_out[i] = wp.vec4(sgn * w, sgn * qr[0], sgn * qr[1], sgn * qr[2])
-
-    # spacing: root mean squared distance to the spacing_k nearest other points (3DGS init)
-    acc = float(0.0)
-    cnt = int(0)
-    for s in range(1, wp.min(spacing_k + 1, k)):
-        dd = sqdist[i, s]
-        if nbr[i, s] >= wp.int64(0):
-            acc += dd
-            cnt += 1
-    sp = float(0.0)
-    if cnt > 0:
-        sp = wp.sqrt(acc / float(cnt))
-    spacing_out[i] = sp

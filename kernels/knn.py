@@ -18,11 +18,11 @@ depend on k at compile time: one compile serves every k.
 from __future__ import annotations
 
 import math
-import os
-from concurrent.futures import ThreadPoolExecutor
 
 import torch
 import warp as wp
+
+from splatkit._warp import cpu_threads, launch_scope, run_pieces, warray, wview
 
 # Tuning (measured with benchmarks/knn.py on the CPU): cell width and first radius relative to
 # the median k-th neighbour distance of a pilot sample, and the least growth of a retry.
@@ -230,32 +230,6 @@ def knn_kernel(grouped: bool) -> wp.Kernel:
 # ------------------------------------------------------------------------------------------
 # launcher (torch in, torch out)
 
-_executor: ThreadPoolExecutor | None = None
-
-
-def cpu_threads() -> int:
-    """CPU threads used for one search: ``SPLATKIT_CPU_THREADS`` or the cores available (max 8)."""
-    env = os.environ.get("SPLATKIT_CPU_THREADS")
-    if env:
-        return max(1, int(env))
-    try:
-        n = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        n = os.cpu_count() or 1
-    return max(1, min(n, 8))
-
-
-def _pool(n: int) -> ThreadPoolExecutor:
-    global _executor
-    if _executor is None or _executor._max_workers < n:
-        _executor = ThreadPoolExecutor(max_workers=n, thread_name_prefix="splatkit-knn")
-    return _executor
-
-
-def _wp(t: torch.Tensor, dtype) -> wp.array:
-    return wp.from_torch(t.detach().contiguous(), dtype=dtype, requires_grad=False)
-
-
 def _grid_dims(extent: list[float], cell: float, max_cells: int) -> tuple[int, int, int]:
     dims = [max(1, math.ceil(e / cell) + 1) for e in extent]
     total = dims[0] * dims[1] * dims[2]
@@ -287,8 +261,8 @@ def cloud_stats(
         wp.launch(
             cloud_stats_kernel,
             dim=n,
-            inputs=[_wp(points, wp.vec3), _wp(b, wp.int32), int(batch is not None)],
-            outputs=[_wp(lo, wp.float32), _wp(hi, wp.float32), _wp(counts, wp.int32), _wp(flags, wp.float32)],
+            inputs=[wview(points, wp.vec3), wview(b), int(batch is not None)],
+            outputs=[wview(lo, flat=False), wview(hi, flat=False), wview(counts), wview(flags)],
             device=wp.device_from_torch(dev),
         )
         return lo, hi, counts, flags
@@ -323,7 +297,6 @@ def knn_search(
     ``self_query`` the queries are the points themselves. Returns (sqdist [Q, k] float32
     ascending, idx [Q, k] int64), padded with (inf, -1).
     """
-    wp.init()
     dev = points.device
     n, nq = points.shape[0], queries.shape[0]
     out_d = torch.empty(nq, k, dtype=torch.float32, device=dev)
@@ -335,14 +308,11 @@ def knn_search(
     grouped = point_batch is not None
     nb = num_batches if grouped else 1
 
-    wpdev = wp.device_from_torch(dev)
     dummy_i32 = torch.zeros(1, dtype=torch.int32, device=dev)
     dummy_f32 = torch.zeros(1, dtype=torch.float32, device=dev)
     pb32 = point_batch.to(torch.int32) if grouped else None
     qb32 = query_batch.to(torch.int32) if grouped else dummy_i32
-    stream = wp.ScopedStream(wp.stream_from_torch(dev)) if dev.type == "cuda" else _null()
-
-    with stream:
+    with launch_scope(points):
         lo, hi, counts, flags = cloud_stats(points, pb32, nb)
         qflags = flags if self_query else cloud_stats(queries, None, 1)[3]
     # the one host read of the setup: [B, 3] boxes, [B] counts, flags (B is small)
@@ -372,14 +342,14 @@ def knn_search(
     abs_pad = 1e-6 * max_abs
     max_cells = max(2 * n, 4096)
 
-    lo_wp, hi_wp = _wp(lo, wp.vec3), _wp(hi, wp.vec3)
+    lo_wp, hi_wp = wview(lo, wp.vec3), wview(hi, wp.vec3)
     kernel = knn_kernel(grouped)
 
     grids = []  # keep every grid alive until the end: freeing one waits for queued device work
 
     def build(pts: torch.Tensor, groups: torch.Tensor | None, cell: float) -> wp.HashGrid:
         grid = wp.HashGrid(*_grid_dims(extent, cell, max_cells), device=wpdev)
-        grid.build(_wp(pts, wp.vec3), cell, groups=None if groups is None else _wp(groups, wp.int32))
+        grid.build(warray(pts, wp.vec3), cell, groups=None if groups is None else warray(groups, wp.int32))
         grids.append(grid)
         return grid
 
@@ -387,14 +357,14 @@ def knn_search(
         wp.launch(
             kernel,
             dim=dim,
-            inputs=[grid.id, _wp(pts, wp.vec3), _wp(perm, wp.int32), _wp(qs, wp.vec3), _wp(qb, wp.int32),
-                    _wp(qsel, wp.int32), lo_wp, hi_wp, _wp(dummy_f32 if hint is None else hint, wp.float32),
+            inputs=[grid.id, wview(pts, wp.vec3), wview(perm), wview(qs, wp.vec3), wview(qb),
+                    wview(qsel), lo_wp, hi_wp, wview(dummy_f32 if hint is None else hint),
                     stride, R0_FACTOR, k, r0, GROWTH, abs_pad, mode, t_start],
-            outputs=[_wp(od, wp.float32), _wp(oi, wp.int64)],
+            outputs=[wview(od, flat=False), wview(oi, flat=False)],
             device=wpdev,
         )
 
-    with stream:
+    with launch_scope(points) as wpdev:
         cell = max(rv, r_floor)
         grid = build(points, pb32, cell)
         perm = torch.arange(n, dtype=torch.int32, device=dev)
@@ -420,8 +390,132 @@ def knn_search(
                 wp.launch(
                     grid_order,
                     dim=n,
-                    inputs=[grid.id, _wp(points, wp.vec3), _wp(pb32 if grouped else dummy_i32, wp.int32), int(grouped)],
-                    outputs=[_wp(perm, wp.int32), _wp(p_sorted, wp.vec3), _wp(g_sorted, wp.int32)],
+                    inputs=[grid.id, wview(points, wp.vec3), wview(pb32 if grouped else dummy_i32), int(grouped)],
+                    outputs=[wview(perm), wview(p_sorted, wp.vec3), wview(g_sorted)],
+                    device=wpdev,
+                )
+                points = p_sorted
+                if grouped:
+                    pb32 = g_sorted
+            cell_new = max(r_est * CELL_FACTOR, r_floor)
+            if SORT_POINTS or not 0.8 < cell_new / cell < 1.25:
+                grid, cell = build(points, pb32, cell_new), cell_new
+        r0 = max(r_est * R0_FACTOR, r_floor)
+        if self_query:
+            qs, qb, mode = points, (pb32 if grouped else dummy_i32), MODE_GRID_ORDER
+        else:
+            qs, qb, mode = queries, qb32, MODE_IDENTITY
+        hint, stride = None, 0
+        if self_query and SORT_POINTS and nq > PILOT_QUERIES and HINT_STRIDE > 0:
+            # hint pass: exact k-th distance of every HINT_STRIDE-th point of the cell-sorted
+            # copy; each query then starts near its own local density, not the global median
+            hsel = torch.arange(0, n, HINT_STRIDE, device=dev, dtype=torch.int32)
+            hd = torch.empty(hsel.numel(), k, dtype=torch.float32, device=dev)
+            hi_ = torch.empty(hsel.numel(), k, dtype=torch.int64, device=dev)
+            launch(grid, points, perm, qs, qb, hsel.numel(), r0, MODE_SELECTED, 0, hsel, hd, hi_)
+            hint, stride = hd[:, -1].sqrt().contiguous(), HINT_STRIDE
+        threads = min(cpu_threads(), 8) if dev.type == "cpu" else 1
+        args = (grid, points, perm, qs, qb)
+        if threads > 1 and nq >= 2 * MIN_CHUNK:
+            # Warp CPU launches are single-threaded and release the GIL: run chunks in parallel,
+            # 4 per thread so that uneven chunks still balance
+            wp.load_module(kernel.module, device=wpdev)
+            nchunks = min(4 * threads, max(1, nq // MIN_CHUNK))
+            bounds = [nq * c // nchunks for c in range(nchunks + 1)]
+            run_pieces(lambda p, b0, n: launch(*args, n, r0, mode, b0, dummy_i32, out_d, out_i, hint, stride),
+                       [(b0, b1 - b0) for b0, b1 in zip(bounds[:-1], bounds[1:])])
+        else:
+            launch(*args, nq, r0, mode, 0, dummy_i32, out_d, out_i, hint, stride)
+    return out_d, out_i
+    if n == 0:
+        return out_d.fill_(math.inf), out_i.fill_(-1)
+    grouped = point_batch is not None
+    nb = num_batches if grouped else 1
+
+    dummy_i32 = torch.zeros(1, dtype=torch.int32, device=dev)
+    dummy_f32 = torch.zeros(1, dtype=torch.float32, device=dev)
+    pb32 = point_batch.to(torch.int32) if grouped else None
+    qb32 = query_batch.to(torch.int32) if grouped else dummy_i32
+    with launch_scope(points):
+        lo, hi, counts, flags = cloud_stats(points, pb32, nb)
+        qflags = flags if self_query else cloud_stats(queries, None, 1)[3]
+    # the one host read of the setup: [B, 3] boxes, [B] counts, flags (B is small)
+    stats = torch.cat([lo.flatten(), hi.flatten(), counts.float(), flags, qflags]).cpu()
+    lo_h, hi_h = stats[: 3 * nb].view(nb, 3), stats[3 * nb : 6 * nb].view(nb, 3)
+    counts_h = stats[6 * nb : 7 * nb]
+    max_abs, bad_p, bad_q = float(stats[7 * nb]), float(stats[7 * nb + 1]), float(stats[7 * nb + 3])
+    if bad_p:
+        raise ValueError("points must be finite")
+    if bad_q:
+        raise ValueError("queries must be finite")
+    empty = counts_h == 0
+    # empty clouds get lo > hi, which the kernel treats as "nothing to find"
+    lo_h[empty], hi_h[empty] = 1.0, -1.0
+    ext = (hi_h - lo_h).clamp_min(0.0)
+    # volume-based spacing guess per cloud; flat/linear clouds get their thin axes padded
+    ext_max = ext.max(1).values
+    vol = ext.clamp_min((ext_max * 1e-3)[:, None]).prod(1)
+    r_vol = (k * vol / (counts_h.clamp_min(1) * (4.0 / 3.0 * math.pi))).pow(1.0 / 3.0)
+    rv = float(r_vol[~empty].max())
+    g_lo = lo_h[~empty].min(0).values.tolist()
+    g_hi = hi_h[~empty].max(0).values.tolist()
+    lo, hi = lo_h.to(dev), hi_h.to(dev)
+    extent = [b - a for a, b in zip(g_lo, g_hi)]
+    scale = max(max(extent), 1e-6 * max_abs, 1e-30)
+    r_floor = scale * 1e-6
+    abs_pad = 1e-6 * max_abs
+    max_cells = max(2 * n, 4096)
+
+    lo_wp, hi_wp = wview(lo, wp.vec3), wview(hi, wp.vec3)
+    kernel = knn_kernel(grouped)
+
+    grids = []  # keep every grid alive until the end: freeing one waits for queued device work
+
+    def build(pts: torch.Tensor, groups: torch.Tensor | None, cell: float) -> wp.HashGrid:
+        grid = wp.HashGrid(*_grid_dims(extent, cell, max_cells), device=wpdev)
+        grid.build(warray(pts, wp.vec3), cell, groups=None if groups is None else warray(groups, wp.int32))
+        grids.append(grid)
+        return grid
+
+    def launch(grid, pts, perm, qs, qb, dim, r0, mode, t_start, qsel, od, oi, hint=None, stride=0):
+        wp.launch(
+            kernel,
+            dim=dim,
+            inputs=[grid.id, wview(pts, wp.vec3), wview(perm), wview(qs, wp.vec3), wview(qb),
+                    wview(qsel), lo_wp, hi_wp, wview(dummy_f32 if hint is None else hint),
+                    stride, R0_FACTOR, k, r0, GROWTH, abs_pad, mode, t_start],
+            outputs=[wview(od, flat=False), wview(oi, flat=False)],
+            device=wpdev,
+        )
+
+    with launch_scope(points) as wpdev:
+        cell = max(rv, r_floor)
+        grid = build(points, pb32, cell)
+        perm = torch.arange(n, dtype=torch.int32, device=dev)
+        r_est = cell
+        if nq > PILOT_QUERIES:
+            # pilot: exact k-th distances of a fixed, evenly spread sample of queries
+            sel = torch.linspace(0, nq - 1, PILOT_QUERIES, device=dev).long().to(torch.int32)
+            pd = torch.empty(PILOT_QUERIES, k, dtype=torch.float32, device=dev)
+            pi = torch.empty(PILOT_QUERIES, k, dtype=torch.int64, device=dev)
+            qsrc, qbsrc = (points, pb32) if self_query else (queries, qb32)
+            launch(grid, points, perm, qsrc, qbsrc if grouped else dummy_i32, PILOT_QUERIES,
+                   max(cell * 0.25, r_floor), MODE_SELECTED, 0, sel, pd, pi)
+            kth = pd[:, -1]
+            kth = kth[torch.isfinite(kth)]
+            if kth.numel():
+                r_est = max(float(kth.median().sqrt()), r_floor)
+            # reorder the points by grid cell (memory locality of the candidate loads), then
+            # build the final grid on the reordered copy
+            if SORT_POINTS:
+                perm = torch.empty(n, dtype=torch.int32, device=dev)
+                p_sorted = torch.empty_like(points)
+                g_sorted = torch.empty(n if grouped else 1, dtype=torch.int32, device=dev)
+                wp.launch(
+                    grid_order,
+                    dim=n,
+                    inputs=[grid.id, wview(points, wp.vec3), wview(pb32 if grouped else dummy_i32), int(grouped)],
+                    outputs=[wview(perm), wview(p_sorted, wp.vec3), wview(g_sorted)],
                     device=wpdev,
                 )
                 points = p_sorted
@@ -460,11 +554,3 @@ def knn_search(
         else:
             launch(*args, nq, r0, mode, 0, dummy_i32, out_d, out_i, hint, stride)
     return out_d, out_i
-
-
-class _null:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False

@@ -257,7 +257,7 @@ def voxel_downsample(
     if nb * ext[0] * ext[1] * ext[2] >= 2**62:
         raise ValueError("voxel grid too fine for int64 keys: increase voxel_size")
     key = ((batch * ext[0] + grid[:, 0]) * ext[1] + grid[:, 1]) * ext[2] + grid[:, 2]
-    _, inverse, counts = torch.unique(key, sorted=True, return_inverse=True, return_counts=True)
+    uniq, inverse, counts = torch.unique(key, sorted=True, return_inverse=True, return_counts=True)
     m = counts.numel()
 
     vox_pts = torch.zeros(m, 3, dtype=points.dtype, device=dev).index_add_(0, inverse, points)
@@ -281,10 +281,7 @@ def voxel_downsample(
 
     if not return_offsets:
         return vox_pts, vox_feat, inverse
-    first_pt = torch.full((m,), n, dtype=torch.long, device=dev).scatter_reduce_(
-        0, inverse, torch.arange(n, device=dev), reduce="amin"
-    )
-    vox_offsets = batch_to_offsets(batch[first_pt], nb)
+    vox_offsets = batch_to_offsets(uniq // (ext[0] * ext[1] * ext[2]), nb)  # the cloud is the key's top part
     return vox_pts, vox_feat, inverse, vox_offsets
 
 
@@ -424,6 +421,7 @@ def local_geometry(
     """
     import warp as wp
 
+    from splatkit._warp import launch_scope, wview
     from splatkit.kernels.geometry import local_pca
 
     _check_xyz(points, "points")
@@ -444,31 +442,26 @@ def local_geometry(
     evals = torch.empty(n, 3, dtype=torch.float32, device=dev)
     frames = torch.empty(n, 4, dtype=torch.float32, device=dev)
     normals = torch.empty(n, 3, dtype=torch.float32, device=dev)
-    spacing = torch.empty(n, dtype=torch.float32, device=dev)
     if n:
 
-        def w(t, dtype):
-            return wp.from_torch(t, dtype=dtype, requires_grad=False)
-
-        wpdev = wp.device_from_torch(dev)
-        stream = wp.ScopedStream(wp.stream_from_torch(dev)) if dev.type == "cuda" else _NullContext()
-        with stream:
+        with launch_scope(pts) as wpdev:
             wp.launch(
                 local_pca,
                 dim=n,
-                inputs=[w(pts, wp.vec3), w(idx, wp.int64), w(sqd, wp.float32), spacing_k, wp.vec3(*vp), int(viewpoint is not None)],
-                outputs=[w(centroid, wp.vec3), w(cov, wp.mat33), w(evals, wp.vec3), w(frames, wp.vec4), w(normals, wp.vec3), w(spacing, wp.float32)],
+                inputs=[wview(pts, wp.vec3), wview(idx, flat=False), wp.vec3(*vp), int(viewpoint is not None)],
+                outputs=[wview(centroid, wp.vec3), wview(cov, wp.mat33), wview(evals, wp.vec3), wview(frames, wp.vec4),
+                         wview(normals, wp.vec3)],
                 device=wpdev,
             )
-    return LocalGeometry(centroid, cov, evals, frames, normals, spacing, sqd, idx)
+    return LocalGeometry(centroid, cov, evals, frames, normals, _spacing(sqd, idx, spacing_k), sqd, idx)
 
 
-class _NullContext:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
+def _spacing(sqd: Tensor, idx: Tensor, m: int) -> Tensor:
+    """Root mean squared distance to the m nearest other points of a self-kNN table (column 0 is
+    the point itself, or an exact duplicate: distance 0 either way); 0 where there are none."""
+    d, valid = sqd[:, 1 : m + 1], idx[:, 1 : m + 1] >= 0
+    cnt = valid.sum(1)
+    return (torch.where(valid, d, torch.zeros_like(d)).sum(1) / cnt.clamp_min(1)).sqrt()
 
 
 @torch.no_grad()
@@ -486,11 +479,7 @@ def mean_neighbor_distance(points: Tensor, k: int = 3, offsets: Tensor | None = 
     """
     k = _check_int(k, "k", 1, MAX_K - 1)
     sqd, idx = knn(points, k + 1, offsets=offsets)
-    # column 0 is the point itself (or an exact duplicate: distance 0 either way)
-    d, valid = sqd[:, 1:], idx[:, 1:] >= 0
-    cnt = valid.sum(1)
-    mean = torch.where(valid, d, torch.zeros_like(d)).sum(1) / cnt.clamp_min(1)
-    return mean.sqrt()
+    return _spacing(sqd, idx, k)
 
 
 def local_covariance(points: Tensor, k: int = 16, offsets: Tensor | None = None) -> Tensor:

@@ -170,13 +170,20 @@ def test_batched_equals_per_cloud_runs():
     assert torch.equal(i, torch.cat([ia, ib + 900]))
 
 
-def test_large_cloud_uses_pilot_and_threads():
+def test_large_cloud_uses_pilot_and_threads(monkeypatch):
     # big enough for the pilot estimate, the grid rebuild and the threaded CPU chunks
+    import splatkit._warp as glue
+
+    monkeypatch.setenv("SPLATKIT_CPU_THREADS", "3")  # threaded chunks whatever the machine has
+    pieces = []
+    run = glue.run_pieces
+    monkeypatch.setattr("splatkit.kernels.knn.run_pieces", lambda f, p: (pieces.extend(p), run(f, p)))
     g = _gen(7)
     a = torch.randn(12000, 3, generator=g)
     a = a / a.norm(dim=1, keepdim=True)  # a sphere surface: density unlike the box volume
     pts = torch.cat([a, torch.rand(8000, 3, generator=g) * torch.tensor([[2.0, 2.0, 0.0]])])
     d, i = knn(pts, 16)
+    assert len(pieces) > 1 and sum(n for _, n in pieces) == 20000  # the chunks cover every query once
     sub = torch.arange(0, 20000, 7)
     assert_knn_exact(pts, pts[sub], 16, d[sub], i[sub])
 
