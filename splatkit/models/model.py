@@ -21,9 +21,11 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
+from splatkit.geometry import offsets_to_batch
+
 from .heads import ColorHead, ReconstructionHead, RenderHeads
 from .plvae import PLVAE
-from .point import Point, check_batch, grid_sample, normalize_coords, offset_to_batch
+from .point import Point, check_batch, grid_sample, normalize_coords
 from .ptv3 import PTv3Config, PTv3Decoder, PTv3Encoder
 from .reasoning import GeometricReasoning
 from .serialization import serialize
@@ -65,7 +67,7 @@ def _points_from_input(points: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tenso
     if "batch" in points:
         batch = check_batch(points["batch"], n, coord.device)
     elif "offset" in points:
-        batch = check_batch(offset_to_batch(points["offset"].long()), n, coord.device)
+        batch = check_batch(offsets_to_batch(points["offset"].long(), n), n, coord.device)
     else:
         batch = check_batch(None, n, coord.device)
     feat = points.get("feat")

@@ -58,27 +58,11 @@ class Point:
     def num_batches(self) -> int:
         return int(self.batch.max().item()) + 1 if self.batch.numel() else 0
 
-    @property
-    def offset(self) -> Tensor:
-        """[B] int64, cumulative point counts per batch element (Pointcept's `offset`)."""
-        return batch_to_offset(self.batch)
-
     def with_feat(self, feat: Tensor) -> "Point":
         """A shallow copy holding `feat` [N, C']; structure and caches are shared."""
         if feat.shape[0] != self.num_points:
             raise ValueError(f"feat: expected {self.num_points} rows, got {feat.shape[0]}")
         return dataclasses.replace(self, feat=feat)
-
-
-def batch_to_offset(batch: Tensor) -> Tensor:
-    """[N] int64 batch index -> [B] int64 cumulative counts."""
-    return torch.cumsum(torch.bincount(batch), dim=0)
-
-
-def offset_to_batch(offset: Tensor) -> Tensor:
-    """[B] int64 cumulative counts -> [N] int64 batch index."""
-    counts = torch.diff(offset, prepend=offset.new_zeros(1))
-    return torch.repeat_interleave(torch.arange(len(offset), device=offset.device), counts)
 
 
 def check_batch(batch: Tensor | None, n: int, device: torch.device) -> Tensor:

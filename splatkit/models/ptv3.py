@@ -120,7 +120,7 @@ def patch_tables(batch: Tensor, patch_size: int) -> tuple[Tensor, Tensor, Tensor
     local_src = torch.where(local < n, local, torch.where(n > k, local - k, torch.zeros_like(local)))
     pad = start[seg] + local_src
     seq_seg = torch.repeat_interleave(torch.arange(len(counts), device=batch.device), counts)
-    unpad = torch.arange(int(counts.sum().item()), device=batch.device) - start[seq_seg] + start_pad[seq_seg]
+    unpad = torch.arange(batch.shape[0], device=batch.device) - start[seq_seg] + start_pad[seq_seg]
     masked = (local >= n) & (n < k)
     key_valid = (~masked).reshape(-1, k) if bool(masked.any()) else None
     return pad, unpad, key_valid
@@ -209,8 +209,8 @@ class SerializedPooling(nn.Module):
             raise ValueError("point: serialize() it before pooling")
         depth = self.depth if self.depth <= point.serialized_depth else 0
         code = point.serialized_code >> (3 * depth)
-        _, cluster, _ = torch.unique(code[0], sorted=True, return_inverse=True, return_counts=True)
-        m = int(cluster.max().item()) + 1
+        uniq, cluster, counts = torch.unique(code[0], sorted=True, return_inverse=True, return_counts=True)
+        m = uniq.numel()
         rows = torch.arange(point.num_points, device=code.device)
         head = torch.full((m,), point.num_points, dtype=torch.long, device=code.device).scatter_reduce(
             0, cluster, rows, "amin")  # one representative per cluster; all share code and parent voxel
@@ -223,8 +223,7 @@ class SerializedPooling(nn.Module):
         x = self.proj(point.feat)
         feat = x.new_zeros(m, x.shape[1]).scatter_reduce(
             0, cluster[:, None].expand_as(x), x, self.reduce, include_self=False)
-        counts = torch.bincount(cluster, minlength=m).to(point.coord.dtype)[:, None]
-        coord = point.coord.new_zeros(m, 3).index_add_(0, cluster, point.coord) / counts
+        coord = point.coord.new_zeros(m, 3).index_add_(0, cluster, point.coord) / counts.to(point.coord.dtype)[:, None]
         feat = self.act(self.norm(feat))
         return Point(coord=coord, feat=feat, batch=point.batch[head], grid_coord=point.grid_coord[head] >> depth,
                      serialized_code=code, serialized_order=order, serialized_inverse=inverse,

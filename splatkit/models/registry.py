@@ -56,23 +56,27 @@ def build_model(name: str = "tiny", **overrides) -> StructuralLatentModel:
     return StructuralLatentModel(model_config(name, **overrides))
 
 
+def _backbone(width: int, stages: int, enc_depth: int, dec_depth: int, patch: int, **kw) -> PTv3Config:
+    """A U-Net PTv3 with channels doubling per stage from ``width``, one head per 16 channels,
+    one patch size, and a decoder that mirrors the encoder (its top stage as wide as stage 1)."""
+    enc = tuple(width * 2**s for s in range(stages))
+    dec = (enc[1],) + enc[1:-1]
+    return PTv3Config(
+        stride=(2,) * (stages - 1), enc_depths=(enc_depth,) * stages, enc_channels=enc,
+        enc_num_head=tuple(c // 16 for c in enc), enc_patch_size=(patch,) * stages,
+        dec_depths=(dec_depth,) * (stages - 1), dec_channels=dec, dec_num_head=tuple(c // 16 for c in dec),
+        dec_patch_size=(patch,) * (stages - 1), **kw)
+
+
 @register_config("tiny")
 def _tiny() -> ModelConfig:
-    backbone = PTv3Config(
-        stride=(2, 2, 2), enc_depths=(1, 1, 1, 1), enc_channels=(16, 32, 64, 128),
-        enc_num_head=(1, 2, 4, 8), enc_patch_size=(128, 128, 128, 128),
-        dec_depths=(1, 1, 1), dec_channels=(32, 32, 64), dec_num_head=(2, 2, 4),
-        dec_patch_size=(128, 128, 128), mlp_ratio=2.0, drop_path=0.0, stem_kernel=3, grid_size=0.02)
+    backbone = _backbone(16, 4, 1, 1, 128, mlp_ratio=2.0, drop_path=0.0, stem_kernel=3, grid_size=0.02)
     return ModelConfig(backbone=backbone, latent_dim=32, semantic_dim=64, head_hidden=32)
 
 
 @register_config("small")
 def _small() -> ModelConfig:
-    backbone = PTv3Config(
-        stride=(2, 2, 2), enc_depths=(2, 2, 2, 2), enc_channels=(32, 64, 128, 256),
-        enc_num_head=(2, 4, 8, 16), enc_patch_size=(256, 256, 256, 256),
-        dec_depths=(1, 1, 1), dec_channels=(64, 64, 128), dec_num_head=(4, 4, 8),
-        dec_patch_size=(256, 256, 256), mlp_ratio=4.0, drop_path=0.1, stem_kernel=5, grid_size=0.01)
+    backbone = _backbone(32, 4, 2, 1, 256, mlp_ratio=4.0, drop_path=0.1, stem_kernel=5, grid_size=0.01)
     return ModelConfig(backbone=backbone, latent_dim=64, semantic_dim=64, head_hidden=64)
 
 
