@@ -53,7 +53,7 @@ def main() -> None:
     if args.samples:
         dataset = torch.load(args.samples)  # a list of sample dicts: len() and [] are all train() needs
     else:
-        ds = TabletopDataset(args.data_dir)
+        ds = TabletopDataset(args.data_dir, voxel_size=PretrainConfig.voxel_size)  # as a training run loads it
         dataset = [ds[i] for i in range(len(ds))]
     if args.save_samples:
         torch.save(dataset, args.save_samples)

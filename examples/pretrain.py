@@ -23,7 +23,7 @@ import torch
 import torch.distributed as dist
 
 from splatkit.data import TabletopDataset, build_dataset
-from splatkit.pretrain import PretrainConfig, Pretrainer, evaluate, load_checkpoint, train
+from splatkit.pretrain import PretrainConfig, evaluate, load_pretrained, train, to_device
 from splatkit.visualize import render_grid
 
 
@@ -70,8 +70,7 @@ def main() -> None:
 
     result = train(cfg, dataset, resume=not args.fresh)
     if rank == 0:
-        module = Pretrainer(cfg).to(cfg.device)
-        load_checkpoint(Path(cfg.out_dir) / "checkpoint.safetensors", module, restore_rng=False)
+        module = load_pretrained(Path(cfg.out_dir) / "checkpoint.safetensors", cfg.device)
         metrics = evaluate(module, dataset)
         first, last = result.history[:10], result.history[-10:]
         if first and last:
@@ -81,10 +80,8 @@ def main() -> None:
         metrics["steps_per_s"] = len(result.history) / max(result.seconds, 1e-9)
         metrics["samples"] = len(dataset)
         (Path(cfg.out_dir) / "metrics.json").write_text(json.dumps(metrics, indent=1))
-        module.eval()
         with torch.no_grad():
-            sample = {k: (v.to(cfg.device) if isinstance(v, torch.Tensor) else v) for k, v in dataset[0].items()}
-            _, renders = module(sample, 0.0)
+            _, renders = module(to_device(dataset[0], torch.device(cfg.device)), 0.0)
         render_grid(renders, Path(cfg.out_dir) / "final_grid.png")
         print(json.dumps(metrics, indent=1))
         print(f"outputs in {cfg.out_dir}")

@@ -26,7 +26,7 @@ from typing import Any, Iterable, Optional
 import numpy as np
 import torch
 import torch.distributed as dist
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import Tensor, nn
 
 from splatkit.cameras import backproject
@@ -195,14 +195,17 @@ def save_checkpoint(path: str | os.PathLike, module: Pretrainer, optimizer: torc
     opt_tensors, opt_meta = _flatten_optimizer(optimizer.state_dict())
     tensors.update(opt_tensors)
     tensors["rng.torch"] = torch.get_rng_state()
+    if torch.cuda.is_available() and torch.cuda.is_initialized():  # device draws (VAE noise, shuffles)
+        for i, st in enumerate(torch.cuda.get_rng_state_all()):
+            tensors[f"rng.cuda.{i}"] = st
+    np_state = np.random.get_state()
     meta = {
         "step": str(step),
         "config": module.cfg.to_json(),
         "optimizer": json.dumps(opt_meta),
         "scheduler": json.dumps(scheduler.state_dict()),
         "rng.python": json.dumps(random.getstate()),
-        "rng.numpy": json.dumps([np.random.get_state()[0], np.random.get_state()[1].tolist(),
-                                 *np.random.get_state()[2:]]),
+        "rng.numpy": json.dumps([np_state[0], np_state[1].tolist(), *np_state[2:]]),
     }
     path = Path(path)
     tmp = path.with_suffix(".tmp")
@@ -217,7 +220,7 @@ def load_checkpoint(path: str | os.PathLike, module: Pretrainer, optimizer: Opti
 
     with safe_open(str(path), framework="pt") as f:
         meta = f.metadata()
-    tensors = load_file(str(path))
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
     module.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
     if optimizer is not None:
         optimizer.load_state_dict(_unflatten_optimizer(tensors, json.loads(meta["optimizer"])))
@@ -225,6 +228,9 @@ def load_checkpoint(path: str | os.PathLike, module: Pretrainer, optimizer: Opti
         scheduler.load_state_dict(json.loads(meta["scheduler"]))
     if restore_rng:
         torch.set_rng_state(tensors["rng.torch"])
+        cuda = [tensors[f"rng.cuda.{i}"] for i in range(torch.cuda.device_count()) if f"rng.cuda.{i}" in tensors]
+        if cuda and len(cuda) == torch.cuda.device_count():
+            torch.cuda.set_rng_state_all(cuda)
         py = json.loads(meta["rng.python"])
         random.setstate((py[0], tuple(py[1]), py[2]))
         npst = json.loads(meta["rng.numpy"])
@@ -244,7 +250,8 @@ def config_from_checkpoint(path: str | os.PathLike) -> PretrainConfig:
 # ------------------------------------------------------------------------------------------------
 
 
-def _to(sample: dict, device: torch.device) -> dict:
+def to_device(sample: dict, device: torch.device) -> dict:
+    """The sample with its tensors moved to ``device``."""
     return {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in sample.items()}
 
 
@@ -321,7 +328,7 @@ def train(cfg: PretrainConfig, dataset, resume: bool = True, stop_at: Optional[i
         opt.zero_grad(set_to_none=True)
         logs: dict[str, float] = {}
         for i in idx:
-            sample = _to(subsample(dataset[i], cfg.max_points, gen), device)
+            sample = to_device(subsample(dataset[i], cfg.max_points, gen), device)
             losses, renders = net(sample, w)
             (losses["total"] / len(idx)).backward()
             for k, v in losses.items():
@@ -366,7 +373,7 @@ def evaluate(module: Pretrainer, dataset, indices: Optional[Iterable[int]] = Non
     gen = torch.Generator().manual_seed(0)
     device = next(module.parameters()).device
     for i in (range(len(dataset)) if indices is None else indices):
-        sample = _to(subsample(dataset[i], max_points or module.cfg.max_points, gen), device)
+        sample = to_device(subsample(dataset[i], max_points or module.cfg.max_points, gen), device)
         _, r = module(sample, 0.0)
         valid = r["gt_depth_valid"]
         gt, pred = r["gt_rgb"], r["rgb"]

@@ -208,7 +208,11 @@ def test_trainable_encoder_is_updated(demos):
     d, _ = demos
     enc = ds.make_encoder("pointnet", seed=0)
     before = [p.detach().clone() for p in enc.parameters()]
+    grad_sums = []  # weight decay alone would also move parameters: check the loss reaches them
+    for p in enc.parameters():
+        p.register_hook(lambda g: grad_sums.append(float(g.abs().sum())))
     ds.train_policy(enc, d, steps=3, batch_size=4, seed=0)
+    assert grad_sums and max(grad_sums) > 0
     assert any(not torch.equal(a, b) for a, b in zip(before, enc.parameters()))
 
 
