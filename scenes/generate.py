@@ -181,7 +181,8 @@ def _random_quat(rng: np.random.Generator) -> tuple[float, float, float, float]:
     return tuple(float(x) for x in q)
 
 
-def _yaw_quat(yaw: float) -> tuple[float, float, float, float]:
+def yaw_quat_wxyz(yaw: float) -> tuple[float, float, float, float]:
+    """wxyz unit quaternion of a rotation by ``yaw`` [rad] about +z."""
     return (math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw))
 
 
@@ -289,7 +290,7 @@ def sample_scene(
         placed.append((xy, r))
         if kind in MESH_KINDS:
             tilt = rng.normal(scale=0.15, size=2)  # mostly upright, a little tilted
-            qy = _yaw_quat(float(rng.uniform(0, 2 * math.pi)))
+            qy = yaw_quat_wxyz(float(rng.uniform(0, 2 * math.pi)))
             qt = _axis_angle_quat((tilt[0], tilt[1], 0.0))
             quat = _quat_mul(qt, qy)
             # the mesh origin is the centre of its base: tilting lowers the base rim (and handle)

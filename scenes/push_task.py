@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from splatkit.scenes.generate import FLOOR_Z, ObjectSpec, SceneSpec, write_scene_usd
+from splatkit.scenes.generate import FLOOR_Z, ObjectSpec, SceneSpec, yaw_quat_wxyz, write_scene_usd
 from splatkit.scenes.simulate import PUSHER_HALF, SimConfig, TabletopSim
 
 #: Classes of the active object, in task-class order (task class k is ``TASK_CLASSES[k]``).
@@ -95,10 +95,6 @@ class TaskConfig:
     fps: float = 60.0
     substeps: int = 8
     iterations: int = 8
-
-
-def _yaw_quat_wxyz(yaw: float) -> tuple[float, float, float, float]:
-    return (math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw))
 
 
 def task_scene_spec() -> SceneSpec:
@@ -214,12 +210,7 @@ class PushTask:
 
     def _drive(self, start_xy: np.ndarray, velocity_xy: np.ndarray) -> None:
         """Program the pusher: pose ``start + v * t`` from the next solver step on."""
-        z = PUSHER_HALF[2] + 0.004
-        self.sim._motion.assign(np.array([[start_xy[0], start_xy[1], z], [velocity_xy[0], velocity_xy[1], 0.0],
-                                          [start_xy[0], start_xy[1], z]], dtype=np.float32))
-        h = 0.5 * self.yaw
-        self.sim._rot.assign(np.array([[0.0, 0.0, math.sin(h), math.cos(h)]], dtype=np.float32))
-        self.sim._counters.assign(np.array([0, _BIG], dtype=np.int32))
+        self.sim.drive_pusher(start_xy, velocity_xy, self.yaw, _BIG, park_xy=start_xy)
 
     # ------------------------------------------------------------------------------ episode
 
@@ -253,7 +244,7 @@ class PushTask:
         name = TASK_CLASSES[self.obj_cls]
         body = self.bodies[name]
         hz = BOX_HALF[2] if name == "box" else CYL_HALF_HEIGHT
-        w, x, y, z = _yaw_quat_wxyz(obj_yaw)
+        w, x, y, z = yaw_quat_wxyz(obj_yaw)
         q[body, :3] = (start[0], start[1], hz + 0.0005)
         q[body, 3:] = (x, y, z, w)
         self.sim.set_body_state(q, qd)

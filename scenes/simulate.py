@@ -151,8 +151,8 @@ class TabletopSim:
         builder.default_shape_cfg.mu = cfg.friction
         builder.default_shape_cfg.mu_rolling = cfg.rolling_friction
         builder.default_shape_cfg.mu_torsional = cfg.torsional_friction
-        result = builder.add_usd(str(self.usd_path))
-        stage = Usd.Stage.Open(str(self.usd_path))
+        stage = Usd.Stage.Open(str(self.usd_path))  # parsed once, for Newton and for our custom data
+        result = builder.add_usd(stage)
         size = stage.GetDefaultPrim().GetCustomDataByKey("splatkit:tableSize")
         self.table_size = (float(size[0]), float(size[1])) if size is not None else self._table_size_from_builder(builder, result)
 
@@ -316,6 +316,16 @@ class TabletopSim:
 
     # ---------------------------------------------------------------------------------- disturbances
 
+    def drive_pusher(self, start_xy, velocity_xy, yaw: float, steps: int, park_xy=None) -> None:
+        """Program the pusher from the next solver step on: on the table at ``start + v t`` [m, m/s],
+        turned by ``yaw`` about z, for ``steps`` steps; then at ``park_xy`` (default: parked under the floor)."""
+        z = PUSHER_HALF[2] + 0.004
+        park = _PARK if park_xy is None else (park_xy[0], park_xy[1], z)
+        self._motion.assign(np.array([[start_xy[0], start_xy[1], z], [velocity_xy[0], velocity_xy[1], 0.0], park],
+                                     dtype=np.float32))
+        self._rot.assign(np.array([[0.0, 0.0, math.sin(0.5 * yaw), math.cos(0.5 * yaw)]], dtype=np.float32))  # xyzw
+        self._counters.assign(np.array([0, steps], dtype=np.int32))
+
     def push(self, rng: np.random.Generator) -> None:
         """Sweep the pusher across the table through a random point near the centre."""
         cfg = self.config
@@ -326,12 +336,8 @@ class TabletopSim:
         # start just outside the objects' area; stop well before the far edge
         start = through - d * (0.45 * float(half.min()) + 0.1)
         travel = 0.9 * float(half.min()) + 0.1
-        start[2] = PUSHER_HALF[2] + 0.004
         steps = int(travel / cfg.push_speed / self.dt)
-        q = wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), float(ang))
-        self._motion.assign(np.array([start, d * cfg.push_speed, _PARK], dtype=np.float32))
-        self._rot.assign(np.array([[q[0], q[1], q[2], q[3]]], dtype=np.float32))
-        self._counters.assign(np.array([0, steps], dtype=np.int32))
+        self.drive_pusher(start[:2], d[:2] * cfg.push_speed, ang, steps)
         frames = int(math.ceil(steps / cfg.substeps))
         self.step_frames(frames)
         self._counters.assign(np.array([0, 0], dtype=np.int32))  # park it

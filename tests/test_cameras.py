@@ -145,10 +145,13 @@ def test_sample_hemisphere_viewmats_ranges_and_seed():
     c = camera_centers(vm.double()) - torch.tensor(target, dtype=torch.float64)
     r = c.norm(dim=-1)
     el = torch.asin(c[:, 2] / r)
-    # the jittered look-at point shifts the centre by at most the jitter box diagonal
-    slack = 0.04 * math.sqrt(3) + 1e-6
-    assert bool(((r > 0.6 - slack) & (r < 0.9 + slack)).all())
-    assert bool(((el > math.radians(25) - 0.1) & (el < math.radians(70) + 0.1)).all())
+    # the camera centres lie on the hemisphere around the target itself; jitter moves only the
+    # look-at point, so the optical axis passes within the jitter box's diagonal of the target
+    assert bool(((r > 0.6 - 1e-5) & (r < 0.9 + 1e-5)).all())
+    assert bool(((el > math.radians(25) - 1e-5) & (el < math.radians(70) + 1e-5)).all())
+    axis = vm.double()[:, 2, :3]  # camera z (forward) in world coordinates
+    miss = torch.linalg.cross(-c, axis).norm(dim=-1)  # distance from the target to the optical axis
+    assert bool((miss < 0.04 * math.sqrt(3) + 1e-5).all()) and bool((miss > 1e-4).any())
     # stratified azimuths: one camera per 30 degree sector
     az = torch.atan2(c[:, 1], c[:, 0]) % (2 * math.pi)
     gaps = torch.diff(torch.sort(az).values, append=torch.sort(az).values[:1] + 2 * math.pi)

@@ -304,15 +304,20 @@ def test_every_view_sees_the_table_and_planar_depth_is_exact(sim_run):
 
 
 def test_newton_camera_transforms_roundtrip():
-    from splatkit.cameras import viewmat_to_opengl_c2w
+    """Newton camera poses of known look-at cameras: position, OpenGL forward (-z) and up (+y)."""
+    from splatkit.cameras import look_at
     from splatkit.scenes.render import viewmats_to_newton_transforms
 
-    vm = sample_hemisphere_viewmats(5, generator=torch.Generator().manual_seed(0)).double()
-    tf = viewmats_to_newton_transforms(vm.numpy())
-    c2w = viewmat_to_opengl_c2w(vm).numpy()
-    assert np.allclose(tf[:, :3], c2w[:, :3, 3], atol=1e-6)
-    for i in range(5):
-        assert np.allclose(_quat_xyzw_to_matrix(tf[i, 3:]), c2w[i, :3, :3], atol=1e-6)
+    eyes = torch.tensor([[1.0, 0.5, 0.8], [-0.7, 0.2, 0.4], [0.1, -1.2, 1.5], [0.6, 0.6, 0.3]], dtype=torch.float64)
+    target = torch.tensor([0.05, -0.1, 0.02], dtype=torch.float64)
+    tf = viewmats_to_newton_transforms(look_at(eyes, target).numpy())
+    np.testing.assert_allclose(tf[:, :3], eyes.numpy(), atol=1e-9)
+    fwd = (target - eyes) / (target - eyes).norm(dim=1, keepdim=True)
+    for i in range(len(eyes)):
+        rot = _quat_xyzw_to_matrix(tf[i, 3:])
+        np.testing.assert_allclose(rot @ np.array([0.0, 0.0, -1.0]), fwd[i].numpy(), atol=1e-9)
+        up = rot @ np.array([0.0, 1.0, 0.0])
+        assert up[2] > 0 and abs(up @ fwd[i].numpy()) < 1e-9  # image up is world up, square to the view
     with pytest.raises(ValueError, match="viewmats"):
         viewmats_to_newton_transforms(np.eye(4))
 
