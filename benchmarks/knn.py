@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import platform
 import time
 
 import torch
 
+from _timing import wall_times
 from splatkit.geometry import knn
 
 
@@ -47,21 +47,9 @@ def make_cloud(kind: str, n: int, seed: int = 0) -> torch.Tensor:
     raise ValueError(f"kind must be 'uniform' or 'surface', got {kind!r}")
 
 
-def _sync(device: str) -> None:
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-
-
 def best_time(fn, device: str, repeats: int) -> tuple[float, object]:
-    out = fn()  # warm-up
-    _sync(device)
-    best = math.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        _sync(device)
-        best = min(best, time.perf_counter() - t0)
-    return best, out
+    ts, out = wall_times(fn, device, repeats, warmup=1)
+    return min(ts), out
 
 
 def brute_force(points: torch.Tensor, k: int, chunk_bytes: float) -> tuple[torch.Tensor, torch.Tensor]:

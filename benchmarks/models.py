@@ -21,6 +21,7 @@ from pathlib import Path
 
 import torch
 
+from _timing import wall_times
 from splatkit.models import build_model, total_loss
 
 
@@ -49,22 +50,8 @@ def tabletop(n: int, seed: int = 0, device: str = "cpu") -> dict[str, torch.Tens
     return {"coord": torch.cat(parts).to(device), "color": torch.cat(colors).to(device)}
 
 
-def _sync(device: str) -> None:
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-
-
 def _time(fn, device: str, warmup: int, repeats: int) -> list[float]:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        _sync(device)
-        t = time.perf_counter()
-        fn()
-        _sync(device)
-        times.append(time.perf_counter() - t)
-    return times
+    return wall_times(fn, device, repeats, warmup)[0]
 
 
 def bench_config(name: str, n: int, device: str, warmup: int, repeats: int) -> dict:

@@ -13,6 +13,7 @@ import time
 
 import torch
 
+from _timing import sync
 from splatkit import knn
 
 
@@ -28,17 +29,17 @@ def main() -> None:
         pts = torch.rand(n, 3, generator=torch.Generator().manual_seed(0)).to(args.device)
         for _ in range(3):
             knn(pts, args.k)
-        torch.cuda.synchronize() if args.device.startswith("cuda") else None
+        sync(args.device)
         t0 = time.perf_counter()
         for _ in range(10):
             knn(pts, args.k)
-        torch.cuda.synchronize() if args.device.startswith("cuda") else None
+        sync(args.device)
         lines.append(f"n={n} k={args.k}: {(time.perf_counter() - t0) / 10 * 1e3:.2f} ms per call")
         pr = cProfile.Profile()
         pr.enable()
         for _ in range(10):
             knn(pts, args.k)
-        torch.cuda.synchronize() if args.device.startswith("cuda") else None
+        sync(args.device)
         pr.disable()
         s = io.StringIO()
         pstats.Stats(pr, stream=s).sort_stats("tottime").print_stats(18)

@@ -10,7 +10,7 @@ import argparse
 import torch
 from torch.profiler import ProfilerActivity, profile
 
-from rasterize import tabletop_scene
+from rasterize import make_calls, tabletop_scene
 
 
 def main() -> None:
@@ -26,21 +26,7 @@ def main() -> None:
     for d in args.channels:
         scene = tabletop_scene(args.n, args.cameras, args.size, d, "cuda")
         for impl in args.impls.split(","):
-            if impl == "splatkit":
-                from splatkit import rasterization as raster
-            else:
-                from gsplat import rasterization as raster
-            leaves = {k: (v.detach().clone().requires_grad_(True) if k in ("means", "quats", "scales", "opacities", "colors") else v)
-                      for k, v in scene.items()}
-
-            def fwd_bwd():
-                img, alpha, _ = raster(**leaves, render_mode="RGB+ED")
-                (img.sum() + alpha.sum()).backward()
-
-            def fwd():
-                with torch.no_grad():
-                    raster(**scene, render_mode="RGB+ED")
-
+            fwd, fwd_bwd = make_calls(impl, scene)
             for name, fn in (("forward", fwd), ("fwd+bwd", fwd_bwd)):
                 for _ in range(3):
                     fn()

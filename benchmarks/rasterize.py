@@ -21,6 +21,7 @@ import time
 import torch
 
 import splatkit
+from _timing import wall_times
 from splatkit.cameras import look_at
 
 
@@ -54,26 +55,14 @@ def tabletop_scene(n: int, cameras: int, size: int, channels: int, device: str, 
     return d
 
 
-def _sync(device: str) -> None:
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-
-
 def time_call(fn, device: str, repeats: int, warmup: int = 2) -> tuple[float, float]:
     """(median, min) wall seconds over ``repeats`` calls after ``warmup`` calls."""
-    for _ in range(warmup):
-        fn()
-    _sync(device)
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        _sync(device)
-        ts.append(time.perf_counter() - t0)
+    ts, _ = wall_times(fn, device, repeats, warmup)
     return statistics.median(ts), min(ts)
 
 
-def bench_one(impl: str, scene: dict, device: str, repeats: int, backward: bool, channel_chunk: int = 32) -> dict:
+def make_calls(impl: str, scene: dict, channel_chunk: int = 32):
+    """(forward, forward+backward) closures rendering ``scene`` with ``impl`` (splatkit or gsplat), RGB+ED."""
     if impl == "splatkit":
         raster = splatkit.rasterization
     elif impl == "gsplat":
@@ -93,6 +82,11 @@ def bench_one(impl: str, scene: dict, device: str, repeats: int, backward: bool,
         img, alpha, _ = raster(**leaves, **kwargs)
         (img.sum() + alpha.sum()).backward()
 
+    return fwd, fwd_bwd
+
+
+def bench_one(impl: str, scene: dict, device: str, repeats: int, backward: bool, channel_chunk: int = 32) -> dict:
+    fwd, fwd_bwd = make_calls(impl, scene, channel_chunk)
     out = {"impl": impl}
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
