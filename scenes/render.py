@@ -203,16 +203,11 @@ def contact_sheet(rgb: np.ndarray, depth: np.ndarray, segmentation: np.ndarray, 
     Returns:
         [3H, V*W, 3] uint8 in RGB order (flip to BGR for ``cv2.imwrite``).
     """
-    import cv2
+    from splatkit.visualize import depth_colormap
 
     V, H, W = depth.shape
-    valid = depth > 0
-    lo = float(depth[valid].min()) if valid.any() else 0.0
-    hi = float(max_depth) if max_depth is not None else (float(depth[valid].max()) if valid.any() else 1.0)
-    d = np.clip((depth - lo) / max(hi - lo, 1e-6), 0.0, 1.0)
-    dmap = cv2.applyColorMap((255 * (1.0 - d)).astype(np.uint8).reshape(V * H, W), cv2.COLORMAP_TURBO)
-    dmap = dmap.reshape(V, H, W, 3)[..., ::-1].copy()
-    dmap[~valid] = 0
+    dmap = depth_colormap(torch.from_numpy(np.ascontiguousarray(depth).reshape(V * H, W)), hi=max_depth,
+                          near_warm=True).reshape(V, H, W, 3)
     seg = segmentation.astype(np.int64)
     pal = label_palette(int(seg.max()) + 1 if seg.max() >= 0 else 1)
     smap = np.where((seg >= 0)[..., None], pal[np.clip(seg, 0, None)], 0).astype(np.uint8)

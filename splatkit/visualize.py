@@ -11,8 +11,9 @@ import torch
 from torch import Tensor
 
 
-def depth_colormap(depth: Tensor, valid: Tensor | None = None, lo: float | None = None, hi: float | None = None) -> np.ndarray:
-    """[H, W] metres -> [H, W, 3] uint8 RGB (turbo); invalid pixels black."""
+def depth_colormap(depth: Tensor, valid: Tensor | None = None, lo: float | None = None, hi: float | None = None,
+                   near_warm: bool = False) -> np.ndarray:
+    """[H, W] metres -> [H, W, 3] uint8 RGB (turbo, far = warm unless ``near_warm``); invalid pixels black."""
     d = depth.detach().float().cpu()
     v = (d > 0) if valid is None else valid.detach().cpu()
     if v.any():
@@ -21,6 +22,8 @@ def depth_colormap(depth: Tensor, valid: Tensor | None = None, lo: float | None 
     else:
         lo, hi = 0.0, 1.0
     x = ((d - lo) / max(hi - lo, 1e-6)).clamp(0, 1).numpy()
+    if near_warm:
+        x = 1.0 - x
     img = cv2.applyColorMap((x * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1].copy()
     img[~v.numpy()] = 0
     return img

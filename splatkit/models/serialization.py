@@ -14,9 +14,11 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
+from splatkit.geometry import CURVE_ORDERS
+
 from .point import Point
 
-ORDERS = ("z", "z-trans", "hilbert", "hilbert-trans")
+ORDERS = CURVE_ORDERS
 
 
 def invert_permutation(order: Tensor) -> Tensor:
