@@ -30,7 +30,6 @@ CELL_FACTOR = 1.6
 R0_FACTOR = 1.15
 GROWTH = 1.5
 PILOT_QUERIES = 256
-SORT_POINTS = True  # reorder points by grid cell before the final build
 HINT_STRIDE = 32  # self-queries: one hint query per this many points of the sorted copy
 MIN_CHUNK = 8192  # queries per CPU thread chunk below which threading does not pay
 
@@ -383,30 +382,28 @@ def knn_search(
                 r_est = max(float(kth.median().sqrt()), r_floor)
             # reorder the points by grid cell (memory locality of the candidate loads), then
             # build the final grid on the reordered copy
-            if SORT_POINTS:
-                perm = torch.empty(n, dtype=torch.int32, device=dev)
-                p_sorted = torch.empty_like(points)
-                g_sorted = torch.empty(n if grouped else 1, dtype=torch.int32, device=dev)
-                wp.launch(
-                    grid_order,
-                    dim=n,
-                    inputs=[grid.id, wview(points, wp.vec3), wview(pb32 if grouped else dummy_i32), int(grouped)],
-                    outputs=[wview(perm), wview(p_sorted, wp.vec3), wview(g_sorted)],
-                    device=wpdev,
-                )
-                points = p_sorted
-                if grouped:
-                    pb32 = g_sorted
-            cell_new = max(r_est * CELL_FACTOR, r_floor)
-            if SORT_POINTS or not 0.8 < cell_new / cell < 1.25:
-                grid, cell = build(points, pb32, cell_new), cell_new
+            perm = torch.empty(n, dtype=torch.int32, device=dev)
+            p_sorted = torch.empty_like(points)
+            g_sorted = torch.empty(n if grouped else 1, dtype=torch.int32, device=dev)
+            wp.launch(
+                grid_order,
+                dim=n,
+                inputs=[grid.id, wview(points, wp.vec3), wview(pb32 if grouped else dummy_i32), int(grouped)],
+                outputs=[wview(perm), wview(p_sorted, wp.vec3), wview(g_sorted)],
+                device=wpdev,
+            )
+            points = p_sorted
+            if grouped:
+                pb32 = g_sorted
+            cell = max(r_est * CELL_FACTOR, r_floor)
+            grid = build(points, pb32, cell)
         r0 = max(r_est * R0_FACTOR, r_floor)
         if self_query:
             qs, qb, mode = points, (pb32 if grouped else dummy_i32), MODE_GRID_ORDER
         else:
             qs, qb, mode = queries, qb32, MODE_IDENTITY
         hint, stride = None, 0
-        if self_query and SORT_POINTS and nq > PILOT_QUERIES and HINT_STRIDE > 0:
+        if self_query and nq > PILOT_QUERIES:
             # hint pass: exact k-th distance of every HINT_STRIDE-th point of the cell-sorted
             # copy; each query then starts near its own local density, not the global median
             hsel = torch.arange(0, n, HINT_STRIDE, device=dev, dtype=torch.int32)
