@@ -24,13 +24,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--arch", type=int, default=90)
     ap.add_argument("--chunks", type=int, nargs="+", default=[3, 32, 64])
+    ap.add_argument("--min-blocks", type=int, nargs=2, default=[0, 0], metavar=("FWD", "BWD"),
+                    help="CUDA blocks per SM asked of (forward, backward) by launch bounds")
     args = ap.parse_args()
     if shutil.which("cuobjdump") is None:
         raise SystemExit("cuobjdump not found on PATH (CUDA toolkit, or triton/backends/nvidia/bin)")
     print("| kernel | CH | registers | stack (spills) | SASS instructions | SHFL |")
     print("| --- | --- | --- | --- | --- | --- |")
     for ch in args.chunks:
-        for name, kern in zip(("forward", "backward"), K.composite_kernels(ch, True)):
+        for name, kern in zip(("forward", "backward"), K.composite_kernels(ch, True, tuple(args.min_blocks))):
             with tempfile.TemporaryDirectory() as out:
                 wp.compile_aot_module(kern.module, arch=args.arch, module_dir=out)
                 cubin = glob.glob(out + "/*.cubin")[0]

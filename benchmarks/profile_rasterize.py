@@ -1,11 +1,16 @@
 """Kernel-level profile of one rasterization call (torch.profiler, CUDA activity): where the time goes.
+With ``--host``, a cProfile of the Python side instead (where the host time per call goes).
 
     python benchmarks/profile_rasterize.py --impls splatkit,gsplat --channels 3 32 --out prof.txt
+    python benchmarks/profile_rasterize.py --host --channels 3 --out host.txt
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
+import io
+import pstats
 
 import torch
 from torch.profiler import ProfilerActivity, profile
@@ -20,6 +25,7 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=100_000)
     ap.add_argument("--cameras", type=int, default=8)
     ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--host", action="store_true", help="cProfile the host side instead")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     lines = []
@@ -31,11 +37,22 @@ def main() -> None:
                 for _ in range(3):
                     fn()
                 torch.cuda.synchronize()
-                with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+                if args.host:
+                    pr = cProfile.Profile()
+                    pr.enable()
                     for _ in range(5):
                         fn()
                     torch.cuda.synchronize()
-                table = prof.key_averages().table(sort_by="cuda_time_total", row_limit=25, max_name_column_width=60)
+                    pr.disable()
+                    buf = io.StringIO()
+                    pstats.Stats(pr, stream=buf).sort_stats("tottime").print_stats(30)
+                    table = buf.getvalue()
+                else:
+                    with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+                        for _ in range(5):
+                            fn()
+                        torch.cuda.synchronize()
+                    table = prof.key_averages().table(sort_by="cuda_time_total", row_limit=25, max_name_column_width=60)
                 lines.append(f"===== {impl} {name} D={d} (5 calls) =====\n{table}\n")
                 print(lines[-1][:3000], flush=True)
     with open(args.out, "w") as f:

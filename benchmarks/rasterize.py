@@ -132,17 +132,29 @@ def main() -> None:
     ap.add_argument("--no-backward", action="store_true")
     ap.add_argument("--channel-chunk", type=int, default=32, help="rasterization(channel_chunk=...) for every impl")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--min-blocks", nargs="*", default=[], metavar="CH:FWD,BWD",
+                    help="CUDA blocks per SM asked of splatkit's compositing kernels, e.g. 32:3,2")
+    ap.add_argument("--channels", type=int, nargs="*", default=None, help="only these D of the suite")
     ap.add_argument("--out", default=None, help="write results as JSON here")
     args = ap.parse_args()
+    from splatkit import compositing
+
+    for spec in args.min_blocks:
+        ch, fb = spec.split(":")
+        compositing.MIN_BLOCKS[int(ch)] = tuple(int(x) for x in fb.split(","))
     impls = ["splatkit"] + (["gsplat"] if args.gsplat else [])
     if args.impls:
         impls = args.impls.split(",")
     results = []
     for cfg in configs(args.suite):
+        if args.channels and cfg["channels"] not in args.channels:
+            continue
         scene = tabletop_scene(device=args.device, **cfg)
         for impl in impls:
             r = bench_one(impl, scene, args.device, args.repeats, not args.no_backward, args.channel_chunk)
             r.update(cfg, channel_chunk=args.channel_chunk)
+            if impl == "splatkit" and compositing.MIN_BLOCKS:
+                r["min_blocks"] = {str(k): v for k, v in compositing.MIN_BLOCKS.items()}
             results.append(r)
             print(json.dumps(r), flush=True)
     import warp as wp

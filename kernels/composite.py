@@ -197,8 +197,102 @@ def chunk_vector(CH: int):
     return wp.types.vector(length=CH, dtype=wp.float32)
 
 
+# Warp-wide sums by "transposition" (recursive halving): at each butterfly step every lane keeps
+# half of its values and swaps the other half with its partner, so that P values are summed over
+# 32 lanes with P - 1 + log2(32 / P) shuffles (31 for P = 32) instead of 5 P, and lane l ends up
+# holding the total of value l >> (5 - log2 P). The totals then go out as one atomic instruction
+# per warp, which for a colour chunk is a single coalesced write.
+def _halving(P: int, values: list[str]) -> str:
+    """Straight-line CUDA for the halving sums of ``values`` (P expressions, P a power of two
+    <= 32), generated here so that every value stays in a named register."""
+    lines = ["const int lane = threadIdx.x & 31;"]
+    lines += [f"float a{i} = {v};" for i, v in enumerate(values)]
+    L, o = P, 16
+    while o > 0:
+        if L > 1:
+            h = L // 2
+            lines.append(f"{{ const bool up = (lane & {o}) != 0;")
+            for i in range(h):
+                lines.append(
+                    f"  {{ const float s = up ? a{i} : a{i + h}; const float k = up ? a{i + h} : a{i};"
+                    f" a{i} = k + __shfl_xor_sync(0xffffffffu, s, {o}); }}"
+                )
+            lines.append("}")
+            L = h
+        else:
+            lines.append(f"a0 += __shfl_xor_sync(0xffffffffu, a0, {o});")
+        o //= 2
+    shift = 5 - (P.bit_length() - 1)
+    lines.append(f"const int slot = lane >> {shift};")
+    lines.append(f"const bool writer = (lane & {(1 << shift) - 1}) == 0;")
+    return "\n".join(lines)
+
+
 @functools.cache
-def composite_kernels(CH: int, lanes: bool = False):
+def channel_adder(CH: int):
+    """``add_channels(fac, v, dst, base, n)``: dst[base + c] += sum over the warp of fac * v[c],
+    for c < n (n <= CH). Every lane of the warp must call it (on the CPU a warp is one thread)."""
+    vec_t = chunk_vector(CH)
+    P = min(32, 1 << (CH - 1).bit_length())
+    blocks = "\n".join(
+        "{" + _halving(P, [f"fac * v[{b0 + i}]" if b0 + i < CH else "0.0f" for i in range(P)])
+        + f"\nif (writer && {b0} + slot < n) atomicAdd(wp::address(dst, base + {b0} + slot), a0);\n}}"
+        for b0 in range(0, CH, 32)
+    )
+    snippet = f"""
+#if defined(__CUDA_ARCH__)
+{blocks}
+#else
+    for (int c = 0; c < n; ++c) *wp::address(dst, base + c) += fac * v[c];
+#endif
+"""
+
+    @wp.func_native(snippet)
+    def add_channels(fac: float, v: vec_t, dst: wp.array(dtype=float), base: int, n: int): ...
+
+    return add_channels
+
+
+_GEOM = f"""
+#if defined(__CUDA_ARCH__)
+{_halving(8, ["v_xy[0]", "v_xy[1]", "v_conic[0]", "v_conic[1]", "v_conic[2]", "v_op", "v_z", "0.0f"])}
+    float* dst = nullptr;
+    if (slot < 2) dst = reinterpret_cast<float*>(wp::address(v_means2d, g)) + slot;
+    else if (slot < 5) dst = reinterpret_cast<float*>(wp::address(v_conics, g)) + (slot - 2);
+    else if (slot == 5) dst = wp::address(v_opacities, g);
+    else if (slot == 6 && with_z) dst = wp::address(v_depths, g);
+    if (writer && dst) atomicAdd(dst, a0);
+#else
+    auto* m = wp::address(v_means2d, g);
+    *m = wp::add(*m, v_xy);
+    auto* q = wp::address(v_conics, g);
+    *q = wp::add(*q, v_conic);
+    *wp::address(v_opacities, g) += v_op;
+    if (with_z) *wp::address(v_depths, g) += v_z;
+#endif
+"""
+
+
+@wp.func_native(_GEOM)
+def add_geometry(
+    g: int,
+    v_xy: wp.vec2,
+    v_conic: wp.vec3,
+    v_op: float,
+    v_z: float,
+    with_z: int,
+    v_means2d: wp.array(dtype=wp.vec2),
+    v_conics: wp.array(dtype=wp.vec3),
+    v_opacities: wp.array(dtype=float),
+    v_depths: wp.array(dtype=float),
+):
+    """Adds the warp's sums of one Gaussian's 2D-mean, conic, opacity and (with_z) depth
+    gradients to entry g; every lane of the warp must call it."""
+    ...
+
+
+@functools.cache
+def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] = (0, 0)):
     """Forward and backward compositing kernels for a channel chunk of width ``CH``.
 
     With ``lanes`` (used on CUDA) the 32 lanes of a warp load the next 32 intersections of their
@@ -207,8 +301,12 @@ def composite_kernels(CH: int, lanes: bool = False):
     thread: the variant is still correct (tests run it) but slower, so the CPU uses the plain loop.
     """
     vec_t = chunk_vector(CH)
+    add_channels = channel_adder(CH)
+    # (forward, backward) CUDA blocks of 256 threads that must fit on one SM (0: the compiler's
+    # choice); a bound caps the registers per thread.
+    bounds = [(256, b) if b else None for b in min_blocks]
 
-    @wp.kernel(module="unique", enable_backward=False, module_options={"fast_math": lanes})
+    @wp.kernel(module="unique", enable_backward=False, launch_bounds=bounds[0], module_options={"fast_math": lanes})
     def composite_fwd(
         means2d: wp.array(dtype=wp.vec2),  # [G] projected means, flat over images
         conics: wp.array(dtype=wp.vec3),  # [G]
@@ -267,39 +365,46 @@ def composite_kernels(CH: int, lanes: bool = False):
         xyl = wp.vec2()
         cnl = wp.vec3()
         opl = float(0.0)
-        for k in range(start, end):
+        # Batches of W entries: on CUDA the lanes load one each and hand them round by shuffles;
+        # on the CPU (and in the plain variant) W is 1.
+        W = int(1)
+        if wp.static(lanes):
+            W = warp_width()
+        for b in range(start, end, W):
+            nb = int(1)
             if wp.static(lanes):
-                s = (k - start) % warp_width()
-                if s == 0:  # uniform across the warp: stop when all lanes are done, else refill
-                    if warp_all(done) == 1:
-                        break
-                    if k + lane < end:
-                        gl, xyl, cnl, opl = load_entry(k + lane, flatten_ids, means2d, conics, opacities)
-                g, xy, co, op = shfl_entry(gl, xyl, cnl, opl, s)
-                if done == 1:
-                    continue
-            else:
-                g, xy, co, op = load_entry(k, flatten_ids, means2d, conics, opacities)
-            sigma = gauss_exponent(xy, co, px, py)
-            if sigma > SIGMA_CUTOFF:
-                continue
-            alpha = wp.min(MAX_ALPHA, op * wp.exp(-sigma))
-            if sigma < 0.0 or alpha < ALPHA_THRESHOLD:
-                continue
-            next_T = T * (1.0 - alpha)
-            if next_T <= T_EPS:
+                if warp_all(done) == 1:  # uniform across the warp
+                    break
+                if b + lane < end:
+                    gl, xyl, cnl, opl = load_entry(b + lane, flatten_ids, means2d, conics, opacities)
+                nb = wp.min(W, end - b)
+            elif done == 1:
+                break
+            for s in range(nb):
+                k = b + s
                 if wp.static(lanes):
+                    g, xy, co, op = shfl_entry(gl, xyl, cnl, opl, s)
+                    if done == 1:
+                        continue
+                else:
+                    g, xy, co, op = load_entry(k, flatten_ids, means2d, conics, opacities)
+                sigma = gauss_exponent(xy, co, px, py)
+                if sigma > SIGMA_CUTOFF:
+                    continue
+                alpha = wp.min(MAX_ALPHA, op * wp.exp(-sigma))
+                if sigma < 0.0 or alpha < ALPHA_THRESHOLD:
+                    continue
+                next_T = T * (1.0 - alpha)
+                if next_T <= T_EPS:
                     done = 1
                     continue
-                else:
-                    break
-            vis = alpha * T
-            if n_feat > 0:
-                acc = acc + vis * colors[color_row(g, color_mode, n_mod, color_rows), chunk]
-            if depth_mode > 0:
-                depth_acc = depth_acc + vis * depths[g]
-            last = k
-            T = next_T
+                vis = alpha * T
+                if n_feat > 0:
+                    acc = acc + vis * colors[color_row(g, color_mode, n_mod, color_rows), chunk]
+                if depth_mode > 0:
+                    depth_acc = depth_acc + vis * depths[g]
+                last = k
+                T = next_T
 
         if wp.static(lanes):
             if not inside:
@@ -321,7 +426,7 @@ def composite_kernels(CH: int, lanes: bool = False):
             elif depth_mode == 2:
                 render[pix * out_stride + n_feat] = depth_acc / wp.max(a, ED_EPS)
 
-    @wp.kernel(module="unique", enable_backward=False, module_options={"fast_math": lanes})
+    @wp.kernel(module="unique", enable_backward=False, launch_bounds=bounds[1], module_options={"fast_math": lanes})
     def composite_bwd(
         means2d: wp.array(dtype=wp.vec2),
         conics: wp.array(dtype=wp.vec3),
@@ -420,80 +525,74 @@ def composite_kernels(CH: int, lanes: bool = False):
         xyl = wp.vec2()
         cnl = wp.vec3()
         opl = float(0.0)
-        for kk in range(warp_last - start + 1):
-            k = warp_last - kk
+        # Batches of W entries, from the warp's last contributor down (see the forward).
+        W = int(1)
+        if wp.static(lanes):
+            W = warp_width()
+        for bb in range(0, warp_last - start + 1, W):
+            b = warp_last - bb
+            nb = int(1)
             if wp.static(lanes):
-                s = kk % warp_width()
-                if s == 0:  # uniform: the lanes load the next warp_width() intersections, one each
-                    if k - lane >= start:
-                        gl, xyl, cnl, opl = load_entry(k - lane, flatten_ids, means2d, conics, opacities)
-                g, xy, co, opac = shfl_entry(gl, xyl, cnl, opl, s)
-            else:
-                g, xy, co, opac = load_entry(k, flatten_ids, means2d, conics, opacities)
-            dx = xy[0] - px
-            dy = xy[1] - py
-            sigma = gauss_exponent(xy, co, px, py)
-            valid = int(0)
-            vis = float(0.0)
-            alpha = float(0.0)
-            if inside and k <= last and sigma >= 0.0 and sigma <= SIGMA_CUTOFF:
-                vis = wp.exp(-sigma)
-                alpha = wp.min(MAX_ALPHA, opac * vis)
-                if alpha >= ALPHA_THRESHOLD:
-                    valid = 1
-            if warp_any(valid) == 0:
-                continue
-            row = color_row(g, color_mode, n_mod, color_rows)
-            cbase = (row * n_chunks + chunk) * CH
-            fac = float(0.0)  # this lane's weight of the Gaussian's colour (0 where not valid)
-            v_xy = wp.vec2()
-            v_conic = wp.vec3()
-            v_op = float(0.0)
-            v_z = float(0.0)
-            if valid == 1:
-                ra = 1.0 / (1.0 - alpha)
-                T = T * ra
-                fac = alpha * T
-                v_alpha = float(0.0)
+                if b - lane >= start:
+                    gl, xyl, cnl, opl = load_entry(b - lane, flatten_ids, means2d, conics, opacities)
+                nb = wp.min(W, b - start + 1)
+            for s in range(nb):
+                k = b - s
+                if wp.static(lanes):
+                    g, xy, co, opac = shfl_entry(gl, xyl, cnl, opl, s)
+                else:
+                    g, xy, co, opac = load_entry(k, flatten_ids, means2d, conics, opacities)
+                dx = xy[0] - px
+                dy = xy[1] - py
+                sigma = gauss_exponent(xy, co, px, py)
+                valid = int(0)
+                vis = float(0.0)
+                alpha = float(0.0)
+                if inside and k <= last and sigma >= 0.0 and sigma <= SIGMA_CUTOFF:
+                    vis = wp.exp(-sigma)
+                    alpha = wp.min(MAX_ALPHA, opac * vis)
+                    if alpha >= ALPHA_THRESHOLD:
+                        valid = 1
+                if warp_any(valid) == 0:
+                    continue
+                row = color_row(g, color_mode, n_mod, color_rows)
+                cbase = (row * n_chunks + chunk) * CH
+                fac = float(0.0)  # this lane's weight of the Gaussian's colour (0 where not valid)
+                v_xy = wp.vec2()
+                v_conic = wp.vec3()
+                v_op = float(0.0)
+                v_z = float(0.0)
+                if valid == 1:
+                    ra = 1.0 / (1.0 - alpha)
+                    T = T * ra
+                    fac = alpha * T
+                    v_alpha = float(0.0)
+                    if n_feat > 0:
+                        # Channel by channel: no CH-wide temporaries, which made the CH = 32 and 64
+                        # variants spill registers on CUDA.
+                        for c in range(CH):
+                            cc = colors[cbase + c]
+                            v_alpha = v_alpha + (cc * T - buf[c] * ra) * v_c[c]
+                            buf[c] = buf[c] + fac * cc
+                    v_alpha = v_alpha + T_final * ra * (v_a - bg_dot)
+                    if depth_mode > 0 and chunk == 0:
+                        z = depths[g]
+                        v_z = fac * v_d
+                        v_alpha = v_alpha + (z * T - dbuf * ra) * v_d
+                        dbuf = dbuf + fac * z
+                    if opac * vis <= MAX_ALPHA:
+                        v_sigma = -opac * vis * v_alpha
+                        v_xy = wp.vec2(v_sigma * (co[0] * dx + co[1] * dy), v_sigma * (co[1] * dx + co[2] * dy))
+                        v_conic = wp.vec3(0.5 * v_sigma * dx * dx, v_sigma * dx * dy, 0.5 * v_sigma * dy * dy)
+                        v_op = vis * v_alpha
+                # Sum over the warp's lanes (all of them reach this point) and add to the Gaussian.
                 if n_feat > 0:
-                    # Channel by channel: no CH-wide temporaries, which made the CH = 32 and 64
-                    # variants spill registers on CUDA.
-                    for c in range(CH):
-                        cc = colors[cbase + c]
-                        v_alpha = v_alpha + (cc * T - buf[c] * ra) * v_c[c]
-                        buf[c] = buf[c] + fac * cc
-                v_alpha = v_alpha + T_final * ra * (v_a - bg_dot)
-                if depth_mode > 0 and chunk == 0:
-                    z = depths[g]
-                    v_z = fac * v_d
-                    v_alpha = v_alpha + (z * T - dbuf * ra) * v_d
-                    dbuf = dbuf + fac * z
-                if opac * vis <= MAX_ALPHA:
-                    v_sigma = -opac * vis * v_alpha
-                    v_xy = wp.vec2(v_sigma * (co[0] * dx + co[1] * dy), v_sigma * (co[1] * dx + co[2] * dy))
-                    v_conic = wp.vec3(0.5 * v_sigma * dx * dx, v_sigma * dx * dy, 0.5 * v_sigma * dy * dy)
-                    v_op = vis * v_alpha
-            # Sum over the warp's lanes (all of them reach this point), then one lane writes.
-            if n_feat > 0:
-                for c in range(CH):
-                    vc = warp_sum(fac * v_c[c])
+                    add_channels(fac, v_c, v_colors, cbase, wp.min(CH, n_feat - chunk * CH))
+                if want_abs == 1:  # uniform across the warp: only when absgrad is asked for
+                    v_abs = wp.vec2(warp_sum(wp.abs(v_xy[0])), warp_sum(wp.abs(v_xy[1])))
                     if lane == 0:
-                        wp.atomic_add(v_colors, cbase + c, vc)
-            v_abs = wp.vec2()
-            if want_abs == 1:  # uniform across the warp: only when absgrad is asked for
-                v_abs = wp.vec2(warp_sum(wp.abs(v_xy[0])), warp_sum(wp.abs(v_xy[1])))
-            v_xy = wp.vec2(warp_sum(v_xy[0]), warp_sum(v_xy[1]))
-            v_conic = wp.vec3(warp_sum(v_conic[0]), warp_sum(v_conic[1]), warp_sum(v_conic[2]))
-            v_op = warp_sum(v_op)
-            if depth_mode > 0:
-                v_z = warp_sum(v_z)
-            if lane == 0:
-                wp.atomic_add(v_means2d, g, v_xy)
-                wp.atomic_add(v_conics, g, v_conic)
-                wp.atomic_add(v_opacities, g, v_op)
-                if depth_mode > 0 and chunk == 0:
-                    wp.atomic_add(v_depths, g, v_z)
-                if want_abs == 1:
-                    wp.atomic_add(v_means2d_abs, g, v_abs)
+                        wp.atomic_add(v_means2d_abs, g, v_abs)
+                add_geometry(g, v_xy, v_conic, v_op, v_z, int(depth_mode > 0 and chunk == 0),
+                             v_means2d, v_conics, v_opacities, v_depths)
 
     return composite_fwd, composite_bwd

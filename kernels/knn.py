@@ -275,7 +275,8 @@ def cloud_stats(
     hi = torch.full((nb, 3), -math.inf, device=dev).scatter_reduce(
         0, idx3, torch.where(fin, points, -math.inf), "amax"
     )
-    counts = torch.bincount(b, minlength=nb).to(torch.int32)
+    # (index_add, not bincount: bincount reads its input's maximum back to the host)
+    counts = torch.zeros(nb, dtype=torch.int32, device=dev).index_add_(0, b, torch.ones_like(b, dtype=torch.int32))
     max_abs = torch.where(fin, points.abs(), 0.0).amax() if n else torch.zeros((), device=dev)
     flags = torch.stack([max_abs, (~finite).sum().float()])
     return lo, hi, counts, flags
@@ -315,26 +316,32 @@ def knn_search(
         lo, hi, counts, flags = cloud_stats(points, pb32, nb)
         qflags = flags if self_query else cloud_stats(queries, None, 1)[3]
     # the one host read of the setup: [B, 3] boxes, [B] counts, flags (B is small)
-    stats = torch.cat([lo.flatten(), hi.flatten(), counts.float(), flags, qflags]).cpu()
-    lo_h, hi_h = stats[: 3 * nb].view(nb, 3), stats[3 * nb : 6 * nb].view(nb, 3)
+    # (read as a Python list: on a CUDA host, torch's CPU ops on these tiny tensors cost more
+    # than the whole search)
+    stats = torch.cat([lo.flatten(), hi.flatten(), counts.float(), flags, qflags]).tolist()
+    lo_h = [stats[3 * b : 3 * b + 3] for b in range(nb)]
+    hi_h = [stats[3 * (nb + b) : 3 * (nb + b) + 3] for b in range(nb)]
     counts_h = stats[6 * nb : 7 * nb]
-    max_abs, bad_p, bad_q = float(stats[7 * nb]), float(stats[7 * nb + 1]), float(stats[7 * nb + 3])
+    max_abs, bad_p, bad_q = stats[7 * nb], stats[7 * nb + 1], stats[7 * nb + 3]
     if bad_p:
         raise ValueError("points must be finite")
     if bad_q:
         raise ValueError("queries must be finite")
-    empty = counts_h == 0
-    # empty clouds get lo > hi, which the kernel treats as "nothing to find"
-    lo_h[empty], hi_h[empty] = 1.0, -1.0
-    ext = (hi_h - lo_h).clamp_min(0.0)
-    # volume-based spacing guess per cloud; flat/linear clouds get their thin axes padded
-    ext_max = ext.max(1).values
-    vol = ext.clamp_min((ext_max * 1e-3)[:, None]).prod(1)
-    r_vol = (k * vol / (counts_h.clamp_min(1) * (4.0 / 3.0 * math.pi))).pow(1.0 / 3.0)
-    rv = float(r_vol[~empty].max())
-    g_lo = lo_h[~empty].min(0).values.tolist()
-    g_hi = hi_h[~empty].max(0).values.tolist()
-    lo, hi = lo_h.to(dev), hi_h.to(dev)
+    full = [b for b in range(nb) if counts_h[b] > 0]
+    rv = 0.0
+    for b in full:
+        # volume-based spacing guess per cloud; flat/linear clouds get their thin axes padded
+        ext = [max(h - l, 0.0) for l, h in zip(lo_h[b], hi_h[b])]
+        vol = math.prod(max(e, max(ext) * 1e-3) for e in ext)
+        rv = max(rv, (k * vol / (counts_h[b] * (4.0 / 3.0 * math.pi))) ** (1.0 / 3.0))
+    g_lo = [min(lo_h[b][c] for b in full) for c in range(3)]
+    g_hi = [max(hi_h[b][c] for b in full) for c in range(3)]
+    if len(full) < nb:  # empty clouds get lo > hi, which the kernel treats as "nothing to find"
+        for b in range(nb):
+            if counts_h[b] == 0:
+                lo_h[b], hi_h[b] = [1.0] * 3, [-1.0] * 3
+        lo = torch.tensor(lo_h, dtype=torch.float32).to(dev)
+        hi = torch.tensor(hi_h, dtype=torch.float32).to(dev)
     extent = [b - a for a, b in zip(g_lo, g_hi)]
     scale = max(max(extent), 1e-6 * max_abs, 1e-30)
     r_floor = scale * 1e-6
@@ -377,9 +384,9 @@ def knn_search(
             launch(grid, points, perm, qsrc, qbsrc if grouped else dummy_i32, PILOT_QUERIES,
                    max(cell * 0.25, r_floor), MODE_SELECTED, 0, sel, pd, pi)
             kth = pd[:, -1]
-            kth = kth[torch.isfinite(kth)]
-            if kth.numel():
-                r_est = max(float(kth.median().sqrt()), r_floor)
+            med = float(torch.where(torch.isfinite(kth), kth, math.nan).nanmedian())  # one host read
+            if math.isfinite(med):
+                r_est = max(math.sqrt(med), r_floor)
             # reorder the points by grid cell (memory locality of the candidate loads), then
             # build the final grid on the reordered copy
             perm = torch.empty(n, dtype=torch.int32, device=dev)

@@ -17,6 +17,9 @@ DEPTH_MODES = {None: 0, "D": 1, "ED": 2}
 # Lane-batched compositing loops (see kernels/composite.py): on CUDA by default; tests set this
 # to run that variant on the CPU too.
 FORCE_LANES: Optional[bool] = None
+# CUDA blocks of 16x16 threads per SM asked of the (forward, backward) kernels of a chunk width
+# (launch bounds, which cap the registers); widths not listed leave it to the compiler.
+MIN_BLOCKS: dict[int, tuple[int, int]] = {}
 
 
 def _chunking(n_feat: int, max_chunk: int) -> tuple[int, int]:
@@ -47,7 +50,9 @@ class _Layout:
         self.n_feat = colors.shape[-1] if colors is not None else 0
         self.ch, self.n_chunks = _chunking(self.n_feat, max_chunk)
         self.out_stride = self.n_feat + (1 if depth_mode else 0)
-        self.fwd, self.bwd = K.composite_kernels(self.ch, dev.is_cuda if FORCE_LANES is None else FORCE_LANES)
+        lanes = dev.is_cuda if FORCE_LANES is None else FORCE_LANES
+        blocks = MIN_BLOCKS.get(self.ch, (0, 0)) if dev.is_cuda and tile_size == 16 else (0, 0)
+        self.fwd, self.bwd = K.composite_kernels(self.ch, lanes, blocks)
         self.dev = dev
         self.rows = colors.shape[0] if colors is not None else 0
         # Colours and backgrounds as zero-padded [rows, n_chunks * ch] tables. The forward loads a
