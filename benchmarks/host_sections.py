@@ -1,0 +1,75 @@
+"""Host time per section of one ``splatkit.rasterization`` forward (no extra synchronisation).
+
+Wraps the functions ``splatkit.rendering`` calls with wall-clock timers and reports the mean
+host time of each over repeated calls; "sync" is the one host read (it includes the wait for
+queued GPU work), "other" is the Python between the sections.
+
+    python benchmarks/host_sections.py --device cuda --channels 3 32
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import time
+
+import torch
+
+import splatkit.rendering as R
+from _timing import sync
+from rasterize import make_calls, tabletop_scene
+
+SECTIONS = ("_validate", "_projection_op", "count_tiles", "pack_visible", "gather_packed", "fill_and_sort",
+            "isect_offset_encode", "composite")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--device", default="cuda")
+    ap.add_argument("--channels", type=int, nargs="+", default=[3, 32])
+    ap.add_argument("--n", type=int, default=100_000)
+    ap.add_argument("--cameras", type=int, default=8)
+    ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--repeats", type=int, default=20)
+    args = ap.parse_args()
+    acc: dict[str, float] = collections.defaultdict(float)
+
+    def timed(name, fn):
+        def wrapper(*a, **k):
+            t0 = time.perf_counter()
+            out = fn(*a, **k)
+            acc[name] += time.perf_counter() - t0
+            return out
+        return wrapper
+
+    for name in SECTIONS:
+        setattr(R, name, timed(name, getattr(R, name)))
+    tolist = torch.Tensor.tolist
+    torch.Tensor.tolist = timed("sync", tolist)
+    try:
+        for d in args.channels:
+            scene = tabletop_scene(args.n, args.cameras, args.size, d, args.device)
+            fwd, _ = make_calls("splatkit", scene)
+            for _ in range(3):
+                fwd()
+            sync(args.device)
+            acc.clear()
+            total = 0.0
+            for _ in range(args.repeats):
+                sync(args.device)
+                t0 = time.perf_counter()
+                fwd()
+                t1 = time.perf_counter()  # host done: everything is queued
+                sync(args.device)
+                acc["host total"] += t1 - t0
+                total += time.perf_counter() - t0
+            acc["other"] = acc["host total"] - sum(v for k, v in acc.items() if k not in ("host total", "other"))
+            print(f"D={d}: wall {total / args.repeats * 1e3:.3f} ms per call; host time per section (ms):")
+            for k, v in sorted(acc.items(), key=lambda kv: -kv[1]):
+                print(f"  {k:22s} {v / args.repeats * 1e3:8.3f}")
+    finally:
+        torch.Tensor.tolist = tolist
+
+
+if __name__ == "__main__":
+    main()
