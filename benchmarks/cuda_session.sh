@@ -32,7 +32,7 @@ wait_gsplat() { while pgrep -f "gsplat.cuda._backend" > /dev/null; do sleep 5; d
 for job in "$@"; do
   case "$job" in
     # From /tmp/pkg: in the repo root, python -m pytest would import the source splatkit/ (no kernels/).
-    tests) rm -rf /tmp/pkg/tests && cp -r tests /tmp/pkg/tests && (cd /tmp/pkg && timeout ${JOB_TIMEOUT:-240} python -m pytest -q -p no:cacheprovider --maxfail=20 -k cuda tests/test_rasterize_forward.py tests/test_rasterize_backward.py tests/test_knn.py tests/test_geometry.py) > "$OUT/tests.txt" 2>&1; tail -40 "$OUT/tests.txt" ;;
+    tests) rm -rf /tmp/pkg/tests && cp -r tests /tmp/pkg/tests && (cd /tmp/pkg && timeout ${JOB_TIMEOUT:-240} python -m pytest -q -p no:cacheprovider --maxfail=20 -k cuda tests/test_rasterize_forward.py tests/test_rasterize_backward.py tests/test_knn.py tests/test_geometry.py tests/test_warp_glue.py) > "$OUT/tests.txt" 2>&1; tail -40 "$OUT/tests.txt" ;;
     profile) wait_gsplat; timeout ${JOB_TIMEOUT:-240} python benchmarks/profile_rasterize.py --impls ${PROFILE_IMPLS:-splatkit,gsplat} --channels 3 32 128 --out "$OUT/profile.txt" > "$OUT/$job.log" 2>&1; tail -5 "$OUT/$job.log" ;;
     workload) wait_gsplat; timeout ${JOB_TIMEOUT:-240} python benchmarks/rasterize.py --device cuda --suite workload --gsplat --repeats 10 --out "$OUT/workload.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
     splatkit) timeout ${JOB_TIMEOUT:-240} python benchmarks/rasterize.py --device cuda --suite workload --impls splatkit --repeats 10 --out "$OUT/workload_splatkit.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;

@@ -22,7 +22,7 @@ import math
 import torch
 import warp as wp
 
-from splatkit._warp import cpu_threads, launch_scope, run_pieces, warray, wview
+from splatkit._warp import cpu_threads, launch, launch_scope, run_pieces, warray, wview
 
 # Tuning (measured with benchmarks/knn.py on the CPU): cell width and first radius relative to
 # the median k-th neighbour distance of a pilot sample, and the least growth of a retry.
@@ -257,7 +257,7 @@ def cloud_stats(
         counts = torch.zeros(nb, dtype=torch.int32, device=dev)
         flags = torch.zeros(2, device=dev)
         b = batch if batch is not None else torch.zeros(1, dtype=torch.int32, device=dev)
-        wp.launch(
+        launch(
             cloud_stats_kernel,
             dim=n,
             inputs=[wview(points, wp.vec3), wview(b), int(batch is not None)],
@@ -359,8 +359,8 @@ def knn_search(
         grids.append(grid)
         return grid
 
-    def launch(grid, pts, perm, qs, qb, dim, r0, mode, t_start, qsel, od, oi, hint=None, stride=0):
-        wp.launch(
+    def search(grid, pts, perm, qs, qb, dim, r0, mode, t_start, qsel, od, oi, hint=None, stride=0):
+        launch(
             kernel,
             dim=dim,
             inputs=[grid.id, wview(pts, wp.vec3), wview(perm), wview(qs, wp.vec3), wview(qb),
@@ -381,7 +381,7 @@ def knn_search(
             pd = torch.empty(PILOT_QUERIES, k, dtype=torch.float32, device=dev)
             pi = torch.empty(PILOT_QUERIES, k, dtype=torch.int64, device=dev)
             qsrc, qbsrc = (points, pb32) if self_query else (queries, qb32)
-            launch(grid, points, perm, qsrc, qbsrc if grouped else dummy_i32, PILOT_QUERIES,
+            search(grid, points, perm, qsrc, qbsrc if grouped else dummy_i32, PILOT_QUERIES,
                    max(cell * 0.25, r_floor), MODE_SELECTED, 0, sel, pd, pi)
             kth = pd[:, -1]
             med = float(torch.where(torch.isfinite(kth), kth, math.nan).nanmedian())  # one host read
@@ -392,7 +392,7 @@ def knn_search(
             perm = torch.empty(n, dtype=torch.int32, device=dev)
             p_sorted = torch.empty_like(points)
             g_sorted = torch.empty(n if grouped else 1, dtype=torch.int32, device=dev)
-            wp.launch(
+            launch(
                 grid_order,
                 dim=n,
                 inputs=[grid.id, wview(points, wp.vec3), wview(pb32 if grouped else dummy_i32), int(grouped)],
@@ -416,7 +416,7 @@ def knn_search(
             hsel = torch.arange(0, n, HINT_STRIDE, device=dev, dtype=torch.int32)
             hd = torch.empty(hsel.numel(), k, dtype=torch.float32, device=dev)
             hi_ = torch.empty(hsel.numel(), k, dtype=torch.int64, device=dev)
-            launch(grid, points, perm, qs, qb, hsel.numel(), r0, MODE_SELECTED, 0, hsel, hd, hi_)
+            search(grid, points, perm, qs, qb, hsel.numel(), r0, MODE_SELECTED, 0, hsel, hd, hi_)
             hint, stride = hd[:, -1].sqrt().contiguous(), HINT_STRIDE
         threads = min(cpu_threads(), 8) if dev.type == "cpu" else 1
         args = (grid, points, perm, qs, qb)
@@ -426,8 +426,8 @@ def knn_search(
             wp.load_module(kernel.module, device=wpdev)
             nchunks = min(4 * threads, max(1, nq // MIN_CHUNK))
             bounds = [nq * c // nchunks for c in range(nchunks + 1)]
-            run_pieces(lambda p, b0, n: launch(*args, n, r0, mode, b0, dummy_i32, out_d, out_i, hint, stride),
+            run_pieces(lambda p, b0, n: search(*args, n, r0, mode, b0, dummy_i32, out_d, out_i, hint, stride),
                        [(b0, b1 - b0) for b0, b1 in zip(bounds[:-1], bounds[1:])])
         else:
-            launch(*args, nq, r0, mode, 0, dummy_i32, out_d, out_i, hint, stride)
+            search(*args, nq, r0, mode, 0, dummy_i32, out_d, out_i, hint, stride)
     return out_d, out_i

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import functools
 import math
 import os
 from concurrent.futures import ThreadPoolExecutor
@@ -12,7 +14,7 @@ import torch
 import warp as wp
 
 try:  # wp.launch takes this ctypes descriptor verbatim; it is not public API, hence the fallback
-    from warp._src.types import array_t
+    from warp._src.types import array_t, is_array, launch_bounds_t
 except ImportError:  # pragma: no cover - other Warp layouts
     array_t = None
 
@@ -62,6 +64,13 @@ if array_t is not None:
 
         owner: Any = None
 
+        def __init__(self, data: int, shape: tuple, strides: tuple) -> None:  # lean: no grad, no flags
+            self.data = data
+            self.ndim = len(shape)
+            for i, (n, st) in enumerate(zip(shape, strides)):
+                self.shape[i] = n
+                self.strides[i] = st
+
 
 _TORCH_ITEMSIZE = {torch.float32: 4, torch.int32: 4, torch.int64: 8, torch.float64: 8}
 
@@ -74,37 +83,120 @@ def wview(t: torch.Tensor, dtype: Any = None, flat: bool = True) -> Any:
     takes as it is: building a full ``wp.array`` per argument cost more host time than most
     launches (see :func:`warray` where a ``wp.array`` is needed).
     """
-    t = t.detach()
     if not t.is_contiguous():
         t = t.contiguous()
-    inner = tuple(getattr(dtype, "_shape_", ())) if dtype is not None else ()
+    inner = _inner_shape(dtype)
     if array_t is None:
+        t = t.detach()
         return wp.from_torch(t.reshape((-1,) + inner) if flat else t, dtype=dtype, requires_grad=False)
     item = _TORCH_ITEMSIZE.get(t.dtype)
     if item is None:
         raise TypeError(f"wview: unsupported dtype {t.dtype}")
+    shape = t.shape
     if inner:
-        if tuple(t.shape[t.dim() - len(inner):]) != inner:
-            raise ValueError(f"wview: trailing shape {tuple(t.shape)} does not hold {dtype}")
-        outer = t.shape[: t.dim() - len(inner)]
+        if tuple(shape[len(shape) - len(inner):]) != inner:
+            raise ValueError(f"wview: trailing shape {tuple(shape)} does not hold {dtype}")
+        outer = shape[: len(shape) - len(inner)]
     else:
-        outer = t.shape
-    if flat:
-        outer = (math.prod(outer),)
+        outer = shape
     elem = item * math.prod(inner)
-    strides, acc = [], elem
-    for n in reversed(outer):
-        strides.append(acc)
-        acc *= n
-    d = _ArrayArg(data=t.data_ptr(), grad=0, ndim=len(outer), shape=tuple(outer), strides=tuple(reversed(strides)))
-    d.owner = t
+    if flat:  # the common case: one dimension
+        d = _ArrayArg(t.data_ptr(), (math.prod(outer),), (elem,))
+    else:
+        strides, acc = [], elem
+        for n in reversed(outer):
+            strides.append(acc)
+            acc *= n
+        d = _ArrayArg(t.data_ptr(), tuple(outer), tuple(reversed(strides)))
+    d.owner = t  # the storage stays alive while the descriptor does (no autograd link is kept)
     return d
+
+
+@functools.cache
+def _inner_shape(dtype: Any) -> tuple:
+    return tuple(getattr(dtype, "_shape_", ())) if dtype is not None else ()
 
 
 def warray(t: torch.Tensor, dtype: Any = None) -> wp.array:
     """A flat ``wp.array`` view of a contiguous tensor, for Warp APIs that need one (radix sort)."""
     inner = tuple(getattr(dtype, "_shape_", ())) if dtype is not None else ()
     return wp.from_torch(t.detach().reshape((-1,) + inner), dtype=dtype, requires_grad=False)
+
+
+class _CudaLauncher:
+    """The forward launch of one kernel on one CUDA device, without ``wp.launch``'s per-argument
+    dispatch (which cost ~100 us of host time per launch with ~30 arguments on the H100 host).
+
+    Arguments are packed by type once: array descriptors pass as they are, ``wp.array`` through
+    its descriptor, scalars through their ctypes type. Built only for plain 1-D kernels; anything
+    else (and graph capture) goes through ``wp.launch``.
+    """
+
+    def __init__(self, kernel: wp.Kernel, device: wp.context.Device, block_dim: int) -> None:
+        from warp._src import context as wpc
+
+        self.runtime = wpc.runtime
+        self.kernel, self.device, self.block_dim = kernel, device, block_dim
+        self.packers = []
+        for arg in kernel.adj.args:
+            if is_array(arg.type):
+                self.packers.append(_pack_array)
+            elif isinstance(arg.type, type) and issubclass(arg.type, ctypes.Array | ctypes.Structure):
+                raise TypeError("composite value argument")  # not used by splatkit's kernels
+            else:
+                self.packers.append(arg.type._type_)
+        self.exec = kernel.module.load(device, block_dim)
+        self.hooks = self.exec.get_kernel_hooks(kernel)
+        det = getattr(self.hooks, "det_launch_meta", None)
+        if self.hooks.forward is None or (det is not None and det.needs_deterministic):
+            raise TypeError("no plain forward hook")
+
+    def __call__(self, dim: int, args: list) -> None:
+        if len(self.runtime.captures) > 0:  # a CUDA graph capture retains modules through wp.launch
+            wp.launch(self.kernel, dim=dim, inputs=args, device=self.device, block_dim=self.block_dim)
+            return
+        params = [launch_bounds_t((dim,))]
+        params += [pack(a) for pack, a in zip(self.packers, args)]
+        ptrs = (ctypes.c_void_p * len(params))(*[ctypes.addressof(p) for p in params])
+        h = self.hooks
+        if self.runtime.core.wp_cuda_launch_kernel(
+            self.device.context, h.forward, dim, 0, self.block_dim, int(self.kernel.grid_stride), h.cluster_dim,
+            h.forward_smem_bytes, ptrs, self.device.stream.cuda_stream, None,
+        ):
+            raise RuntimeError(f"CUDA launch of {self.kernel.key} failed")
+
+
+def _pack_array(a: Any) -> Any:
+    if isinstance(a, array_t):
+        return a
+    return array_t() if a is None else a.__ctype__()
+
+
+_LAUNCHERS: dict[tuple, Any] = {}
+
+
+def launch(
+    kernel: wp.Kernel, dim: int, inputs: list = (), outputs: list = (), device: Any = None, block_dim: int | None = None
+) -> None:
+    """``wp.launch`` of a 1-D forward kernel (same arguments), through a cached lean launcher on
+    CUDA; the CPU, and anything the launcher does not cover, use ``wp.launch`` itself."""
+    if dim <= 0:
+        return
+    args = [*inputs, *outputs]
+    if device is not None and device.is_cuda and array_t is not None:
+        bd = block_dim or 256
+        key = (kernel, device.context, bd)
+        fn = _LAUNCHERS.get(key)
+        if fn is None or (fn and kernel.module.execs.get((device.context, bd)) is not fn.exec):  # new or reloaded
+            try:
+                fn = _CudaLauncher(kernel, device, bd) if kernel.adj.kernel_dim == 1 and not kernel.is_generic else False
+            except Exception:  # noqa: BLE001 - an unfamiliar Warp: keep the public path
+                fn = False
+            _LAUNCHERS[key] = fn
+        if fn and len(args) == len(fn.packers):
+            fn(dim, args)
+            return
+    wp.launch(kernel, dim=dim, inputs=args, device=device, block_dim=block_dim)
 
 
 def dummy(dtype: Any, device: wp.context.Device, ndim: int = 1) -> wp.array:

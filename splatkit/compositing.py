@@ -10,7 +10,7 @@ import warp as wp
 from torch import Tensor
 
 from splatkit import _checks
-from splatkit._warp import dummy, launch_scope, run_pieces, split_range, wview
+from splatkit._warp import dummy, launch, launch_scope, run_pieces, split_range, wview
 from splatkit.kernels import composite as K
 
 DEPTH_MODES = {None: 0, "D": 1, "ED": 2}
@@ -78,18 +78,19 @@ class _Layout:
     def run(self, kernel, outputs_for: Callable[[int], list]) -> None:
         """Launches over all pixels; on CPU split over threads, piece p writing ``outputs_for(p)``."""
         dev, block = self.dev, self.tile_size * self.tile_size
-        wp.load_module(kernel.module, device=dev, block_dim=block if dev.is_cuda else None)
+        if dev.is_cpu:  # before the threads start (CUDA launches load on first use)
+            wp.load_module(kernel.module, device=dev)
         pieces = split_range(self.threads, dev)
         outs = [outputs_for(p) for p in range(len(pieces))]  # allocate before the threads start
 
         args = list(self.args)
         args[3] = self.colors_fwd if kernel is self.fwd else self.colors_bwd
 
-        def launch(p: int, offset: int, count: int) -> None:
-            wp.launch(kernel, dim=count, inputs=args + [offset] + outs[p], device=dev,
-                      block_dim=block if dev.is_cuda else None)
+        def piece(p: int, offset: int, count: int) -> None:
+            launch(kernel, dim=count, inputs=args + [offset] + outs[p], device=dev,
+                   block_dim=block if dev.is_cuda else None)
 
-        run_pieces(launch, pieces)
+        run_pieces(piece, pieces)
 
 
 def _launch_forward(means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds,

@@ -421,7 +421,7 @@ def local_geometry(
     """
     import warp as wp
 
-    from splatkit._warp import launch_scope, wview
+    from splatkit._warp import launch, launch_scope, wview
     from splatkit.kernels.geometry import local_pca
 
     _check_xyz(points, "points")
@@ -445,7 +445,7 @@ def local_geometry(
     if n:
 
         with launch_scope(pts) as wpdev:
-            wp.launch(
+            launch(
                 local_pca,
                 dim=n,
                 inputs=[wview(pts, wp.vec3), wview(idx, flat=False), wp.vec3(*vp), int(viewpoint is not None)],

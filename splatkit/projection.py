@@ -13,7 +13,7 @@ import warp as wp
 from torch import Tensor
 
 from splatkit import _checks
-from splatkit._warp import dummy, launch_scope, wview
+from splatkit._warp import dummy, launch, launch_scope, wview
 from splatkit.kernels import projection as K
 
 _TRIU = ([0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2])
@@ -31,7 +31,7 @@ def _covar_preci_op(quats: Tensor, scales: Tensor) -> tuple[Tensor, Tensor]:
     precis = torch.empty_like(covars)
     if n:
         with launch_scope(quats) as dev:
-            wp.launch(
+            launch(
                 K.quat_scale_to_covar_preci_kernel, dim=n,
                 inputs=[wview(quats, wp.vec4), wview(scales, wp.vec3)],
                 outputs=[wview(covars, wp.mat33), wview(precis, wp.mat33)], device=dev,
@@ -147,7 +147,7 @@ def _projection_op(
     comps = torch.empty((C, N) if calc_compensations else (0,), dtype=torch.float32, device=dev_t)
     if C * N:
         with launch_scope(means) as dev:
-            wp.launch(
+            launch(
                 K.fully_fused_projection_kernel, dim=C * N,
                 inputs=_projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
                 + [N, width, height, eps2d, near_plane, far_plane, radius_clip,
@@ -297,7 +297,7 @@ def pack_visible(visible: Tensor, nnz: Optional[int] = None) -> tuple[Tensor, Te
     src = torch.empty(nnz, dtype=torch.int32, device=dev_t)
     if nnz:
         with launch_scope(slot) as dev:
-            wp.launch(
+            launch(
                 K.compact_kernel, dim=C * N, inputs=[wview(slot), N],
                 outputs=[wview(camera_ids), wview(gaussian_ids), wview(src)], device=dev,
             )
@@ -323,7 +323,7 @@ def _gather_packed_op(
            torch.empty(nnz, dtype=torch.int32, device=dev_t), torch.empty(nnz, dtype=torch.int64, device=dev_t))
     if nnz:
         with launch_scope(src) as dev:
-            wp.launch(
+            launch(
                 K.gather_packed_kernel, dim=nnz,
                 inputs=[wview(src), wview(gaussian_ids), wview(radii, wp.vec2i), wview(means2d, wp.vec2), wview(depths),
                         wview(conics, wp.vec3), wview(opacities),
@@ -365,7 +365,7 @@ def _gather_backward(ctx, v_radii, v_means2d, v_depths, v_conics, v_opac, v_coun
             return torch.zeros(shape, device=dev_t) if v is None else v.contiguous()
 
         with launch_scope(src) as dev:
-            wp.launch(
+            launch(
                 K.scatter_packed_grad_kernel, dim=nnz,
                 inputs=[wview(src), wview(gaussian_ids), wview(opacities),
                         wview(comps) if comps is not None else dummy(float, dev), int(comps is not None),

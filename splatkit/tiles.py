@@ -10,7 +10,7 @@ import warp as wp
 from torch import Tensor
 
 from splatkit import _checks
-from splatkit._warp import dummy, launch_scope, warray, wview
+from splatkit._warp import dummy, launch, launch_scope, warray, wview
 from splatkit.kernels import tiles as K
 
 
@@ -24,7 +24,7 @@ def count_tiles(means2d: Tensor, radii: Tensor, tile_size: int, tile_width: int,
     counts = torch.empty(means2d.shape[0], dtype=torch.int32, device=means2d.device)
     if counts.numel():
         with launch_scope(means2d) as dev:
-            wp.launch(
+            launch(
                 K.tiles_per_gauss_kernel, dim=counts.numel(),
                 inputs=[wview(means2d, wp.vec2), wview(radii, wp.vec2i), tile_size, tile_width, tile_height],
                 outputs=[wview(counts)], device=dev,
@@ -58,7 +58,7 @@ def fill_and_sort(
     vals = torch.empty(2 * n_isects, dtype=torch.int32, device=dev_t)
     if n_isects:
         with launch_scope(means2d) as dev:
-            wp.launch(
+            launch(
                 K.isect_fill_kernel, dim=means2d.shape[0],
                 inputs=[wview(means2d, wp.vec2), wview(radii, wp.vec2i), wview(depths.view(torch.int32)),
                         wview(cum_counts),
@@ -140,7 +140,7 @@ def isect_offset_encode(isect_ids: Tensor, n_images: int, tile_width: int, tile_
     n = isect_ids.shape[0]
     if n:
         with launch_scope(isect_ids) as dev:
-            wp.launch(
+            launch(
                 K.isect_offset_kernel, dim=n,
                 inputs=[wview(isect_ids), n, n_tiles, tile_bits(n_tiles)],
                 outputs=[wview(offsets.reshape(-1))], device=dev,

@@ -1,4 +1,5 @@
-"""The tensor-to-Warp glue: array descriptors from ``wview`` against a plain copy kernel."""
+"""The tensor-to-Warp glue: array descriptors from ``wview`` and the lean ``launch`` against
+plain kernels and ``wp.launch``."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import pytest
 import torch
 import warp as wp
 
-from splatkit._warp import launch_scope, warray, wview
+from splatkit._warp import dummy, launch, launch_scope, warray, wview
 
 
 @wp.kernel
@@ -21,6 +22,41 @@ def _copy_vec3(src: wp.array(dtype=wp.vec3), dst: wp.array(dtype=wp.vec3)):
 def _copy_2d(src: wp.array2d(dtype=float), dst: wp.array2d(dtype=float)):
     i, j = wp.tid()
     dst[i, j] = src[i, j] + 1.0
+
+
+@wp.kernel
+def _mixed_args(
+    a: wp.array(dtype=wp.vec2),
+    idx: wp.array(dtype=wp.int64),
+    unused: wp.array(dtype=float),
+    scale: float,
+    shift: int,
+    tag: wp.uint64,
+    flag: int,
+    out: wp.array(dtype=float),
+):
+    i = wp.tid()
+    v = a[int(idx[i])]
+    out[i] = (v[0] - v[1]) * scale + float(shift) + float(tag % wp.uint64(7)) + float(flag)
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs CUDA"))])
+def test_launch_matches_wp_launch(device):
+    """Arrays (descriptors and a wp.array placeholder), float, int, uint64 and bool-as-int
+    scalars: the lean CUDA launcher packs them as wp.launch does; the CPU path is wp.launch."""
+    g = torch.Generator().manual_seed(0)
+    a = torch.rand(50, 2, generator=g).to(device)
+    idx = torch.randint(0, 50, (64,), generator=g).to(device)
+    outs = [torch.zeros(64, device=device) for _ in range(2)]
+    with launch_scope(a) as dev:
+        ins = [wview(a, wp.vec2), wview(idx), dummy(float, dev), 2.5, -3, 2**40 + 5, True]
+        launch(_mixed_args, 64, ins, [wview(outs[0])], device=dev)
+        wp.launch(_mixed_args, dim=64, inputs=ins, outputs=[wview(outs[1])], device=dev)
+        launch(_mixed_args, 0, ins, [wview(outs[0])], device=dev)  # dim 0: nothing runs
+    expected = (a[idx, 0] - a[idx, 1]) * 2.5 - 3.0 + float((2**40 + 5) % 7) + 1.0
+    torch.testing.assert_close(outs[0], expected)
+    torch.testing.assert_close(outs[1], outs[0], rtol=0, atol=0)
 
 
 def test_wview_flat_vectors_from_a_non_contiguous_tensor():
