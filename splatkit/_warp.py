@@ -151,17 +151,18 @@ class _CudaLauncher:
         if self.hooks.forward is None or (det is not None and det.needs_deterministic):
             raise TypeError("no plain forward hook")
 
-    def __call__(self, dim: int, args: list) -> None:
-        if len(self.runtime.captures) > 0:  # a CUDA graph capture retains modules through wp.launch
-            wp.launch(self.kernel, dim=dim, inputs=args, device=self.device, block_dim=self.block_dim)
-            return
+    def __call__(self, dim: int, args: list, adj_args: list | None = None) -> None:
         params = [launch_bounds_t((dim,))]
         params += [pack(a) for pack, a in zip(self.packers, args)]
-        ptrs = (ctypes.c_void_p * len(params))(*[ctypes.addressof(p) for p in params])
         h = self.hooks
+        hook, smem = h.forward, h.forward_smem_bytes
+        if adj_args is not None:  # Warp's generated adjoint: the same arguments, then their adjoints
+            params += [pack(0 if a is None and pack is not _pack_array else a) for pack, a in zip(self.packers, adj_args)]
+            hook, smem = h.backward, h.backward_smem_bytes
+        ptrs = (ctypes.c_void_p * len(params))(*[ctypes.addressof(p) for p in params])
         if self.runtime.core.wp_cuda_launch_kernel(
-            self.device.context, h.forward, dim, 0, self.block_dim, int(self.kernel.grid_stride), h.cluster_dim,
-            h.forward_smem_bytes, ptrs, self.device.stream.cuda_stream, None,
+            self.device.context, hook, dim, 0, self.block_dim, int(self.kernel.grid_stride), h.cluster_dim,
+            smem, ptrs, self.device.stream.cuda_stream, None,
         ):
             raise RuntimeError(f"CUDA launch of {self.kernel.key} failed")
 
@@ -176,10 +177,18 @@ _LAUNCHERS: dict[tuple, Any] = {}
 
 
 def launch(
-    kernel: wp.Kernel, dim: int, inputs: list = (), outputs: list = (), device: Any = None, block_dim: int | None = None
+    kernel: wp.Kernel,
+    dim: int,
+    inputs: list = (),
+    outputs: list = (),
+    device: Any = None,
+    block_dim: int | None = None,
+    adj_inputs: list = (),
+    adj_outputs: list = (),
+    adjoint: bool = False,
 ) -> None:
-    """``wp.launch`` of a 1-D forward kernel (same arguments), through a cached lean launcher on
-    CUDA; the CPU, and anything the launcher does not cover, use ``wp.launch`` itself."""
+    """``wp.launch`` of a 1-D kernel (same arguments), through a cached lean launcher on CUDA;
+    the CPU, graph capture, and anything the launcher does not cover use ``wp.launch`` itself."""
     if dim <= 0:
         return
     args = [*inputs, *outputs]
@@ -193,10 +202,30 @@ def launch(
             except Exception:  # noqa: BLE001 - an unfamiliar Warp: keep the public path
                 fn = False
             _LAUNCHERS[key] = fn
-        if fn and len(args) == len(fn.packers):
-            fn(dim, args)
+        adj_args = [*adj_inputs, *adj_outputs] if adjoint else None
+        if (fn and len(args) == len(fn.packers) and (adj_args is None or len(adj_args) == len(args))
+                and (not adjoint or fn.hooks.backward is not None) and len(fn.runtime.captures) == 0):
+            fn(dim, args, adj_args)
             return
-    wp.launch(kernel, dim=dim, inputs=args, device=device, block_dim=block_dim)
+    wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, adj_inputs=adj_inputs, adj_outputs=adj_outputs,
+              adjoint=adjoint, device=device, block_dim=block_dim)
+
+
+def sort_pairs_i64(keys: torch.Tensor, values: torch.Tensor, count: int, end_bit: int) -> None:
+    """In-place radix sort of int64 ``keys`` with int32 ``values`` by key bits [0, end_bit), as
+    ``wp.utils.radix_sort_pairs`` (both tensors hold 2 * count). On CUDA it calls Warp's native
+    sort on the tensors' pointers, skipping two ``wp.array`` views (host time)."""
+    if count == 0:
+        return
+    if keys.is_cuda and array_t is not None:
+        from warp._src import context as wpc
+
+        native = getattr(wpc.runtime.core, "wp_radix_sort_pairs_int64_device", None)
+        capture = getattr(wpc, "_get_apic_capture_for_device", None)
+        if native is not None and capture is not None and capture(device_of(keys)) is None:
+            native(keys.data_ptr(), values.data_ptr(), count, 0, end_bit, 4)
+            return
+    wp.utils.radix_sort_pairs(warray(keys), warray(values), count, end_bit=end_bit)
 
 
 def dummy(dtype: Any, device: wp.context.Device, ndim: int = 1) -> wp.array:

@@ -57,7 +57,7 @@ def _covar_preci_backward(ctx, v_covars, v_precis):
     v_precis = torch.zeros_like(precis) if v_precis is None else v_precis.contiguous()
     if quats.shape[0]:
         with launch_scope(quats) as dev:
-            wp.launch(
+            launch(
                 K.quat_scale_to_covar_preci_kernel, dim=quats.shape[0],
                 inputs=[wview(quats, wp.vec4), wview(scales, wp.vec3)],
                 outputs=[wview(covars, wp.mat33), wview(precis, wp.mat33)],
@@ -211,7 +211,7 @@ def _projection_backward(ctx, v_radii, v_means2d, v_depths, v_conics, v_comps):
                     wview(comps) if calc_comp else dummy(float, dev)]
             adj_out = [None, wview(v_means2d, wp.vec2), wview(v_depths), wview(v_conics, wp.vec3),
                        wview(v_comps) if calc_comp else None]
-            wp.launch(
+            launch(
                 K.fully_fused_projection_kernel, dim=C * N,
                 inputs=fwd_in + scalars, outputs=outs,
                 adj_inputs=adj_in + [None] * len(scalars), adj_outputs=adj_out,

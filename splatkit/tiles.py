@@ -10,7 +10,7 @@ import warp as wp
 from torch import Tensor
 
 from splatkit import _checks
-from splatkit._warp import dummy, launch, launch_scope, warray, wview
+from splatkit._warp import dummy, launch, launch_scope, sort_pairs_i64, wview
 from splatkit.kernels import tiles as K
 
 
@@ -67,7 +67,7 @@ def fill_and_sort(
                 outputs=[wview(keys), wview(vals)], device=dev,
             )
             if sort:
-                wp.utils.radix_sort_pairs(warray(keys), warray(vals), n_isects, end_bit=32 + tbits + ibits)
+                sort_pairs_i64(keys, vals, n_isects, 32 + tbits + ibits)
     return keys[:n_isects], vals[:n_isects]
 
 

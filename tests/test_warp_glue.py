@@ -9,7 +9,7 @@ import pytest
 import torch
 import warp as wp
 
-from splatkit._warp import dummy, launch, launch_scope, warray, wview
+from splatkit._warp import dummy, launch, launch_scope, sort_pairs_i64, warray, wview
 
 
 @wp.kernel
@@ -57,6 +57,43 @@ def test_launch_matches_wp_launch(device):
     expected = (a[idx, 0] - a[idx, 1]) * 2.5 - 3.0 + float((2**40 + 5) % 7) + 1.0
     torch.testing.assert_close(outs[0], expected)
     torch.testing.assert_close(outs[1], outs[0], rtol=0, atol=0)
+
+
+@wp.kernel
+def _scaled_sq(a: wp.array(dtype=wp.vec2), s: float, out: wp.array(dtype=float)):
+    i = wp.tid()
+    out[i] = s * wp.dot(a[i], a[i])
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs CUDA"))])
+def test_launch_adjoint_matches_analytic(device):
+    """Warp's generated adjoint through ``launch(..., adjoint=True)``: d(s |a|^2)/da = 2 s a."""
+    a = torch.rand(40, 2, generator=torch.Generator().manual_seed(1)).to(device)
+    out = torch.zeros(40, device=device)
+    v_out = torch.linspace(-1.0, 1.0, 40).to(device)
+    v_a = torch.zeros_like(a)
+    with launch_scope(a) as dev:
+        launch(_scaled_sq, 40, [wview(a, wp.vec2), 1.5], [wview(out)], device=dev,
+               adj_inputs=[wview(v_a, wp.vec2), None], adj_outputs=[wview(v_out)], adjoint=True)
+    torch.testing.assert_close(v_a, 2.0 * 1.5 * a * v_out[:, None])
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs CUDA"))])
+def test_sort_pairs_i64_is_a_stable_sort_by_the_low_bits(device):
+    g = torch.Generator().manual_seed(2)
+    n = 3000
+    keys = torch.randint(0, 1 << 40, (2 * n,), generator=g)
+    keys[:n] = keys[:n] | (torch.randint(0, 4, (n,), generator=g) << 44)  # bits above end_bit: ignored
+    vals = torch.arange(2 * n, dtype=torch.int32)
+    k, v = keys.clone().to(device), vals.clone().to(device)
+    with launch_scope(k):
+        sort_pairs_i64(k, v, n, 44)
+    low = keys[:n] & ((1 << 44) - 1)
+    order = torch.sort(low, stable=True).indices
+    assert torch.equal(v[:n].cpu(), vals[:n][order])
+    assert torch.equal(k[:n].cpu() & ((1 << 44) - 1), low[order])
 
 
 def test_wview_flat_vectors_from_a_non_contiguous_tensor():
