@@ -283,13 +283,17 @@ def fully_fused_projection(
     return (batch_ids, camera_ids, gaussian_ids) + nnz_out
 
 
-def pack_visible(visible: Tensor, nnz: Optional[int] = None) -> tuple[Tensor, Tensor, Tensor]:
+def pack_visible(
+    visible: Tensor, nnz: Optional[int] = None, slot: Optional[Tensor] = None
+) -> tuple[Tensor, Tensor, Tensor]:
     """(camera_ids, gaussian_ids, flat source index) of the True entries of ``visible`` [C, N]
-    (both radii > 0), camera-major. ``nnz`` may be passed when already known, to avoid a host read.
+    (both radii > 0), camera-major. ``nnz`` and ``slot`` (the int32 inclusive cumsum of the flat
+    mask) may be passed when already known, to avoid a host read and a scan.
     """
     C, N = visible.shape
     dev_t = visible.device
-    slot = torch.cumsum(visible.reshape(-1), dim=0, dtype=torch.int32)
+    if slot is None:
+        slot = torch.cumsum(visible.reshape(-1), dim=0, dtype=torch.int32)
     if nnz is None:
         nnz = int(slot[-1]) if slot.numel() else 0
     camera_ids = torch.empty(nnz, dtype=torch.int64, device=dev_t)

@@ -162,8 +162,10 @@ def rasterization(
               "colors": colors, "viewmats": viewmats, "Ks": Ks, "backgrounds": backgrounds}
     inputs = {k: v for k, v in inputs.items() if v is not None and v.numel()}
     stats = [cum[-1:] if cum.numel() else torch.zeros(1, dtype=torch.int64, device=dev)]
-    if packed:
-        stats.append(visible.sum().reshape(1))
+    slot = None
+    if packed:  # the scan that packing needs anyway gives the packed size
+        slot = torch.cumsum(visible.reshape(-1), dim=0, dtype=torch.int32)
+        stats.append(slot[-1:] if slot.numel() else torch.zeros(1, dtype=torch.int32, device=dev))
     if inputs:  # max |x| is inf or NaN exactly where x holds a non-finite value; one fused launch on CUDA
         norms = torch.stack(torch._foreach_norm([v.detach() for v in inputs.values()], float("inf")))
         stats.append((~torch.isfinite(norms)).to(torch.int64))
@@ -175,7 +177,7 @@ def rasterization(
 
     meta: dict[str, Any] = {}
     if packed:
-        camera_ids, gaussian_ids, src = pack_visible(visible, nnz=host[1])
+        camera_ids, gaussian_ids, src = pack_visible(visible, nnz=host[1], slot=slot)
         radii_e, means2d_e, depths_e, conics_e, opac_e, tiles_per_gauss, cum_e = gather_packed(
             src, gaussian_ids, radii, means2d, depths, conics, opacities, comps if comps.numel() else None, counts, cum)
         image_ids = camera_ids
