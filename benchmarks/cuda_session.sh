@@ -4,7 +4,7 @@
 #   bash benchmarks/cuda_session.sh [tests] [splatkit] [gsplat] [workload] [sweep] [chunk64]
 #                                   [profile] [hostsec] [hostprof] [blocks] [ncu] [knn] [knnprof] [pretrain]
 # blocks: the workload (splatkit only) once per launch-bounds setting in $BLOCKS (';'-separated
-# lists of CH:FWD,BWD; "-" for none). ncu: Nsight Compute reports of the compositing kernels.
+# lists of CH:FWD,BWD; "-" for the compiler's choice everywhere). ncu: Nsight Compute reports of the compositing kernels.
 # The pretrain job reads decoded samples from .gpu/c (the GPU machine has no cv2), made here with
 #   python benchmarks/pretrain.py --data-dir data/pretrain --save-samples .gpu/c/samples.pt
 # and carried with .gpu/b (carry [".gpu/b", ".gpu/c"]).
@@ -42,7 +42,7 @@ for job in "$@"; do
     hostsec) (cd benchmarks && timeout ${JOB_TIMEOUT:-240} python host_sections.py --device cuda --channels 3 32 128) > "$OUT/hostsec.txt" 2>&1; cat "$OUT/hostsec.txt" | tail -45 ;;
     hostprof) wait_gsplat; timeout ${JOB_TIMEOUT:-240} python benchmarks/profile_rasterize.py --host --impls splatkit,gsplat --channels 3 32 --out "$OUT/hostprof.txt" > "$OUT/$job.log" 2>&1; tail -3 "$OUT/$job.log" ;;
     blocks) IFS=';' read -ra cfgs <<< "${BLOCKS:--}"; i=0; for cfg in "${cfgs[@]}"; do
-        spec=$([ "$cfg" = "-" ] || echo "--min-blocks $cfg"); i=$((i+1))
+        spec="--min-blocks $cfg"; i=$((i+1))
         timeout ${JOB_TIMEOUT:-240} python benchmarks/rasterize.py --device cuda --suite workload --impls splatkit --repeats 10 $spec --out "$OUT/blocks_$i.json" > "$OUT/blocks_$i.log" 2>&1
         echo "blocks $cfg:"; grep -o '"forward_s": [0-9.]*\|"fwd_bwd_s": [0-9.]*\|"channels": [0-9]*' "$OUT/blocks_$i.log" | paste -sd' ' ; done ;;
     ncu) wait_gsplat; for impl in splatkit gsplat; do

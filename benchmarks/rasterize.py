@@ -139,6 +139,9 @@ def main() -> None:
     args = ap.parse_args()
     from splatkit import compositing
 
+    if args.min_blocks == ["-"]:  # compiler's choice everywhere
+        compositing.MIN_BLOCKS.clear()
+        args.min_blocks = []
     for spec in args.min_blocks:
         ch, fb = spec.split(":")
         compositing.MIN_BLOCKS[int(ch)] = tuple(int(x) for x in fb.split(","))

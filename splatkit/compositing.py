@@ -18,8 +18,11 @@ DEPTH_MODES = {None: 0, "D": 1, "ED": 2}
 # to run that variant on the CPU too.
 FORCE_LANES: Optional[bool] = None
 # CUDA blocks of 16x16 threads per SM asked of the (forward, backward) kernels of a chunk width
-# (launch bounds, which cap the registers); widths not listed leave it to the compiler.
-MIN_BLOCKS: dict[int, tuple[int, int]] = {}
+# (launch bounds, which cap the registers; 0 or widths not listed leave it to the compiler). On
+# the H100 two backward blocks of CH = 32 (128 registers, a few spills) beat one (176 registers):
+# forward+backward at D = 32 10.4 vs 11.1 ms; the other widths were as fast or slower bounded
+# (docs/benchmarks.md).
+MIN_BLOCKS: dict[int, tuple[int, int]] = {32: (0, 2)}
 
 
 def _chunking(n_feat: int, max_chunk: int) -> tuple[int, int]:
