@@ -174,6 +174,8 @@ def _pack_array(a: Any) -> Any:
 
 
 _LAUNCHERS: dict[tuple, Any] = {}
+# SPLATKIT_LEAN_LAUNCH=0 sends every launch through wp.launch (for diagnosis).
+LEAN_LAUNCH = os.environ.get("SPLATKIT_LEAN_LAUNCH", "1") != "0"
 
 
 def launch(
@@ -192,7 +194,7 @@ def launch(
     if dim <= 0:
         return
     args = [*inputs, *outputs]
-    if device is not None and device.is_cuda and array_t is not None:
+    if LEAN_LAUNCH and device is not None and device.is_cuda and array_t is not None:
         bd = block_dim or 256
         key = (kernel, device.context, bd)
         fn = _LAUNCHERS.get(key)
@@ -217,7 +219,7 @@ def sort_pairs_i64(keys: torch.Tensor, values: torch.Tensor, count: int, end_bit
     sort on the tensors' pointers, skipping two ``wp.array`` views (host time)."""
     if count == 0:
         return
-    if keys.is_cuda and array_t is not None:
+    if LEAN_LAUNCH and keys.is_cuda and array_t is not None:
         from warp._src import context as wpc
 
         native = getattr(wpc.runtime.core, "wp_radix_sort_pairs_int64_device", None)
