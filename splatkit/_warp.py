@@ -174,8 +174,9 @@ def _pack_array(a: Any) -> Any:
 
 
 _LAUNCHERS: dict[tuple, Any] = {}
-# SPLATKIT_LEAN_LAUNCH=0 sends every launch through wp.launch (for diagnosis).
-LEAN_LAUNCH = os.environ.get("SPLATKIT_LEAN_LAUNCH", "1") != "0"
+# The lean CUDA path (this launcher and the direct sort) is opt-in, SPLATKIT_LEAN_LAUNCH=1, until
+# it has run on a GPU: it was written after the last GPU session of its change (see issue 2).
+LEAN_LAUNCH = os.environ.get("SPLATKIT_LEAN_LAUNCH", "0") == "1"
 
 
 def launch(

@@ -9,6 +9,7 @@ import pytest
 import torch
 import warp as wp
 
+import splatkit._warp
 from splatkit._warp import dummy, launch, launch_scope, sort_pairs_i64, warray, wview
 
 
@@ -42,9 +43,10 @@ def _mixed_args(
 
 @pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
     not torch.cuda.is_available(), reason="needs CUDA"))])
-def test_launch_matches_wp_launch(device):
+def test_launch_matches_wp_launch(device, monkeypatch):
     """Arrays (descriptors and a wp.array placeholder), float, int, uint64 and bool-as-int
     scalars: the lean CUDA launcher packs them as wp.launch does; the CPU path is wp.launch."""
+    monkeypatch.setattr(splatkit._warp, "LEAN_LAUNCH", True)
     g = torch.Generator().manual_seed(0)
     a = torch.rand(50, 2, generator=g).to(device)
     idx = torch.randint(0, 50, (64,), generator=g).to(device)
@@ -67,8 +69,9 @@ def _scaled_sq(a: wp.array(dtype=wp.vec2), s: float, out: wp.array(dtype=float))
 
 @pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
     not torch.cuda.is_available(), reason="needs CUDA"))])
-def test_launch_adjoint_matches_analytic(device):
+def test_launch_adjoint_matches_analytic(device, monkeypatch):
     """Warp's generated adjoint through ``launch(..., adjoint=True)``: d(s |a|^2)/da = 2 s a."""
+    monkeypatch.setattr(splatkit._warp, "LEAN_LAUNCH", True)
     a = torch.rand(40, 2, generator=torch.Generator().manual_seed(1)).to(device)
     out = torch.zeros(40, device=device)
     v_out = torch.linspace(-1.0, 1.0, 40).to(device)
@@ -81,7 +84,8 @@ def test_launch_adjoint_matches_analytic(device):
 
 @pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
     not torch.cuda.is_available(), reason="needs CUDA"))])
-def test_sort_pairs_i64_is_a_stable_sort_by_the_low_bits(device):
+def test_sort_pairs_i64_is_a_stable_sort_by_the_low_bits(device, monkeypatch):
+    monkeypatch.setattr(splatkit._warp, "LEAN_LAUNCH", True)
     g = torch.Generator().manual_seed(2)
     n = 3000
     keys = torch.randint(0, 1 << 40, (2 * n,), generator=g)
