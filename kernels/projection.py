@@ -202,7 +202,7 @@ def compact_kernel(
 
 @wp.kernel
 def gather_packed_kernel(
-    src: wp.array(dtype=wp.int64),  # [nnz] flat (camera, Gaussian) index of each packed entry
+    src: wp.array(dtype=wp.int32),  # [nnz] flat (camera, Gaussian) index of each packed entry
     gids: wp.array(dtype=wp.int64),  # [nnz] Gaussian index
     radii: wp.array(dtype=wp.vec2i),  # dense [C*N] inputs
     means2d: wp.array(dtype=wp.vec2),
@@ -212,14 +212,14 @@ def gather_packed_kernel(
     comps: wp.array(dtype=float),  # [C*N], read when use_comps
     use_comps: int,
     counts: wp.array(dtype=wp.int32),
-    cum: wp.array(dtype=wp.int64),
+    cum: wp.array(dtype=wp.int32),
     out_radii: wp.array(dtype=wp.vec2i),
     out_means2d: wp.array(dtype=wp.vec2),
     out_depths: wp.array(dtype=float),
     out_conics: wp.array(dtype=wp.vec3),
     out_opacities: wp.array(dtype=float),
     out_counts: wp.array(dtype=wp.int32),
-    out_cum: wp.array(dtype=wp.int64),
+    out_cum: wp.array(dtype=wp.int32),
 ):
     """Packed mode: every per-entry quantity of the visible entries in one pass."""
     k = wp.tid()
@@ -238,7 +238,7 @@ def gather_packed_kernel(
 
 @wp.kernel
 def scatter_packed_grad_kernel(
-    src: wp.array(dtype=wp.int64),
+    src: wp.array(dtype=wp.int32),
     gids: wp.array(dtype=wp.int64),
     opacities: wp.array(dtype=float),
     comps: wp.array(dtype=float),

@@ -45,7 +45,7 @@ def isect_fill_kernel(
     means2d: wp.array(dtype=wp.vec2),
     radii: wp.array(dtype=wp.vec2i),
     depth_bits: wp.array(dtype=wp.int32),
-    cum_counts: wp.array(dtype=wp.int64),  # inclusive scan of tiles per Gaussian
+    cum_counts: wp.array(dtype=wp.int32),  # inclusive scan of tiles per Gaussian
     image_ids: wp.array(dtype=wp.int64),  # packed mode: image of each entry
     packed: int,
     n_per_image: int,  # unpacked mode: Gaussians per image
@@ -67,15 +67,15 @@ def isect_fill_kernel(
     else:
         iid = wp.int64(i // n_per_image)
     base = (iid << wp.int64(32 + tile_bits)) | (wp.int64(depth_bits[i]) & wp.int64(0xFFFFFFFF))
-    cur = wp.int64(0)
+    cur = int(0)
     if i > 0:
-        cur = cum_counts[i - 1]
+        cur = int(cum_counts[i - 1])
     for ty in range(rect[1], rect[3]):
         for tx in range(rect[0], rect[2]):
             tile_id = wp.int64(ty * tile_width + tx)
             isect_ids[cur] = base | (tile_id << wp.int64(32))
             flatten_ids[cur] = wp.int32(i)
-            cur = cur + wp.int64(1)
+            cur = cur + 1
 
 
 @wp.kernel

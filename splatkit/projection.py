@@ -172,13 +172,22 @@ def _projection_setup(ctx, inputs, output):
      near_plane, far_plane, radius_clip, calc_compensations) = inputs
     ctx.scalars = (width, height, eps2d, near_plane, far_plane, radius_clip, calc_compensations)
     ctx.has = (covars is not None, quats is not None, scales is not None, opacities is not None)
-    ctx.save_for_backward(means, covars, quats, scales, opacities, viewmats, Ks, *output)
+    # Only the inputs: Warp's generated adjoint replays the forward, which rewrites the outputs, so
+    # the backward hands it scratch buffers instead of keeping the [C, N] outputs alive (in packed
+    # mode nothing else needs them after the gather; about 30 MB at 100k Gaussians x 8 views).
+    ctx.save_for_backward(means, covars, quats, scales, opacities, viewmats, Ks)
 
 
 def _projection_backward(ctx, v_radii, v_means2d, v_depths, v_conics, v_comps):
-    means, covars, quats, scales, opacities, viewmats, Ks, radii, means2d, depths, conics, comps = ctx.saved_tensors
+    means, covars, quats, scales, opacities, viewmats, Ks = ctx.saved_tensors
     width, height, eps2d, near_plane, far_plane, radius_clip, calc_comp = ctx.scalars
     C, N = viewmats.shape[0], means.shape[0]
+    dev_t = means.device
+    radii = torch.empty((C, N, 2), dtype=torch.int32, device=dev_t)
+    means2d = torch.empty((C, N, 2), device=dev_t)
+    depths = torch.empty((C, N), device=dev_t)
+    conics = torch.empty((C, N, 3), device=dev_t)
+    comps = torch.empty((C, N) if calc_comp else (0,), device=dev_t)
 
     def grad_or_zeros(v, like):
         return torch.zeros_like(like) if v is None else v.contiguous()
@@ -305,7 +314,7 @@ def pack_visible(
                 K.compact_kernel, dim=C * N, inputs=[wview(slot), N],
                 outputs=[wview(camera_ids), wview(gaussian_ids), wview(src)], device=dev,
             )
-    return camera_ids, gaussian_ids, src.long()
+    return camera_ids, gaussian_ids, src
 
 
 @torch.library.custom_op("splatkit::gather_packed", mutates_args=())
@@ -324,7 +333,7 @@ def _gather_packed_op(
     nnz, dev_t = src.shape[0], src.device
     out = (torch.empty((nnz, 2), dtype=torch.int32, device=dev_t), torch.empty((nnz, 2), device=dev_t),
            torch.empty(nnz, device=dev_t), torch.empty((nnz, 3), device=dev_t), torch.empty(nnz, device=dev_t),
-           torch.empty(nnz, dtype=torch.int32, device=dev_t), torch.empty(nnz, dtype=torch.int64, device=dev_t))
+           torch.empty(nnz, dtype=torch.int32, device=dev_t), torch.empty(nnz, dtype=torch.int32, device=dev_t))
     if nnz:
         with launch_scope(src) as dev:
             launch(
@@ -345,7 +354,7 @@ def _(src, gaussian_ids, radii, means2d, depths, conics, opacities, comps, count
     n = src.shape[0]
     f = means2d.new_empty
     return (f((n, 2), dtype=torch.int32), f((n, 2)), f(n), f((n, 3)), f(n), f(n, dtype=torch.int32),
-            f(n, dtype=torch.int64))
+            f(n, dtype=torch.int32))
 
 
 def _gather_setup(ctx, inputs, output):

@@ -12,7 +12,7 @@ from splatkit import _checks
 from splatkit.compositing import composite
 from splatkit.projection import _projection_op, gather_packed, pack_visible
 from splatkit.sh import spherical_harmonics
-from splatkit.tiles import count_tiles, fill_and_sort, isect_offset_encode
+from splatkit.tiles import check_total, count_tiles, fill_and_sort, isect_offset_encode, tile_scan
 
 RENDER_MODES = ("RGB", "D", "ED", "RGB+D", "RGB+ED")
 
@@ -154,7 +154,7 @@ def rasterization(
     tile_width = math.ceil(width / tile_size)
     tile_height = math.ceil(height / tile_size)
     counts = count_tiles(means2d.reshape(-1, 2), radii.reshape(-1, 2), tile_size, tile_width, tile_height)
-    cum = torch.cumsum(counts, dim=0)
+    cum, total = tile_scan(counts, tile_width * tile_height)
     visible = (radii > 0).all(dim=-1)  # [C, N]
 
     # The one host read per call: intersection count, packed size and the finiteness flags.
@@ -162,6 +162,8 @@ def rasterization(
               "colors": colors, "viewmats": viewmats, "Ks": Ks, "backgrounds": backgrounds}
     inputs = {k: v for k, v in inputs.items() if v is not None and v.numel()}
     stats = [cum[-1:] if cum.numel() else torch.zeros(1, dtype=torch.int64, device=dev)]
+    if total is not None:
+        stats.append(total)
     slot = None
     if packed:  # the scan that packing needs anyway gives the packed size
         slot = torch.cumsum(visible.reshape(-1), dim=0, dtype=torch.int32)
@@ -174,14 +176,21 @@ def rasterization(
     if bad:
         raise ValueError(f"{bad[0]}: contains NaN or infinite values")
     n_isects = host[0]
+    check_total(host[1] if total is not None else None)
+    nnz = host[2 if total is not None else 1] if packed else 0
 
     meta: dict[str, Any] = {}
     if packed:
-        camera_ids, gaussian_ids, src = pack_visible(visible, nnz=host[1], slot=slot)
+        camera_ids, gaussian_ids, src = pack_visible(visible, nnz=nnz, slot=slot)
         radii_e, means2d_e, depths_e, conics_e, opac_e, tiles_per_gauss, cum_e = gather_packed(
             src, gaussian_ids, radii, means2d, depths, conics, opacities, comps if comps.numel() else None, counts, cum)
         image_ids = camera_ids
-        meta.update(batch_ids=torch.zeros_like(camera_ids), camera_ids=camera_ids, gaussian_ids=gaussian_ids)
+        # batch_ids are all zero (unbatched): a broadcast view, not nnz int64 zeros
+        meta.update(batch_ids=camera_ids.new_zeros(1).expand(camera_ids.shape[0]), camera_ids=camera_ids,
+                    gaussian_ids=gaussian_ids)
+        # the dense [C, N] projection is not needed past the gather (nor kept for the backward):
+        # free it before the intersection buffers are allocated
+        del radii, means2d, depths, conics, counts, cum, slot
     else:
         opac_e = opacities.expand(C, N)
         if comps.numel():
@@ -202,7 +211,7 @@ def rasterization(
                 color_rows, color_mod = (gaussian_ids, 0) if packed else (None, N)
             else:
                 feats = colors.reshape(C * N, -1)
-                color_rows = src if packed else None
+                color_rows = src.long() if packed else None
         else:
             campos = torch.inverse(viewmats)[:, :3, 3]
             if packed:

@@ -32,6 +32,24 @@ def count_tiles(means2d: Tensor, radii: Tensor, tile_size: int, tile_width: int,
     return counts
 
 
+INT32_LIMIT = 2**31  # intersections must fit int32 (flatten ids, offsets, the scan)
+
+
+def tile_scan(counts: Tensor, n_tiles: int) -> tuple[Tensor, Optional[Tensor]]:
+    """Inclusive int32 scan of tiles per entry (int32 halves the packed copy; flatten ids are int32
+    too), and, where int32 could overflow, the exact int64 total [1] to read back with it (None
+    otherwise): check it with :func:`check_total`."""
+    total = None
+    if counts.numel() * n_tiles >= INT32_LIMIT:
+        total = counts.sum(dtype=torch.int64).reshape(1)
+    return torch.cumsum(counts, dim=0, dtype=torch.int32), total
+
+
+def check_total(total: Optional[int]) -> None:
+    if total is not None and total >= INT32_LIMIT:
+        raise ValueError(f"means2d/radii: {total} tile intersections; at most {INT32_LIMIT - 1} are supported")
+
+
 def fill_and_sort(
     means2d: Tensor,
     radii: Tensor,
@@ -119,8 +137,10 @@ def isect_tiles(
     m2 = means2d.reshape(-1, 2).contiguous()
     r2 = radii.reshape(-1, 2).contiguous()
     counts = count_tiles(m2, r2, tile_size, tile_width, tile_height)
-    cum = torch.cumsum(counts, dim=0)
-    n_isects = int(cum[-1]) if cum.numel() else 0
+    cum, total = tile_scan(counts, tile_width * tile_height)
+    read = torch.cat([cum[-1:].long()] + ([] if total is None else [total])).tolist() if cum.numel() else [0]
+    check_total(read[1] if len(read) > 1 else None)
+    n_isects = read[0]
     isect_ids, flatten_ids = fill_and_sort(
         m2, r2, depths.reshape(-1).contiguous(), cum, n_isects, I, n_per_image,
         image_ids.contiguous() if packed else None, tile_size, tile_width, tile_height, sort,

@@ -202,6 +202,31 @@ def test_packed_and_unpacked_render_identically(device):
     assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
 
 
+@pytest.mark.parametrize("packed", [True, False])
+def test_intersection_total_guard(device, packed, monkeypatch):
+    """Where the int32 tile scan could overflow, the exact total is read with the other counts
+    (same renders and meta, the packed size still found) and a total past the limit is an error."""
+    from splatkit import tiles
+
+    sc = to(random_scene(71, n=120, cameras=2, channels=3), device)
+    img, alpha, meta = splatkit.rasterization(**sc, packed=packed, render_mode="RGB+ED")
+    n_isects = meta["isect_ids"].numel()
+    assert n_isects > 10
+    monkeypatch.setattr(tiles, "INT32_LIMIT", n_isects + 1)  # guard on (C * N * tiles >> limit), total fits
+    img2, alpha2, meta2 = splatkit.rasterization(**sc, packed=packed, render_mode="RGB+ED")
+    assert torch.equal(img, img2) and torch.equal(alpha, alpha2)
+    assert torch.equal(meta["flatten_ids"], meta2["flatten_ids"])
+    if packed:
+        assert torch.equal(meta["gaussian_ids"], meta2["gaussian_ids"])
+    monkeypatch.setattr(tiles, "INT32_LIMIT", n_isects)
+    with pytest.raises(ValueError, match="tile intersections"):
+        splatkit.rasterization(**sc, packed=packed, render_mode="RGB+ED")
+    with pytest.raises(ValueError, match="tile intersections"):
+        splatkit.isect_tiles(meta["means2d"], meta["radii"], meta["depths"], 16, meta["tile_width"],
+                             meta["tile_height"], packed=packed, n_images=2,
+                             **({"image_ids": meta["camera_ids"]} if packed else {}))
+
+
 def test_single_isotropic_gaussian_analytic(device):
     """One isotropic Gaussian on the optical axis: peak, profile and footprint in closed form."""
     W = H = 64

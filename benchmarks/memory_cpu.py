@@ -1,0 +1,43 @@
+"""Peak host memory of one rasterization call on the CPU, as a proxy for CUDA peak memory.
+
+The CPU path allocates the same buffers as the CUDA path, and glibc returns large blocks to the
+system, so the rise of the process's peak RSS over one call tracks the live-buffer peak that
+``torch.cuda.max_memory_allocated`` measures on a GPU (session 3: 158 / 206 MiB here against 155 /
+198 MiB on an H100 for the same code, D = 3 forward / forward+backward). Run each case in a fresh
+process (the peak is per process):
+
+    python benchmarks/memory_cpu.py --channels 3 --backward
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import resource
+
+from rasterize import make_calls, tabletop_scene
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--channels", type=int, default=3)
+    ap.add_argument("--n", type=int, default=100_000)
+    ap.add_argument("--cameras", type=int, default=8)
+    ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--backward", action="store_true")
+    args = ap.parse_args()
+    scene = tabletop_scene(args.n, args.cameras, args.size, args.channels, "cpu")
+    fwd, fwd_bwd = make_calls("splatkit", scene)
+    small_f, small_fb = make_calls("splatkit", tabletop_scene(2000, 1, 64, args.channels, "cpu"))
+    (small_fb if args.backward else small_f)()  # load the kernels outside the measured call
+    gc.collect()
+    before = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+                 int(open("/proc/self/statm").read().split()[1]) * resource.getpagesize() // 1024)
+    (fwd_bwd if args.backward else fwd)()
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    name = "fwd+bwd" if args.backward else "forward"
+    print(f"N={args.n} C={args.cameras} {args.size}px D={args.channels} {name}: peak +{(peak - before) / 1024:.0f} MiB")
+
+
+if __name__ == "__main__":
+    main()
