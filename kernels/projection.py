@@ -176,6 +176,18 @@ def fully_fused_projection_kernel(
             compensations[idx] = 0.0
 
 
+@wp.func
+def packed_slot(slot: wp.array(dtype=wp.int32), idx: int) -> int:
+    """Packed position of dense entry idx, or -1 where it is not visible (the inclusive scan
+    ``slot`` of the visibility mask steps up exactly at the visible entries)."""
+    prev = wp.int32(0)
+    if idx > 0:
+        prev = slot[idx - 1]
+    if slot[idx] > prev:
+        return int(prev)
+    return -1
+
+
 @wp.kernel
 def compact_kernel(
     slot: wp.array(dtype=wp.int32),  # [C*N] inclusive scan of the visibility mask
@@ -184,16 +196,10 @@ def compact_kernel(
     gaussian_ids: wp.array(dtype=wp.int64),
     src_index: wp.array(dtype=wp.int32),
 ):
-    """Packed mode: the visible (camera, Gaussian) pairs in camera-major order.
-
-    An entry is visible exactly where the scan steps up.
-    """
+    """Packed mode: the visible (camera, Gaussian) pairs in camera-major order."""
     idx = wp.tid()
-    prev = wp.int32(0)
-    if idx > 0:
-        prev = slot[idx - 1]
-    if slot[idx] > prev:
-        k = prev
+    k = packed_slot(slot, idx)
+    if k >= 0:
         cam = idx // n_gauss
         camera_ids[k] = wp.int64(cam)
         gaussian_ids[k] = wp.int64(idx - cam * n_gauss)
@@ -201,9 +207,9 @@ def compact_kernel(
 
 
 @wp.kernel
-def gather_packed_kernel(
-    src: wp.array(dtype=wp.int32),  # [nnz] flat (camera, Gaussian) index of each packed entry
-    gids: wp.array(dtype=wp.int64),  # [nnz] Gaussian index
+def pack_gather_kernel(
+    slot: wp.array(dtype=wp.int32),  # [C*N] inclusive scan of the visibility mask
+    n_gauss: int,
     radii: wp.array(dtype=wp.vec2i),  # dense [C*N] inputs
     means2d: wp.array(dtype=wp.vec2),
     depths: wp.array(dtype=float),
@@ -213,6 +219,9 @@ def gather_packed_kernel(
     use_comps: int,
     counts: wp.array(dtype=wp.int32),
     cum: wp.array(dtype=wp.int32),
+    camera_ids: wp.array(dtype=wp.int64),  # [nnz] outputs
+    gaussian_ids: wp.array(dtype=wp.int64),
+    src_index: wp.array(dtype=wp.int32),
     out_radii: wp.array(dtype=wp.vec2i),
     out_means2d: wp.array(dtype=wp.vec2),
     out_depths: wp.array(dtype=float),
@@ -221,19 +230,27 @@ def gather_packed_kernel(
     out_counts: wp.array(dtype=wp.int32),
     out_cum: wp.array(dtype=wp.int32),
 ):
-    """Packed mode: every per-entry quantity of the visible entries in one pass."""
-    k = wp.tid()
-    i = int(src[k])
-    op = opacities[int(gids[k])]
+    """Packed mode in one pass over the dense entries: the visible pairs (camera-major) and every
+    per-entry quantity of them."""
+    idx = wp.tid()
+    k = packed_slot(slot, idx)
+    if k < 0:
+        return
+    cam = idx // n_gauss
+    g = idx - cam * n_gauss
+    camera_ids[k] = wp.int64(cam)
+    gaussian_ids[k] = wp.int64(g)
+    src_index[k] = wp.int32(idx)
+    op = opacities[g]
     if use_comps == 1:
-        op = op * comps[i]
-    out_radii[k] = radii[i]
-    out_means2d[k] = means2d[i]
-    out_depths[k] = depths[i]
-    out_conics[k] = conics[i]
+        op = op * comps[idx]
+    out_radii[k] = radii[idx]
+    out_means2d[k] = means2d[idx]
+    out_depths[k] = depths[idx]
+    out_conics[k] = conics[idx]
     out_opacities[k] = op
-    out_counts[k] = counts[i]
-    out_cum[k] = cum[i]
+    out_counts[k] = counts[idx]
+    out_cum[k] = cum[idx]
 
 
 @wp.kernel
@@ -253,7 +270,7 @@ def scatter_packed_grad_kernel(
     v_opacities: wp.array(dtype=float),  # [N], summed over cameras
     v_comps: wp.array(dtype=float),  # [C*N], written when use_comps
 ):
-    """Adjoint of :func:`gather_packed_kernel`."""
+    """Adjoint of :func:`pack_gather_kernel` (the index outputs have none)."""
     k = wp.tid()
     i = int(src[k])
     g = int(gids[k])

@@ -317,10 +317,10 @@ def pack_visible(
     return camera_ids, gaussian_ids, src
 
 
-@torch.library.custom_op("splatkit::gather_packed", mutates_args=())
-def _gather_packed_op(
-    src: Tensor,
-    gaussian_ids: Tensor,
+@torch.library.custom_op("splatkit::pack_gather", mutates_args=())
+def _pack_gather_op(
+    slot: Tensor,
+    nnz: int,
     radii: Tensor,
     means2d: Tensor,
     depths: Tensor,
@@ -329,41 +329,44 @@ def _gather_packed_op(
     comps: Optional[Tensor],
     counts: Tensor,
     cum: Tensor,
-) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
-    nnz, dev_t = src.shape[0], src.device
-    out = (torch.empty((nnz, 2), dtype=torch.int32, device=dev_t), torch.empty((nnz, 2), device=dev_t),
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    M, N, dev_t = slot.shape[0], opacities.shape[0], slot.device
+    i32, i64 = torch.int32, torch.int64
+    out = (torch.empty(nnz, dtype=i64, device=dev_t), torch.empty(nnz, dtype=i64, device=dev_t),
+           torch.empty(nnz, dtype=i32, device=dev_t),
+           torch.empty((nnz, 2), dtype=i32, device=dev_t), torch.empty((nnz, 2), device=dev_t),
            torch.empty(nnz, device=dev_t), torch.empty((nnz, 3), device=dev_t), torch.empty(nnz, device=dev_t),
-           torch.empty(nnz, dtype=torch.int32, device=dev_t), torch.empty(nnz, dtype=torch.int32, device=dev_t))
+           torch.empty(nnz, dtype=i32, device=dev_t), torch.empty(nnz, dtype=i32, device=dev_t))
     if nnz:
-        with launch_scope(src) as dev:
+        with launch_scope(slot) as dev:
             launch(
-                K.gather_packed_kernel, dim=nnz,
-                inputs=[wview(src), wview(gaussian_ids), wview(radii, wp.vec2i), wview(means2d, wp.vec2), wview(depths),
+                K.pack_gather_kernel, dim=M,
+                inputs=[wview(slot), max(N, 1), wview(radii, wp.vec2i), wview(means2d, wp.vec2), wview(depths),
                         wview(conics, wp.vec3), wview(opacities),
                         wview(comps) if comps is not None else dummy(float, dev), int(comps is not None),
                         wview(counts), wview(cum)],
-                outputs=[wview(out[0], wp.vec2i), wview(out[1], wp.vec2), wview(out[2]), wview(out[3], wp.vec3),
-                         wview(out[4]), wview(out[5]), wview(out[6])],
+                outputs=[wview(out[0]), wview(out[1]), wview(out[2]), wview(out[3], wp.vec2i), wview(out[4], wp.vec2),
+                         wview(out[5]), wview(out[6], wp.vec3), wview(out[7]), wview(out[8]), wview(out[9])],
                 device=dev,
             )
     return out
 
 
-@_gather_packed_op.register_fake
-def _(src, gaussian_ids, radii, means2d, depths, conics, opacities, comps, counts, cum):
-    n = src.shape[0]
+@_pack_gather_op.register_fake
+def _(slot, nnz, radii, means2d, depths, conics, opacities, comps, counts, cum):
     f = means2d.new_empty
-    return (f((n, 2), dtype=torch.int32), f((n, 2)), f(n), f((n, 3)), f(n), f(n, dtype=torch.int32),
-            f(n, dtype=torch.int32))
+    i32, i64 = torch.int32, torch.int64
+    return (f(nnz, dtype=i64), f(nnz, dtype=i64), f(nnz, dtype=i32), f((nnz, 2), dtype=i32), f((nnz, 2)), f(nnz),
+            f((nnz, 3)), f(nnz), f(nnz, dtype=i32), f(nnz, dtype=i32))
 
 
-def _gather_setup(ctx, inputs, output):
-    src, gaussian_ids, radii, means2d, depths, conics, opacities, comps, counts, cum = inputs
+def _pack_gather_setup(ctx, inputs, output):
+    slot, nnz, radii, means2d, depths, conics, opacities, comps, counts, cum = inputs
     ctx.dense = (means2d.shape, depths.shape, conics.shape)
-    ctx.save_for_backward(src, gaussian_ids, opacities, comps)
+    ctx.save_for_backward(output[2], output[1], opacities, comps)
 
 
-def _gather_backward(ctx, v_radii, v_means2d, v_depths, v_conics, v_opac, v_counts, v_cum):
+def _pack_gather_backward(ctx, v_cam, v_gid, v_src, v_radii, v_means2d, v_depths, v_conics, v_opac, v_counts, v_cum):
     src, gaussian_ids, opacities, comps = ctx.saved_tensors
     s_m, s_d, s_c = ctx.dense
     dev_t = src.device
@@ -391,16 +394,18 @@ def _gather_backward(ctx, v_radii, v_means2d, v_depths, v_conics, v_opac, v_coun
     return None, None, None, g_means2d, g_depths, g_conics, g_opac, g_comps, None, None
 
 
-_gather_packed_op.register_autograd(_gather_backward, setup_context=_gather_setup)
+_pack_gather_op.register_autograd(_pack_gather_backward, setup_context=_pack_gather_setup)
 
 
-def gather_packed(src: Tensor, gaussian_ids: Tensor, radii: Tensor, means2d: Tensor, depths: Tensor, conics: Tensor,
-                  opacities: Tensor, comps: Optional[Tensor], counts: Tensor, cum: Tensor) -> tuple[Tensor, ...]:
-    """Packed entries [nnz] of the dense [C, N] projection, in one launch (differentiable).
+def pack_gather(slot: Tensor, nnz: int, radii: Tensor, means2d: Tensor, depths: Tensor, conics: Tensor,
+                opacities: Tensor, comps: Optional[Tensor], counts: Tensor, cum: Tensor) -> tuple[Tensor, ...]:
+    """Packs the visible entries of the dense [C, N] projection in one launch (differentiable).
 
-    Returns radii [nnz, 2], means2d [nnz, 2], depths, conics [nnz, 3], opacities (times the
-    compensation when ``comps`` is given), tiles per entry and the inclusive tile-count scan.
+    ``slot`` is the int32 inclusive scan of the flat visibility mask and ``nnz`` its last value.
+    Returns camera_ids, gaussian_ids (int64 [nnz]), the flat source index (int32), then per entry
+    radii [nnz, 2], means2d [nnz, 2], depths, conics [nnz, 3], opacities (times the compensation
+    when ``comps`` is given), tiles per entry and the inclusive tile-count scan (int32).
     """
-    return _gather_packed_op(src, gaussian_ids, radii.reshape(-1, 2), means2d.reshape(-1, 2), depths.reshape(-1),
-                             conics.reshape(-1, 3), opacities.contiguous(),
-                             None if comps is None else comps.reshape(-1), counts.reshape(-1), cum.reshape(-1))
+    return _pack_gather_op(slot, nnz, radii.reshape(-1, 2), means2d.reshape(-1, 2), depths.reshape(-1),
+                           conics.reshape(-1, 3), opacities.contiguous(),
+                           None if comps is None else comps.reshape(-1), counts.reshape(-1), cum.reshape(-1))

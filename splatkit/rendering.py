@@ -10,7 +10,7 @@ from torch import Tensor
 
 from splatkit import _checks
 from splatkit.compositing import composite
-from splatkit.projection import _projection_op, gather_packed, pack_visible
+from splatkit.projection import _projection_op, pack_gather
 from splatkit.sh import spherical_harmonics
 from splatkit.tiles import check_total, count_tiles, fill_and_sort, isect_offset_encode, tile_scan
 
@@ -181,9 +181,9 @@ def rasterization(
 
     meta: dict[str, Any] = {}
     if packed:
-        camera_ids, gaussian_ids, src = pack_visible(visible, nnz=nnz, slot=slot)
-        radii_e, means2d_e, depths_e, conics_e, opac_e, tiles_per_gauss, cum_e = gather_packed(
-            src, gaussian_ids, radii, means2d, depths, conics, opacities, comps if comps.numel() else None, counts, cum)
+        (camera_ids, gaussian_ids, src, radii_e, means2d_e, depths_e, conics_e, opac_e, tiles_per_gauss,
+         cum_e) = pack_gather(slot, nnz, radii, means2d, depths, conics, opacities, comps if comps.numel() else None,
+                              counts, cum)
         image_ids = camera_ids
         # batch_ids are all zero (unbatched): a broadcast view, not nnz int64 zeros
         meta.update(batch_ids=camera_ids.new_zeros(1).expand(camera_ids.shape[0]), camera_ids=camera_ids,

@@ -190,32 +190,36 @@ def test_custom_ops_pass_opcheck():
     torch.library.opcheck(_projection_op, args, test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
 
 
-def test_gather_packed_op_gradients_and_opcheck():
-    """The packed gather against plain indexing, values and float64-checked adjoints."""
-    from splatkit.projection import _gather_packed_op, gather_packed, pack_visible
+def test_pack_gather_op_gradients_and_opcheck():
+    """The fused packing + gather against pack_visible and plain indexing: index outputs, values
+    and float64-checked adjoints."""
+    from splatkit.projection import _pack_gather_op, pack_gather, pack_visible
 
     g = torch.Generator().manual_seed(31)
     C, N = 3, 50
     visible = torch.rand(C, N, generator=g) > 0.4
     camera_ids, gids, src = pack_visible(visible)
+    slot = torch.cumsum(visible.reshape(-1), 0, dtype=torch.int32)
+    nnz = int(slot[-1])
     radii = torch.randint(0, 9, (C, N, 2), generator=g, dtype=torch.int32)
     dense = {k: torch.randn(shape, generator=g, requires_grad=True)
              for k, shape in [("means2d", (C, N, 2)), ("depths", (C, N)), ("conics", (C, N, 3)), ("comps", (C, N))]}
     opac = torch.rand(N, generator=g, requires_grad=True)
     counts = torch.randint(0, 5, (C * N,), generator=g, dtype=torch.int32)
-    cum = torch.cumsum(counts, 0)
-    out = gather_packed(src, gids, radii, dense["means2d"], dense["depths"], dense["conics"], opac, dense["comps"],
-                        counts, cum)
-    want = (radii.reshape(-1, 2)[src], dense["means2d"].reshape(-1, 2)[src], dense["depths"].reshape(-1)[src],
-            dense["conics"].reshape(-1, 3)[src], opac[gids] * dense["comps"].reshape(-1)[src], counts[src], cum[src])
+    cum = torch.cumsum(counts, 0, dtype=torch.int32)
+    out = pack_gather(slot, nnz, radii, dense["means2d"], dense["depths"], dense["conics"], opac, dense["comps"],
+                      counts, cum)
+    want = (camera_ids, gids, src, radii.reshape(-1, 2)[src], dense["means2d"].reshape(-1, 2)[src],
+            dense["depths"].reshape(-1)[src], dense["conics"].reshape(-1, 3)[src],
+            opac[gids] * dense["comps"].reshape(-1)[src], counts[src], cum[src])
     for a, b in zip(out, want):
-        assert torch.equal(a, b)
-    ws = [torch.randn(o.shape, generator=g) for o in out[1:5]]
+        assert a.dtype == b.dtype and torch.equal(a, b)
+    ws = [torch.randn(o.shape, generator=g) for o in out[4:8]]
     leaves = list(dense.values()) + [opac]
-    ga = torch.autograd.grad(sum((o * w).sum() for o, w in zip(out[1:5], ws)), leaves)
-    gb = torch.autograd.grad(sum((o * w).sum() for o, w in zip(want[1:5], ws)), leaves)
+    ga = torch.autograd.grad(sum((o * w).sum() for o, w in zip(out[4:8], ws)), leaves)
+    gb = torch.autograd.grad(sum((o * w).sum() for o, w in zip(want[4:8], ws)), leaves)
     for a, b in zip(ga, gb):
         torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-6)
-    args = (src, gids, radii.reshape(-1, 2), dense["means2d"].reshape(-1, 2), dense["depths"].reshape(-1),
+    args = (slot, nnz, radii.reshape(-1, 2), dense["means2d"].reshape(-1, 2), dense["depths"].reshape(-1),
             dense["conics"].reshape(-1, 3), opac, dense["comps"].reshape(-1), counts, cum)
-    torch.library.opcheck(_gather_packed_op, args, test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
+    torch.library.opcheck(_pack_gather_op, args, test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
