@@ -145,7 +145,9 @@ class _CudaLauncher:
                 raise TypeError("composite value argument")  # not used by splatkit's kernels
             else:
                 self.packers.append(arg.type._type_)
-        self.exec = kernel.module.load(device, block_dim)
+        self.exec = kernel.module.load(device, block_dim)  # first: it sets kernel.adj.kernel_dim
+        if kernel.adj.kernel_dim != 1 or kernel.is_generic:
+            raise TypeError("not a plain 1-D kernel")
         self.hooks = self.exec.get_kernel_hooks(kernel)
         det = getattr(self.hooks, "det_launch_meta", None)
         if self.hooks.forward is None or (det is not None and det.needs_deterministic):
@@ -199,14 +201,18 @@ def launch(
         bd = block_dim or 256
         key = (kernel, device.context, bd)
         fn = _LAUNCHERS.get(key)
+        # (a reload is seen by the exec's identity; option changes that keep the same exec are not)
         if fn is None or (fn and kernel.module.execs.get((device.context, bd)) is not fn.exec):  # new or reloaded
             try:
-                fn = _CudaLauncher(kernel, device, bd) if kernel.adj.kernel_dim == 1 and not kernel.is_generic else False
-            except Exception:  # noqa: BLE001 - an unfamiliar Warp: keep the public path
+                fn = _CudaLauncher(kernel, device, bd)
+            except Exception:  # noqa: BLE001 - not covered, or an unfamiliar Warp: keep the public path
                 fn = False
             _LAUNCHERS[key] = fn
         adj_args = [*adj_inputs, *adj_outputs] if adjoint else None
-        if (fn and len(args) == len(fn.packers) and (adj_args is None or len(adj_args) == len(args))
+        # wp.launch keeps what the lean path skips: tid-range checks (dim >= 2**31), verify_cuda,
+        # graph-capture bookkeeping
+        if (fn and dim < 2**31 and not wp.config.verify_cuda and len(args) == len(fn.packers)
+                and (adj_args is None or len(adj_args) == len(args))
                 and (not adjoint or fn.hooks.backward is not None) and len(fn.runtime.captures) == 0):
             fn(dim, args, adj_args)
             return

@@ -330,6 +330,8 @@ def _pack_gather_op(
     counts: Tensor,
     cum: Tensor,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    if slot.dtype != torch.int32 or cum.dtype != torch.int32 or counts.dtype != torch.int32:
+        raise TypeError("pack_gather: slot, counts and cum must be int32")
     M, N, dev_t = slot.shape[0], opacities.shape[0], slot.device
     i32, i64 = torch.int32, torch.int64
     out = (torch.empty(nnz, dtype=i64, device=dev_t), torch.empty(nnz, dtype=i64, device=dev_t),

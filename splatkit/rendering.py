@@ -130,7 +130,9 @@ def rasterization(
         render_colors [C, H, W, X] (X = D, 1 or D + 1 by mode), render_alphas [C, H, W, 1],
         and meta (radii, means2d, depths, conics, opacities, camera_ids, gaussian_ids,
         tiles_per_gauss, isect_ids, flatten_ids, isect_offsets, tile_width, tile_height,
-        width, height, tile_size, n_cameras, n_batches).
+        width, height, tile_size, n_cameras, n_batches). In packed mode ``batch_ids`` (all zero,
+        as inputs are unbatched) is a broadcast view of one zero, not nnz stored zeros: read it
+        freely, ``.clone()`` it before writing to it.
     """
     if unsupported:
         raise ValueError(f"{next(iter(unsupported))}: not supported by splatkit.rasterization")

@@ -32,13 +32,15 @@ def count_tiles(means2d: Tensor, radii: Tensor, tile_size: int, tile_width: int,
     return counts
 
 
-INT32_LIMIT = 2**31  # intersections must fit int32 (flatten ids, offsets, the scan)
+# Intersections must fit int32 (flatten ids, offsets, the scan), twice over: the radix sort's
+# key and value buffers hold 2 * n_isects entries, and Warp array shapes are int32.
+INT32_LIMIT = 2**30
 
 
 def tile_scan(counts: Tensor, n_tiles: int) -> tuple[Tensor, Optional[Tensor]]:
     """Inclusive int32 scan of tiles per entry (int32 halves the packed copy; flatten ids are int32
-    too), and, where int32 could overflow, the exact int64 total [1] to read back with it (None
-    otherwise): check it with :func:`check_total`."""
+    too), and, where the total could pass ``INT32_LIMIT``, the exact int64 total [1] to read back
+    with it (None otherwise): check it with :func:`check_total`."""
     total = None
     if counts.numel() * n_tiles >= INT32_LIMIT:
         total = counts.sum(dtype=torch.int64).reshape(1)
@@ -65,6 +67,8 @@ def fill_and_sort(
     sort: bool = True,
 ) -> tuple[Tensor, Tensor]:
     """Writes the keys and flat ids of every intersection, then radix-sorts them by key."""
+    if cum_counts.dtype != torch.int32:  # the kernel reads int32 (see tile_scan)
+        raise TypeError(f"cum_counts: expected int32, got {cum_counts.dtype}")
     dev_t = means2d.device
     n_tiles = tile_width * tile_height
     tbits = tile_bits(n_tiles)

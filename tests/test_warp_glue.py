@@ -56,6 +56,8 @@ def test_launch_matches_wp_launch(device, monkeypatch):
         launch(_mixed_args, 64, ins, [wview(outs[0])], device=dev)
         wp.launch(_mixed_args, dim=64, inputs=ins, outputs=[wview(outs[1])], device=dev)
         launch(_mixed_args, 0, ins, [wview(outs[0])], device=dev)  # dim 0: nothing runs
+        if dev.is_cuda:  # the lean path really ran (a module-level kernel, first launched here)
+            assert splatkit._warp._LAUNCHERS.get((_mixed_args, dev.context, 256))
     expected = (a[idx, 0] - a[idx, 1]) * 2.5 - 3.0 + float((2**40 + 5) % 7) + 1.0
     torch.testing.assert_close(outs[0], expected)
     torch.testing.assert_close(outs[1], outs[0], rtol=0, atol=0)
