@@ -184,6 +184,7 @@ def _composite_setup(ctx, inputs, output):
      width, height, tile_size, depth_mode, max_chunk, absgrad_sink) = inputs
     ctx.scalars = (color_mod, width, height, tile_size, depth_mode, max_chunk)
     ctx.want_abs = absgrad_sink is not None
+    ctx.set_materialize_grads(False)  # no zero tensor for the int last_ids (or an unused output)
     ctx.save_for_backward(means2d, conics, opacities, colors, color_rows, depths, backgrounds, tile_offsets,
                           flatten_ids, *output)
 

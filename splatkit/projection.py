@@ -46,6 +46,7 @@ def _(quats, scales):
 
 
 def _covar_preci_setup(ctx, inputs, output):
+    ctx.set_materialize_grads(False)  # the backward fills in what is missing (see _projection_setup)
     ctx.save_for_backward(*inputs, *output)
 
 
@@ -172,6 +173,9 @@ def _projection_setup(ctx, inputs, output):
      near_plane, far_plane, radius_clip, calc_compensations) = inputs
     ctx.scalars = (width, height, eps2d, near_plane, far_plane, radius_clip, calc_compensations)
     ctx.has = (covars is not None, quats is not None, scales is not None, opacities is not None)
+    # Unused or integer outputs get None, not zero tensors autograd would allocate and fill (for
+    # the int radii alone 8 B per camera and Gaussian); every backward here handles None.
+    ctx.set_materialize_grads(False)
     # Only the inputs: Warp's generated adjoint replays the forward, which rewrites the outputs, so
     # the backward hands it scratch buffers instead of keeping the [C, N] outputs alive (in packed
     # mode nothing else needs them after the gather; about 30 MB at 100k Gaussians x 8 views).
@@ -364,6 +368,7 @@ def _(slot, nnz, radii, means2d, depths, conics, opacities, comps, counts, cum):
 
 def _pack_gather_setup(ctx, inputs, output):
     slot, nnz, radii, means2d, depths, conics, opacities, comps, counts, cum = inputs
+    ctx.set_materialize_grads(False)  # six integer outputs: 36 B per entry of zeros otherwise
     ctx.dense = (means2d.shape, depths.shape, conics.shape)
     ctx.save_for_backward(output[2], output[1], opacities, comps)
 
