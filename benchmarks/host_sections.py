@@ -19,7 +19,7 @@ import splatkit.rendering as R
 from _timing import sync
 from rasterize import make_calls, tabletop_scene
 
-SECTIONS = ("_validate", "_projection_op", "count_tiles", "pack_gather", "fill_and_sort",
+SECTIONS = ("_validate", "_projection_op", "pack_gather", "fill_and_sort",
             "isect_offset_encode", "composite")
 
 

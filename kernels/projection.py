@@ -7,6 +7,8 @@ Semantics follow gsplat 1.5.3 (``ProjectionEWA3DGSFused.cu``).
 
 import warp as wp
 
+from .tiles import tile_count
+
 ALPHA_THRESHOLD = wp.constant(1.0 / 255.0)
 
 
@@ -77,12 +79,16 @@ def fully_fused_projection_kernel(
     use_covars: int,
     use_opacities: int,
     calc_compensations: int,
+    tile_size: int,  # > 0: also count the tiles each entry touches (saves the binning a launch)
+    tile_width: int,
+    tile_height: int,
     # outputs, flat over C*N
     radii: wp.array(dtype=wp.vec2i),
     means2d: wp.array(dtype=wp.vec2),
     depths: wp.array(dtype=float),
     conics: wp.array(dtype=wp.vec3),
     compensations: wp.array(dtype=float),
+    tiles: wp.array(dtype=wp.int32),  # written when tile_size > 0
 ):
     idx = wp.tid()
     cam = idx // n_gauss
@@ -161,12 +167,15 @@ def fully_fused_projection_kernel(
                     valid = 0
                 if valid == 1:
                     inv_det = 1.0 / det
-                    radii[idx] = wp.vec2i(int(rx), int(ry))
+                    r = wp.vec2i(int(rx), int(ry))
+                    radii[idx] = r
                     means2d[idx] = wp.vec2(u, v)
                     depths[idx] = z
                     conics[idx] = wp.vec3(c * inv_det, -b * inv_det, a * inv_det)
                     if calc_compensations == 1:
                         compensations[idx] = comp
+                    if tile_size > 0:  # as tiles_per_gauss_kernel
+                        tiles[idx] = tile_count(wp.vec2(u, v), r, tile_size, tile_width, tile_height)
     if valid == 0:  # every output is written, so the caller need not zero-fill them
         radii[idx] = wp.vec2i(0, 0)
         means2d[idx] = wp.vec2(0.0, 0.0)
@@ -174,6 +183,8 @@ def fully_fused_projection_kernel(
         conics[idx] = wp.vec3(0.0, 0.0, 0.0)
         if calc_compensations == 1:
             compensations[idx] = 0.0
+        if tile_size > 0:
+            tiles[idx] = 0
 
 
 @wp.func

@@ -22,6 +22,15 @@ def tile_rect(mean: wp.vec2, radius: wp.vec2i, tile_size: int, tile_width: int, 
     return wp.vec4i(x0, y0, x1, y1)
 
 
+@wp.func
+def tile_count(mean: wp.vec2, radius: wp.vec2i, tile_size: int, tile_width: int, tile_height: int) -> int:
+    """Tiles a Gaussian's box touches (0 unless both radii are positive)."""
+    if radius[0] <= 0 or radius[1] <= 0:
+        return 0
+    rect = tile_rect(mean, radius, tile_size, tile_width, tile_height)
+    return (rect[2] - rect[0]) * (rect[3] - rect[1])
+
+
 @wp.kernel
 def tiles_per_gauss_kernel(
     means2d: wp.array(dtype=wp.vec2),
@@ -32,12 +41,7 @@ def tiles_per_gauss_kernel(
     counts: wp.array(dtype=wp.int32),
 ):
     i = wp.tid()
-    r = radii[i]
-    if r[0] <= 0 or r[1] <= 0:
-        counts[i] = 0
-        return
-    rect = tile_rect(means2d[i], r, tile_size, tile_width, tile_height)
-    counts[i] = (rect[2] - rect[0]) * (rect[3] - rect[1])
+    counts[i] = tile_count(means2d[i], radii[i], tile_size, tile_width, tile_height)
 
 
 @wp.kernel

@@ -138,7 +138,12 @@ def _projection_op(
     far_plane: float,
     radius_clip: float,
     calc_compensations: bool,
-) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    tile_size: int = 0,
+    tile_width: int = 0,
+    tile_height: int = 0,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The projection's outputs, and with ``tile_size`` > 0 the tiles each entry touches
+    ([C, N] int32, as ``tiles_per_gauss_kernel``; else an empty tensor)."""
     C, N = viewmats.shape[0], means.shape[0]
     dev_t = means.device
     radii = torch.empty((C, N, 2), dtype=torch.int32, device=dev_t)  # the kernel writes every entry
@@ -146,32 +151,46 @@ def _projection_op(
     depths = torch.empty((C, N), dtype=torch.float32, device=dev_t)
     conics = torch.empty((C, N, 3), dtype=torch.float32, device=dev_t)
     comps = torch.empty((C, N) if calc_compensations else (0,), dtype=torch.float32, device=dev_t)
+    tiles = torch.empty((C, N) if tile_size > 0 else (0,), dtype=torch.int32, device=dev_t)
     if C * N:
         with launch_scope(means) as dev:
             launch(
                 K.fully_fused_projection_kernel, dim=C * N,
                 inputs=_projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
-                + [N, width, height, eps2d, near_plane, far_plane, radius_clip,
-                   int(covars is not None), int(opacities is not None), int(calc_compensations)],
-                outputs=[wview(radii, wp.vec2i), wview(means2d, wp.vec2), wview(depths),
-                         wview(conics, wp.vec3), wview(comps) if calc_compensations else dummy(float, dev)],
+                + _projection_scalars(N, width, height, eps2d, near_plane, far_plane, radius_clip, covars is not None,
+                                      opacities is not None, calc_compensations, tile_size, tile_width, tile_height),
+                outputs=_projection_outputs(radii, means2d, depths, conics, comps, tiles, dev),
                 device=dev,
             )
-    return radii, means2d, depths, conics, comps
+    return radii, means2d, depths, conics, comps, tiles
+
+
+def _projection_scalars(N, width, height, eps2d, near_plane, far_plane, radius_clip, use_covars, use_opacities,
+                        calc_comp, tile_size, tile_width, tile_height) -> list:
+    return [N, width, height, eps2d, near_plane, far_plane, radius_clip, int(use_covars), int(use_opacities),
+            int(calc_comp), max(tile_size, 0), tile_width, tile_height]
+
+
+def _projection_outputs(radii, means2d, depths, conics, comps, tiles, dev) -> list:
+    return [wview(radii, wp.vec2i), wview(means2d, wp.vec2), wview(depths), wview(conics, wp.vec3),
+            wview(comps) if comps.numel() else dummy(float, dev),
+            wview(tiles) if tiles.numel() else dummy(wp.int32, dev)]
 
 
 @_projection_op.register_fake
-def _(means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d, near_plane, far_plane, radius_clip, calc_compensations):
+def _(means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d, near_plane, far_plane, radius_clip,
+      calc_compensations, tile_size=0, tile_width=0, tile_height=0):
     C, N = viewmats.shape[0], means.shape[0]
     f = means.new_empty
     return (f((C, N, 2), dtype=torch.int32), f((C, N, 2)), f((C, N)), f((C, N, 3)),
-            f((C, N) if calc_compensations else (0,)))
+            f((C, N) if calc_compensations else (0,)), f((C, N) if tile_size > 0 else (0,), dtype=torch.int32))
 
 
 def _projection_setup(ctx, inputs, output):
     (means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d,
-     near_plane, far_plane, radius_clip, calc_compensations) = inputs
-    ctx.scalars = (width, height, eps2d, near_plane, far_plane, radius_clip, calc_compensations)
+     near_plane, far_plane, radius_clip, calc_compensations, tile_size, tile_width, tile_height) = inputs
+    ctx.scalars = (width, height, eps2d, near_plane, far_plane, radius_clip, calc_compensations,
+                   tile_size, tile_width, tile_height)
     ctx.has = (covars is not None, quats is not None, scales is not None, opacities is not None)
     # Unused or integer outputs get None, not zero tensors autograd would allocate and fill (for
     # the int radii alone 8 B per camera and Gaussian); every backward here handles None.
@@ -182,9 +201,9 @@ def _projection_setup(ctx, inputs, output):
     ctx.save_for_backward(means, covars, quats, scales, opacities, viewmats, Ks)
 
 
-def _projection_backward(ctx, v_radii, v_means2d, v_depths, v_conics, v_comps):
+def _projection_backward(ctx, v_radii, v_means2d, v_depths, v_conics, v_comps, v_tiles):
     means, covars, quats, scales, opacities, viewmats, Ks = ctx.saved_tensors
-    width, height, eps2d, near_plane, far_plane, radius_clip, calc_comp = ctx.scalars
+    width, height, eps2d, near_plane, far_plane, radius_clip, calc_comp = ctx.scalars[:7]
     C, N = viewmats.shape[0], means.shape[0]
     dev_t = means.device
     radii = torch.empty((C, N, 2), dtype=torch.int32, device=dev_t)
@@ -218,12 +237,12 @@ def _projection_backward(ctx, v_radii, v_means2d, v_depths, v_conics, v_comps):
                 wview(g_viewmats, wp.mat44) if need_vm else None,
                 None,
             ]
-            scalars = [N, width, height, eps2d, near_plane, far_plane, radius_clip,
-                       int(covars is not None), int(opacities is not None), int(calc_comp)]
-            outs = [wview(radii, wp.vec2i), wview(means2d, wp.vec2), wview(depths), wview(conics, wp.vec3),
-                    wview(comps) if calc_comp else dummy(float, dev)]
+            # the replay needs no tile counts (tile_size 0)
+            scalars = _projection_scalars(N, width, height, eps2d, near_plane, far_plane, radius_clip,
+                                          covars is not None, opacities is not None, calc_comp, 0, 0, 0)
+            outs = _projection_outputs(radii, means2d, depths, conics, comps, radii.new_empty(0), dev)
             adj_out = [None, wview(v_means2d, wp.vec2), wview(v_depths), wview(v_conics, wp.vec3),
-                       wview(v_comps) if calc_comp else None]
+                       wview(v_comps) if calc_comp else None, None]
             launch(
                 K.fully_fused_projection_kernel, dim=C * N,
                 inputs=fwd_in + scalars, outputs=outs,
@@ -231,7 +250,7 @@ def _projection_backward(ctx, v_radii, v_means2d, v_depths, v_conics, v_comps):
                 adjoint=True, device=dev,
             )
     return (g_means, g_covars, g_quats, g_scales, None, g_viewmats, None,
-            None, None, None, None, None, None, None)
+            None, None, None, None, None, None, None, None, None, None)
 
 
 _projection_op.register_autograd(_projection_backward, setup_context=_projection_setup)
@@ -277,7 +296,7 @@ def fully_fused_projection(
     if camera_model != "pinhole":
         raise ValueError(f"camera_model: only 'pinhole' is supported, got {camera_model!r}")
     _checks.projection_inputs(means, covars, quats, scales, opacities, viewmats, Ks, width, height)
-    radii, means2d, depths, conics, comps = _projection_op(
+    radii, means2d, depths, conics, comps, _ = _projection_op(
         means.contiguous(), None if covars is None else covars.contiguous(),
         None if covars is not None else quats.contiguous(), None if covars is not None else scales.contiguous(),
         None if opacities is None else opacities.contiguous(), viewmats.contiguous(), Ks.contiguous(),

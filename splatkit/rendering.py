@@ -12,7 +12,7 @@ from splatkit import _checks
 from splatkit.compositing import composite
 from splatkit.projection import _projection_op, pack_gather
 from splatkit.sh import spherical_harmonics
-from splatkit.tiles import check_total, count_tiles, fill_and_sort, isect_offset_encode, tile_scan
+from splatkit.tiles import check_total, fill_and_sort, isect_offset_encode, tile_scan
 
 RENDER_MODES = ("RGB", "D", "ED", "RGB+D", "RGB+ED")
 
@@ -147,15 +147,17 @@ def rasterization(
     dev = means.device
     covars6 = covars[:, [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]].contiguous() if covars is not None else None
 
-    radii, means2d, depths, conics, comps = _projection_op(
+    tile_width = math.ceil(width / tile_size)
+    tile_height = math.ceil(height / tile_size)
+    # the projection also counts the tiles each entry touches (one launch fewer than binning apart)
+    radii, means2d, depths, conics, comps, counts = _projection_op(
         means.contiguous(), covars6,
         None if covars is not None else quats.contiguous(), None if covars is not None else scales.contiguous(),
         opacities.contiguous(), viewmats.contiguous(), Ks.contiguous(), int(width), int(height), float(eps2d),
         float(near_plane), float(far_plane), float(radius_clip), rasterize_mode == "antialiased",
+        int(tile_size), tile_width, tile_height,
     )
-    tile_width = math.ceil(width / tile_size)
-    tile_height = math.ceil(height / tile_size)
-    counts = count_tiles(means2d.reshape(-1, 2), radii.reshape(-1, 2), tile_size, tile_width, tile_height)
+    counts = counts.reshape(-1)
     cum, total = tile_scan(counts, tile_width * tile_height)
     visible = (radii > 0).all(dim=-1)  # [C, N]
 

@@ -187,7 +187,9 @@ def test_custom_ops_pass_opcheck():
     from splatkit.projection import _projection_op
     args = (sc["means"].requires_grad_(), None, sc["quats"].requires_grad_(), sc["scales"].requires_grad_(),
             sc["opacities"], sc["viewmats"], sc["Ks"], 32, 32, 0.3, 0.01, 1e10, 0.0, False)
-    torch.library.opcheck(_projection_op, args, test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
+    for tiles in ((), (16, 2, 2)):  # without and with the fused tile counts
+        torch.library.opcheck(_projection_op, args + tiles,
+                              test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
 
 
 def test_pack_gather_op_gradients_and_opcheck():

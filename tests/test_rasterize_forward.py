@@ -203,6 +203,20 @@ def test_packed_and_unpacked_render_identically(device):
 
 
 @pytest.mark.parametrize("packed", [True, False])
+@pytest.mark.parametrize("tile_size", [8, 16])
+def test_rasterization_binning_equals_isect_tiles(device, packed, tile_size):
+    """rasterization's fused tile counts and its intersections equal isect_tiles (checked against
+    brute force above) on its own projected entries."""
+    sc = to(random_scene(72, n=150, cameras=2, channels=3), device)
+    _, _, meta = splatkit.rasterization(**sc, packed=packed, tile_size=tile_size, render_mode="RGB+ED")
+    tpg, isect_ids, flatten_ids = splatkit.isect_tiles(
+        meta["means2d"], meta["radii"], meta["depths"], tile_size, meta["tile_width"], meta["tile_height"],
+        packed=packed, n_images=2, **({"image_ids": meta["camera_ids"]} if packed else {}))
+    assert torch.equal(meta["tiles_per_gauss"], tpg)
+    assert torch.equal(meta["isect_ids"], isect_ids) and torch.equal(meta["flatten_ids"], flatten_ids)
+
+
+@pytest.mark.parametrize("packed", [True, False])
 def test_intersection_total_guard(device, packed, monkeypatch):
     """Where the int32 tile scan could overflow, the exact total is read with the other counts
     (same renders and meta, the packed size still found) and a total past the limit is an error."""
