@@ -191,6 +191,12 @@ def shfl_entry(g: int, xy: wp.vec2, co: wp.vec3, op: float, src: int):
     return shfl_i(g, src), shfl_vec2(xy, src), shfl_vec3(co, src), shfl_f(op, src)
 
 
+@wp.func
+def no_entry():
+    """The lane-loaded entry before the first batch (never read: lanes past the list's end keep it)."""
+    return int(0), wp.vec2(), wp.vec3(), float(0.0)
+
+
 @functools.cache
 def chunk_vector(CH: int):
     """The float32 vector type of one channel chunk."""
@@ -306,6 +312,34 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
     # choice); a bound caps the registers per thread.
     bounds = [(256, b) if b else None for b in min_blocks]
 
+    @wp.func
+    def batch_width(n: int) -> int:
+        """Entries per batch of a list of n: a warp's width in the lanes variant (the lanes load
+        one each); the whole list in the plain one (a flat loop: a batch of 1 per entry cost the
+        CPU 20-30% in loop overhead)."""
+        if wp.static(lanes):
+            return warp_width()
+        return wp.max(n, 1)
+
+    @wp.func
+    def batch_entry(
+        s: int,
+        k: int,
+        gl: int,
+        xyl: wp.vec2,
+        cnl: wp.vec3,
+        opl: float,
+        flatten_ids: wp.array(dtype=wp.int32),
+        means2d: wp.array(dtype=wp.vec2),
+        conics: wp.array(dtype=wp.vec3),
+        opacities: wp.array(dtype=float),
+    ):
+        """Entry s of the current batch, sorted intersection k: from lane s (lanes variant) or
+        loaded (plain)."""
+        if wp.static(lanes):
+            return shfl_entry(gl, xyl, cnl, opl, s)
+        return load_entry(k, flatten_ids, means2d, conics, opacities)
+
     @wp.kernel(module="unique", enable_backward=False, launch_bounds=bounds[0], module_options={"fast_math": lanes})
     def composite_fwd(
         means2d: wp.array(dtype=wp.vec2),  # [G] projected means, flat over images
@@ -361,18 +395,8 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
         if not inside:
             done = 1
         lane = lane_id()
-        gl = int(0)
-        xyl = wp.vec2()
-        cnl = wp.vec3()
-        opl = float(0.0)
-        # Batches of W entries: on CUDA the lanes load one each and hand them round by shuffles.
-        # The plain variant (CPU) has one batch holding the whole list: a flat loop, as a batch
-        # of 1 per entry cost the CPU 20-30% in loop overhead.
-        W = int(1)
-        if wp.static(lanes):
-            W = warp_width()
-        else:
-            W = wp.max(end - start, 1)
+        gl, xyl, cnl, opl = no_entry()
+        W = batch_width(end - start)  # lanes: each loads one entry of a batch and shuffles it round
         for b in range(start, end, W):
             nb = end - b
             if wp.static(lanes):
@@ -383,12 +407,10 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                 nb = wp.min(W, end - b)
             for s in range(nb):
                 k = b + s
-                if wp.static(lanes):
-                    g, xy, co, op = shfl_entry(gl, xyl, cnl, opl, s)
+                g, xy, co, op = batch_entry(s, k, gl, xyl, cnl, opl, flatten_ids, means2d, conics, opacities)
+                if wp.static(lanes):  # a finished lane stays in step with its warp
                     if done == 1:
                         continue
-                else:
-                    g, xy, co, op = load_entry(k, flatten_ids, means2d, conics, opacities)
                 sigma = gauss_exponent(xy, co, px, py)
                 if sigma > SIGMA_CUTOFF:
                     continue
@@ -525,17 +547,8 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
         T = T_final
         buf = vec_t()
         dbuf = float(0.0)
-        gl = int(0)
-        xyl = wp.vec2()
-        cnl = wp.vec3()
-        opl = float(0.0)
-        # Batches of W entries, from the warp's last contributor down (see the forward; the
-        # plain variant has one batch).
-        W = int(1)
-        if wp.static(lanes):
-            W = warp_width()
-        else:
-            W = warp_last - start + 1
+        gl, xyl, cnl, opl = no_entry()
+        W = batch_width(warp_last - start + 1)  # batches from the warp's last contributor down
         for bb in range(0, warp_last - start + 1, W):
             b = warp_last - bb
             nb = b - start + 1
@@ -545,10 +558,7 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                 nb = wp.min(W, b - start + 1)
             for s in range(nb):
                 k = b - s
-                if wp.static(lanes):
-                    g, xy, co, opac = shfl_entry(gl, xyl, cnl, opl, s)
-                else:
-                    g, xy, co, opac = load_entry(k, flatten_ids, means2d, conics, opacities)
+                g, xy, co, opac = batch_entry(s, k, gl, xyl, cnl, opl, flatten_ids, means2d, conics, opacities)
                 dx = xy[0] - px
                 dy = xy[1] - py
                 sigma = gauss_exponent(xy, co, px, py)

@@ -340,8 +340,8 @@ def knn_search(
         for b in range(nb):
             if counts_h[b] == 0:
                 lo_h[b], hi_h[b] = [1.0] * 3, [-1.0] * 3
-        lo = torch.tensor(lo_h, dtype=torch.float32).to(dev)
-        hi = torch.tensor(hi_h, dtype=torch.float32).to(dev)
+        lo = torch.tensor(lo_h, dtype=torch.float32, device=dev)
+        hi = torch.tensor(hi_h, dtype=torch.float32, device=dev)
     extent = [b - a for a, b in zip(g_lo, g_hi)]
     scale = max(max(extent), 1e-6 * max_abs, 1e-30)
     r_floor = scale * 1e-6

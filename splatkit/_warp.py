@@ -119,8 +119,7 @@ def _inner_shape(dtype: Any) -> tuple:
 
 def warray(t: torch.Tensor, dtype: Any = None) -> wp.array:
     """A flat ``wp.array`` view of a contiguous tensor, for Warp APIs that need one (radix sort)."""
-    inner = tuple(getattr(dtype, "_shape_", ())) if dtype is not None else ()
-    return wp.from_torch(t.detach().reshape((-1,) + inner), dtype=dtype, requires_grad=False)
+    return wp.from_torch(t.detach().reshape((-1,) + _inner_shape(dtype)), dtype=dtype, requires_grad=False)
 
 
 class _CudaLauncher:

@@ -145,13 +145,7 @@ def _projection_op(
     """The projection's outputs, and with ``tile_size`` > 0 the tiles each entry touches
     ([C, N] int32, as ``tiles_per_gauss_kernel``; else an empty tensor)."""
     C, N = viewmats.shape[0], means.shape[0]
-    dev_t = means.device
-    radii = torch.empty((C, N, 2), dtype=torch.int32, device=dev_t)  # the kernel writes every entry
-    means2d = torch.empty((C, N, 2), dtype=torch.float32, device=dev_t)
-    depths = torch.empty((C, N), dtype=torch.float32, device=dev_t)
-    conics = torch.empty((C, N, 3), dtype=torch.float32, device=dev_t)
-    comps = torch.empty((C, N) if calc_compensations else (0,), dtype=torch.float32, device=dev_t)
-    tiles = torch.empty((C, N) if tile_size > 0 else (0,), dtype=torch.int32, device=dev_t)
+    radii, means2d, depths, conics, comps, tiles = _projection_buffers(C, N, calc_compensations, tile_size, means)
     if C * N:
         with launch_scope(means) as dev:
             launch(
@@ -163,6 +157,15 @@ def _projection_op(
                 device=dev,
             )
     return radii, means2d, depths, conics, comps, tiles
+
+
+def _projection_buffers(C: int, N: int, calc_comp: bool, tile_size: int, like: Tensor) -> tuple[Tensor, ...]:
+    """Uninitialised outputs (the kernel writes every entry): radii, means2d, depths, conics,
+    compensations ([0] unless asked) and tile counts ([0] unless tile_size > 0)."""
+    f, i32 = like.new_empty, torch.int32
+    return (f((C, N, 2), dtype=i32), f((C, N, 2), dtype=torch.float32), f((C, N), dtype=torch.float32),
+            f((C, N, 3), dtype=torch.float32), f((C, N) if calc_comp else (0,), dtype=torch.float32),
+            f((C, N) if tile_size > 0 else (0,), dtype=i32))
 
 
 def _projection_scalars(N, width, height, eps2d, near_plane, far_plane, radius_clip, use_covars, use_opacities,
@@ -180,17 +183,13 @@ def _projection_outputs(radii, means2d, depths, conics, comps, tiles, dev) -> li
 @_projection_op.register_fake
 def _(means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d, near_plane, far_plane, radius_clip,
       calc_compensations, tile_size=0, tile_width=0, tile_height=0):
-    C, N = viewmats.shape[0], means.shape[0]
-    f = means.new_empty
-    return (f((C, N, 2), dtype=torch.int32), f((C, N, 2)), f((C, N)), f((C, N, 3)),
-            f((C, N) if calc_compensations else (0,)), f((C, N) if tile_size > 0 else (0,), dtype=torch.int32))
+    return _projection_buffers(viewmats.shape[0], means.shape[0], calc_compensations, tile_size, means)
 
 
 def _projection_setup(ctx, inputs, output):
     (means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d,
-     near_plane, far_plane, radius_clip, calc_compensations, tile_size, tile_width, tile_height) = inputs
-    ctx.scalars = (width, height, eps2d, near_plane, far_plane, radius_clip, calc_compensations,
-                   tile_size, tile_width, tile_height)
+     near_plane, far_plane, radius_clip, calc_compensations, *_tiles) = inputs
+    ctx.scalars = (width, height, eps2d, near_plane, far_plane, radius_clip, calc_compensations)
     ctx.has = (covars is not None, quats is not None, scales is not None, opacities is not None)
     # Unused or integer outputs get None, not zero tensors autograd would allocate and fill (for
     # the int radii alone 8 B per camera and Gaussian); every backward here handles None.
@@ -203,14 +202,10 @@ def _projection_setup(ctx, inputs, output):
 
 def _projection_backward(ctx, v_radii, v_means2d, v_depths, v_conics, v_comps, v_tiles):
     means, covars, quats, scales, opacities, viewmats, Ks = ctx.saved_tensors
-    width, height, eps2d, near_plane, far_plane, radius_clip, calc_comp = ctx.scalars[:7]
+    width, height, eps2d, near_plane, far_plane, radius_clip, calc_comp = ctx.scalars
     C, N = viewmats.shape[0], means.shape[0]
-    dev_t = means.device
-    radii = torch.empty((C, N, 2), dtype=torch.int32, device=dev_t)
-    means2d = torch.empty((C, N, 2), device=dev_t)
-    depths = torch.empty((C, N), device=dev_t)
-    conics = torch.empty((C, N, 3), device=dev_t)
-    comps = torch.empty((C, N) if calc_comp else (0,), device=dev_t)
+    # scratch outputs for the replay, which needs no tile counts (tile_size 0)
+    radii, means2d, depths, conics, comps, no_tiles = _projection_buffers(C, N, calc_comp, 0, means)
 
     def grad_or_zeros(v, like):
         return torch.zeros_like(like) if v is None else v.contiguous()
@@ -237,10 +232,9 @@ def _projection_backward(ctx, v_radii, v_means2d, v_depths, v_conics, v_comps, v
                 wview(g_viewmats, wp.mat44) if need_vm else None,
                 None,
             ]
-            # the replay needs no tile counts (tile_size 0)
             scalars = _projection_scalars(N, width, height, eps2d, near_plane, far_plane, radius_clip,
                                           covars is not None, opacities is not None, calc_comp, 0, 0, 0)
-            outs = _projection_outputs(radii, means2d, depths, conics, comps, radii.new_empty(0), dev)
+            outs = _projection_outputs(radii, means2d, depths, conics, comps, no_tiles, dev)
             adj_out = [None, wview(v_means2d, wp.vec2), wview(v_depths), wview(v_conics, wp.vec3),
                        wview(v_comps) if calc_comp else None, None]
             launch(
@@ -315,19 +309,14 @@ def fully_fused_projection(
     return (batch_ids, camera_ids, gaussian_ids) + nnz_out
 
 
-def pack_visible(
-    visible: Tensor, nnz: Optional[int] = None, slot: Optional[Tensor] = None
-) -> tuple[Tensor, Tensor, Tensor]:
-    """(camera_ids, gaussian_ids, flat source index) of the True entries of ``visible`` [C, N]
-    (both radii > 0), camera-major. ``nnz`` and ``slot`` (the int32 inclusive cumsum of the flat
-    mask) may be passed when already known, to avoid a host read and a scan.
+def pack_visible(visible: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """(camera_ids, gaussian_ids, int32 flat source index) of the True entries of ``visible``
+    [C, N] (both radii > 0), camera-major. (``rasterization`` packs with :func:`pack_gather`.)
     """
     C, N = visible.shape
     dev_t = visible.device
-    if slot is None:
-        slot = torch.cumsum(visible.reshape(-1), dim=0, dtype=torch.int32)
-    if nnz is None:
-        nnz = int(slot[-1]) if slot.numel() else 0
+    slot = torch.cumsum(visible.reshape(-1), dim=0, dtype=torch.int32)
+    nnz = int(slot[-1]) if slot.numel() else 0
     camera_ids = torch.empty(nnz, dtype=torch.int64, device=dev_t)
     gaussian_ids = torch.empty(nnz, dtype=torch.int64, device=dev_t)
     src = torch.empty(nnz, dtype=torch.int32, device=dev_t)
@@ -355,13 +344,8 @@ def _pack_gather_op(
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     if slot.dtype != torch.int32 or cum.dtype != torch.int32 or counts.dtype != torch.int32:
         raise TypeError("pack_gather: slot, counts and cum must be int32")
-    M, N, dev_t = slot.shape[0], opacities.shape[0], slot.device
-    i32, i64 = torch.int32, torch.int64
-    out = (torch.empty(nnz, dtype=i64, device=dev_t), torch.empty(nnz, dtype=i64, device=dev_t),
-           torch.empty(nnz, dtype=i32, device=dev_t),
-           torch.empty((nnz, 2), dtype=i32, device=dev_t), torch.empty((nnz, 2), device=dev_t),
-           torch.empty(nnz, device=dev_t), torch.empty((nnz, 3), device=dev_t), torch.empty(nnz, device=dev_t),
-           torch.empty(nnz, dtype=i32, device=dev_t), torch.empty(nnz, dtype=i32, device=dev_t))
+    M, N = slot.shape[0], opacities.shape[0]
+    out = _pack_gather_buffers(nnz, means2d)
     if nnz:
         with launch_scope(slot) as dev:
             launch(
@@ -379,10 +363,15 @@ def _pack_gather_op(
 
 @_pack_gather_op.register_fake
 def _(slot, nnz, radii, means2d, depths, conics, opacities, comps, counts, cum):
-    f = means2d.new_empty
-    i32, i64 = torch.int32, torch.int64
-    return (f(nnz, dtype=i64), f(nnz, dtype=i64), f(nnz, dtype=i32), f((nnz, 2), dtype=i32), f((nnz, 2)), f(nnz),
-            f((nnz, 3)), f(nnz), f(nnz, dtype=i32), f(nnz, dtype=i32))
+    return _pack_gather_buffers(nnz, means2d)
+
+
+def _pack_gather_buffers(nnz: int, like: Tensor) -> tuple[Tensor, ...]:
+    """camera_ids, gaussian_ids (int64), src (int32), radii, means2d, depths, conics, opacities,
+    tile counts and tile scan (int32) of nnz packed entries, uninitialised."""
+    f, i32, i64, f32 = like.new_empty, torch.int32, torch.int64, torch.float32
+    return (f(nnz, dtype=i64), f(nnz, dtype=i64), f(nnz, dtype=i32), f((nnz, 2), dtype=i32), f((nnz, 2), dtype=f32),
+            f(nnz, dtype=f32), f((nnz, 3), dtype=f32), f(nnz, dtype=f32), f(nnz, dtype=i32), f(nnz, dtype=i32))
 
 
 def _pack_gather_setup(ctx, inputs, output):

@@ -165,9 +165,7 @@ def rasterization(
     inputs = {"means": means, "quats": quats, "scales": scales, "covars": covars, "opacities": opacities,
               "colors": colors, "viewmats": viewmats, "Ks": Ks, "backgrounds": backgrounds}
     inputs = {k: v for k, v in inputs.items() if v is not None and v.numel()}
-    stats = [cum[-1:] if cum.numel() else torch.zeros(1, dtype=torch.int64, device=dev)]
-    if total is not None:
-        stats.append(total)
+    stats = [total]
     slot = None
     if packed:  # the scan that packing needs anyway gives the packed size
         slot = torch.cumsum(visible.reshape(-1), dim=0, dtype=torch.int32)
@@ -179,9 +177,8 @@ def rasterization(
     bad = [k for k, flag in zip(inputs, host[len(host) - len(inputs):]) if flag]
     if bad:
         raise ValueError(f"{bad[0]}: contains NaN or infinite values")
-    n_isects = host[0]
-    check_total(host[1] if total is not None else None)
-    nnz = host[2 if total is not None else 1] if packed else 0
+    n_isects = check_total(host[0])
+    nnz = host[1] if packed else 0
 
     meta: dict[str, Any] = {}
     if packed:

@@ -37,19 +37,25 @@ def count_tiles(means2d: Tensor, radii: Tensor, tile_size: int, tile_width: int,
 INT32_LIMIT = 2**30
 
 
-def tile_scan(counts: Tensor, n_tiles: int) -> tuple[Tensor, Optional[Tensor]]:
+def tile_scan(counts: Tensor, n_tiles: int) -> tuple[Tensor, Tensor]:
     """Inclusive int32 scan of tiles per entry (int32 halves the packed copy; flatten ids are int32
-    too), and, where the total could pass ``INT32_LIMIT``, the exact int64 total [1] to read back
-    with it (None otherwise): check it with :func:`check_total`."""
-    total = None
+    too), and the intersection count [1] to read back: the scan's last value, or an exact int64
+    sum where int32 could overflow. Pass the read value through :func:`check_total`."""
     if counts.numel() * n_tiles >= INT32_LIMIT:
         total = counts.sum(dtype=torch.int64).reshape(1)
-    return torch.cumsum(counts, dim=0, dtype=torch.int32), total
+    elif counts.numel():
+        total = None
+    else:
+        total = torch.zeros(1, dtype=torch.int32, device=counts.device)
+    cum = torch.cumsum(counts, dim=0, dtype=torch.int32)
+    return cum, (cum[-1:] if total is None else total)
 
 
-def check_total(total: Optional[int]) -> None:
-    if total is not None and total >= INT32_LIMIT:
+def check_total(total: int) -> int:
+    """The read intersection count, checked against ``INT32_LIMIT``."""
+    if total >= INT32_LIMIT:
         raise ValueError(f"means2d/radii: {total} tile intersections; at most {INT32_LIMIT - 1} are supported")
+    return total
 
 
 def fill_and_sort(
@@ -142,9 +148,7 @@ def isect_tiles(
     r2 = radii.reshape(-1, 2).contiguous()
     counts = count_tiles(m2, r2, tile_size, tile_width, tile_height)
     cum, total = tile_scan(counts, tile_width * tile_height)
-    read = torch.cat([cum[-1:].long()] + ([] if total is None else [total])).tolist() if cum.numel() else [0]
-    check_total(read[1] if len(read) > 1 else None)
-    n_isects = read[0]
+    n_isects = check_total(int(total))
     isect_ids, flatten_ids = fill_and_sort(
         m2, r2, depths.reshape(-1).contiguous(), cum, n_isects, I, n_per_image,
         image_ids.contiguous() if packed else None, tile_size, tile_width, tile_height, sort,

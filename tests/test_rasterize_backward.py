@@ -193,14 +193,15 @@ def test_custom_ops_pass_opcheck():
 
 
 def test_pack_gather_op_gradients_and_opcheck():
-    """The fused packing + gather against pack_visible and plain indexing: index outputs, values
-    and float64-checked adjoints."""
-    from splatkit.projection import _pack_gather_op, pack_gather, pack_visible
+    """The fused packing + gather against torch.nonzero and plain indexing: index outputs,
+    values and float64-checked adjoints."""
+    from splatkit.projection import _pack_gather_op, pack_gather
 
     g = torch.Generator().manual_seed(31)
     C, N = 3, 50
     visible = torch.rand(C, N, generator=g) > 0.4
-    camera_ids, gids, src = pack_visible(visible)
+    camera_ids, gids = visible.nonzero(as_tuple=True)  # camera-major, like packing
+    src = (camera_ids * N + gids).to(torch.int32)
     slot = torch.cumsum(visible.reshape(-1), 0, dtype=torch.int32)
     nnz = int(slot[-1])
     radii = torch.randint(0, 9, (C, N, 2), generator=g, dtype=torch.int32)
