@@ -26,13 +26,14 @@ def main() -> None:
     ap.add_argument("--chunks", type=int, nargs="+", default=[3, 32, 64])
     ap.add_argument("--min-blocks", type=int, nargs=2, default=[0, 0], metavar=("FWD", "BWD"),
                     help="CUDA blocks per SM asked of (forward, backward) by launch bounds")
+    ap.add_argument("--stage", action="store_true", help="the shared-memory staging variant")
     args = ap.parse_args()
     if shutil.which("cuobjdump") is None:
         raise SystemExit("cuobjdump not found on PATH (CUDA toolkit, or triton/backends/nvidia/bin)")
-    print("| kernel | CH | registers | stack (spills) | SASS instructions | SHFL |")
-    print("| --- | --- | --- | --- | --- | --- |")
+    print("| kernel | CH | registers | stack (spills) | shared | SASS instructions | SHFL | LDS |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for ch in args.chunks:
-        for name, kern in zip(("forward", "backward"), K.composite_kernels(ch, True, tuple(args.min_blocks))):
+        for name, kern in zip(("forward", "backward"), K.composite_kernels(ch, True, tuple(args.min_blocks), args.stage)):
             with tempfile.TemporaryDirectory() as out:
                 wp.compile_aot_module(kern.module, arch=args.arch, module_dir=out)
                 cubin = glob.glob(out + "/*.cubin")[0]
@@ -40,7 +41,8 @@ def main() -> None:
                 sass = subprocess.run(["cuobjdump", "--dump-sass", cubin], capture_output=True, text=True).stdout
             fields = dict(f.split(":") for f in next(line for line in usage.splitlines() if "REG:" in line).split())
             n_instr = sum(1 for line in sass.splitlines() if line.strip().startswith("/*") and ";" in line)
-            print(f"| {name} | {ch} | {fields['REG']} | {fields['STACK']} B | {n_instr} | {sass.count('SHFL')} |")
+            print(f"| {name} | {ch} | {fields['REG']} | {fields['STACK']} B | {fields.get('SHARED', '?')} B | {n_instr} |"
+                  f" {sass.count('SHFL')} | {sass.count('LDS')} |")
 
 
 if __name__ == "__main__":

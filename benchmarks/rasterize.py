@@ -137,14 +137,15 @@ def main() -> None:
     ap.add_argument("--channels", type=int, nargs="*", default=None, help="only these D of the suite")
     ap.add_argument("--out", default=None, help="write results as JSON here")
     args = ap.parse_args()
-    from splatkit import compositing
+    from splatkit import _warp, compositing
 
+    bounds = compositing.STAGE_MIN_BLOCKS if compositing.STAGE else compositing.MIN_BLOCKS  # the ones in use
     if args.min_blocks == ["-"]:  # compiler's choice everywhere
-        compositing.MIN_BLOCKS.clear()
+        bounds.clear()
         args.min_blocks = []
     for spec in args.min_blocks:
         ch, fb = spec.split(":")
-        compositing.MIN_BLOCKS[int(ch)] = tuple(int(x) for x in fb.split(","))
+        bounds[int(ch)] = tuple(int(x) for x in fb.split(","))
     impls = ["splatkit"] + (["gsplat"] if args.gsplat else [])
     if args.impls:
         impls = args.impls.split(",")
@@ -156,8 +157,9 @@ def main() -> None:
         for impl in impls:
             r = bench_one(impl, scene, args.device, args.repeats, not args.no_backward, args.channel_chunk)
             r.update(cfg, channel_chunk=args.channel_chunk)
-            if impl == "splatkit" and compositing.MIN_BLOCKS:
-                r["min_blocks"] = {str(k): v for k, v in compositing.MIN_BLOCKS.items()}
+            if impl == "splatkit":
+                r.update(stage=compositing.STAGE, lean_launch=_warp.LEAN_LAUNCH,
+                         min_blocks={str(k): v for k, v in bounds.items()})
             results.append(r)
             print(json.dumps(r), flush=True)
     import warp as wp

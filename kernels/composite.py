@@ -191,6 +191,84 @@ def shfl_entry(g: int, xy: wp.vec2, co: wp.vec3, op: float, src: int):
     return shfl_i(g, src), shfl_vec2(xy, src), shfl_vec3(co, src), shfl_f(op, src)
 
 
+# Warp-private staging of a batch of entries in shared memory (``stage`` variant): each lane
+# writes the entry it loaded, then every lane reads entry s of the batch with two 16-byte
+# broadcast loads, instead of 7 shuffles that every lane, finished or not, has to join. On the
+# CPU (a one-lane "warp") staging is skipped and a read returns the lane's own entry.
+vec8 = wp.types.vector(length=8, dtype=wp.float32)
+
+
+@functools.cache
+def entry_slab(warps: int):
+    """``slab_base()``: address (uint64) of this warp's 32-entry staging area in shared memory,
+    for blocks of ``warps`` warps (0 on the CPU)."""
+
+    snippet = f"""
+#if defined(__CUDA_ARCH__)
+    __shared__ float4 slab[{warps} * 64];
+    return (uint64_t)(slab + (threadIdx.x >> 5) * 64);
+#else
+    return 0;
+#endif
+"""
+
+    @wp.func_native(snippet)
+    def slab_base() -> wp.uint64: ...
+
+    return slab_base
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    float4* p = reinterpret_cast<float4*>(slab) + (threadIdx.x & 31) * 2;
+    __syncwarp();  // every lane has read the previous batch
+    if (valid) {
+        p[0] = make_float4(xy[0], xy[1], op, z);
+        p[1] = make_float4(co[0], co[1], co[2], __int_as_float(g));
+    }
+    __syncwarp();
+#endif
+""")
+def stage_entry(slab: wp.uint64, valid: int, g: int, xy: wp.vec2, co: wp.vec3, op: float, z: float):
+    """Writes this lane's entry to its slot of the warp's slab; every lane of the warp must call it."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    const float4* p = reinterpret_cast<const float4*>(slab) + s * 2;
+    const float4 a = p[0];
+    const float4 b = p[1];
+    wp::vec_t<8, float> r;
+    r.c[0] = a.x; r.c[1] = a.y; r.c[2] = a.z; r.c[3] = a.w;
+    r.c[4] = b.x; r.c[5] = b.y; r.c[6] = b.z; r.c[7] = 0.0f;
+    return r;
+#else
+    return own;
+#endif
+""")
+def fetch_geometry(slab: wp.uint64, s: int, own: vec8) -> vec8:
+    """(x, y, opacity, depth, conic a, b, c, 0) of slot s (CUDA) or ``own`` (CPU)."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __float_as_int(reinterpret_cast<const float4*>(slab)[s * 2 + 1].w);
+#else
+    return own;
+#endif
+""")
+def fetch_id(slab: wp.uint64, s: int, own: int) -> int:
+    """The Gaussian index of slot s (CUDA) or ``own`` (CPU)."""
+    ...
+
+
+@wp.func
+def pack_geometry(xy: wp.vec2, co: wp.vec3, op: float, z: float) -> vec8:
+    return vec8(xy[0], xy[1], op, z, co[0], co[1], co[2], 0.0)
+
+
 @wp.func
 def no_entry():
     """The lane-loaded entry before the first batch (never read: lanes past the list's end keep it)."""
@@ -298,14 +376,18 @@ def add_geometry(
 
 
 @functools.cache
-def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] = (0, 0)):
+def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] = (0, 0), stage: bool = False,
+                      warps: int = 8):
     """Forward and backward compositing kernels for a channel chunk of width ``CH``.
 
     With ``lanes`` (used on CUDA) the 32 lanes of a warp load the next 32 intersections of their
-    tile together, one each, and hand them round by shuffles, so that the per-Gaussian loads are
-    issued in parallel instead of as one dependent chain per step. On the CPU a "warp" is one
+    tile together, one each, and hand them round, so that the per-Gaussian loads are issued in
+    parallel instead of as one dependent chain per step: by shuffles, or with ``stage`` through a
+    per-warp slab of shared memory (blocks of ``warps`` warps). On the CPU a "warp" is one
     thread: the variant is still correct (tests run it) but slower, so the CPU uses the plain loop.
     """
+    stage = stage and lanes
+    slab_base = entry_slab(warps) if stage else None
     vec_t = chunk_vector(CH)
     add_channels = channel_adder(CH)
     # (forward, backward) CUDA blocks of 256 threads that must fit on one SM (0: the compiler's
@@ -396,7 +478,10 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
             done = 1
         lane = lane_id()
         gl, xyl, cnl, opl = no_entry()
-        W = batch_width(end - start)  # lanes: each loads one entry of a batch and shuffles it round
+        zl = float(0.0)
+        if wp.static(stage):
+            slab = slab_base()
+        W = batch_width(end - start)  # lanes: each loads one entry of a batch and hands it round
         for b in range(start, end, W):
             nb = end - b
             if wp.static(lanes):
@@ -404,13 +489,26 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                     break
                 if b + lane < end:
                     gl, xyl, cnl, opl = load_entry(b + lane, flatten_ids, means2d, conics, opacities)
+                    if wp.static(stage):
+                        if depth_mode > 0:
+                            zl = depths[gl]
+                if wp.static(stage):
+                    stage_entry(slab, int(b + lane < end), gl, xyl, cnl, opl, zl)
                 nb = wp.min(W, end - b)
             for s in range(nb):
                 k = b + s
-                g, xy, co, op = batch_entry(s, k, gl, xyl, cnl, opl, flatten_ids, means2d, conics, opacities)
-                if wp.static(lanes):  # a finished lane stays in step with its warp
+                if wp.static(stage):  # a finished lane has nothing to join
                     if done == 1:
                         continue
+                    e = fetch_geometry(slab, s, pack_geometry(xyl, cnl, opl, zl))
+                    xy = wp.vec2(e[0], e[1])
+                    op = e[2]
+                    co = wp.vec3(e[4], e[5], e[6])
+                else:
+                    g, xy, co, op = batch_entry(s, k, gl, xyl, cnl, opl, flatten_ids, means2d, conics, opacities)
+                    if wp.static(lanes):  # a finished lane stays in step with its warp
+                        if done == 1:
+                            continue
                 sigma = gauss_exponent(xy, co, px, py)
                 if sigma > SIGMA_CUTOFF:
                     continue
@@ -425,10 +523,16 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                     else:
                         break
                 vis = alpha * T
-                if n_feat > 0:
-                    acc = acc + vis * colors[color_row(g, color_mode, n_mod, color_rows), chunk]
-                if depth_mode > 0:
-                    depth_acc = depth_acc + vis * depths[g]
+                if wp.static(stage):
+                    if n_feat > 0:
+                        acc = acc + vis * colors[color_row(fetch_id(slab, s, gl), color_mode, n_mod, color_rows), chunk]
+                    if depth_mode > 0:
+                        depth_acc = depth_acc + vis * e[3]
+                else:
+                    if n_feat > 0:
+                        acc = acc + vis * colors[color_row(g, color_mode, n_mod, color_rows), chunk]
+                    if depth_mode > 0:
+                        depth_acc = depth_acc + vis * depths[g]
                 last = k
                 T = next_T
 
@@ -548,6 +652,9 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
         buf = vec_t()
         dbuf = float(0.0)
         gl, xyl, cnl, opl = no_entry()
+        zl = float(0.0)
+        if wp.static(stage):
+            slab = slab_base()
         W = batch_width(warp_last - start + 1)  # batches from the warp's last contributor down
         for bb in range(0, warp_last - start + 1, W):
             b = warp_last - bb
@@ -555,10 +662,21 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
             if wp.static(lanes):
                 if b - lane >= start:
                     gl, xyl, cnl, opl = load_entry(b - lane, flatten_ids, means2d, conics, opacities)
+                    if wp.static(stage):
+                        if depth_mode > 0:
+                            zl = depths[gl]
+                if wp.static(stage):
+                    stage_entry(slab, int(b - lane >= start), gl, xyl, cnl, opl, zl)
                 nb = wp.min(W, b - start + 1)
             for s in range(nb):
                 k = b - s
-                g, xy, co, opac = batch_entry(s, k, gl, xyl, cnl, opl, flatten_ids, means2d, conics, opacities)
+                if wp.static(stage):
+                    e = fetch_geometry(slab, s, pack_geometry(xyl, cnl, opl, zl))
+                    xy = wp.vec2(e[0], e[1])
+                    opac = e[2]
+                    co = wp.vec3(e[4], e[5], e[6])
+                else:
+                    g, xy, co, opac = batch_entry(s, k, gl, xyl, cnl, opl, flatten_ids, means2d, conics, opacities)
                 dx = xy[0] - px
                 dy = xy[1] - py
                 sigma = gauss_exponent(xy, co, px, py)
@@ -572,6 +690,8 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                         valid = 1
                 if warp_any(valid) == 0:
                     continue
+                if wp.static(stage):
+                    g = fetch_id(slab, s, gl)
                 row = color_row(g, color_mode, n_mod, color_rows)
                 cbase = (row * n_chunks + chunk) * CH
                 fac = float(0.0)  # this lane's weight of the Gaussian's colour (0 where not valid)
@@ -593,7 +713,10 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                             buf[c] = buf[c] + fac * cc
                     v_alpha = v_alpha + T_final * ra * (v_a - bg_dot)
                     if depth_mode > 0 and chunk == 0:
-                        z = depths[g]
+                        if wp.static(stage):
+                            z = e[3]
+                        else:
+                            z = depths[g]
                         v_z = fac * v_d
                         v_alpha = v_alpha + (z * T - dbuf * ra) * v_d
                         dbuf = dbuf + fac * z

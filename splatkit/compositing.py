@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from typing import Callable, Optional
 
 import torch
@@ -23,6 +24,12 @@ FORCE_LANES: Optional[bool] = None
 # forward+backward at D = 32 10.4 vs 11.1 ms; the other widths were as fast or slower bounded
 # (docs/benchmarks.md).
 MIN_BLOCKS: dict[int, tuple[int, int]] = {32: (0, 2)}
+# Lanes variant: hand each batch of entries round through shared memory instead of by shuffles
+# (SPLATKIT_STAGE=1; opt-in until measured on a GPU).
+STAGE: bool = os.environ.get("SPLATKIT_STAGE", "0") == "1"
+# Staging takes registers (CH = 32 forward: 95 instead of 80, two blocks per SM instead of
+# three); bounded to three it keeps 80 with 8 B of spills (benchmarks/cuda_resources.py).
+STAGE_MIN_BLOCKS: dict[int, tuple[int, int]] = {32: (3, 2)}
 
 
 def _chunking(n_feat: int, max_chunk: int) -> tuple[int, int]:
@@ -54,8 +61,11 @@ class _Layout:
         self.ch, self.n_chunks = _chunking(self.n_feat, max_chunk)
         self.out_stride = self.n_feat + (1 if depth_mode else 0)
         lanes = dev.is_cuda if FORCE_LANES is None else FORCE_LANES
-        blocks = MIN_BLOCKS.get(self.ch, (0, 0)) if dev.is_cuda and tile_size == 16 else (0, 0)
-        self.fwd, self.bwd = K.composite_kernels(self.ch, lanes, blocks)
+        stage = lanes and STAGE
+        bounds = STAGE_MIN_BLOCKS if stage else MIN_BLOCKS
+        blocks = bounds.get(self.ch, (0, 0)) if dev.is_cuda and tile_size == 16 else (0, 0)
+        warps = tile_size * tile_size // 32 if dev.is_cuda else 1
+        self.fwd, self.bwd = K.composite_kernels(self.ch, lanes, blocks, stage, max(warps, 1))
         self.dev = dev
         self.rows = colors.shape[0] if colors is not None else 0
         # Colours and backgrounds as zero-padded [rows, n_chunks * ch] tables. The forward loads a
