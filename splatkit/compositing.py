@@ -10,7 +10,7 @@ import torch
 import warp as wp
 from torch import Tensor
 
-from splatkit import _checks
+from splatkit import _checks, _ops
 from splatkit._warp import dummy, launch, launch_scope, run_pieces, split_range, wview
 from splatkit.kernels import composite as K
 
@@ -120,10 +120,13 @@ def _launch_forward(means2d, conics, opacities, colors, color_rows, color_mod, d
     return render, alphas, last_ids
 
 
-def _launch_backward(ctx_tensors, scalars, v_render, v_alphas, want_abs):
-    (means2d, conics, opacities, colors, color_rows, depths, backgrounds, tile_offsets, flatten_ids,
-     render, alphas, last_ids) = ctx_tensors
-    color_mod, width, height, tile_size, depth_mode, max_chunk = scalars
+def _composite_bwd_impl(
+    means2d: Tensor, conics: Tensor, opacities: Tensor, colors: Optional[Tensor], color_rows: Optional[Tensor],
+    depths: Optional[Tensor], backgrounds: Optional[Tensor], tile_offsets: Tensor, flatten_ids: Tensor,
+    render: Tensor, alphas: Tensor, last_ids: Tensor, v_render: Tensor, v_alphas: Tensor,
+    color_mod: int, width: int, height: int, tile_size: int, depth_mode: int, max_chunk: int, want_abs: bool,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Gradients of means2d, conics, opacities, colours, depths and |means2d| ([0] where not wanted)."""
     dev_t = means2d.device
     G = means2d.shape[0]
     with launch_scope(means2d) as dev:
@@ -151,12 +154,23 @@ def _launch_backward(ctx_tensors, scalars, v_render, v_alphas, want_abs):
         for a, b in zip(total, extra):
             a += b
     v_means2d, v_conics, v_opac, v_colors, v_depths, v_abs = total
-    v_colors = v_colors[:, : L.n_feat] if colors is not None else None
-    return v_means2d, v_conics, v_opac, v_colors, (v_depths if depth_mode else None), (v_abs if want_abs else None)
+    empty = means2d.new_empty((0,))
+    v_colors = v_colors[: L.rows, : L.n_feat].contiguous() if colors is not None else empty
+    return v_means2d, v_conics, v_opac, v_colors, (v_depths if depth_mode else empty), (v_abs if want_abs else empty)
 
 
-@torch.library.custom_op("splatkit::composite", mutates_args=())
-def _composite_op(
+def _composite_bwd_fake(means2d, conics, opacities, colors, color_rows, depths, backgrounds, tile_offsets, flatten_ids,
+                        render, alphas, last_ids, v_render, v_alphas, color_mod, width, height, tile_size, depth_mode,
+                        max_chunk, want_abs):
+    f, G = means2d.new_empty, means2d.shape[0]
+    return (f((G, 2)), f((G, 3)), f((G,)), f(colors.shape) if colors is not None else f((0,)),
+            f((G,)) if depth_mode else f((0,)), f((G, 2)) if want_abs else f((0,)))
+
+
+_composite_bwd_op = _ops.define_plain("splatkit::composite_backward", _composite_bwd_impl, _composite_bwd_fake)
+
+
+def _composite_impl(
     means2d: Tensor,
     conics: Tensor,
     opacities: Tensor,
@@ -180,8 +194,7 @@ def _composite_op(
     )
 
 
-@_composite_op.register_fake
-def _(means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds, tile_offsets, flatten_ids,
+def _composite_fake(means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds, tile_offsets, flatten_ids,
       width, height, tile_size, depth_mode, max_chunk, absgrad_sink):
     I = tile_offsets.shape[0]
     d = (colors.shape[-1] if colors is not None else 0) + (1 if depth_mode else 0)
@@ -204,18 +217,21 @@ def _composite_backward(ctx, v_render, v_alphas, v_last_ids):
     render, alphas = saved[9], saved[10]
     v_render = torch.zeros_like(render) if v_render is None else v_render.contiguous()
     v_alphas = torch.zeros_like(alphas) if v_alphas is None else v_alphas.contiguous()
-    v_means2d, v_conics, v_opac, v_colors, v_depths, v_abs = _launch_backward(
-        saved, ctx.scalars, v_render, v_alphas, ctx.want_abs)
+    v_means2d, v_conics, v_opac, v_colors, v_depths, v_abs = _composite_bwd_op(
+        *saved, v_render, v_alphas, *ctx.scalars, ctx.want_abs)
     backgrounds = saved[6]
     v_bg = None
     if backgrounds is not None and ctx.needs_input_grad[7]:
         n_feat = backgrounds.shape[-1]
         v_bg = (v_render[..., :n_feat] * (1.0 - alphas)).sum(dim=(1, 2))
-    return (v_means2d, v_conics, v_opac, v_colors, None, None, v_depths, v_bg,
-            None, None, None, None, None, None, None, v_abs)
+    return (v_means2d, v_conics, v_opac, v_colors if saved[3] is not None else None, None, None,
+            v_depths if saved[5] is not None and ctx.scalars[4] else None, v_bg,
+            None, None, None, None, None, None, None, v_abs if ctx.want_abs else None)
 
 
-_composite_op.register_autograd(_composite_backward, setup_context=_composite_setup)
+_composite_op = _ops.define(
+    "splatkit::composite", _composite_impl, _composite_fake, _composite_setup, _composite_backward,
+)
 
 
 def composite(

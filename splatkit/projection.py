@@ -12,7 +12,7 @@ import torch
 import warp as wp
 from torch import Tensor
 
-from splatkit import _checks
+from splatkit import _checks, _ops
 from splatkit._warp import dummy, launch, launch_scope, wview
 from splatkit.kernels import projection as K
 
@@ -24,8 +24,7 @@ _TRIU = ([0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2])
 # --------------------------------------------------------------------------------------------
 
 
-@torch.library.custom_op("splatkit::quat_scale_to_covar_preci", mutates_args=())
-def _covar_preci_op(quats: Tensor, scales: Tensor) -> tuple[Tensor, Tensor]:
+def _covar_preci_impl(quats: Tensor, scales: Tensor) -> tuple[Tensor, Tensor]:
     n = quats.shape[0]
     covars = torch.empty((n, 3, 3), dtype=torch.float32, device=quats.device)
     precis = torch.empty_like(covars)
@@ -39,24 +38,29 @@ def _covar_preci_op(quats: Tensor, scales: Tensor) -> tuple[Tensor, Tensor]:
     return covars, precis
 
 
-@_covar_preci_op.register_fake
-def _(quats, scales):
+def _covar_preci_fake(quats, scales):
     n = quats.shape[0]
     return quats.new_empty((n, 3, 3)), quats.new_empty((n, 3, 3))
 
 
 def _covar_preci_setup(ctx, inputs, output):
     ctx.set_materialize_grads(False)  # the backward fills in what is missing (see _projection_setup)
-    ctx.save_for_backward(*inputs, *output)
+    ctx.save_for_backward(*inputs)  # the adjoint replays the forward into scratch outputs
 
 
 def _covar_preci_backward(ctx, v_covars, v_precis):
-    quats, scales, covars, precis = ctx.saved_tensors
+    quats, scales = ctx.saved_tensors
+    shape = (quats.shape[0], 3, 3)
+    v_covars = quats.new_zeros(shape) if v_covars is None else v_covars.contiguous()
+    v_precis = quats.new_zeros(shape) if v_precis is None else v_precis.contiguous()
+    return _covar_preci_bwd_op(quats, scales, v_covars, v_precis)
+
+
+def _covar_preci_bwd_impl(quats: Tensor, scales: Tensor, v_covars: Tensor, v_precis: Tensor) -> tuple[Tensor, Tensor]:
     v_quats = torch.zeros_like(quats)
     v_scales = torch.zeros_like(scales)
-    v_covars = torch.zeros_like(covars) if v_covars is None else v_covars.contiguous()
-    v_precis = torch.zeros_like(precis) if v_precis is None else v_precis.contiguous()
     if quats.shape[0]:
+        covars, precis = _covar_preci_fake(quats, scales)  # scratch for the replay
         with launch_scope(quats) as dev:
             launch(
                 K.quat_scale_to_covar_preci_kernel, dim=quats.shape[0],
@@ -69,7 +73,16 @@ def _covar_preci_backward(ctx, v_covars, v_precis):
     return v_quats, v_scales
 
 
-_covar_preci_op.register_autograd(_covar_preci_backward, setup_context=_covar_preci_setup)
+def _covar_preci_bwd_fake(quats, scales, v_covars, v_precis):
+    return torch.empty_like(quats), torch.empty_like(scales)
+
+
+_covar_preci_bwd_op = _ops.define_plain(
+    "splatkit::quat_scale_to_covar_preci_backward", _covar_preci_bwd_impl, _covar_preci_bwd_fake,
+)
+_covar_preci_op = _ops.define(
+    "splatkit::quat_scale_to_covar_preci", _covar_preci_impl, _covar_preci_fake, _covar_preci_setup, _covar_preci_backward,
+)
 
 
 def quat_scale_to_covar_preci(
@@ -122,8 +135,7 @@ def _projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
     ]
 
 
-@torch.library.custom_op("splatkit::fully_fused_projection", mutates_args=())
-def _projection_op(
+def _projection_impl(
     means: Tensor,
     covars: Optional[Tensor],
     quats: Optional[Tensor],
@@ -180,8 +192,7 @@ def _projection_outputs(radii, means2d, depths, conics, comps, tiles, dev) -> li
             wview(tiles) if tiles.numel() else dummy(wp.int32, dev)]
 
 
-@_projection_op.register_fake
-def _(means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d, near_plane, far_plane, radius_clip,
+def _projection_fake(means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d, near_plane, far_plane, radius_clip,
       calc_compensations, tile_size=0, tile_width=0, tile_height=0):
     return _projection_buffers(viewmats.shape[0], means.shape[0], calc_compensations, tile_size, means)
 
@@ -202,25 +213,41 @@ def _projection_setup(ctx, inputs, output):
 
 def _projection_backward(ctx, v_radii, v_means2d, v_depths, v_conics, v_comps, v_tiles):
     means, covars, quats, scales, opacities, viewmats, Ks = ctx.saved_tensors
-    width, height, eps2d, near_plane, far_plane, radius_clip, calc_comp = ctx.scalars
+    calc_comp = ctx.scalars[-1]
     C, N = viewmats.shape[0], means.shape[0]
-    # scratch outputs for the replay, which needs no tile counts (tile_size 0)
-    radii, means2d, depths, conics, comps, no_tiles = _projection_buffers(C, N, calc_comp, 0, means)
 
-    def grad_or_zeros(v, like):
-        return torch.zeros_like(like) if v is None else v.contiguous()
+    def grad_or_zeros(v, shape):
+        return means.new_zeros(shape) if v is None else v.contiguous()
 
-    v_means2d = grad_or_zeros(v_means2d, means2d)
-    v_depths = grad_or_zeros(v_depths, depths)
-    v_conics = grad_or_zeros(v_conics, conics)
-    v_comps = grad_or_zeros(v_comps, comps)
-    g_means = torch.zeros_like(means)
-    g_covars = torch.zeros_like(covars) if covars is not None else None
-    g_quats = torch.zeros_like(quats) if covars is None else None
-    g_scales = torch.zeros_like(scales) if covars is None else None
+    v_means2d = grad_or_zeros(v_means2d, (C, N, 2))
+    v_depths = grad_or_zeros(v_depths, (C, N))
+    v_conics = grad_or_zeros(v_conics, (C, N, 3))
+    v_comps = grad_or_zeros(v_comps, (C, N) if calc_comp else (0,))
     need_vm = ctx.needs_input_grad[5]
-    g_viewmats = torch.zeros_like(viewmats) if need_vm else None
+    g_means, g_covars, g_quats, g_scales, g_viewmats = _projection_bwd_op(
+        means, covars, quats, scales, opacities, viewmats, Ks, v_means2d, v_depths, v_conics, v_comps,
+        *ctx.scalars, need_vm)
+    return (g_means, g_covars if covars is not None else None, g_quats if covars is None else None,
+            g_scales if covars is None else None, None, g_viewmats if need_vm else None, None,
+            None, None, None, None, None, None, None, None, None, None)
+
+
+def _projection_bwd_impl(
+    means: Tensor, covars: Optional[Tensor], quats: Optional[Tensor], scales: Optional[Tensor],
+    opacities: Optional[Tensor], viewmats: Tensor, Ks: Tensor, v_means2d: Tensor, v_depths: Tensor, v_conics: Tensor,
+    v_comps: Tensor, width: int, height: int, eps2d: float, near_plane: float, far_plane: float, radius_clip: float,
+    calc_comp: bool, need_viewmats: bool,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Gradients of means, covars, quats, scales and viewmats ([0] where not an input or not asked)."""
+    C, N = viewmats.shape[0], means.shape[0]
+    g_means, g_covars, g_quats, g_scales, g_viewmats = _projection_bwd_fake(
+        means, covars, quats, scales, opacities, viewmats, Ks, v_means2d, v_depths, v_conics, v_comps,
+        width, height, eps2d, near_plane, far_plane, radius_clip, calc_comp, need_viewmats)
+    for g in (g_means, g_covars, g_quats, g_scales, g_viewmats):
+        g.zero_()
     if C * N:
+        # scratch outputs for the replay, which needs no tile counts (tile_size 0)
+        radii, means2d, depths, conics, comps, no_tiles = _projection_buffers(C, N, calc_comp, 0, means)
         with launch_scope(means) as dev:
             fwd_in = _projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
             adj_in = [
@@ -229,7 +256,7 @@ def _projection_backward(ctx, v_radii, v_means2d, v_depths, v_conics, v_comps, v
                 wview(g_quats, wp.vec4) if covars is None else None,
                 wview(g_scales, wp.vec3) if covars is None else None,
                 None,
-                wview(g_viewmats, wp.mat44) if need_vm else None,
+                wview(g_viewmats, wp.mat44) if need_viewmats else None,
                 None,
             ]
             scalars = _projection_scalars(N, width, height, eps2d, near_plane, far_plane, radius_clip,
@@ -243,11 +270,25 @@ def _projection_backward(ctx, v_radii, v_means2d, v_depths, v_conics, v_comps, v
                 adj_inputs=adj_in + [None] * len(scalars), adj_outputs=adj_out,
                 adjoint=True, device=dev,
             )
-    return (g_means, g_covars, g_quats, g_scales, None, g_viewmats, None,
-            None, None, None, None, None, None, None, None, None, None)
+    return g_means, g_covars, g_quats, g_scales, g_viewmats
 
 
-_projection_op.register_autograd(_projection_backward, setup_context=_projection_setup)
+def _projection_bwd_fake(means, covars, quats, scales, opacities, viewmats, Ks, v_means2d, v_depths, v_conics, v_comps,
+                         width, height, eps2d, near_plane, far_plane, radius_clip, calc_comp, need_viewmats):
+    def like(t, want=True):
+        return torch.empty_like(t) if t is not None and want else means.new_empty((0,))
+
+    return like(means), like(covars), like(quats, covars is None), like(scales, covars is None), like(viewmats, need_viewmats)
+
+
+_projection_bwd_op = _ops.define_plain(
+    "splatkit::fully_fused_projection_backward", _projection_bwd_impl, _projection_bwd_fake,
+)
+
+
+_projection_op = _ops.define(
+    "splatkit::fully_fused_projection", _projection_impl, _projection_fake, _projection_setup, _projection_backward,
+)
 
 
 def fully_fused_projection(
@@ -329,8 +370,7 @@ def pack_visible(visible: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     return camera_ids, gaussian_ids, src
 
 
-@torch.library.custom_op("splatkit::pack_gather", mutates_args=())
-def _pack_gather_op(
+def _pack_gather_impl(
     slot: Tensor,
     nnz: int,
     radii: Tensor,
@@ -361,8 +401,7 @@ def _pack_gather_op(
     return out
 
 
-@_pack_gather_op.register_fake
-def _(slot, nnz, radii, means2d, depths, conics, opacities, comps, counts, cum):
+def _pack_gather_fake(slot, nnz, radii, means2d, depths, conics, opacities, comps, counts, cum):
     return _pack_gather_buffers(nnz, means2d)
 
 
@@ -377,39 +416,57 @@ def _pack_gather_buffers(nnz: int, like: Tensor) -> tuple[Tensor, ...]:
 def _pack_gather_setup(ctx, inputs, output):
     slot, nnz, radii, means2d, depths, conics, opacities, comps, counts, cum = inputs
     ctx.set_materialize_grads(False)  # six integer outputs: 36 B per entry of zeros otherwise
-    ctx.dense = (means2d.shape, depths.shape, conics.shape)
+    ctx.n_dense = means2d.shape[0]
     ctx.save_for_backward(output[2], output[1], opacities, comps)
 
 
 def _pack_gather_backward(ctx, v_cam, v_gid, v_src, v_radii, v_means2d, v_depths, v_conics, v_opac, v_counts, v_cum):
     src, gaussian_ids, opacities, comps = ctx.saved_tensors
-    s_m, s_d, s_c = ctx.dense
-    dev_t = src.device
-    g_means2d = torch.zeros(s_m, device=dev_t)
-    g_depths = torch.zeros(s_d, device=dev_t)
-    g_conics = torch.zeros(s_c, device=dev_t)
-    g_opac = torch.zeros_like(opacities)
-    g_comps = torch.zeros_like(comps) if comps is not None else None
     nnz = src.shape[0]
-    if nnz:
-        def grad(v, shape):
-            return torch.zeros(shape, device=dev_t) if v is None else v.contiguous()
 
+    def grad(v, shape):
+        return opacities.new_zeros(shape) if v is None else v.contiguous()
+
+    g_means2d, g_depths, g_conics, g_opac, g_comps = _pack_gather_bwd_op(
+        src, gaussian_ids, opacities, comps, grad(v_means2d, (nnz, 2)), grad(v_depths, (nnz,)),
+        grad(v_conics, (nnz, 3)), grad(v_opac, (nnz,)), ctx.n_dense)
+    return None, None, None, g_means2d, g_depths, g_conics, g_opac, (g_comps if comps is not None else None), None, None
+
+
+def _pack_gather_bwd_impl(src: Tensor, gaussian_ids: Tensor, opacities: Tensor, comps: Optional[Tensor],
+                          v_means2d: Tensor, v_depths: Tensor, v_conics: Tensor, v_opac: Tensor,
+                          n_dense: int) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Scatters packed gradients back to the dense entries (and opacities / compensations)."""
+    out = _pack_gather_bwd_fake(src, gaussian_ids, opacities, comps, v_means2d, v_depths, v_conics, v_opac, n_dense)
+    for g in out:
+        g.zero_()
+    g_means2d, g_depths, g_conics, g_opac, g_comps = out
+    if src.shape[0]:
         with launch_scope(src) as dev:
             launch(
-                K.scatter_packed_grad_kernel, dim=nnz,
+                K.scatter_packed_grad_kernel, dim=src.shape[0],
                 inputs=[wview(src), wview(gaussian_ids), wview(opacities),
                         wview(comps) if comps is not None else dummy(float, dev), int(comps is not None),
-                        wview(grad(v_means2d, (nnz, 2)), wp.vec2), wview(grad(v_depths, (nnz,))),
-                        wview(grad(v_conics, (nnz, 3)), wp.vec3), wview(grad(v_opac, (nnz,)))],
+                        wview(v_means2d, wp.vec2), wview(v_depths), wview(v_conics, wp.vec3), wview(v_opac)],
                 outputs=[wview(g_means2d, wp.vec2), wview(g_depths), wview(g_conics, wp.vec3), wview(g_opac),
                          wview(g_comps) if comps is not None else dummy(float, dev)],
                 device=dev,
             )
-    return None, None, None, g_means2d, g_depths, g_conics, g_opac, g_comps, None, None
+    return out
 
 
-_pack_gather_op.register_autograd(_pack_gather_backward, setup_context=_pack_gather_setup)
+def _pack_gather_bwd_fake(src, gaussian_ids, opacities, comps, v_means2d, v_depths, v_conics, v_opac, n_dense):
+    f = opacities.new_empty
+    return (f((n_dense, 2)), f((n_dense,)), f((n_dense, 3)), torch.empty_like(opacities),
+            f((n_dense,) if comps is not None else (0,)))
+
+
+_pack_gather_bwd_op = _ops.define_plain("splatkit::pack_gather_backward", _pack_gather_bwd_impl, _pack_gather_bwd_fake)
+
+
+_pack_gather_op = _ops.define(
+    "splatkit::pack_gather", _pack_gather_impl, _pack_gather_fake, _pack_gather_setup, _pack_gather_backward,
+)
 
 
 def pack_gather(slot: Tensor, nnz: int, radii: Tensor, means2d: Tensor, depths: Tensor, conics: Tensor,

@@ -9,7 +9,7 @@ import torch
 import warp as wp
 from torch import Tensor
 
-from splatkit import _checks
+from splatkit import _checks, _ops
 from splatkit._warp import dummy, launch, launch_scope, sort_pairs_i64, wview
 from splatkit.kernels import tiles as K
 
@@ -75,15 +75,20 @@ def fill_and_sort(
     """Writes the keys and flat ids of every intersection, then radix-sorts them by key."""
     if cum_counts.dtype != torch.int32:  # the kernel reads int32 (see tile_scan)
         raise TypeError(f"cum_counts: expected int32, got {cum_counts.dtype}")
-    dev_t = means2d.device
     n_tiles = tile_width * tile_height
     tbits = tile_bits(n_tiles)
     ibits = tile_bits(max(n_images, 1))
     if tbits + ibits > 32:
         raise ValueError(f"tile_size: {n_images} images of {n_tiles} tiles need {tbits + ibits} key bits (max 32)")
-    # radix_sort_pairs needs room for 2 * count.
-    keys = torch.empty(2 * n_isects, dtype=torch.int64, device=dev_t)
-    vals = torch.empty(2 * n_isects, dtype=torch.int32, device=dev_t)
+    keys, vals = _fill_sort_op(means2d, radii, depths, cum_counts, n_isects, image_ids, max(n_per_image, 1),
+                               tile_size, tile_width, tile_height, tbits, 32 + tbits + ibits if sort else 0)
+    return keys[:n_isects], vals[:n_isects]  # the second halves are the sort's scratch
+
+
+def _fill_sort_impl(means2d: Tensor, radii: Tensor, depths: Tensor, cum_counts: Tensor, n_isects: int,
+                    image_ids: Optional[Tensor], n_per_image: int, tile_size: int, tile_width: int, tile_height: int,
+                    tbits: int, sort_bits: int) -> tuple[Tensor, Tensor]:
+    keys, vals = _fill_sort_buffers(n_isects, means2d)
     if n_isects:
         with launch_scope(means2d) as dev:
             launch(
@@ -91,12 +96,25 @@ def fill_and_sort(
                 inputs=[wview(means2d, wp.vec2), wview(radii, wp.vec2i), wview(depths.view(torch.int32)),
                         wview(cum_counts),
                         wview(image_ids) if image_ids is not None else dummy(wp.int64, dev),
-                        int(image_ids is not None), max(n_per_image, 1), tile_size, tile_width, tile_height, tbits],
+                        int(image_ids is not None), n_per_image, tile_size, tile_width, tile_height, tbits],
                 outputs=[wview(keys), wview(vals)], device=dev,
             )
-            if sort:
-                sort_pairs_i64(keys, vals, n_isects, 32 + tbits + ibits)
-    return keys[:n_isects], vals[:n_isects]
+            if sort_bits:
+                sort_pairs_i64(keys, vals, n_isects, sort_bits)
+    return keys, vals
+
+
+def _fill_sort_buffers(n_isects: int, like: Tensor) -> tuple[Tensor, Tensor]:
+    # radix_sort_pairs needs room for 2 * count.
+    return (like.new_empty(2 * n_isects, dtype=torch.int64), like.new_empty(2 * n_isects, dtype=torch.int32))
+
+
+def _fill_sort_fake(means2d, radii, depths, cum_counts, n_isects, image_ids, n_per_image, tile_size, tile_width,
+                    tile_height, tbits, sort_bits):
+    return _fill_sort_buffers(n_isects, means2d)
+
+
+_fill_sort_op = _ops.define_plain("splatkit::isect_fill_sort", _fill_sort_impl, _fill_sort_fake)
 
 
 @torch.no_grad()
@@ -163,6 +181,10 @@ def isect_offset_encode(isect_ids: Tensor, n_images: int, tile_width: int, tile_
     Tile t of image i owns ``isect_ids[offsets[i, t] : next offset)`` (``n_isects`` after the last).
     """
     _checks.tensor("isect_ids", isect_ids, (None,), dtype=torch.int64)
+    return _offsets_op(isect_ids.contiguous(), int(n_images), int(tile_width), int(tile_height))
+
+
+def _offsets_impl(isect_ids: Tensor, n_images: int, tile_width: int, tile_height: int) -> Tensor:
     n_tiles = tile_width * tile_height
     offsets = torch.zeros((n_images, tile_height, tile_width), dtype=torch.int32, device=isect_ids.device)
     n = isect_ids.shape[0]
@@ -174,3 +196,10 @@ def isect_offset_encode(isect_ids: Tensor, n_images: int, tile_width: int, tile_
                 outputs=[wview(offsets.reshape(-1))], device=dev,
             )
     return offsets
+
+
+def _offsets_fake(isect_ids, n_images, tile_width, tile_height):
+    return isect_ids.new_empty((n_images, tile_height, tile_width), dtype=torch.int32)
+
+
+_offsets_op = _ops.define_plain("splatkit::isect_offset_encode", _offsets_impl, _offsets_fake)

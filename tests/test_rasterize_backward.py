@@ -192,8 +192,35 @@ def test_custom_ops_pass_opcheck():
     args = (sc["means"].requires_grad_(), None, sc["quats"].requires_grad_(), sc["scales"].requires_grad_(),
             sc["opacities"], sc["viewmats"], sc["Ks"], 32, 32, 0.3, 0.01, 1e10, 0.0, False)
     for tiles in ((), (16, 2, 2)):  # without and with the fused tile counts
-        torch.library.opcheck(_projection_op, args + tiles,
+        torch.library.opcheck(_projection_op.op, args + tiles,
                               test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
+
+
+def test_compositing_and_binning_ops_pass_opcheck():
+    """The compositing op, its backward op and the binning ops: schema, autograd registration
+    and fake (meta) implementations that match the real outputs."""
+    from splatkit.compositing import _composite_bwd_op, _composite_op
+    from splatkit.tiles import _fill_sort_op, _offsets_op
+
+    sc = random_scene(181, n=50, cameras=2, width=32, height=32, channels=5)
+    _, _, meta = splatkit.rasterization(**sc, packed=False)
+    utils = ("test_schema", "test_autograd_registration", "test_faketensor")
+    flat = [meta["means2d"].reshape(-1, 2).requires_grad_(), meta["conics"].reshape(-1, 3),
+            meta["opacities"].reshape(-1).contiguous(), sc["colors"].requires_grad_()]
+    args = (*flat, None, 50, meta["depths"].reshape(-1), None, meta["isect_offsets"], meta["flatten_ids"],
+            32, 32, 16, 2, 32, None)
+    torch.library.opcheck(_composite_op.op, args, test_utils=utils)
+    render, alphas, last_ids = _composite_op.op(*args)
+    bwd_args = (*[t.detach() for t in flat], None, meta["depths"].reshape(-1), None, meta["isect_offsets"],
+                meta["flatten_ids"], render, alphas, last_ids, torch.rand_like(render), torch.rand_like(alphas),
+                50, 32, 32, 16, 2, 32, True)
+    torch.library.opcheck(_composite_bwd_op.op, bwd_args, test_utils=utils)
+    cum = torch.cumsum(meta["tiles_per_gauss"].reshape(-1), 0, dtype=torch.int32)
+    n = int(cum[-1])
+    fill_args = (meta["means2d"].reshape(-1, 2).detach(), meta["radii"].reshape(-1, 2), meta["depths"].reshape(-1),
+                 cum, n, None, 50, 16, 2, 2, 3, 37)
+    torch.library.opcheck(_fill_sort_op.op, fill_args, test_utils=utils)
+    torch.library.opcheck(_offsets_op.op, (meta["isect_ids"], 2, 2, 2), test_utils=utils)
 
 
 def test_pack_gather_op_gradients_and_opcheck():
@@ -229,4 +256,33 @@ def test_pack_gather_op_gradients_and_opcheck():
         torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-6)
     args = (slot, nnz, radii.reshape(-1, 2), dense["means2d"].reshape(-1, 2), dense["depths"].reshape(-1),
             dense["conics"].reshape(-1, 3), opac, dense["comps"].reshape(-1), counts, cum)
-    torch.library.opcheck(_pack_gather_op, args, test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
+    torch.library.opcheck(_pack_gather_op.op, args, test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
+
+
+def test_rasterization_under_torch_compile():
+    """Every kernel is a registered custom op (backward passes too), so torch.compile traces the
+    rasterizer with fake tensors: the only graph breaks are the one host read that sizes the
+    intersection buffers, and values and gradients equal eager mode's."""
+    import torch._dynamo
+
+    sc = random_scene(200, n=60, cameras=2, width=32, height=24)
+    names = ("means", "quats", "scales", "opacities", "colors")
+    w = _weights((2, 24, 32, 4), 5)
+
+    def loss_of(*leaves):
+        img, alpha, _ = splatkit.rasterization(**{**sc, **dict(zip(names, leaves))}, render_mode="RGB+ED")
+        return (img.double() * w).sum() + alpha.double().sum()
+
+    results = []
+    torch._dynamo.reset()
+    torch._dynamo.utils.counters.clear()
+    for fn in (loss_of, torch.compile(loss_of, backend="aot_eager")):
+        leaves = [sc[k].detach().clone().requires_grad_(True) for k in names]
+        loss = fn(*leaves)
+        loss.backward()
+        results.append((loss.detach(), [x.grad for x in leaves]))
+    breaks = dict(torch._dynamo.utils.counters["graph_break"])
+    assert breaks and all("_local_scalar_dense" in reason for reason in breaks), list(breaks)
+    assert torch.equal(results[0][0], results[1][0])
+    for a, b in zip(results[0][1], results[1][1]):
+        assert torch.equal(a, b)

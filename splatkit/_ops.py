@@ -1,0 +1,65 @@
+"""Custom ops that cost little to call.
+
+Each op is registered with ``torch.library`` (so it works under ``torch.compile`` and passes
+``opcheck``), but in eager mode it is called through a plain ``torch.autograd.Function`` over the
+same implementation, ``setup_context`` and backward: the dispatcher's Python path cost 25-80 us
+per call on a 2-core CPU (growing with the argument count), the Function about 6 us, and a
+rasterization makes three such calls.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import torch
+from torch._subclasses.fake_tensor import is_fake
+
+
+def _tracing(first: Any) -> bool:
+    """Under torch.compile / export / AOT tracing, where only the registered op may be called."""
+    return torch.compiler.is_compiling() or (isinstance(first, torch.Tensor) and is_fake(first))
+
+
+def define(name: str, impl: Callable, fake: Callable, setup_context: Callable, backward: Callable) -> Callable:
+    """Registers ``impl`` (type-annotated, no mutation) as the custom op ``name`` with its fake
+    (meta) implementation and autograd formula; returns the callable to use, with the registered
+    op as its ``.op`` attribute."""
+    op = torch.library.custom_op(name, mutates_args=())(impl)
+    op.register_fake(fake)
+    op.register_autograd(backward, setup_context=setup_context)
+
+    class Eager(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx: Any, *args: Any) -> Any:
+            out = impl(*args)
+            setup_context(ctx, args, out)
+            ctx.n_args = len(args)  # defaulted trailing arguments get no gradient slot
+            return out
+
+        @staticmethod
+        def backward(ctx: Any, *grads: Any) -> Any:
+            return tuple(backward(ctx, *grads))[: ctx.n_args]
+
+    def call(*args: Any) -> Any:
+        return op(*args) if _tracing(args[0]) else Eager.apply(*args)
+
+    return _named(call, op, impl)
+
+
+def define_plain(name: str, impl: Callable, fake: Callable) -> Callable:
+    """Registers ``impl`` as the custom op ``name`` without autograd (backward passes, binning), so
+    that torch.compile traces it as one opaque op; called directly in eager mode."""
+    op = torch.library.custom_op(name, mutates_args=())(impl)
+    op.register_fake(fake)
+
+    def call(*args: Any) -> Any:
+        return op(*args) if _tracing(args[0]) else impl(*args)
+
+    return _named(call, op, impl)
+
+
+def _named(call: Callable, op: Any, impl: Callable) -> Callable:
+    call.op = op
+    call.__name__ = call.__qualname__ = impl.__name__
+    call.__doc__ = impl.__doc__
+    return call
