@@ -270,6 +270,24 @@ def pack_geometry(xy: wp.vec2, co: wp.vec3, op: float, z: float) -> vec8:
 
 
 @wp.func
+def load_staged(
+    k: int,
+    depth_mode: int,
+    flatten_ids: wp.array(dtype=wp.int32),
+    means2d: wp.array(dtype=wp.vec2),
+    conics: wp.array(dtype=wp.vec3),
+    opacities: wp.array(dtype=float),
+    depths: wp.array(dtype=float),
+):
+    """(Gaussian, mean, conic, opacity, depth or 0) of sorted intersection k, for the slab."""
+    g = int(flatten_ids[k])
+    z = float(0.0)
+    if depth_mode > 0:
+        z = depths[g]
+    return g, means2d[g], conics[g], opacities[g], z
+
+
+@wp.func
 def no_entry():
     """The lane-loaded entry before the first batch (never read: lanes past the list's end keep it)."""
     return int(0), wp.vec2(), wp.vec3(), float(0.0)
@@ -479,21 +497,33 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
         lane = lane_id()
         gl, xyl, cnl, opl = no_entry()
         zl = float(0.0)
+        W = batch_width(end - start)  # lanes: each loads one entry of a batch and hands it round
         if wp.static(stage):
             slab = slab_base()
-        W = batch_width(end - start)  # lanes: each loads one entry of a batch and hands it round
+            # each batch loads the next one's entries while it is composited: the first one here
+            gn, xyn, cnn, opn = no_entry()
+            zn = float(0.0)
+            if start + lane < end:
+                gn, xyn, cnn, opn, zn = load_staged(start + lane, depth_mode, flatten_ids, means2d, conics,
+                                                    opacities, depths)
         for b in range(start, end, W):
             nb = end - b
             if wp.static(lanes):
                 if warp_all(done) == 1:  # uniform across the warp
                     break
-                if b + lane < end:
-                    gl, xyl, cnl, opl = load_entry(b + lane, flatten_ids, means2d, conics, opacities)
-                    if wp.static(stage):
-                        if depth_mode > 0:
-                            zl = depths[gl]
                 if wp.static(stage):
+                    gl = gn
+                    xyl = xyn
+                    cnl = cnn
+                    opl = opn
+                    zl = zn
                     stage_entry(slab, int(b + lane < end), gl, xyl, cnl, opl, zl)
+                    if b + W + lane < end:
+                        gn, xyn, cnn, opn, zn = load_staged(b + W + lane, depth_mode, flatten_ids, means2d, conics,
+                                                            opacities, depths)
+                else:
+                    if b + lane < end:
+                        gl, xyl, cnl, opl = load_entry(b + lane, flatten_ids, means2d, conics, opacities)
                 nb = wp.min(W, end - b)
             for s in range(nb):
                 k = b + s
@@ -653,20 +683,31 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
         dbuf = float(0.0)
         gl, xyl, cnl, opl = no_entry()
         zl = float(0.0)
+        W = batch_width(warp_last - start + 1)  # batches from the warp's last contributor down
         if wp.static(stage):
             slab = slab_base()
-        W = batch_width(warp_last - start + 1)  # batches from the warp's last contributor down
+            gn, xyn, cnn, opn = no_entry()  # prefetched, as in the forward
+            zn = float(0.0)
+            if warp_last - lane >= start:
+                gn, xyn, cnn, opn, zn = load_staged(warp_last - lane, depth_mode, flatten_ids, means2d, conics,
+                                                    opacities, depths)
         for bb in range(0, warp_last - start + 1, W):
             b = warp_last - bb
             nb = b - start + 1
             if wp.static(lanes):
-                if b - lane >= start:
-                    gl, xyl, cnl, opl = load_entry(b - lane, flatten_ids, means2d, conics, opacities)
-                    if wp.static(stage):
-                        if depth_mode > 0:
-                            zl = depths[gl]
                 if wp.static(stage):
+                    gl = gn
+                    xyl = xyn
+                    cnl = cnn
+                    opl = opn
+                    zl = zn
                     stage_entry(slab, int(b - lane >= start), gl, xyl, cnl, opl, zl)
+                    if b - W - lane >= start:
+                        gn, xyn, cnn, opn, zn = load_staged(b - W - lane, depth_mode, flatten_ids, means2d, conics,
+                                                            opacities, depths)
+                else:
+                    if b - lane >= start:
+                        gl, xyl, cnl, opl = load_entry(b - lane, flatten_ids, means2d, conics, opacities)
                 nb = wp.min(W, b - start + 1)
             for s in range(nb):
                 k = b - s
