@@ -20,6 +20,11 @@ def _tracing(first: Any) -> bool:
     return torch.compiler.is_compiling() or (isinstance(first, torch.Tensor) and is_fake(first))
 
 
+def _wrapped(x: Any) -> bool:
+    """A torch.func transform's wrapper: the implementations need real tensors' data pointers."""
+    return isinstance(x, torch.Tensor) and torch._C._functorch.is_functorch_wrapped_tensor(x)
+
+
 def define(name: str, impl: Callable, fake: Callable, setup_context: Callable, backward: Callable) -> Callable:
     """Registers ``impl`` (type-annotated, no mutation) as the custom op ``name`` with its fake
     (meta) implementation and autograd formula; returns the callable to use, with the registered
@@ -30,11 +35,13 @@ def define(name: str, impl: Callable, fake: Callable, setup_context: Callable, b
 
     class Eager(torch.autograd.Function):
         @staticmethod
-        def forward(ctx: Any, *args: Any) -> Any:
-            out = impl(*args)
-            setup_context(ctx, args, out)
-            ctx.n_args = len(args)  # defaulted trailing arguments get no gradient slot
-            return out
+        def forward(*args: Any) -> Any:
+            return impl(*args)
+
+        @staticmethod
+        def setup_context(ctx: Any, inputs: tuple, output: Any) -> None:
+            setup_context(ctx, inputs, output)
+            ctx.n_args = len(inputs)  # defaulted trailing arguments get no gradient slot
 
         @staticmethod
         def backward(ctx: Any, *grads: Any) -> Any:
@@ -53,7 +60,11 @@ def define_plain(name: str, impl: Callable, fake: Callable) -> Callable:
     op.register_fake(fake)
 
     def call(*args: Any) -> Any:
-        return op(*args) if _tracing(args[0]) else impl(*args)
+        if _tracing(args[0]):
+            return op(*args)
+        if any(_wrapped(a) for a in args):
+            raise ValueError(f"{name}: torch.func transforms (grad, vmap, ...) are not supported; use torch.autograd")
+        return impl(*args)
 
     return _named(call, op, impl)
 
