@@ -33,7 +33,7 @@ def main() -> None:
     print("| kernel | CH | registers | stack (spills) | shared | SASS instructions | SHFL | LDS |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for ch in args.chunks:
-        for name, kern in zip(("forward", "backward"), K.composite_kernels(ch, True, tuple(args.min_blocks), args.stage)):
+        for name, kern in zip(("forward", "backward"), K.composite_kernels(ch, True, tuple(args.min_blocks), (args.stage, args.stage))):
             with tempfile.TemporaryDirectory() as out:
                 wp.compile_aot_module(kern.module, arch=args.arch, module_dir=out)
                 cubin = glob.glob(out + "/*.cubin")[0]

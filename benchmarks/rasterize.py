@@ -139,7 +139,7 @@ def main() -> None:
     args = ap.parse_args()
     from splatkit import _warp, compositing
 
-    bounds = compositing.STAGE_MIN_BLOCKS if compositing.STAGE else compositing.MIN_BLOCKS  # the ones in use
+    bounds = compositing.MIN_BLOCKS
     if args.min_blocks == ["-"]:  # compiler's choice everywhere
         bounds.clear()
         args.min_blocks = []

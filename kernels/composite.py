@@ -394,18 +394,19 @@ def add_geometry(
 
 
 @functools.cache
-def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] = (0, 0), stage: bool = False,
-                      warps: int = 8):
+def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] = (0, 0),
+                      stage: tuple[bool, bool] = (False, False), warps: int = 8):
     """Forward and backward compositing kernels for a channel chunk of width ``CH``.
 
     With ``lanes`` (used on CUDA) the 32 lanes of a warp load the next 32 intersections of their
     tile together, one each, and hand them round, so that the per-Gaussian loads are issued in
-    parallel instead of as one dependent chain per step: by shuffles, or with ``stage`` through a
-    per-warp slab of shared memory (blocks of ``warps`` warps). On the CPU a "warp" is one
-    thread: the variant is still correct (tests run it) but slower, so the CPU uses the plain loop.
+    parallel instead of as one dependent chain per step: by shuffles, or where ``stage`` says so
+    (forward, backward) through a per-warp slab of shared memory (blocks of ``warps`` warps). On
+    the CPU a "warp" is one thread: the variant is still correct (tests run it) but slower, so the
+    CPU uses the plain loop.
     """
-    stage = stage and lanes
-    slab_base = entry_slab(warps) if stage else None
+    stage_fwd, stage_bwd = stage[0] and lanes, stage[1] and lanes
+    slab_base = entry_slab(warps) if stage_fwd or stage_bwd else None
     vec_t = chunk_vector(CH)
     add_channels = channel_adder(CH)
     # (forward, backward) CUDA blocks of 256 threads that must fit on one SM (0: the compiler's
@@ -498,7 +499,7 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
         gl, xyl, cnl, opl = no_entry()
         zl = float(0.0)
         W = batch_width(end - start)  # lanes: each loads one entry of a batch and hands it round
-        if wp.static(stage):
+        if wp.static(stage_fwd):
             slab = slab_base()
             # each batch loads the next one's entries while it is composited: the first one here
             gn, xyn, cnn, opn = no_entry()
@@ -511,7 +512,7 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
             if wp.static(lanes):
                 if warp_all(done) == 1:  # uniform across the warp
                     break
-                if wp.static(stage):
+                if wp.static(stage_fwd):
                     gl = gn
                     xyl = xyn
                     cnl = cnn
@@ -527,7 +528,7 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                 nb = wp.min(W, end - b)
             for s in range(nb):
                 k = b + s
-                if wp.static(stage):  # a finished lane has nothing to join
+                if wp.static(stage_fwd):  # a finished lane has nothing to join
                     if done == 1:
                         continue
                     e = fetch_geometry(slab, s, pack_geometry(xyl, cnl, opl, zl))
@@ -553,7 +554,7 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                     else:
                         break
                 vis = alpha * T
-                if wp.static(stage):
+                if wp.static(stage_fwd):
                     if n_feat > 0:
                         acc = acc + vis * colors[color_row(fetch_id(slab, s, gl), color_mode, n_mod, color_rows), chunk]
                     if depth_mode > 0:
@@ -684,7 +685,7 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
         gl, xyl, cnl, opl = no_entry()
         zl = float(0.0)
         W = batch_width(warp_last - start + 1)  # batches from the warp's last contributor down
-        if wp.static(stage):
+        if wp.static(stage_bwd):
             slab = slab_base()
             gn, xyn, cnn, opn = no_entry()  # prefetched, as in the forward
             zn = float(0.0)
@@ -695,7 +696,7 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
             b = warp_last - bb
             nb = b - start + 1
             if wp.static(lanes):
-                if wp.static(stage):
+                if wp.static(stage_bwd):
                     gl = gn
                     xyl = xyn
                     cnl = cnn
@@ -711,7 +712,7 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                 nb = wp.min(W, b - start + 1)
             for s in range(nb):
                 k = b - s
-                if wp.static(stage):
+                if wp.static(stage_bwd):
                     e = fetch_geometry(slab, s, pack_geometry(xyl, cnl, opl, zl))
                     xy = wp.vec2(e[0], e[1])
                     opac = e[2]
@@ -731,7 +732,7 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                         valid = 1
                 if warp_any(valid) == 0:
                     continue
-                if wp.static(stage):
+                if wp.static(stage_bwd):
                     g = fetch_id(slab, s, gl)
                 row = color_row(g, color_mode, n_mod, color_rows)
                 cbase = (row * n_chunks + chunk) * CH
@@ -754,7 +755,7 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                             buf[c] = buf[c] + fac * cc
                     v_alpha = v_alpha + T_final * ra * (v_a - bg_dot)
                     if depth_mode > 0 and chunk == 0:
-                        if wp.static(stage):
+                        if wp.static(stage_bwd):
                             z = e[3]
                         else:
                             z = depths[g]

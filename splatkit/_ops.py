@@ -20,9 +20,10 @@ def _tracing(first: Any) -> bool:
     return torch.compiler.is_compiling() or (isinstance(first, torch.Tensor) and is_fake(first))
 
 
-def _wrapped(x: Any) -> bool:
-    """A torch.func transform's wrapper: the implementations need real tensors' data pointers."""
-    return isinstance(x, torch.Tensor) and torch._C._functorch.is_functorch_wrapped_tensor(x)
+def _check_plain(name: str, x: Any) -> None:
+    """Refuses torch.func's wrapped tensors: the implementations need real tensors' data pointers."""
+    if isinstance(x, torch.Tensor) and torch._C._functorch.is_functorch_wrapped_tensor(x):
+        raise ValueError(f"{name}: torch.func transforms (grad, vmap, ...) are not supported; use torch.autograd")
 
 
 def define(name: str, impl: Callable, fake: Callable, setup_context: Callable, backward: Callable) -> Callable:
@@ -35,20 +36,25 @@ def define(name: str, impl: Callable, fake: Callable, setup_context: Callable, b
 
     class Eager(torch.autograd.Function):
         @staticmethod
-        def forward(*args: Any) -> Any:
-            return impl(*args)
-
-        @staticmethod
-        def setup_context(ctx: Any, inputs: tuple, output: Any) -> None:
-            setup_context(ctx, inputs, output)
-            ctx.n_args = len(inputs)  # defaulted trailing arguments get no gradient slot
+        def forward(ctx: Any, *args: Any) -> Any:
+            out = impl(*args)
+            setup_context(ctx, args, out)
+            ctx.n_args = len(args)  # defaulted trailing arguments get no gradient slot
+            return out
 
         @staticmethod
         def backward(ctx: Any, *grads: Any) -> Any:
             return tuple(backward(ctx, *grads))[: ctx.n_args]
 
+    # The C entry point itself: Function.apply's Python wrapper adds ~1 us per argument
+    # (functorch bookkeeping; these ops do not support torch.func anyway, see _check_plain).
+    apply = super(torch.autograd.Function, Eager).apply
+
     def call(*args: Any) -> Any:
-        return op(*args) if _tracing(args[0]) else Eager.apply(*args)
+        if _tracing(args[0]):
+            return op(*args)
+        _check_plain(name, args[0])
+        return apply(*args)
 
     return _named(call, op, impl)
 
@@ -62,8 +68,7 @@ def define_plain(name: str, impl: Callable, fake: Callable) -> Callable:
     def call(*args: Any) -> Any:
         if _tracing(args[0]):
             return op(*args)
-        if any(_wrapped(a) for a in args):
-            raise ValueError(f"{name}: torch.func transforms (grad, vmap, ...) are not supported; use torch.autograd")
+        _check_plain(name, args[0])
         return impl(*args)
 
     return _named(call, op, impl)

@@ -175,9 +175,9 @@ def _pack_array(a: Any) -> Any:
 
 
 _LAUNCHERS: dict[tuple, Any] = {}
-# The lean CUDA path (this launcher and the direct sort) is opt-in, SPLATKIT_LEAN_LAUNCH=1, until
-# it has run on a GPU: it was written after the last GPU session of its change (see issue 2).
-LEAN_LAUNCH = os.environ.get("SPLATKIT_LEAN_LAUNCH", "0") == "1"
+# The lean CUDA path (this launcher and the direct sort); SPLATKIT_LEAN_LAUNCH=0 keeps wp.launch.
+# H100 host: a forward's Python time 2.4-2.6 -> 1.8 ms (docs/benchmarks.md).
+LEAN_LAUNCH = os.environ.get("SPLATKIT_LEAN_LAUNCH", "1") == "1"
 
 
 def launch(

@@ -24,12 +24,13 @@ FORCE_LANES: Optional[bool] = None
 # forward+backward at D = 32 10.4 vs 11.1 ms; the other widths were as fast or slower bounded
 # (docs/benchmarks.md).
 MIN_BLOCKS: dict[int, tuple[int, int]] = {32: (0, 2)}
-# Lanes variant: hand each batch of entries round through shared memory instead of by shuffles
-# (SPLATKIT_STAGE=1; opt-in until measured on a GPU).
-STAGE: bool = os.environ.get("SPLATKIT_STAGE", "0") == "1"
-# Staging takes registers (CH = 32 forward: 95 instead of 80, two blocks per SM instead of
-# three); bounded to three it keeps 80 with 8 B of spills (benchmarks/cuda_resources.py).
-STAGE_MIN_BLOCKS: dict[int, tuple[int, int]] = {32: (3, 2)}
+# Lanes variant: hand each batch of entries round through a per-warp slab of shared memory
+# instead of by shuffles (SPLATKIT_STAGE=0 turns it off). H100, 100k Gaussians x 8 views: the
+# backward composite 2.33 -> 2.26 ms at D = 3 and 4.08 -> 3.90 ms at D = 32; the forward 1.14 ->
+# 0.94 ms at D = 3 but 1.63 -> 1.83 ms at D = 32 (more registers), so the forward stages only
+# chunks of at most STAGE_FWD_MAX_CH channels (docs/benchmarks.md).
+STAGE: bool = os.environ.get("SPLATKIT_STAGE", "1") == "1"
+STAGE_FWD_MAX_CH = 4
 
 
 def _chunking(n_feat: int, max_chunk: int) -> tuple[int, int]:
@@ -61,9 +62,8 @@ class _Layout:
         self.ch, self.n_chunks = _chunking(self.n_feat, max_chunk)
         self.out_stride = self.n_feat + (1 if depth_mode else 0)
         lanes = dev.is_cuda if FORCE_LANES is None else FORCE_LANES
-        stage = lanes and STAGE
-        bounds = STAGE_MIN_BLOCKS if stage else MIN_BLOCKS
-        blocks = bounds.get(self.ch, (0, 0)) if dev.is_cuda and tile_size == 16 else (0, 0)
+        stage = (lanes and STAGE and self.ch <= STAGE_FWD_MAX_CH, lanes and STAGE)
+        blocks = MIN_BLOCKS.get(self.ch, (0, 0)) if dev.is_cuda and tile_size == 16 else (0, 0)
         warps = tile_size * tile_size // 32 if dev.is_cuda else 1
         self.fwd, self.bwd = K.composite_kernels(self.ch, lanes, blocks, stage, max(warps, 1))
         self.dev = dev

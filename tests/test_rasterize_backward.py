@@ -174,6 +174,7 @@ def test_lanes_variant_matches_plain_loop(monkeypatch, mode, stage):
     w, wa = _weights((2, 48, 64, d), 3), _weights((2, 48, 64, 1), 4)
     diff = [k for k in DIFF if not (mode == "D" and k == "colors")]
     monkeypatch.setattr(comp, "STAGE", stage)
+    monkeypatch.setattr(comp, "STAGE_FWD_MAX_CH", 64 if stage else 0)  # both kernels staged
     out = {}
     for lanes in (False, True):
         monkeypatch.setattr(comp, "FORCE_LANES", lanes)
