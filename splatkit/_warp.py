@@ -7,6 +7,7 @@ import ctypes
 import functools
 import math
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable, Iterator
 
@@ -24,22 +25,39 @@ wp.init()
 _EMPTY: dict[tuple, wp.array] = {}
 
 
+_DEVICES: dict[torch.device, Any] = {}
+
+
 def device_of(t: torch.Tensor) -> wp.context.Device:
     """The Warp device for a torch tensor's device (``cpu`` or ``cuda:i``)."""
-    return wp.device_from_torch(t.device)
+    d = _DEVICES.get(t.device)
+    if d is None:
+        d = _DEVICES[t.device] = wp.device_from_torch(t.device)
+    return d
 
 
 _STREAMS: dict[tuple[int, int], Any] = {}
+# torch's raw current-stream handle (CUDA builds of torch), without building a torch.cuda.Stream
+_raw_stream = getattr(torch._C, "_cuda_getCurrentRawStream", None)
 
 
 def _torch_stream(t: torch.Tensor) -> Any:
     """Warp's handle on torch's current stream of ``t``'s device, cached by stream handle."""
-    ts = torch.cuda.current_stream(t.device)
-    key = (t.device.index if t.device.index is not None else torch.cuda.current_device(), ts.cuda_stream)
+    index = t.device.index if t.device.index is not None else torch.cuda.current_device()
+    if _raw_stream is not None:
+        key = (index, _raw_stream(index))
+        s = _STREAMS.get(key)
+        if s is not None:
+            return s
+    ts = torch.cuda.current_stream(index)
+    key = (index, ts.cuda_stream)
     s = _STREAMS.get(key)
     if s is None:
         s = _STREAMS[key] = wp.stream_from_torch(ts)
     return s
+
+
+_SCOPE = threading.local()  # the stream of this thread's enclosing launch_scope
 
 
 @contextlib.contextmanager
@@ -47,14 +65,24 @@ def launch_scope(t: torch.Tensor) -> Iterator[Any]:
     """Yields the Warp device and, on CUDA, runs Warp on torch's current stream.
 
     Everything splatkit launches goes on torch's stream, so entering needs no wait on Warp's own
-    stream (``sync_enter=False`` saves an event record and wait per call).
+    stream (``sync_enter=False`` saves an event record and wait per call). A scope nested in one
+    on the same stream (``rasterization`` opens one around all of its ops) costs nothing more.
     """
     dev = device_of(t)
-    if dev.is_cuda:
-        with wp.ScopedStream(_torch_stream(t), sync_enter=False):
-            yield dev
-    else:
+    if not dev.is_cuda:
         yield dev
+        return
+    stream = _torch_stream(t)
+    outer = getattr(_SCOPE, "stream", None)
+    if outer is stream:
+        yield dev
+        return
+    _SCOPE.stream = stream
+    try:
+        with wp.ScopedStream(stream, sync_enter=False):
+            yield dev
+    finally:
+        _SCOPE.stream = outer
 
 
 if array_t is not None:

@@ -9,6 +9,7 @@ import torch
 from torch import Tensor
 
 from splatkit import _checks
+from splatkit._warp import launch_scope
 from splatkit.compositing import composite
 from splatkit.projection import _projection_op, pack_gather
 from splatkit.sh import spherical_harmonics
@@ -143,101 +144,103 @@ def rasterization(
         raise ValueError(f"camera_model: only 'pinhole' is supported, got {camera_model!r}")
     n_feat = _validate(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree, covars,
                        backgrounds, render_mode, rasterize_mode, tile_size, channel_chunk)
-    C, N = viewmats.shape[0], means.shape[0]
-    dev = means.device
-    covars6 = covars[:, [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]].contiguous() if covars is not None else None
+    # one stream scope for all the ops below (each op's own scope then costs nothing)
+    with launch_scope(means):
+        C, N = viewmats.shape[0], means.shape[0]
+        dev = means.device
+        covars6 = covars[:, [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]].contiguous() if covars is not None else None
 
-    tile_width = math.ceil(width / tile_size)
-    tile_height = math.ceil(height / tile_size)
-    # the projection also counts the tiles each entry touches (one launch fewer than binning apart)
-    radii, means2d, depths, conics, comps, counts = _projection_op(
-        means.contiguous(), covars6,
-        None if covars is not None else quats.contiguous(), None if covars is not None else scales.contiguous(),
-        opacities.contiguous(), viewmats.contiguous(), Ks.contiguous(), int(width), int(height), float(eps2d),
-        float(near_plane), float(far_plane), float(radius_clip), rasterize_mode == "antialiased",
-        int(tile_size), tile_width, tile_height,
-    )
-    counts = counts.reshape(-1)
-    cum, total = tile_scan(counts, tile_width * tile_height)
-    visible = (radii > 0).all(dim=-1)  # [C, N]
+        tile_width = math.ceil(width / tile_size)
+        tile_height = math.ceil(height / tile_size)
+        # the projection also counts the tiles each entry touches (one launch fewer than binning apart)
+        radii, means2d, depths, conics, comps, counts = _projection_op(
+            means.contiguous(), covars6,
+            None if covars is not None else quats.contiguous(), None if covars is not None else scales.contiguous(),
+            opacities.contiguous(), viewmats.contiguous(), Ks.contiguous(), int(width), int(height), float(eps2d),
+            float(near_plane), float(far_plane), float(radius_clip), rasterize_mode == "antialiased",
+            int(tile_size), tile_width, tile_height,
+        )
+        counts = counts.reshape(-1)
+        cum, total = tile_scan(counts, tile_width * tile_height)
+        visible = (radii > 0).all(dim=-1)  # [C, N]
 
-    # The one host read per call: intersection count, packed size and the finiteness flags.
-    inputs = {"means": means, "quats": quats, "scales": scales, "covars": covars, "opacities": opacities,
-              "colors": colors, "viewmats": viewmats, "Ks": Ks, "backgrounds": backgrounds}
-    inputs = {k: v for k, v in inputs.items() if v is not None and v.numel()}
-    stats = [total]
-    slot = None
-    if packed:  # the scan that packing needs anyway gives the packed size
-        slot = torch.cumsum(visible.reshape(-1), dim=0, dtype=torch.int32)
-        stats.append(slot[-1:] if slot.numel() else torch.zeros(1, dtype=torch.int32, device=dev))
-    if inputs:  # max |x| is inf or NaN exactly where x holds a non-finite value; one fused launch on CUDA
-        norms = torch.stack(torch._foreach_norm([v.detach() for v in inputs.values()], float("inf")))
-        stats.append((~torch.isfinite(norms)).to(torch.int64))
-    host = torch.cat(stats).tolist()
-    bad = [k for k, flag in zip(inputs, host[len(host) - len(inputs):]) if flag]
-    if bad:
-        raise ValueError(f"{bad[0]}: contains NaN or infinite values")
-    n_isects = check_total(host[0])
-    nnz = host[1] if packed else 0
+        # The one host read per call: intersection count, packed size and the finiteness flags.
+        inputs = {"means": means, "quats": quats, "scales": scales, "covars": covars, "opacities": opacities,
+                  "colors": colors, "viewmats": viewmats, "Ks": Ks, "backgrounds": backgrounds}
+        inputs = {k: v for k, v in inputs.items() if v is not None and v.numel()}
+        stats = [total]
+        slot = None
+        if packed:  # the scan that packing needs anyway gives the packed size
+            slot = torch.cumsum(visible.reshape(-1), dim=0, dtype=torch.int32)
+            stats.append(slot[-1:] if slot.numel() else torch.zeros(1, dtype=torch.int32, device=dev))
+        if inputs:  # max |x| is inf or NaN exactly where x holds a non-finite value; one fused launch on CUDA
+            norms = torch.stack(torch._foreach_norm([v.detach() for v in inputs.values()], float("inf")))
+            stats.append((~torch.isfinite(norms)).to(torch.int64))
+        host = torch.cat(stats).tolist()
+        bad = [k for k, flag in zip(inputs, host[len(host) - len(inputs):]) if flag]
+        if bad:
+            raise ValueError(f"{bad[0]}: contains NaN or infinite values")
+        n_isects = check_total(host[0])
+        nnz = host[1] if packed else 0
 
-    meta: dict[str, Any] = {}
-    if packed:
-        (camera_ids, gaussian_ids, src, radii_e, means2d_e, depths_e, conics_e, opac_e, tiles_per_gauss,
-         cum_e) = pack_gather(slot, nnz, radii, means2d, depths, conics, opacities, comps if comps.numel() else None,
-                              counts, cum)
-        image_ids = camera_ids
-        # batch_ids are all zero (unbatched): a broadcast view, not nnz int64 zeros
-        meta.update(batch_ids=camera_ids.new_zeros(1).expand(camera_ids.shape[0]), camera_ids=camera_ids,
-                    gaussian_ids=gaussian_ids)
-        # the dense [C, N] projection is not needed past the gather (nor kept for the backward):
-        # free it before the intersection buffers are allocated
-        del radii, means2d, depths, conics, counts, cum, slot
-    else:
-        opac_e = opacities.expand(C, N)
-        if comps.numel():
-            opac_e = opac_e * comps
-        radii_e, means2d_e, depths_e, conics_e = radii, means2d, depths, conics
-        cum_e, image_ids = cum, None
-        meta.update(batch_ids=None, camera_ids=None, gaussian_ids=None)
-        tiles_per_gauss = counts.reshape(C, N)
-    meta.update(radii=radii_e, means2d=means2d_e, depths=depths_e, conics=conics_e, opacities=opac_e)
-    flat = (radii_e.reshape(-1, 2), means2d_e.reshape(-1, 2), depths_e.reshape(-1), conics_e.reshape(-1, 3))
-
-    # Colours per flat entry: shared rows (no copy), per-camera rows, or SH evaluated per entry.
-    color_rows, color_mod, feats = None, 0, None
-    if n_feat:
-        if sh_degree is None:
-            if colors.dim() == 2:
-                feats = colors
-                color_rows, color_mod = (gaussian_ids, 0) if packed else (None, N)
-            else:
-                feats = colors.reshape(C * N, -1)
-                color_rows = src.long() if packed else None
+        meta: dict[str, Any] = {}
+        if packed:
+            (camera_ids, gaussian_ids, src, radii_e, means2d_e, depths_e, conics_e, opac_e, tiles_per_gauss,
+             cum_e) = pack_gather(slot, nnz, radii, means2d, depths, conics, opacities, comps if comps.numel() else None,
+                                  counts, cum)
+            image_ids = camera_ids
+            # batch_ids are all zero (unbatched): a broadcast view, not nnz int64 zeros
+            meta.update(batch_ids=camera_ids.new_zeros(1).expand(camera_ids.shape[0]), camera_ids=camera_ids,
+                        gaussian_ids=gaussian_ids)
+            # the dense [C, N] projection is not needed past the gather (nor kept for the backward):
+            # free it before the intersection buffers are allocated
+            del radii, means2d, depths, conics, counts, cum, slot
         else:
-            campos = torch.inverse(viewmats)[:, :3, 3]
-            if packed:
-                dirs = means[gaussian_ids] - campos[camera_ids]
-                shs = colors[gaussian_ids] if colors.dim() == 3 else colors[camera_ids, gaussian_ids]
-                feats = spherical_harmonics(sh_degree, dirs, shs)
+            opac_e = opacities.expand(C, N)
+            if comps.numel():
+                opac_e = opac_e * comps
+            radii_e, means2d_e, depths_e, conics_e = radii, means2d, depths, conics
+            cum_e, image_ids = cum, None
+            meta.update(batch_ids=None, camera_ids=None, gaussian_ids=None)
+            tiles_per_gauss = counts.reshape(C, N)
+        meta.update(radii=radii_e, means2d=means2d_e, depths=depths_e, conics=conics_e, opacities=opac_e)
+        flat = (radii_e.reshape(-1, 2), means2d_e.reshape(-1, 2), depths_e.reshape(-1), conics_e.reshape(-1, 3))
+
+        # Colours per flat entry: shared rows (no copy), per-camera rows, or SH evaluated per entry.
+        color_rows, color_mod, feats = None, 0, None
+        if n_feat:
+            if sh_degree is None:
+                if colors.dim() == 2:
+                    feats = colors
+                    color_rows, color_mod = (gaussian_ids, 0) if packed else (None, N)
+                else:
+                    feats = colors.reshape(C * N, -1)
+                    color_rows = src.long() if packed else None
             else:
-                dirs = means[None, :, :] - campos[:, None, :]
-                shs = colors.expand(C, *colors.shape) if colors.dim() == 3 else colors
-                feats = spherical_harmonics(sh_degree, dirs, shs, masks=visible).reshape(C * N, 3)
-            feats = torch.clamp_min(feats + 0.5, 0.0)
+                campos = torch.inverse(viewmats)[:, :3, 3]
+                if packed:
+                    dirs = means[gaussian_ids] - campos[camera_ids]
+                    shs = colors[gaussian_ids] if colors.dim() == 3 else colors[camera_ids, gaussian_ids]
+                    feats = spherical_harmonics(sh_degree, dirs, shs)
+                else:
+                    dirs = means[None, :, :] - campos[:, None, :]
+                    shs = colors.expand(C, *colors.shape) if colors.dim() == 3 else colors
+                    feats = spherical_harmonics(sh_degree, dirs, shs, masks=visible).reshape(C * N, 3)
+                feats = torch.clamp_min(feats + 0.5, 0.0)
 
-    isect_ids, flatten_ids = fill_and_sort(
-        flat[1], flat[0], flat[2], cum_e, n_isects, C, N, image_ids, tile_size, tile_width, tile_height,
-    )
-    isect_offsets = isect_offset_encode(isect_ids, C, tile_width, tile_height)
-    meta.update(tile_width=tile_width, tile_height=tile_height, tiles_per_gauss=tiles_per_gauss,
-                isect_ids=isect_ids, flatten_ids=flatten_ids, isect_offsets=isect_offsets,
-                width=width, height=height, tile_size=tile_size, n_batches=1, n_cameras=C)
+        isect_ids, flatten_ids = fill_and_sort(
+            flat[1], flat[0], flat[2], cum_e, n_isects, C, N, image_ids, tile_size, tile_width, tile_height,
+        )
+        isect_offsets = isect_offset_encode(isect_ids, C, tile_width, tile_height)
+        meta.update(tile_width=tile_width, tile_height=tile_height, tiles_per_gauss=tiles_per_gauss,
+                    isect_ids=isect_ids, flatten_ids=flatten_ids, isect_offsets=isect_offsets,
+                    width=width, height=height, tile_size=tile_size, n_batches=1, n_cameras=C)
 
-    depth_mode = {"D": "D", "ED": "ED", "RGB+D": "D", "RGB+ED": "ED"}.get(render_mode)
-    render, alphas = composite(
-        flat[1], flat[3], opac_e.reshape(-1), feats, isect_offsets, flatten_ids, width, height, tile_size,
-        color_rows=color_rows, color_mod=color_mod, depths=flat[2] if depth_mode else None, depth_mode=depth_mode,
-        backgrounds=backgrounds if n_feat else None, max_chunk=64 if n_feat >= 64 else min(channel_chunk, 64),
-        absgrad_of=means2d_e if absgrad else None,
-    )
-    return render, alphas, meta
+        depth_mode = {"D": "D", "ED": "ED", "RGB+D": "D", "RGB+ED": "ED"}.get(render_mode)
+        render, alphas = composite(
+            flat[1], flat[3], opac_e.reshape(-1), feats, isect_offsets, flatten_ids, width, height, tile_size,
+            color_rows=color_rows, color_mod=color_mod, depths=flat[2] if depth_mode else None, depth_mode=depth_mode,
+            backgrounds=backgrounds if n_feat else None, max_chunk=64 if n_feat >= 64 else min(channel_chunk, 64),
+            absgrad_of=means2d_e if absgrad else None,
+        )
+        return render, alphas, meta
