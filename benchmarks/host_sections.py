@@ -67,6 +67,26 @@ def main() -> None:
             print(f"D={d}: wall {total / args.repeats * 1e3:.3f} ms per call; host time per section (ms):")
             for k, v in sorted(acc.items(), key=lambda kv: -kv[1]):
                 print(f"  {k:22s} {v / args.repeats * 1e3:8.3f}")
+            # forward+backward: host time of the forward (with the loss) and of backward(), which
+            # returns once autograd has run every backward function (their kernels queued)
+            leaves = {k: (v.detach().clone().requires_grad_(True) if k in ("means", "quats", "scales", "opacities",
+                                                                          "colors") else v) for k, v in scene.items()}
+            times = collections.defaultdict(float)
+            for r in range(args.repeats + 3):
+                sync(args.device)
+                t0 = time.perf_counter()
+                img, alpha, _ = R.rasterization(**leaves, render_mode="RGB+ED")
+                loss = img.sum() + alpha.sum()
+                t1 = time.perf_counter()
+                loss.backward()
+                t2 = time.perf_counter()
+                sync(args.device)
+                t3 = time.perf_counter()
+                if r >= 3:
+                    times["forward host"] += t1 - t0
+                    times["backward host"] += t2 - t1
+                    times["wall"] += t3 - t0
+            print(f"D={d} forward+backward (ms): " + ", ".join(f"{k} {v / args.repeats * 1e3:.3f}" for k, v in times.items()))
     finally:
         torch.Tensor.tolist = tolist
 

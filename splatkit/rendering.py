@@ -174,10 +174,11 @@ def rasterization(
             slot = torch.cumsum(visible.reshape(-1), dim=0, dtype=torch.int32)
             stats.append(slot[-1:] if slot.numel() else torch.zeros(1, dtype=torch.int32, device=dev))
         if inputs:  # max |x| is inf or NaN exactly where x holds a non-finite value; one fused launch on CUDA
-            norms = torch.stack(torch._foreach_norm([v.detach() for v in inputs.values()], float("inf")))
-            stats.append((~torch.isfinite(norms)).to(torch.int64))
-        host = torch.cat(stats).tolist()
-        bad = [k for k, flag in zip(inputs, host[len(host) - len(inputs):]) if flag]
+            with torch.no_grad():
+                norms = torch.stack(torch._foreach_norm(list(inputs.values()), float("inf")))
+            stats.append(torch.isfinite(norms))
+        host = torch.cat(stats).tolist()  # (cat promotes to int64)
+        bad = [k for k, finite in zip(inputs, host[len(host) - len(inputs):]) if not finite]
         if bad:
             raise ValueError(f"{bad[0]}: contains NaN or infinite values")
         n_isects = check_total(host[0])

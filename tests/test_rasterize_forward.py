@@ -294,3 +294,71 @@ def test_odd_image_sizes_and_tile_sizes(device):
         r_img, r_alpha, _ = ref.render(**sc, tile_size=ts, render_mode="RGB+D")
         assert img.shape == (1, 21, 37, 4)
         assert (img.cpu().double() - r_img).abs().max() < 1e-4
+
+
+def _bad(sc, **change):
+    d = dict(sc)
+    d.update(change)
+    return d
+
+
+def _with(t, index, value):
+    t = t.clone()
+    t[index] = value
+    return t
+
+
+@pytest.mark.parametrize("case, match", [
+    (lambda sc: _bad(sc, means=sc["means"][:, :2]), r"means: expected shape \[\*, 3\]"),
+    (lambda sc: _bad(sc, quats=sc["quats"][:-1]), r"quats: expected shape \[20, 4\]"),
+    (lambda sc: _bad(sc, scales=sc["scales"].double()), r"scales: expected dtype torch.float32"),
+    (lambda sc: _bad(sc, opacities=sc["opacities"][:, None]), r"opacities: expected shape \[20\]"),
+    (lambda sc: _bad(sc, colors=sc["colors"][0]), r"colors: expected \[N, D\] or \[C, N, D\]"),
+    (lambda sc: _bad(sc, colors=sc["colors"][:, :0]), r"colors: expected at least one channel"),
+    (lambda sc: _bad(sc, viewmats=sc["viewmats"][:0]), r"viewmats: expected at least one camera"),
+    (lambda sc: _bad(sc, Ks=sc["Ks"][:, :2]), r"Ks: expected shape \[1, 3, 3\]"),
+    (lambda sc: _bad(sc, width=0), r"width: expected an integer >= 1, got 0"),
+    (lambda sc: _bad(sc, height=2.5), r"height: expected an integer >= 1, got 2.5"),
+    (lambda sc: _bad(sc, render_mode="RGBD"), r"render_mode: expected one of"),
+    (lambda sc: _bad(sc, rasterize_mode="fancy"), r"rasterize_mode: expected 'classic' or 'antialiased'"),
+    (lambda sc: _bad(sc, tile_size=0), r"tile_size: expected an integer in 1..32"),
+    (lambda sc: _bad(sc, sh_degree=4), r"sh_degree: expected None or an integer in 0..3"),
+    (lambda sc: _bad(sc, backgrounds=torch.zeros(1, 2)), r"backgrounds: expected shape \[1, 3\]"),
+    (lambda sc: _bad(sc, camera_model="fisheye"), r"camera_model: only 'pinhole'"),
+    (lambda sc: _bad(sc, with_ut=True), r"with_ut: not supported"),
+    (lambda sc: _bad(sc, masks=None), r"masks: not supported"),
+    (lambda sc: _bad(sc, means=sc["means"].to("meta")), r"expected all inputs on one device"),
+    (lambda sc: _bad(sc, means=_with(sc["means"], (3, 1), float("nan"))), r"means: contains NaN or infinite"),
+    (lambda sc: _bad(sc, colors=_with(sc["colors"], (7, 2), float("inf"))), r"colors: contains NaN or infinite"),
+    (lambda sc: _bad(sc, viewmats=_with(sc["viewmats"], (0, 0, 3), float("-inf"))), r"viewmats: contains NaN"),
+])
+def test_rasterization_bad_input_raises_value_error(case, match):
+    """Bad input: a ValueError naming the argument and what was expected (before any kernel
+    runs for shapes, dtypes and devices; from the one host read for non-finite values)."""
+    sc = random_scene(300, n=20, cameras=1, width=16, height=16)
+    with pytest.raises(ValueError, match=match):
+        splatkit.rasterization(**case(sc))
+
+
+def test_low_level_functions_bad_input_raise_value_error():
+    sc = random_scene(301, n=20, cameras=1, width=16, height=16)
+    args = (sc["means"], None, sc["quats"], sc["scales"], sc["viewmats"], sc["Ks"], 16, 16)
+    with pytest.raises(ValueError, match=r"quats: expected shape \[20, 4\]"):
+        splatkit.fully_fused_projection(sc["means"], None, sc["quats"][:3], *args[3:])
+    with pytest.raises(ValueError, match="quats, scales: both are required"):
+        splatkit.fully_fused_projection(sc["means"], None, None, None, *args[4:])
+    radii, means2d, depths, conics, _ = splatkit.fully_fused_projection(*args)
+    with pytest.raises(ValueError, match="n_images, image_ids: required when packed=True"):
+        splatkit.isect_tiles(means2d[0], radii[0], depths[0], 16, 1, 1, packed=True)
+    with pytest.raises(ValueError, match="radii: expected dtype torch.int32"):
+        splatkit.isect_tiles(means2d, radii.float(), depths, 16, 1, 1)
+    with pytest.raises(ValueError, match="isect_ids: expected dtype torch.int64"):
+        splatkit.isect_offset_encode(torch.zeros(4, dtype=torch.int32), 1, 1, 1)
+    _, isect_ids, flatten_ids = splatkit.isect_tiles(means2d, radii, depths, 16, 1, 1)
+    offsets = splatkit.isect_offset_encode(isect_ids, 1, 1, 1)
+    colors = sc["colors"][None].expand(1, 20, 3)
+    with pytest.raises(ValueError, match="masks: tile masks are not supported"):
+        splatkit.rasterize_to_pixels(means2d, conics, colors, sc["opacities"][None], 16, 16, 16, offsets, flatten_ids,
+                                     masks=torch.ones(1, 1, 1, dtype=torch.bool))
+    with pytest.raises(ValueError, match="does not cover 32x16"):
+        splatkit.rasterize_to_pixels(means2d, conics, colors, sc["opacities"][None], 32, 16, 16, offsets, flatten_ids)
