@@ -193,9 +193,12 @@ def shfl_entry(g: int, xy: wp.vec2, co: wp.vec3, op: float, src: int):
 
 # Warp-private staging of a batch of entries in shared memory (``stage`` variant): each lane
 # writes the entry it loaded, then every lane reads entry s of the batch with two 16-byte
-# broadcast loads, instead of 7 shuffles that every lane, finished or not, has to join. On the
-# CPU (a one-lane "warp") staging is skipped and a read returns the lane's own entry.
+# broadcast loads, instead of 7 shuffles that every lane, finished or not, has to join. Chunks
+# of at most 3 channels also stage the entry's colour and colour row in a third 16 bytes, so
+# the loop reads no global memory per contributor. On the CPU (a one-lane "warp") staging is
+# skipped and a read returns the lane's own entry.
 vec8 = wp.types.vector(length=8, dtype=wp.float32)
+SLOT = 3  # float4s per staged entry
 
 
 @functools.cache
@@ -205,8 +208,8 @@ def entry_slab(warps: int):
 
     snippet = f"""
 #if defined(__CUDA_ARCH__)
-    __shared__ float4 slab[{warps} * 64];
-    return (uint64_t)(slab + (threadIdx.x >> 5) * 64);
+    __shared__ float4 slab[{warps} * 32 * {SLOT}];
+    return (uint64_t)(slab + (threadIdx.x >> 5) * 32 * {SLOT});
 #else
     return 0;
 #endif
@@ -220,23 +223,26 @@ def entry_slab(warps: int):
 
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
-    float4* p = reinterpret_cast<float4*>(slab) + (threadIdx.x & 31) * 2;
+    float4* p = reinterpret_cast<float4*>(slab) + (threadIdx.x & 31) * 3;
     __syncwarp();  // every lane has read the previous batch
     if (valid) {
         p[0] = make_float4(xy[0], xy[1], op, z);
         p[1] = make_float4(co[0], co[1], co[2], __int_as_float(g));
+        if (with_color) p[2] = make_float4(color[0], color[1], color[2], __int_as_float(row));
     }
     __syncwarp();
 #endif
 """)
-def stage_entry(slab: wp.uint64, valid: int, g: int, xy: wp.vec2, co: wp.vec3, op: float, z: float):
-    """Writes this lane's entry to its slot of the warp's slab; every lane of the warp must call it."""
+def stage_entry(slab: wp.uint64, valid: int, g: int, xy: wp.vec2, co: wp.vec3, op: float, z: float,
+                with_color: int, color: wp.vec3, row: int):
+    """Writes this lane's entry (and with_color its colour and colour row) to its slot of the
+    warp's slab; every lane of the warp must call it."""
     ...
 
 
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
-    const float4* p = reinterpret_cast<const float4*>(slab) + s * 2;
+    const float4* p = reinterpret_cast<const float4*>(slab) + s * 3;
     const float4 a = p[0];
     const float4 b = p[1];
     wp::vec_t<8, float> r;
@@ -254,13 +260,38 @@ def fetch_geometry(slab: wp.uint64, s: int, own: vec8) -> vec8:
 
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
-    return __float_as_int(reinterpret_cast<const float4*>(slab)[s * 2 + 1].w);
+    return __float_as_int(reinterpret_cast<const float4*>(slab)[s * 3 + 1].w);
 #else
     return own;
 #endif
 """)
 def fetch_id(slab: wp.uint64, s: int, own: int) -> int:
     """The Gaussian index of slot s (CUDA) or ``own`` (CPU)."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    const float4 c = reinterpret_cast<const float4*>(slab)[s * 3 + 2];
+    return wp::vec3(c.x, c.y, c.z);
+#else
+    return own;
+#endif
+""")
+def fetch_color(slab: wp.uint64, s: int, own: wp.vec3) -> wp.vec3:
+    """The staged colour (up to 3 channels, zero-padded) of slot s (CUDA) or ``own`` (CPU)."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __float_as_int(reinterpret_cast<const float4*>(slab)[s * 3 + 2].w);
+#else
+    return own;
+#endif
+""")
+def fetch_row(slab: wp.uint64, s: int, own: int) -> int:
+    """The staged colour row of slot s (CUDA) or ``own`` (CPU)."""
     ...
 
 
@@ -395,19 +426,48 @@ def add_geometry(
 
 @functools.cache
 def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] = (0, 0),
-                      stage: tuple[bool, bool] = (False, False), warps: int = 8):
+                      stage: tuple[bool, bool] = (False, False), warps: int = 8, stage_colors: bool = True):
     """Forward and backward compositing kernels for a channel chunk of width ``CH``.
 
     With ``lanes`` (used on CUDA) the 32 lanes of a warp load the next 32 intersections of their
     tile together, one each, and hand them round, so that the per-Gaussian loads are issued in
     parallel instead of as one dependent chain per step: by shuffles, or where ``stage`` says so
-    (forward, backward) through a per-warp slab of shared memory (blocks of ``warps`` warps). On
+    (forward, backward) through a per-warp slab of shared memory (blocks of ``warps`` warps;
+    with ``stage_colors`` chunks of <= 3 channels stage their colours there too). On
     the CPU a "warp" is one thread: the variant is still correct (tests run it) but slower, so the
     CPU uses the plain loop.
     """
     stage_fwd, stage_bwd = stage[0] and lanes, stage[1] and lanes
     slab_base = entry_slab(warps) if stage_fwd or stage_bwd else None
+    color_staged = stage_colors and CH <= 3  # (then a colour is one chunk: chunk 0 of its row)
     vec_t = chunk_vector(CH)
+
+    @wp.func
+    def staged_color(g: int, n_feat: int, color_mode: int, n_mod: int, color_rows: wp.array(dtype=wp.int64),
+                     colors: wp.array(dtype=float)):
+        """(colour row, colour zero-padded to 3) of Gaussian g for the slab (CH <= 3)."""
+        row = int(0)
+        c3 = wp.vec3()
+        if wp.static(color_staged):
+            if n_feat > 0:
+                row = color_row(g, color_mode, n_mod, color_rows)
+                for c in range(CH):
+                    c3[c] = colors[row * CH + c]
+        return row, c3
+
+    @wp.func
+    def staged_color_fwd(g: int, n_feat: int, color_mode: int, n_mod: int, color_rows: wp.array(dtype=wp.int64),
+                         colors: wp.array2d(dtype=vec_t)):
+        """``staged_color`` from the forward's table of chunk vectors."""
+        row = int(0)
+        c3 = wp.vec3()
+        if wp.static(color_staged):
+            if n_feat > 0:
+                row = color_row(g, color_mode, n_mod, color_rows)
+                cv = colors[row, 0]
+                for c in range(CH):
+                    c3[c] = cv[c]
+        return row, c3
     add_channels = channel_adder(CH)
     # (forward, backward) CUDA blocks of 256 threads that must fit on one SM (0: the compiler's
     # choice); a bound caps the registers per thread.
@@ -504,9 +564,12 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
             # each batch loads the next one's entries while it is composited: the first one here
             gn, xyn, cnn, opn = no_entry()
             zn = float(0.0)
+            rn = int(0)
+            cn = wp.vec3()
             if start + lane < end:
                 gn, xyn, cnn, opn, zn = load_staged(start + lane, depth_mode, flatten_ids, means2d, conics,
                                                     opacities, depths)
+                rn, cn = staged_color_fwd(gn, n_feat, color_mode, n_mod, color_rows, colors)
         for b in range(start, end, W):
             nb = end - b
             if wp.static(lanes):
@@ -518,10 +581,13 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                     cnl = cnn
                     opl = opn
                     zl = zn
-                    stage_entry(slab, int(b + lane < end), gl, xyl, cnl, opl, zl)
+                    rl = rn
+                    cl = cn
+                    stage_entry(slab, int(b + lane < end), gl, xyl, cnl, opl, zl, int(color_staged), cl, rl)
                     if b + W + lane < end:
                         gn, xyn, cnn, opn, zn = load_staged(b + W + lane, depth_mode, flatten_ids, means2d, conics,
                                                             opacities, depths)
+                        rn, cn = staged_color_fwd(gn, n_feat, color_mode, n_mod, color_rows, colors)
                 else:
                     if b + lane < end:
                         gl, xyl, cnl, opl = load_entry(b + lane, flatten_ids, means2d, conics, opacities)
@@ -556,7 +622,13 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                 vis = alpha * T
                 if wp.static(stage_fwd):
                     if n_feat > 0:
-                        acc = acc + vis * colors[color_row(fetch_id(slab, s, gl), color_mode, n_mod, color_rows), chunk]
+                        if wp.static(color_staged):
+                            c3 = fetch_color(slab, s, cl)
+                            for c in range(CH):
+                                acc[c] = acc[c] + vis * c3[c]
+                        else:
+                            acc = acc + vis * colors[color_row(fetch_id(slab, s, gl), color_mode, n_mod, color_rows),
+                                                     chunk]
                     if depth_mode > 0:
                         depth_acc = depth_acc + vis * e[3]
                 else:
@@ -689,9 +761,12 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
             slab = slab_base()
             gn, xyn, cnn, opn = no_entry()  # prefetched, as in the forward
             zn = float(0.0)
+            rn = int(0)
+            cn = wp.vec3()
             if warp_last - lane >= start:
                 gn, xyn, cnn, opn, zn = load_staged(warp_last - lane, depth_mode, flatten_ids, means2d, conics,
                                                     opacities, depths)
+                rn, cn = staged_color(gn, n_feat, color_mode, n_mod, color_rows, colors)
         for bb in range(0, warp_last - start + 1, W):
             b = warp_last - bb
             nb = b - start + 1
@@ -702,10 +777,13 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                     cnl = cnn
                     opl = opn
                     zl = zn
-                    stage_entry(slab, int(b - lane >= start), gl, xyl, cnl, opl, zl)
+                    rl = rn
+                    cl = cn
+                    stage_entry(slab, int(b - lane >= start), gl, xyl, cnl, opl, zl, int(color_staged), cl, rl)
                     if b - W - lane >= start:
                         gn, xyn, cnn, opn, zn = load_staged(b - W - lane, depth_mode, flatten_ids, means2d, conics,
                                                             opacities, depths)
+                        rn, cn = staged_color(gn, n_feat, color_mode, n_mod, color_rows, colors)
                 else:
                     if b - lane >= start:
                         gl, xyl, cnl, opl = load_entry(b - lane, flatten_ids, means2d, conics, opacities)
@@ -734,7 +812,11 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                     continue
                 if wp.static(stage_bwd):
                     g = fetch_id(slab, s, gl)
-                row = color_row(g, color_mode, n_mod, color_rows)
+                if wp.static(stage_bwd and color_staged):
+                    row = fetch_row(slab, s, rl)
+                    c3 = fetch_color(slab, s, cl)
+                else:
+                    row = color_row(g, color_mode, n_mod, color_rows)
                 cbase = (row * n_chunks + chunk) * CH
                 fac = float(0.0)  # this lane's weight of the Gaussian's colour (0 where not valid)
                 v_xy = wp.vec2()
@@ -750,7 +832,10 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                         # Channel by channel: no CH-wide temporaries, which made the CH = 32 and 64
                         # variants spill registers on CUDA.
                         for c in range(CH):
-                            cc = colors[cbase + c]
+                            if wp.static(stage_bwd and color_staged):
+                                cc = c3[c]
+                            else:
+                                cc = colors[cbase + c]
                             v_alpha = v_alpha + (cc * T - buf[c] * ra) * v_c[c]
                             buf[c] = buf[c] + fac * cc
                     v_alpha = v_alpha + T_final * ra * (v_a - bg_dot)

@@ -25,11 +25,12 @@ FORCE_LANES: Optional[bool] = None
 # (docs/benchmarks.md).
 MIN_BLOCKS: dict[int, tuple[int, int]] = {32: (0, 2)}
 # Lanes variant: hand each batch of entries round through a per-warp slab of shared memory
-# instead of by shuffles (SPLATKIT_STAGE=0 turns it off). H100, 100k Gaussians x 8 views: the
+# instead of by shuffles (SPLATKIT_STAGE=0 turns it off; 1 stages the geometry only, 2 also the
+# colours of chunks of <= 3 channels). H100, 100k Gaussians x 8 views, geometry only: the
 # backward composite 2.33 -> 2.26 ms at D = 3 and 4.08 -> 3.90 ms at D = 32; the forward 1.14 ->
 # 0.94 ms at D = 3 but 1.63 -> 1.83 ms at D = 32 (more registers), so the forward stages only
 # chunks of at most STAGE_FWD_MAX_CH channels (docs/benchmarks.md).
-STAGE: bool = os.environ.get("SPLATKIT_STAGE", "1") == "1"
+STAGE: int = int(os.environ.get("SPLATKIT_STAGE", "2"))
 STAGE_FWD_MAX_CH = 4
 
 
@@ -62,10 +63,10 @@ class _Layout:
         self.ch, self.n_chunks = _chunking(self.n_feat, max_chunk)
         self.out_stride = self.n_feat + (1 if depth_mode else 0)
         lanes = dev.is_cuda if FORCE_LANES is None else FORCE_LANES
-        stage = (lanes and STAGE and self.ch <= STAGE_FWD_MAX_CH, lanes and STAGE)
+        stage = (lanes and STAGE > 0 and self.ch <= STAGE_FWD_MAX_CH, lanes and STAGE > 0)
         blocks = MIN_BLOCKS.get(self.ch, (0, 0)) if dev.is_cuda and tile_size == 16 else (0, 0)
         warps = tile_size * tile_size // 32 if dev.is_cuda else 1
-        self.fwd, self.bwd = K.composite_kernels(self.ch, lanes, blocks, stage, max(warps, 1))
+        self.fwd, self.bwd = K.composite_kernels(self.ch, lanes, blocks, stage, max(warps, 1), STAGE >= 2)
         self.dev = dev
         self.rows = colors.shape[0] if colors is not None else 0
         # Colours and backgrounds as zero-padded [rows, n_chunks * ch] tables. The forward loads a

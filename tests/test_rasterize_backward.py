@@ -163,14 +163,17 @@ def test_sparse_grad_gives_dense_result(device):
             torch.testing.assert_close(a[k], b[k], atol=1e-5, rtol=1e-5)
 
 
-@pytest.mark.parametrize("mode,stage", [("RGB+ED", False), ("RGB+D", False), ("RGB+ED", True), ("D", True)])
-def test_lanes_variant_matches_plain_loop(monkeypatch, mode, stage):
-    """The lane-batched compositing loops (CUDA's, with shuffles or a shared-memory slab) run on
-    the CPU too, as one-lane warps: same results as the plain loop."""
+@pytest.mark.parametrize("mode,stage,channels,packed", [
+    ("RGB+ED", 0, 5, True), ("RGB+D", 0, 5, True), ("RGB+ED", 2, 5, True), ("RGB+ED", 2, 3, True),
+    ("RGB+D", 2, 3, False), ("D", 2, 3, True), ("RGB+ED", 1, 3, True)])
+def test_lanes_variant_matches_plain_loop(monkeypatch, mode, stage, channels, packed):
+    """The lane-batched compositing loops (CUDA's, with shuffles or a shared-memory slab, which
+    holds the colours too for chunks of <= 3 channels) run on the CPU too, as one-lane warps:
+    same results as the plain loop."""
     import splatkit.compositing as comp
 
-    sc = random_scene(190, n=120, cameras=2, channels=5)
-    d = 1 if mode == "D" else 6
+    sc = random_scene(190, n=120, cameras=2, channels=channels)
+    d = 1 if mode == "D" else channels + 1
     w, wa = _weights((2, 48, 64, d), 3), _weights((2, 48, 64, 1), 4)
     diff = [k for k in DIFF if not (mode == "D" and k == "colors")]
     monkeypatch.setattr(comp, "STAGE", stage)
@@ -178,8 +181,8 @@ def test_lanes_variant_matches_plain_loop(monkeypatch, mode, stage):
     out = {}
     for lanes in (False, True):
         monkeypatch.setattr(comp, "FORCE_LANES", lanes)
-        img, alpha, _ = splatkit.rasterization(**sc, render_mode=mode)
-        grads = _grads(lambda d: splatkit.rasterization(**d, render_mode=mode), sc, diff, w, wa)
+        img, alpha, _ = splatkit.rasterization(**sc, render_mode=mode, packed=packed)
+        grads = _grads(lambda d: splatkit.rasterization(**d, render_mode=mode, packed=packed), sc, diff, w, wa)
         out[lanes] = (img, alpha, grads)
     torch.testing.assert_close(out[True][0], out[False][0], atol=1e-6, rtol=1e-6)
     torch.testing.assert_close(out[True][1], out[False][1], atol=1e-6, rtol=1e-6)
