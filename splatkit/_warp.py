@@ -155,9 +155,8 @@ class _CudaLauncher:
     """The forward launch of one kernel on one CUDA device, without ``wp.launch``'s per-argument
     dispatch (which cost ~100 us of host time per launch with ~30 arguments on the H100 host).
 
-    The kernel's parameter block is built once and reused: per launch, array entries point at
-    the arguments' descriptors and scalars are set in place (the launch copies the parameters,
-    so reuse is safe; a lock keeps threads apart). Built only for plain 1-D kernels; anything
+    Arguments are packed by type once: array descriptors pass as they are, ``wp.array`` through
+    its descriptor, scalars through their ctypes type. Built only for plain 1-D kernels; anything
     else (and graph capture) goes through ``wp.launch``.
     """
 
@@ -181,50 +180,24 @@ class _CudaLauncher:
         det = getattr(self.hooks, "det_launch_meta", None)
         if self.hooks.forward is None or (det is not None and det.needs_deterministic):
             raise TypeError("no plain forward hook")
-        self.context = device.context
-        self.grid_stride = int(kernel.grid_stride)
-        self.lock = threading.Lock()
-        self.blocks: dict[bool, tuple] = {}
-
-    def _block(self, adjoint: bool) -> tuple:
-        """(slots, pointer array) of the reused parameter block: the launch bounds, then one entry
-        per argument (Warp's adjoint: the arguments, then their adjoints). Scalars are written
-        into their slot; an array entry points at the argument's own descriptor."""
-        b = self.blocks.get(adjoint)
-        if b is None:
-            kinds = self.packers * (2 if adjoint else 1)
-            slots = [None if k is _pack_array else k() for k in kinds]
-            ptrs = (ctypes.c_void_p * (len(slots) + 1))(0, *[0 if v is None else ctypes.addressof(v) for v in slots])
-            b = self.blocks[adjoint] = (slots, ptrs)
-        return b
 
     def __call__(self, dim: int, args: list, adj_args: list | None = None) -> None:
-        bounds = launch_bounds_t((dim,))
+        params = [launch_bounds_t((dim,))]
+        params += [pack(a) for pack, a in zip(self.packers, args)]
         h = self.hooks
-        adjoint = adj_args is not None
-        hook, smem = (h.backward, h.backward_smem_bytes) if adjoint else (h.forward, h.forward_smem_bytes)
-        values = [*args, *adj_args] if adjoint else args
-        held = []  # descriptors made here (of wp.arrays, of None) must outlive the launch call
-        with self.lock:
-            slots, ptrs = self._block(adjoint)
-            ptrs[0] = ctypes.addressof(bounds)
-            for i, (slot, a) in enumerate(zip(slots, values), 1):
-                if slot is None:  # an array
-                    if not isinstance(a, array_t):
-                        a = _pack_array(a)
-                        held.append(a)
-                    ptrs[i] = ctypes.addressof(a)
-                else:
-                    slot.value = 0 if a is None else a
-            if self.runtime.core.wp_cuda_launch_kernel(
-                self.context, hook, dim, 0, self.block_dim, self.grid_stride, h.cluster_dim,
-                smem, ptrs, self.device.stream.cuda_stream, None,
-            ):
-                raise RuntimeError(f"CUDA launch of {self.kernel.key} failed")
+        hook, smem = h.forward, h.forward_smem_bytes
+        if adj_args is not None:  # Warp's generated adjoint: the same arguments, then their adjoints
+            params += [pack(0 if a is None and pack is not _pack_array else a) for pack, a in zip(self.packers, adj_args)]
+            hook, smem = h.backward, h.backward_smem_bytes
+        ptrs = (ctypes.c_void_p * len(params))(*[ctypes.addressof(p) for p in params])
+        if self.runtime.core.wp_cuda_launch_kernel(
+            self.device.context, hook, dim, 0, self.block_dim, int(self.kernel.grid_stride), h.cluster_dim,
+            smem, ptrs, self.device.stream.cuda_stream, None,
+        ):
+            raise RuntimeError(f"CUDA launch of {self.kernel.key} failed")
 
 
 def _pack_array(a: Any) -> Any:
-    """The descriptor of an array argument: a descriptor as it is, a ``wp.array``'s own."""
     if isinstance(a, array_t):
         return a
     return array_t() if a is None else a.__ctype__()
