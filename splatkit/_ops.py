@@ -34,17 +34,19 @@ def define(name: str, impl: Callable, fake: Callable, setup_context: Callable, b
     op.register_fake(fake)
     op.register_autograd(backward, setup_context=setup_context)
 
-    class Eager(torch.autograd.Function):
-        @staticmethod
-        def forward(ctx: Any, *args: Any) -> Any:
-            out = impl(*args)
-            setup_context(ctx, args, out)
-            ctx.n_args = len(args)  # defaulted trailing arguments get no gradient slot
-            return out
+    def forward(ctx: Any, *args: Any) -> Any:
+        out = impl(*args)
+        setup_context(ctx, args, out)
+        ctx.n_args = len(args)  # defaulted trailing arguments get no gradient slot
+        return out
 
-        @staticmethod
-        def backward(ctx: Any, *grads: Any) -> Any:
-            return tuple(backward(ctx, *grads))[: ctx.n_args]
+    def backward_(ctx: Any, *grads: Any) -> Any:
+        return tuple(backward(ctx, *grads))[: ctx.n_args]
+
+    # Named after the op, so that profiles and autograd graphs show "splatkit_composite" and
+    # "splatkit_compositeBackward" (the backward node's name is fixed when the class is made).
+    Eager = type(name.replace("::", "_"), (torch.autograd.Function,),
+                 {"forward": staticmethod(forward), "backward": staticmethod(backward_)})
 
     # The C entry point itself: Function.apply's Python wrapper adds ~1 us per argument
     # (functorch bookkeeping; these ops do not support torch.func anyway, see _check_plain).
