@@ -199,6 +199,10 @@ def shfl_entry(g: int, xy: wp.vec2, co: wp.vec3, op: float, src: int):
 # skipped and a read returns the lane's own entry.
 vec8 = wp.types.vector(length=8, dtype=wp.float32)
 SLOT = 3  # float4s per staged entry
+SLAB_BYTES_PER_WARP = 32 * SLOT * 16
+# Static shared memory is limited to 48 KiB per block and Warp takes some of it (2 KiB on sm_90):
+# blocks of more than 21 warps (tile_size 32) composite with shuffles instead.
+MAX_SLAB_BYTES = 32 * 1024
 
 
 @functools.cache
@@ -439,7 +443,7 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
     """
     stage_fwd, stage_bwd = stage[0] and lanes, stage[1] and lanes
     slab_base = entry_slab(warps) if stage_fwd or stage_bwd else None
-    color_staged = stage_colors and CH <= 3  # (then a colour is one chunk: chunk 0 of its row)
+    color_staged = stage_colors and CH <= 3  # the caller asks only when a colour is one chunk (chunk 0)
     vec_t = chunk_vector(CH)
 
     @wp.func

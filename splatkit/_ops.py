@@ -20,9 +20,9 @@ def _tracing(first: Any) -> bool:
     return torch.compiler.is_compiling() or (isinstance(first, torch.Tensor) and is_fake(first))
 
 
-def _check_plain(name: str, x: Any) -> None:
-    """Refuses torch.func's wrapped tensors: the implementations need real tensors' data pointers."""
-    if isinstance(x, torch.Tensor) and torch._C._functorch.is_functorch_wrapped_tensor(x):
+def _check_plain(name: str) -> None:
+    """Refuses torch.func transforms: the implementations need real tensors' data pointers."""
+    if torch._C._are_functorch_transforms_active():
         raise ValueError(f"{name}: torch.func transforms (grad, vmap, ...) are not supported; use torch.autograd")
 
 
@@ -55,7 +55,7 @@ def define(name: str, impl: Callable, fake: Callable, setup_context: Callable, b
     def call(*args: Any) -> Any:
         if _tracing(args[0]):
             return op(*args)
-        _check_plain(name, args[0])
+        _check_plain(name)
         return apply(*args)
 
     return _named(call, op, impl)
@@ -70,7 +70,7 @@ def define_plain(name: str, impl: Callable, fake: Callable) -> Callable:
     def call(*args: Any) -> Any:
         if _tracing(args[0]):
             return op(*args)
-        _check_plain(name, args[0])
+        _check_plain(name)
         return impl(*args)
 
     return _named(call, op, impl)

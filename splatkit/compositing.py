@@ -63,10 +63,14 @@ class _Layout:
         self.ch, self.n_chunks = _chunking(self.n_feat, max_chunk)
         self.out_stride = self.n_feat + (1 if depth_mode else 0)
         lanes = dev.is_cuda if FORCE_LANES is None else FORCE_LANES
-        stage = (lanes and STAGE > 0 and self.ch <= STAGE_FWD_MAX_CH, lanes and STAGE > 0)
-        blocks = MIN_BLOCKS.get(self.ch, (0, 0)) if dev.is_cuda and tile_size == 16 else (0, 0)
         warps = tile_size * tile_size // 32 if dev.is_cuda else 1
-        self.fwd, self.bwd = K.composite_kernels(self.ch, lanes, blocks, stage, max(warps, 1), STAGE >= 2)
+        # the slab (warps x 32 entries x 48 B) must fit beside Warp's own static shared memory
+        staged = lanes and STAGE > 0 and warps * K.SLAB_BYTES_PER_WARP <= K.MAX_SLAB_BYTES
+        stage = (staged and self.ch <= STAGE_FWD_MAX_CH, staged)
+        blocks = MIN_BLOCKS.get(self.ch, (0, 0)) if dev.is_cuda and tile_size == 16 else (0, 0)
+        # colours are staged only when a colour is one chunk (chunk 0 of its row)
+        self.fwd, self.bwd = K.composite_kernels(self.ch, lanes, blocks, stage, max(warps, 1),
+                                                 STAGE >= 2 and self.n_chunks == 1)
         self.dev = dev
         self.rows = colors.shape[0] if colors is not None else 0
         # Colours and backgrounds as zero-padded [rows, n_chunks * ch] tables. The forward loads a
@@ -155,9 +159,11 @@ def _composite_bwd_impl(
         for a, b in zip(total, extra):
             a += b
     v_means2d, v_conics, v_opac, v_colors, v_depths, v_abs = total
-    empty = means2d.new_empty((0,))
-    v_colors = v_colors[: L.rows, : L.n_feat].contiguous() if colors is not None else empty
-    return v_means2d, v_conics, v_opac, v_colors, (v_depths if depth_mode else empty), (v_abs if want_abs else empty)
+    def empty() -> Tensor:  # a fresh one per slot: a registered op's outputs may not alias each other
+        return means2d.new_empty((0,))
+
+    v_colors = v_colors[: L.rows, : L.n_feat].contiguous() if colors is not None else empty()
+    return v_means2d, v_conics, v_opac, v_colors, (v_depths if depth_mode else empty()), (v_abs if want_abs else empty())
 
 
 def _composite_bwd_fake(means2d, conics, opacities, colors, color_rows, depths, backgrounds, tile_offsets, flatten_ids,

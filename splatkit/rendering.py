@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import Any, Optional
 
@@ -144,8 +145,9 @@ def rasterization(
         raise ValueError(f"camera_model: only 'pinhole' is supported, got {camera_model!r}")
     n_feat = _validate(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree, covars,
                        backgrounds, render_mode, rasterize_mode, tile_size, channel_chunk)
-    # one stream scope for all the ops below (each op's own scope then costs nothing)
-    with launch_scope(means):
+    # One stream scope for all the ops below (each op's own scope then costs nothing). Not under
+    # torch.compile: dynamo cannot break a graph inside it (the ops open their own scopes anyway).
+    with contextlib.nullcontext() if torch.compiler.is_compiling() else launch_scope(means):
         C, N = viewmats.shape[0], means.shape[0]
         dev = means.device
         covars6 = covars[:, [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]].contiguous() if covars is not None else None

@@ -165,7 +165,8 @@ def test_sparse_grad_gives_dense_result(device):
 
 @pytest.mark.parametrize("mode,stage,channels,packed", [
     ("RGB+ED", 0, 5, True), ("RGB+D", 0, 5, True), ("RGB+ED", 2, 5, True), ("RGB+ED", 2, 3, True),
-    ("RGB+D", 2, 3, False), ("D", 2, 3, True), ("RGB+ED", 1, 3, True)])
+    ("RGB+D", 2, 3, False), ("D", 2, 3, True), ("RGB+ED", 1, 3, True), ("RGB+ED", 2, 3, "chunk1"),
+    ("RGB", 2, 5, "chunk2")])
 def test_lanes_variant_matches_plain_loop(monkeypatch, mode, stage, channels, packed):
     """The lane-batched compositing loops (CUDA's, with shuffles or a shared-memory slab, which
     holds the colours too for chunks of <= 3 channels) run on the CPU too, as one-lane warps:
@@ -173,7 +174,7 @@ def test_lanes_variant_matches_plain_loop(monkeypatch, mode, stage, channels, pa
     import splatkit.compositing as comp
 
     sc = random_scene(190, n=120, cameras=2, channels=channels)
-    d = 1 if mode == "D" else channels + 1
+    d = {"D": 1, "RGB": channels}.get(mode, channels + 1)
     w, wa = _weights((2, 48, 64, d), 3), _weights((2, 48, 64, 1), 4)
     diff = [k for k in DIFF if not (mode == "D" and k == "colors")]
     monkeypatch.setattr(comp, "STAGE", stage)
@@ -181,8 +182,11 @@ def test_lanes_variant_matches_plain_loop(monkeypatch, mode, stage, channels, pa
     out = {}
     for lanes in (False, True):
         monkeypatch.setattr(comp, "FORCE_LANES", lanes)
-        img, alpha, _ = splatkit.rasterization(**sc, render_mode=mode, packed=packed)
-        grads = _grads(lambda d: splatkit.rasterization(**d, render_mode=mode, packed=packed), sc, diff, w, wa)
+        kw = dict(render_mode=mode, packed=packed is not False)
+        if isinstance(packed, str):  # colours split into several narrow chunks
+            kw["channel_chunk"] = int(packed[-1])
+        img, alpha, _ = splatkit.rasterization(**sc, **kw)
+        grads = _grads(lambda d: splatkit.rasterization(**d, **kw), sc, diff, w, wa)
         out[lanes] = (img, alpha, grads)
     torch.testing.assert_close(out[True][0], out[False][0], atol=1e-6, rtol=1e-6)
     torch.testing.assert_close(out[True][1], out[False][1], atol=1e-6, rtol=1e-6)
@@ -219,6 +223,12 @@ def test_compositing_and_binning_ops_pass_opcheck():
                 meta["flatten_ids"], render, alphas, last_ids, torch.rand_like(render), torch.rand_like(alphas),
                 50, 32, 32, 16, 2, 32, True)
     torch.library.opcheck(_composite_bwd_op.op, bwd_args, test_utils=utils)
+    # without depth and absgrad: several empty outputs, which must not alias each other
+    rgb_args = args[:6] + (None, None) + args[8:13] + (0, 32, None)
+    render, alphas, last_ids = _composite_op.op(*rgb_args)
+    bwd_rgb = bwd_args[:5] + (None,) + bwd_args[6:9] + (render, alphas, last_ids, torch.rand_like(render),
+                                                      torch.rand_like(alphas), 50, 32, 32, 16, 0, 32, False)
+    torch.library.opcheck(_composite_bwd_op.op, bwd_rgb, test_utils=utils)
     cum = torch.cumsum(meta["tiles_per_gauss"].reshape(-1), 0, dtype=torch.int32)
     n = int(cum[-1])
     fill_args = (meta["means2d"].reshape(-1, 2).detach(), meta["radii"].reshape(-1, 2), meta["depths"].reshape(-1),
@@ -263,18 +273,20 @@ def test_pack_gather_op_gradients_and_opcheck():
     torch.library.opcheck(_pack_gather_op.op, args, test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
 
 
-def test_rasterization_under_torch_compile():
+@pytest.mark.parametrize("mode", ["RGB", "D", "RGB+ED"])
+def test_rasterization_under_torch_compile(mode):
     """Every kernel is a registered custom op (backward passes too), so torch.compile traces the
-    rasterizer with fake tensors: the only graph breaks are the one host read that sizes the
-    intersection buffers, and values and gradients equal eager mode's."""
+    rasterizer with fake tensors: the only graph break is the one host read that sizes the
+    intersection buffers (rasterization is traced on both sides of it: three graphs with the
+    loss), and values and gradients equal eager mode's."""
     import torch._dynamo
 
     sc = random_scene(200, n=60, cameras=2, width=32, height=24)
     names = ("means", "quats", "scales", "opacities", "colors")
-    w = _weights((2, 24, 32, 4), 5)
+    w = _weights((2, 24, 32, {"RGB": 3, "D": 1, "RGB+ED": 4}[mode]), 5)
 
     def loss_of(*leaves):
-        img, alpha, _ = splatkit.rasterization(**{**sc, **dict(zip(names, leaves))}, render_mode="RGB+ED")
+        img, alpha, _ = splatkit.rasterization(**{**sc, **dict(zip(names, leaves))}, render_mode=mode)
         return (img.double() * w).sum() + alpha.double().sum()
 
     results = []
@@ -285,8 +297,12 @@ def test_rasterization_under_torch_compile():
         loss = fn(*leaves)
         loss.backward()
         results.append((loss.detach(), [x.grad for x in leaves]))
-    breaks = dict(torch._dynamo.utils.counters["graph_break"])
-    assert breaks and all("_local_scalar_dense" in reason for reason in breaks), list(breaks)
+    breaks = list(torch._dynamo.utils.counters["graph_break"])
+    assert len(breaks) == 1 and "_local_scalar_dense" in breaks[0] and "context manager" not in breaks[0], breaks
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] <= 3
     assert torch.equal(results[0][0], results[1][0])
-    for a, b in zip(results[0][1], results[1][1]):
-        assert torch.equal(a, b)
+    for name, a, b in zip(names, results[0][1], results[1][1]):
+        if mode == "D" and name == "colors":  # depth only: colours get no gradient
+            assert a is None and b is None
+        else:
+            assert torch.equal(a, b), name
