@@ -14,6 +14,7 @@ are compiled.
 """
 
 import functools
+from typing import Any
 
 import warp as wp
 
@@ -305,24 +306,6 @@ def pack_geometry(xy: wp.vec2, co: wp.vec3, op: float, z: float) -> vec8:
 
 
 @wp.func
-def load_staged(
-    k: int,
-    depth_mode: int,
-    flatten_ids: wp.array(dtype=wp.int32),
-    means2d: wp.array(dtype=wp.vec2),
-    conics: wp.array(dtype=wp.vec3),
-    opacities: wp.array(dtype=float),
-    depths: wp.array(dtype=float),
-):
-    """(Gaussian, mean, conic, opacity, depth or 0) of sorted intersection k, for the slab."""
-    g = int(flatten_ids[k])
-    z = float(0.0)
-    if depth_mode > 0:
-        z = depths[g]
-    return g, means2d[g], conics[g], opacities[g], z
-
-
-@wp.func
 def no_entry():
     """The lane-loaded entry before the first batch (never read: lanes past the list's end keep it)."""
     return int(0), wp.vec2(), wp.vec3(), float(0.0)
@@ -446,32 +429,49 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
     color_staged = stage_colors and CH <= 3  # the caller asks only when a colour is one chunk (chunk 0)
     vec_t = chunk_vector(CH)
 
+    # The colour table is [rows, n_chunks] chunk vectors in the forward, flat floats in the
+    # backward; a staged colour is chunk 0 of its row (the caller stages colours only then).
     @wp.func
-    def staged_color(g: int, n_feat: int, color_mode: int, n_mod: int, color_rows: wp.array(dtype=wp.int64),
-                     colors: wp.array(dtype=float)):
-        """(colour row, colour zero-padded to 3) of Gaussian g for the slab (CH <= 3)."""
-        row = int(0)
-        c3 = wp.vec3()
-        if wp.static(color_staged):
-            if n_feat > 0:
-                row = color_row(g, color_mode, n_mod, color_rows)
-                for c in range(CH):
-                    c3[c] = colors[row * CH + c]
-        return row, c3
+    def color_channel(colors: wp.array2d(dtype=vec_t), row: int, c: int) -> float:
+        return colors[row, 0][c]
 
     @wp.func
-    def staged_color_fwd(g: int, n_feat: int, color_mode: int, n_mod: int, color_rows: wp.array(dtype=wp.int64),
-                         colors: wp.array2d(dtype=vec_t)):
-        """``staged_color`` from the forward's table of chunk vectors."""
+    def color_channel(colors: wp.array(dtype=float), row: int, c: int) -> float:  # noqa: F811 - overload
+        return colors[row * CH + c]
+
+    @wp.func
+    def stage_load(
+        k: int,
+        ok: int,
+        depth_mode: int,
+        n_feat: int,
+        color_mode: int,
+        n_mod: int,
+        color_rows: wp.array(dtype=wp.int64),
+        flatten_ids: wp.array(dtype=wp.int32),
+        means2d: wp.array(dtype=wp.vec2),
+        conics: wp.array(dtype=wp.vec3),
+        opacities: wp.array(dtype=float),
+        depths: wp.array(dtype=float),
+        colors: Any,
+    ):
+        """The slab entry of sorted intersection k where ``ok`` (else placeholders): Gaussian,
+        mean, conic, opacity, depth (or 0), colour row and colour (CH <= 3, zero-padded; or 0)."""
+        g, xy, co, op = no_entry()
+        z = float(0.0)
         row = int(0)
         c3 = wp.vec3()
-        if wp.static(color_staged):
-            if n_feat > 0:
-                row = color_row(g, color_mode, n_mod, color_rows)
-                cv = colors[row, 0]
-                for c in range(CH):
-                    c3[c] = cv[c]
-        return row, c3
+        if ok == 1:
+            g, xy, co, op = load_entry(k, flatten_ids, means2d, conics, opacities)
+            if depth_mode > 0:
+                z = depths[g]
+            if wp.static(color_staged):
+                if n_feat > 0:
+                    row = color_row(g, color_mode, n_mod, color_rows)
+                    for c in range(CH):
+                        c3[c] = color_channel(colors, row, c)
+        return g, xy, co, op, z, row, c3
+
     add_channels = channel_adder(CH)
     # (forward, backward) CUDA blocks of 256 threads that must fit on one SM (0: the compiler's
     # choice); a bound caps the registers per thread.
@@ -566,32 +566,20 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
         if wp.static(stage_fwd):
             slab = slab_base()
             # each batch loads the next one's entries while it is composited: the first one here
-            gn, xyn, cnn, opn = no_entry()
-            zn = float(0.0)
-            rn = int(0)
-            cn = wp.vec3()
-            if start + lane < end:
-                gn, xyn, cnn, opn, zn = load_staged(start + lane, depth_mode, flatten_ids, means2d, conics,
-                                                    opacities, depths)
-                rn, cn = staged_color_fwd(gn, n_feat, color_mode, n_mod, color_rows, colors)
+            gn, xyn, cnn, opn, zn, rn, cn = stage_load(start + lane, int(start + lane < end), depth_mode, n_feat,
+                                                       color_mode, n_mod, color_rows, flatten_ids, means2d, conics,
+                                                       opacities, depths, colors)
         for b in range(start, end, W):
             nb = end - b
             if wp.static(lanes):
                 if warp_all(done) == 1:  # uniform across the warp
                     break
                 if wp.static(stage_fwd):
-                    gl = gn
-                    xyl = xyn
-                    cnl = cnn
-                    opl = opn
-                    zl = zn
-                    rl = rn
-                    cl = cn
+                    gl, xyl, cnl, opl, zl, rl, cl = gn, xyn, cnn, opn, zn, rn, cn  # this batch's entry
                     stage_entry(slab, int(b + lane < end), gl, xyl, cnl, opl, zl, int(color_staged), cl, rl)
-                    if b + W + lane < end:
-                        gn, xyn, cnn, opn, zn = load_staged(b + W + lane, depth_mode, flatten_ids, means2d, conics,
-                                                            opacities, depths)
-                        rn, cn = staged_color_fwd(gn, n_feat, color_mode, n_mod, color_rows, colors)
+                    gn, xyn, cnn, opn, zn, rn, cn = stage_load(b + W + lane, int(b + W + lane < end), depth_mode,
+                                                               n_feat, color_mode, n_mod, color_rows, flatten_ids,
+                                                               means2d, conics, opacities, depths, colors)
                 else:
                     if b + lane < end:
                         gl, xyl, cnl, opl = load_entry(b + lane, flatten_ids, means2d, conics, opacities)
@@ -763,31 +751,19 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
         W = batch_width(warp_last - start + 1)  # batches from the warp's last contributor down
         if wp.static(stage_bwd):
             slab = slab_base()
-            gn, xyn, cnn, opn = no_entry()  # prefetched, as in the forward
-            zn = float(0.0)
-            rn = int(0)
-            cn = wp.vec3()
-            if warp_last - lane >= start:
-                gn, xyn, cnn, opn, zn = load_staged(warp_last - lane, depth_mode, flatten_ids, means2d, conics,
-                                                    opacities, depths)
-                rn, cn = staged_color(gn, n_feat, color_mode, n_mod, color_rows, colors)
+            gn, xyn, cnn, opn, zn, rn, cn = stage_load(  # prefetched, as in the forward
+                warp_last - lane, int(warp_last - lane >= start), depth_mode, n_feat, color_mode, n_mod, color_rows,
+                flatten_ids, means2d, conics, opacities, depths, colors)
         for bb in range(0, warp_last - start + 1, W):
             b = warp_last - bb
             nb = b - start + 1
             if wp.static(lanes):
                 if wp.static(stage_bwd):
-                    gl = gn
-                    xyl = xyn
-                    cnl = cnn
-                    opl = opn
-                    zl = zn
-                    rl = rn
-                    cl = cn
+                    gl, xyl, cnl, opl, zl, rl, cl = gn, xyn, cnn, opn, zn, rn, cn
                     stage_entry(slab, int(b - lane >= start), gl, xyl, cnl, opl, zl, int(color_staged), cl, rl)
-                    if b - W - lane >= start:
-                        gn, xyn, cnn, opn, zn = load_staged(b - W - lane, depth_mode, flatten_ids, means2d, conics,
-                                                            opacities, depths)
-                        rn, cn = staged_color(gn, n_feat, color_mode, n_mod, color_rows, colors)
+                    gn, xyn, cnn, opn, zn, rn, cn = stage_load(b - W - lane, int(b - W - lane >= start), depth_mode,
+                                                               n_feat, color_mode, n_mod, color_rows, flatten_ids,
+                                                               means2d, conics, opacities, depths, colors)
                 else:
                     if b - lane >= start:
                         gl, xyl, cnl, opl = load_entry(b - lane, flatten_ids, means2d, conics, opacities)

@@ -50,15 +50,7 @@ def define(name: str, impl: Callable, fake: Callable, setup_context: Callable, b
 
     # The C entry point itself: Function.apply's Python wrapper adds ~1 us per argument
     # (functorch bookkeeping; these ops do not support torch.func anyway, see _check_plain).
-    apply = super(torch.autograd.Function, Eager).apply
-
-    def call(*args: Any) -> Any:
-        if _tracing(args[0]):
-            return op(*args)
-        _check_plain(name)
-        return apply(*args)
-
-    return _named(call, op, impl)
+    return _dispatch(name, op, impl, super(torch.autograd.Function, Eager).apply)
 
 
 def define_plain(name: str, impl: Callable, fake: Callable) -> Callable:
@@ -66,17 +58,18 @@ def define_plain(name: str, impl: Callable, fake: Callable) -> Callable:
     that torch.compile traces it as one opaque op; called directly in eager mode."""
     op = torch.library.custom_op(name, mutates_args=())(impl)
     op.register_fake(fake)
+    return _dispatch(name, op, impl, impl)
+
+
+def _dispatch(name: str, op: Any, impl: Callable, eager: Callable) -> Callable:
+    """The op's callable: the registered op while tracing, ``eager`` otherwise; ``.op`` is the op."""
 
     def call(*args: Any) -> Any:
         if _tracing(args[0]):
             return op(*args)
         _check_plain(name)
-        return impl(*args)
+        return eager(*args)
 
-    return _named(call, op, impl)
-
-
-def _named(call: Callable, op: Any, impl: Callable) -> Callable:
     call.op = op
     call.__name__ = call.__qualname__ = impl.__name__
     call.__doc__ = impl.__doc__

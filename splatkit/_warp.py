@@ -22,8 +22,7 @@ except ImportError:  # pragma: no cover - other Warp layouts
 wp.config.log_level = wp.LOG_WARNING  # no init banner or per-module load lines
 wp.init()
 
-_EMPTY: dict[tuple, Any] = {}
-_EMPTY_ARRAYS: list[wp.array] = []  # the placeholders' storage
+_EMPTY: dict[tuple, tuple] = {}  # (dtype, device, ndim) -> (placeholder array, its descriptor)
 
 
 _DEVICES: dict[torch.device, Any] = {}
@@ -269,13 +268,11 @@ def dummy(dtype: Any, device: wp.context.Device, ndim: int = 1) -> Any:
     """A one-element placeholder for an optional array argument that the kernel will not read
     (its kernel-argument descriptor, made once; the array stays alive in the cache)."""
     key = (dtype, device.alias, ndim)
-    d = _EMPTY.get(key)
-    if d is None:
+    e = _EMPTY.get(key)
+    if e is None:
         arr = wp.zeros((1,) * ndim, dtype=dtype, device=device)
-        d = arr if array_t is None else arr.__ctype__()
-        _EMPTY[key] = d
-        _EMPTY_ARRAYS.append(arr)
-    return d
+        e = _EMPTY[key] = (arr, arr if array_t is None else arr.__ctype__())
+    return e[1]
 
 
 def cpu_threads() -> int:

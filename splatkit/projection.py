@@ -26,8 +26,7 @@ _TRIU = ([0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2])
 
 def _covar_preci_impl(quats: Tensor, scales: Tensor) -> tuple[Tensor, Tensor]:
     n = quats.shape[0]
-    covars = torch.empty((n, 3, 3), dtype=torch.float32, device=quats.device)
-    precis = torch.empty_like(covars)
+    covars, precis = _covar_preci_fake(quats, scales)  # uninitialised; the kernel writes every entry
     if n:
         with launch_scope(quats) as dev:
             launch(
