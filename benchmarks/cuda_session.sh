@@ -3,7 +3,7 @@
 # Expects Warp and gsplat assembled into /tmp/site (see ../shared/gpu/README.md); writes to $OUT.
 #   bash benchmarks/cuda_session.sh [tests] [splatkit] [gsplat] [workload] [sweep] [chunk64]
 #                                   [JOB_wplaunch, JOB_shfl, JOB_geom: with SPLATKIT_LEAN_LAUNCH=0 / SPLATKIT_STAGE=0 / 1]
-#                                   [profile] [hostsec] [hostprof] [blocks] [ncu] [knn] [knnprof] [pretrain]
+#                                   [profile] [hostsec] [hostprof] [apiprof] [blocks] [ncu] [knn] [knnprof] [pretrain]
 # blocks: the workload (splatkit only) once per launch-bounds setting in $BLOCKS (';'-separated
 # lists of CH:FWD,BWD; "-" for the compiler's choice everywhere). ncu: Nsight Compute reports of the compositing kernels.
 # The pretrain job reads decoded samples from .gpu/c (the GPU machine has no cv2), made here with
@@ -53,6 +53,7 @@ for job in "$@"; do
     sweep) wait_gsplat; timeout ${JOB_TIMEOUT:-240} python benchmarks/rasterize.py --device cuda --suite sweep --repeats 5 --out "$OUT/sweep.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
     chunk64) timeout ${JOB_TIMEOUT:-240} python benchmarks/rasterize.py --device cuda --suite workload --impls splatkit --channel-chunk 64 --repeats 10 --out "$OUT/workload_chunk64.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
     hostsec) (cd benchmarks && timeout ${JOB_TIMEOUT:-240} python host_sections.py --device cuda --channels 3 32 128) > "$OUT/hostsec$sfx.txt" 2>&1; tail -45 "$OUT/hostsec$sfx.txt" ;;
+    apiprof) timeout ${JOB_TIMEOUT:-240} python benchmarks/profile_rasterize.py --api --impls ${PROFILE_IMPLS:-splatkit} --channels ${API_D:-3} --out "$OUT/apiprof$sfx.txt" > "$OUT/$job.log" 2>&1; tail -3 "$OUT/$job.log" ;;
     hostprof) wait_gsplat; timeout ${JOB_TIMEOUT:-240} python benchmarks/profile_rasterize.py --host --impls splatkit,gsplat --channels 3 32 --out "$OUT/hostprof.txt" > "$OUT/$job.log" 2>&1; tail -3 "$OUT/$job.log" ;;
     blocks) IFS=';' read -ra cfgs <<< "${BLOCKS:--}"; i=0; for cfg in "${cfgs[@]}"; do
         spec="--min-blocks $cfg"; i=$((i+1))

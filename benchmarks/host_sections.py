@@ -21,6 +21,8 @@ from rasterize import make_calls, tabletop_scene
 
 SECTIONS = ("_validate", "_projection_op", "pack_gather", "fill_and_sort",
             "isect_offset_encode", "composite")
+# timed inside the sections above (reported with a leading "in "; not subtracted from "other")
+NESTED = ("launch", "_Layout", "torch.zeros", "torch.empty")
 
 
 def main() -> None:
@@ -44,6 +46,12 @@ def main() -> None:
 
     for name in SECTIONS:
         setattr(R, name, timed(name, getattr(R, name)))
+    from splatkit import compositing, projection, tiles
+    for mod in (compositing, projection, tiles):
+        mod.launch = timed("in launch", mod.launch)
+    compositing._Layout.__init__ = timed("in _Layout", compositing._Layout.__init__)
+    zeros, empty = torch.zeros, torch.empty
+    torch.zeros, torch.empty = timed("in torch.zeros", zeros), timed("in torch.empty", empty)
     tolist = torch.Tensor.tolist
     torch.Tensor.tolist = timed("sync", tolist)
     try:
@@ -63,7 +71,8 @@ def main() -> None:
                 sync(args.device)
                 acc["host total"] += t1 - t0
                 total += time.perf_counter() - t0
-            acc["other"] = acc["host total"] - sum(v for k, v in acc.items() if k not in ("host total", "other"))
+            acc["other"] = acc["host total"] - sum(v for k, v in acc.items()
+                                                   if k not in ("host total", "other") and not k.startswith("in "))
             print(f"D={d}: wall {total / args.repeats * 1e3:.3f} ms per call; host time per section (ms):")
             for k, v in sorted(acc.items(), key=lambda kv: -kv[1]):
                 print(f"  {k:22s} {v / args.repeats * 1e3:8.3f}")
@@ -72,6 +81,7 @@ def main() -> None:
             leaves = {k: (v.detach().clone().requires_grad_(True) if k in ("means", "quats", "scales", "opacities",
                                                                           "colors") else v) for k, v in scene.items()}
             times = collections.defaultdict(float)
+            acc.clear()
             for r in range(args.repeats + 3):
                 sync(args.device)
                 t0 = time.perf_counter()
@@ -82,13 +92,20 @@ def main() -> None:
                 t2 = time.perf_counter()
                 sync(args.device)
                 t3 = time.perf_counter()
+                if r == 2:
+                    acc.clear()
                 if r >= 3:
                     times["forward host"] += t1 - t0
                     times["backward host"] += t2 - t1
                     times["wall"] += t3 - t0
             print(f"D={d} forward+backward (ms): " + ", ".join(f"{k} {v / args.repeats * 1e3:.3f}" for k, v in times.items()))
+            # the same sections, forward and backward together, with autograd recording
+            print("  with autograd, per section (ms, forward and backward):")
+            for k, v in sorted(acc.items(), key=lambda kv: -kv[1]):
+                print(f"  {k:22s} {v / args.repeats * 1e3:8.3f}")
     finally:
         torch.Tensor.tolist = tolist
+        torch.zeros, torch.empty = zeros, empty
 
 
 if __name__ == "__main__":

@@ -1,5 +1,7 @@
 """Kernel-level profile of one rasterization call (torch.profiler, CUDA activity): where the time goes.
-With ``--host``, a cProfile of the Python side instead (where the host time per call goes).
+With ``--host``, a cProfile of the Python side instead (where the host time per call goes); with
+``--api``, the torch profiler's table by self CPU time (CUDA runtime calls such as cudaMalloc,
+cudaFree or cudaStreamSynchronize show where the host blocks).
 
     python benchmarks/profile_rasterize.py --impls splatkit,gsplat --channels 3 32 --out prof.txt
     python benchmarks/profile_rasterize.py --host --channels 3 --out host.txt
@@ -26,6 +28,7 @@ def main() -> None:
     ap.add_argument("--cameras", type=int, default=8)
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--host", action="store_true", help="cProfile the host side instead")
+    ap.add_argument("--api", action="store_true", help="sort the profile by self CPU time (host blocking)")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     lines = []
@@ -52,7 +55,8 @@ def main() -> None:
                         for _ in range(5):
                             fn()
                         torch.cuda.synchronize()
-                    table = prof.key_averages().table(sort_by="cuda_time_total", row_limit=25, max_name_column_width=60)
+                    table = prof.key_averages().table(sort_by="self_cpu_time_total" if args.api else "cuda_time_total",
+                                                      row_limit=40 if args.api else 25, max_name_column_width=60)
                 lines.append(f"===== {impl} {name} D={d} (5 calls) =====\n{table}\n")
                 print(lines[-1][:3000], flush=True)
     with open(args.out, "w") as f:
