@@ -22,7 +22,7 @@ import math
 import torch
 import warp as wp
 
-from splatkit._warp import cpu_threads, launch, launch_scope, run_pieces, warray, wview
+from splatkit._warp import cpu_threads, launch, launch_scope, run_pieces, warray
 
 # Tuning (measured with benchmarks/knn.py on the CPU): cell width and first radius relative to
 # the median k-th neighbour distance of a pilot sample, and the least growth of a retry.
@@ -260,8 +260,8 @@ def cloud_stats(
         launch(
             cloud_stats_kernel,
             dim=n,
-            inputs=[wview(points, wp.vec3), wview(b), int(batch is not None)],
-            outputs=[wview(lo, flat=False), wview(hi, flat=False), wview(counts), wview(flags)],
+            inputs=[points, b, int(batch is not None)],
+            outputs=[lo, hi, counts, flags],
             device=wp.device_from_torch(dev),
         )
         return lo, hi, counts, flags
@@ -348,7 +348,6 @@ def knn_search(
     abs_pad = 1e-6 * max_abs
     max_cells = max(2 * n, 4096)
 
-    lo_wp, hi_wp = wview(lo, wp.vec3), wview(hi, wp.vec3)
     kernel = knn_kernel(grouped)
 
     grids = []  # keep every grid alive until the end: freeing one waits for queued device work
@@ -363,10 +362,9 @@ def knn_search(
         launch(
             kernel,
             dim=dim,
-            inputs=[grid.id, wview(pts, wp.vec3), wview(perm), wview(qs, wp.vec3), wview(qb),
-                    wview(qsel), lo_wp, hi_wp, wview(dummy_f32 if hint is None else hint),
+            inputs=[grid.id, pts, perm, qs, qb, qsel, lo, hi, dummy_f32 if hint is None else hint,
                     stride, R0_FACTOR, k, r0, GROWTH, abs_pad, mode, t_start],
-            outputs=[wview(od, flat=False), wview(oi, flat=False)],
+            outputs=[od, oi],
             device=wpdev,
         )
 
@@ -395,8 +393,8 @@ def knn_search(
             launch(
                 grid_order,
                 dim=n,
-                inputs=[grid.id, wview(points, wp.vec3), wview(pb32 if grouped else dummy_i32), int(grouped)],
-                outputs=[wview(perm), wview(p_sorted, wp.vec3), wview(g_sorted)],
+                inputs=[grid.id, points, pb32 if grouped else dummy_i32, int(grouped)],
+                outputs=[perm, p_sorted, g_sorted],
                 device=wpdev,
             )
             points = p_sorted

@@ -7,22 +7,26 @@ import ctypes
 import functools
 import math
 import os
+import struct
 import threading
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, NamedTuple
 
 import torch
 import warp as wp
 
 try:  # wp.launch takes this ctypes descriptor verbatim; it is not public API, hence the fallback
-    from warp._src.types import array_t, is_array, launch_bounds_t
+    from warp._src.types import array_t, is_array
 except ImportError:  # pragma: no cover - other Warp layouts
     array_t = None
+
+    def is_array(t: Any) -> bool:
+        return isinstance(t, wp.array)
 
 wp.config.log_level = wp.LOG_WARNING  # no init banner or per-module load lines
 wp.init()
 
-_EMPTY: dict[tuple, tuple] = {}  # (dtype, device, ndim) -> (placeholder array, its descriptor)
+_EMPTY: dict[tuple, torch.Tensor] = {}  # (dtype, device, ndim) -> placeholder
 
 
 _DEVICES: dict[torch.device, Any] = {}
@@ -100,63 +104,175 @@ if array_t is not None:
                 self.strides[i] = st
 
 
-_TORCH_ITEMSIZE = {torch.float32: 4, torch.int32: 4, torch.int64: 8, torch.float64: 8}
+_TORCH_DTYPE = {wp.float32: torch.float32, wp.int32: torch.int32, wp.int64: torch.int64, wp.float64: torch.float64,
+                wp.uint32: torch.uint32, wp.uint64: torch.uint64, wp.uint8: torch.uint8, wp.int8: torch.int8}
 
 
-def wview(t: torch.Tensor, dtype: Any = None, flat: bool = True) -> Any:
-    """Zero-copy view of a tensor as a Warp kernel argument (no autograd link, no ``.grad``).
+class _ArraySpec(NamedTuple):
+    """What a kernel's array parameter takes: dimensions, the trailing tensor dims one element
+    consumes (a vec3 takes (3,)), their product, the torch dtype and the element size in bytes."""
 
-    With ``flat`` the result is 1-D: leading dims are merged, keeping the trailing dims that a
-    vector or matrix ``dtype`` consumes. The result is an array descriptor, which ``wp.launch``
-    takes as it is: building a full ``wp.array`` per argument cost more host time than most
-    launches (see :func:`warray` where a ``wp.array`` is needed).
+    ndim: int
+    inner: tuple
+    n_inner: int
+    dtype: torch.dtype | None
+    elem: int
+
+
+@functools.cache
+def _spec(dtype: Any, ndim: int | None) -> _ArraySpec:
+    inner = tuple(getattr(dtype, "_shape_", ())) if dtype is not None else ()
+    scalar = getattr(dtype, "_wp_scalar_type_", dtype)
+    tdt = _TORCH_DTYPE.get(scalar) if dtype is not None else None
+    item = torch.empty((), dtype=tdt).element_size() if tdt is not None else 0
+    return _ArraySpec(ndim or 0, inner, math.prod(inner), tdt, item * math.prod(inner))
+
+
+def _layout(t: torch.Tensor, spec: _ArraySpec) -> tuple[tuple, tuple]:
+    """(shape, byte strides) of contiguous ``t`` as an array of ``spec``: the trailing dims form
+    one element; the outer dims are kept, or their leading ones merged down to ``spec.ndim``."""
+    shape, inner = tuple(t.shape), spec.inner
+    if inner and shape[len(shape) - len(inner):] != inner:
+        raise ValueError(f"trailing shape {shape} does not hold elements of shape {inner}")
+    outer = shape[: len(shape) - len(inner)]
+    k = spec.ndim or len(outer)
+    if len(outer) < k:
+        raise ValueError(f"shape {shape} has fewer than {k} dimensions outside its elements {inner}")
+    if len(outer) > k:
+        outer = (math.prod(outer[: len(outer) - k + 1]),) + outer[len(outer) - k + 1:]
+    item = t.element_size() * spec.n_inner
+    strides, acc = [], item
+    for n in reversed(outer):
+        strides.append(acc)
+        acc *= n
+    return outer, tuple(reversed(strides))
+
+
+def wview(t: torch.Tensor, dtype: Any = None, ndim: int | None = 1) -> Any:
+    """Zero-copy view of a tensor as a Warp array argument (no autograd link, no ``.grad``), for
+    ``wp.launch`` and Warp APIs (``launch`` takes the tensors themselves).
+
+    The trailing dims that a vector or matrix ``dtype`` consumes form one element; the outer dims
+    are merged into ``ndim`` (None keeps them all). The result is an array descriptor, which
+    ``wp.launch`` takes as it is: building a ``wp.array`` per argument cost more host time than
+    most launches (see :func:`warray` where a ``wp.array`` is needed).
     """
     if not t.is_contiguous():
         t = t.contiguous()
-    inner = _inner_shape(dtype)
+    spec = _spec(dtype, ndim)
     if array_t is None:
-        t = t.detach()
-        return wp.from_torch(t.reshape((-1,) + inner) if flat else t, dtype=dtype, requires_grad=False)
-    item = _TORCH_ITEMSIZE.get(t.dtype)
-    if item is None:
+        shape, _ = _layout(t, spec)
+        return wp.from_torch(t.detach().reshape(shape + spec.inner), dtype=dtype, requires_grad=False)
+    if t.dtype not in _TORCH_DTYPE.values():
         raise TypeError(f"wview: unsupported dtype {t.dtype}")
-    shape = t.shape
-    if inner:
-        if tuple(shape[len(shape) - len(inner):]) != inner:
-            raise ValueError(f"wview: trailing shape {tuple(shape)} does not hold {dtype}")
-        outer = shape[: len(shape) - len(inner)]
-    else:
-        outer = shape
-    elem = item * math.prod(inner)
-    if flat:  # the common case: one dimension
-        d = _ArrayArg(t.data_ptr(), (math.prod(outer),), (elem,))
-    else:
-        strides, acc = [], elem
-        for n in reversed(outer):
-            strides.append(acc)
-            acc *= n
-        d = _ArrayArg(t.data_ptr(), tuple(outer), tuple(reversed(strides)))
+    d = _ArrayArg(t.data_ptr(), *_layout(t, spec))
     d.owner = t  # the storage stays alive while the descriptor does (no autograd link is kept)
     return d
 
 
-@functools.cache
-def _inner_shape(dtype: Any) -> tuple:
-    return tuple(getattr(dtype, "_shape_", ())) if dtype is not None else ()
-
-
 def warray(t: torch.Tensor, dtype: Any = None) -> wp.array:
     """A flat ``wp.array`` view of a contiguous tensor, for Warp APIs that need one (radix sort)."""
-    return wp.from_torch(t.detach().reshape((-1,) + _inner_shape(dtype)), dtype=dtype, requires_grad=False)
+    inner = tuple(getattr(dtype, "_shape_", ())) if dtype is not None else ()
+    return wp.from_torch(t.detach().reshape((-1,) + inner), dtype=dtype, requires_grad=False)
+
+
+@functools.cache
+def _kernel_specs(kernel: wp.Kernel) -> tuple:
+    """Per parameter of ``kernel``: its :class:`_ArraySpec`, or None for a value parameter."""
+    return tuple(_spec(a.type.dtype, a.type.ndim) if is_array(a.type) else None for a in kernel.adj.args)
+
+
+def _check_dtype(kernel: wp.Kernel, i: int, t: torch.Tensor, spec: _ArraySpec) -> None:
+    if spec.dtype is not None and t.dtype is not spec.dtype:
+        raise TypeError(f"{kernel.key}: argument {kernel.adj.args[i].label} expects {spec.dtype}, got {t.dtype}")
+
+
+def _warp_args(kernel: wp.Kernel, values: list, first: int) -> list:
+    """``values`` (parameters ``first``... of ``kernel``) with tensors as array descriptors."""
+    specs = _kernel_specs(kernel)
+    out = []
+    for i, a in enumerate(values, first):
+        if isinstance(a, torch.Tensor):
+            _check_dtype(kernel, i, a, specs[i])
+            a = wview(a, kernel.adj.args[i].type.dtype, specs[i].ndim)
+        out.append(a)
+    return out
+
+
+class _ParamBlock:
+    """The CUDA parameter block of one kernel (launch bounds, then each argument; for Warp's
+    adjoint the arguments, then their adjoints), laid out once with one ``struct`` format and
+    filled by one ``pack_into`` per launch: tensors straight from their data pointer and shape,
+    array descriptors and ``wp.array`` from their fields, values by their C type. ``ptrs`` is the
+    kernel-parameter pointer array. The launch copies the parameters, so the buffer is reused."""
+
+    def __init__(self, kernel: wp.Kernel, adjoint: bool) -> None:
+        specs = list(_kernel_specs(kernel))
+        for i, arg in enumerate(kernel.adj.args):
+            if specs[i] is None:
+                ctype = getattr(arg.type, "_type_", None)
+                code = getattr(ctype, "_type_", None)
+                if not isinstance(code, str) or struct.calcsize("@" + code) != ctypes.sizeof(ctype):
+                    raise TypeError("composite value argument")  # not used by splatkit's kernels
+                specs[i] = code
+            elif specs[i].dtype is None:
+                raise TypeError("array of an unmapped dtype")
+        self.kernel, self.n_args = kernel, len(specs)
+        self.specs = specs * (2 if adjoint else 1)
+        fmt, offsets, off = ["@I4xQQ"], [0], 24  # launch_bounds_t<1>: shape[1], size, coord_mult
+        for s in self.specs:
+            offsets.append(off)
+            if isinstance(s, str):  # a value, in an 8-byte slot
+                fmt.append(f"{s}{8 - struct.calcsize('@' + s)}x")
+                off += 8
+            else:  # array_t: data, grad, shape[4], strides[4] (int32), ndim, flags (uint16)
+                k, pad = s.ndim, 4 * (4 - s.ndim)
+                fmt.append(f"Q8x{k}i{pad}x{k}i{pad}xH6x")
+                off += 56
+        self.struct = struct.Struct("".join(fmt))
+        if self.struct.size != off or array_t is None or ctypes.sizeof(array_t) != 56:
+            raise TypeError("unexpected parameter layout")
+        self.offsets = offsets
+        self.buf = ctypes.create_string_buffer(off)
+        base = ctypes.addressof(self.buf)
+        self.ptrs = (ctypes.c_void_p * len(offsets))(*[base + o for o in offsets])
+
+    def fill(self, dim: int, values: list) -> list:
+        """Packs ``dim`` and ``values`` (one per parameter); returns the contiguous copies made of
+        non-contiguous tensors, which must stay alive until the launch is queued."""
+        vals: list = [dim, dim, 1]
+        keep = []
+        for i, (s, a) in enumerate(zip(self.specs, values)):
+            if s.__class__ is str:
+                vals.append(0 if a is None else a)
+            elif isinstance(a, torch.Tensor):
+                if a.dtype is not s.dtype:
+                    _check_dtype(self.kernel, i % self.n_args, a, s)
+                if not a.is_contiguous():
+                    a = a.contiguous()
+                    keep.append(a)
+                if s.ndim == 1 and (not s.inner or a.shape[a.dim() - len(s.inner):] == s.inner):
+                    vals += (a.data_ptr(), a.numel() // s.n_inner, s.elem, 1)
+                else:
+                    shape, strides = _layout(a, s)
+                    vals += (a.data_ptr(), *shape, *strides, s.ndim)
+            elif a is None:  # a null array, as Warp packs one
+                vals += (0,) * (1 + 2 * s.ndim) + (s.ndim,)
+            else:  # an array descriptor or a wp.array
+                d = a if isinstance(a, array_t) else a.__ctype__()
+                if d.ndim != s.ndim:
+                    raise ValueError(f"{self.kernel.key}: argument {i % self.n_args} has {d.ndim} dimensions, "
+                                     f"expected {s.ndim}")
+                vals += (d.data, *d.shape[: s.ndim], *d.strides[: s.ndim], d.ndim)
+        self.struct.pack_into(self.buf, 0, *vals)
+        return keep
 
 
 class _CudaLauncher:
-    """The forward launch of one kernel on one CUDA device, without ``wp.launch``'s per-argument
-    dispatch (which cost ~100 us of host time per launch with ~30 arguments on the H100 host).
-
-    Arguments are packed by type once: array descriptors pass as they are, ``wp.array`` through
-    its descriptor, scalars through their ctypes type. Built only for plain 1-D kernels; anything
-    else (and graph capture) goes through ``wp.launch``.
+    """The launch of one kernel on one CUDA device, without ``wp.launch``'s per-argument dispatch
+    (which cost ~100 us of host time per launch with ~30 arguments on the H100 host): its
+    parameter blocks (:class:`_ParamBlock`) are reused, a lock keeping threads apart. Built only
+    for plain 1-D kernels; anything else (and graph capture) goes through ``wp.launch``.
     """
 
     def __init__(self, kernel: wp.Kernel, device: wp.context.Device, block_dim: int) -> None:
@@ -164,14 +280,8 @@ class _CudaLauncher:
 
         self.runtime = wpc.runtime
         self.kernel, self.device, self.block_dim = kernel, device, block_dim
-        self.packers = []
-        for arg in kernel.adj.args:
-            if is_array(arg.type):
-                self.packers.append(_pack_array)
-            elif isinstance(arg.type, type) and issubclass(arg.type, ctypes.Array | ctypes.Structure):
-                raise TypeError("composite value argument")  # not used by splatkit's kernels
-            else:
-                self.packers.append(arg.type._type_)
+        self.blocks = {False: _ParamBlock(kernel, False)}
+        self.n_args = self.blocks[False].n_args
         self.exec = kernel.module.load(device, block_dim)  # first: it sets kernel.adj.kernel_dim
         if kernel.adj.kernel_dim != 1 or kernel.is_generic:
             raise TypeError("not a plain 1-D kernel")
@@ -179,27 +289,23 @@ class _CudaLauncher:
         det = getattr(self.hooks, "det_launch_meta", None)
         if self.hooks.forward is None or (det is not None and det.needs_deterministic):
             raise TypeError("no plain forward hook")
+        self.grid_stride = int(kernel.grid_stride)
+        self.lock = threading.Lock()
 
     def __call__(self, dim: int, args: list, adj_args: list | None = None) -> None:
-        params = [launch_bounds_t((dim,))]
-        params += [pack(a) for pack, a in zip(self.packers, args)]
+        adjoint = adj_args is not None
+        block = self.blocks.get(adjoint)
+        if block is None:
+            block = self.blocks[adjoint] = _ParamBlock(self.kernel, adjoint)
         h = self.hooks
-        hook, smem = h.forward, h.forward_smem_bytes
-        if adj_args is not None:  # Warp's generated adjoint: the same arguments, then their adjoints
-            params += [pack(0 if a is None and pack is not _pack_array else a) for pack, a in zip(self.packers, adj_args)]
-            hook, smem = h.backward, h.backward_smem_bytes
-        ptrs = (ctypes.c_void_p * len(params))(*[ctypes.addressof(p) for p in params])
-        if self.runtime.core.wp_cuda_launch_kernel(
-            self.device.context, hook, dim, 0, self.block_dim, int(self.kernel.grid_stride), h.cluster_dim,
-            smem, ptrs, self.device.stream.cuda_stream, None,
-        ):
-            raise RuntimeError(f"CUDA launch of {self.kernel.key} failed")
-
-
-def _pack_array(a: Any) -> Any:
-    if isinstance(a, array_t):
-        return a
-    return array_t() if a is None else a.__ctype__()
+        hook, smem = (h.backward, h.backward_smem_bytes) if adjoint else (h.forward, h.forward_smem_bytes)
+        with self.lock:
+            keep = block.fill(dim, [*args, *adj_args] if adjoint else args)  # noqa: F841 - alive until queued
+            if self.runtime.core.wp_cuda_launch_kernel(
+                self.device.context, hook, dim, 0, self.block_dim, self.grid_stride, h.cluster_dim,
+                smem, block.ptrs, self.device.stream.cuda_stream, None,
+            ):
+                raise RuntimeError(f"CUDA launch of {self.kernel.key} failed")
 
 
 _LAUNCHERS: dict[tuple, Any] = {}
@@ -219,8 +325,10 @@ def launch(
     adj_outputs: list = (),
     adjoint: bool = False,
 ) -> None:
-    """``wp.launch`` of a 1-D kernel (same arguments), through a cached lean launcher on CUDA;
-    the CPU, graph capture, and anything the launcher does not cover use ``wp.launch`` itself."""
+    """``wp.launch`` of a 1-D kernel (same arguments), where array arguments may also be torch
+    tensors (zero-copy, typed by the kernel's parameters; contiguous copies of others). On CUDA
+    it goes through a cached lean launcher; the CPU, graph capture, and anything the launcher
+    does not cover use ``wp.launch`` itself."""
     if dim <= 0:
         return
     args = [*inputs, *outputs]
@@ -238,12 +346,14 @@ def launch(
         adj_args = [*adj_inputs, *adj_outputs] if adjoint else None
         # wp.launch keeps what the lean path skips: tid-range checks (dim >= 2**31), verify_cuda,
         # graph-capture bookkeeping
-        if (fn and dim < 2**31 and not wp.config.verify_cuda and len(args) == len(fn.packers)
+        if (fn and dim < 2**31 and not wp.config.verify_cuda and len(args) == fn.n_args
                 and (adj_args is None or len(adj_args) == len(args))
                 and (not adjoint or fn.hooks.backward is not None) and len(fn.runtime.captures) == 0):
             fn(dim, args, adj_args)
             return
-    wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, adj_inputs=adj_inputs, adj_outputs=adj_outputs,
+    n_in = len(inputs)
+    wp.launch(kernel, dim=dim, inputs=_warp_args(kernel, inputs, 0), outputs=_warp_args(kernel, outputs, n_in),
+              adj_inputs=_warp_args(kernel, adj_inputs, 0), adj_outputs=_warp_args(kernel, adj_outputs, n_in),
               adjoint=adjoint, device=device, block_dim=block_dim)
 
 
@@ -264,15 +374,15 @@ def sort_pairs_i64(keys: torch.Tensor, values: torch.Tensor, count: int, end_bit
     wp.utils.radix_sort_pairs(warray(keys), warray(values), count, end_bit=end_bit)
 
 
-def dummy(dtype: Any, device: wp.context.Device, ndim: int = 1) -> Any:
-    """A one-element placeholder for an optional array argument that the kernel will not read
-    (its kernel-argument descriptor, made once; the array stays alive in the cache)."""
+def dummy(dtype: Any, device: wp.context.Device, ndim: int = 1) -> torch.Tensor:
+    """A one-element placeholder tensor for an optional array argument that the kernel will not
+    read (made once per dtype, device and ndim)."""
     key = (dtype, device.alias, ndim)
-    e = _EMPTY.get(key)
-    if e is None:
-        arr = wp.zeros((1,) * ndim, dtype=dtype, device=device)
-        e = _EMPTY[key] = (arr, arr if array_t is None else arr.__ctype__())
-    return e[1]
+    t = _EMPTY.get(key)
+    if t is None:
+        spec = _spec(dtype, ndim)
+        t = _EMPTY[key] = torch.zeros((1,) * ndim + spec.inner, dtype=spec.dtype, device=wp.device_to_torch(device))
+    return t
 
 
 def cpu_threads() -> int:

@@ -11,7 +11,7 @@ import warp as wp
 from torch import Tensor
 
 from splatkit import _checks, _ops
-from splatkit._warp import dummy, launch, launch_scope, run_pieces, split_range, wview
+from splatkit._warp import dummy, launch, launch_scope, run_pieces, split_range
 from splatkit.kernels import composite as K
 
 DEPTH_MODES = {None: 0, "D": 1, "ED": 2}
@@ -78,16 +78,16 @@ class _Layout:
         # keeps CH-wide temporaries (and register spills on CUDA) out of its loop.
         chunked = _chunked(colors, self.ch, self.n_chunks) if self.n_feat else None
         vec_t = K.chunk_vector(self.ch)
-        self.colors_fwd = (wview(chunked.reshape(-1, self.n_chunks, self.ch), vec_t, flat=False) if self.n_feat
+        self.colors_fwd = (chunked.reshape(-1, self.n_chunks, self.ch) if self.n_feat
                            else dummy(vec_t, dev, 2))
-        self.colors_bwd = wview(chunked) if self.n_feat else dummy(float, dev)
-        bg_w = wview(_chunked(backgrounds, self.ch, self.n_chunks)) if backgrounds is not None else dummy(float, dev)
+        self.colors_bwd = chunked if self.n_feat else dummy(float, dev)
+        bg_w = _chunked(backgrounds, self.ch, self.n_chunks) if backgrounds is not None else dummy(float, dev)
         color_mode = 2 if color_rows is not None else (1 if color_mod > 0 else 0)
         self.args = [
-            wview(means2d, wp.vec2), wview(conics, wp.vec3), wview(opacities), None, color_mode, max(color_mod, 1),
-            wview(color_rows) if color_rows is not None else dummy(wp.int64, dev),
-            wview(depths) if depth_mode else dummy(float, dev), bg_w, int(backgrounds is not None),
-            wview(tile_offsets), wview(flatten_ids) if flatten_ids.numel() else dummy(wp.int32, dev),
+            means2d, conics, opacities, None, color_mode, max(color_mod, 1),
+            color_rows if color_rows is not None else dummy(wp.int64, dev),
+            depths if depth_mode else dummy(float, dev), bg_w, int(backgrounds is not None),
+            tile_offsets, flatten_ids if flatten_ids.numel() else dummy(wp.int32, dev),
             flatten_ids.shape[0], width, height, tile_size, tw, th * tw, self.n_chunks, self.n_feat, self.out_stride,
             depth_mode,
         ]
@@ -120,7 +120,7 @@ def _launch_forward(means2d, conics, opacities, colors, color_rows, color_mod, d
         render = torch.empty((L.I, height, width, L.out_stride), dtype=torch.float32, device=dev_t)
         alphas = torch.empty((L.I, height, width, 1), dtype=torch.float32, device=dev_t)
         last_ids = torch.empty((L.I, height, width), dtype=torch.int32, device=dev_t)
-        outs = [wview(render), wview(alphas), wview(last_ids)]
+        outs = [render, alphas, last_ids]
         L.run(L.fwd, lambda p: outs)
     return render, alphas, last_ids
 
@@ -138,7 +138,7 @@ def _composite_bwd_impl(
         L = _Layout(means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds,
                     tile_offsets, flatten_ids, width, height, tile_size, depth_mode, max_chunk, dev)
         pad = L.n_chunks * L.ch
-        fixed = [wview(render), wview(alphas), wview(last_ids), wview(v_render), wview(v_alphas)]
+        fixed = [render, alphas, last_ids, v_render, v_alphas]
         grads: list[list[Tensor]] = []
 
         def new_buffers() -> list[Tensor]:
@@ -150,8 +150,7 @@ def _composite_bwd_impl(
             # CPU atomics are plain read-modify-writes: each piece (thread) gets its own buffers.
             grads.append(new_buffers())
             g = grads[p]
-            return fixed + [wview(g[0], wp.vec2), wview(g[1], wp.vec3), wview(g[2]), wview(g[3]), wview(g[4]),
-                            wview(g[5], wp.vec2), int(want_abs)]
+            return fixed + [*g, int(want_abs)]
 
         L.run(L.bwd, outputs_for)
     total = grads[0] if grads else new_buffers()  # no pixels: zero gradients

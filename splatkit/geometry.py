@@ -421,7 +421,7 @@ def local_geometry(
     """
     import warp as wp
 
-    from splatkit._warp import launch, launch_scope, wview
+    from splatkit._warp import launch, launch_scope
     from splatkit.kernels.geometry import local_pca
 
     _check_xyz(points, "points")
@@ -448,9 +448,8 @@ def local_geometry(
             launch(
                 local_pca,
                 dim=n,
-                inputs=[wview(pts, wp.vec3), wview(idx, flat=False), wp.vec3(*vp), int(viewpoint is not None)],
-                outputs=[wview(centroid, wp.vec3), wview(cov, wp.mat33), wview(evals, wp.vec3), wview(frames, wp.vec4),
-                         wview(normals, wp.vec3)],
+                inputs=[pts, idx, wp.vec3(*vp), int(viewpoint is not None)],
+                outputs=[centroid, cov, evals, frames, normals],
                 device=wpdev,
             )
     return LocalGeometry(centroid, cov, evals, frames, normals, _spacing(sqd, idx, spacing_k), sqd, idx)

@@ -13,7 +13,7 @@ import warp as wp
 from torch import Tensor
 
 from splatkit import _checks, _ops
-from splatkit._warp import dummy, launch, launch_scope, wview
+from splatkit._warp import dummy, launch, launch_scope
 from splatkit.kernels import projection as K
 
 _TRIU = ([0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2])
@@ -31,8 +31,8 @@ def _covar_preci_impl(quats: Tensor, scales: Tensor) -> tuple[Tensor, Tensor]:
         with launch_scope(quats) as dev:
             launch(
                 K.quat_scale_to_covar_preci_kernel, dim=n,
-                inputs=[wview(quats, wp.vec4), wview(scales, wp.vec3)],
-                outputs=[wview(covars, wp.mat33), wview(precis, wp.mat33)], device=dev,
+                inputs=[quats, scales],
+                outputs=[covars, precis], device=dev,
             )
     return covars, precis
 
@@ -63,10 +63,10 @@ def _covar_preci_bwd_impl(quats: Tensor, scales: Tensor, v_covars: Tensor, v_pre
         with launch_scope(quats) as dev:
             launch(
                 K.quat_scale_to_covar_preci_kernel, dim=quats.shape[0],
-                inputs=[wview(quats, wp.vec4), wview(scales, wp.vec3)],
-                outputs=[wview(covars, wp.mat33), wview(precis, wp.mat33)],
-                adj_inputs=[wview(v_quats, wp.vec4), wview(v_scales, wp.vec3)],
-                adj_outputs=[wview(v_covars, wp.mat33), wview(v_precis, wp.mat33)],
+                inputs=[quats, scales],
+                outputs=[covars, precis],
+                adj_inputs=[v_quats, v_scales],
+                adj_outputs=[v_covars, v_precis],
                 adjoint=True, device=dev,
             )
     return v_quats, v_scales
@@ -124,13 +124,13 @@ def quat_scale_to_covar_preci(
 def _projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev):
     use_covars = covars is not None
     return [
-        wview(means, wp.vec3),
-        wview(covars, flat=False) if use_covars else dummy(float, dev, 2),
-        dummy(wp.vec4, dev) if use_covars else wview(quats, wp.vec4),
-        dummy(wp.vec3, dev) if use_covars else wview(scales, wp.vec3),
-        wview(opacities) if opacities is not None else dummy(float, dev),
-        wview(viewmats, wp.mat44),
-        wview(Ks, wp.mat33),
+        means,
+        covars if use_covars else dummy(float, dev, 2),
+        dummy(wp.vec4, dev) if use_covars else quats,
+        dummy(wp.vec3, dev) if use_covars else scales,
+        opacities if opacities is not None else dummy(float, dev),
+        viewmats,
+        Ks,
     ]
 
 
@@ -186,9 +186,8 @@ def _projection_scalars(N, width, height, eps2d, near_plane, far_plane, radius_c
 
 
 def _projection_outputs(radii, means2d, depths, conics, comps, tiles, dev) -> list:
-    return [wview(radii, wp.vec2i), wview(means2d, wp.vec2), wview(depths), wview(conics, wp.vec3),
-            wview(comps) if comps.numel() else dummy(float, dev),
-            wview(tiles) if tiles.numel() else dummy(wp.int32, dev)]
+    return [radii, means2d, depths, conics, comps if comps.numel() else dummy(float, dev),
+            tiles if tiles.numel() else dummy(wp.int32, dev)]
 
 
 def _projection_fake(means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d, near_plane, far_plane, radius_clip,
@@ -249,20 +248,12 @@ def _projection_bwd_impl(
         radii, means2d, depths, conics, comps, no_tiles = _projection_buffers(C, N, calc_comp, 0, means)
         with launch_scope(means) as dev:
             fwd_in = _projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
-            adj_in = [
-                wview(g_means, wp.vec3),
-                wview(g_covars, flat=False) if covars is not None else None,
-                wview(g_quats, wp.vec4) if covars is None else None,
-                wview(g_scales, wp.vec3) if covars is None else None,
-                None,
-                wview(g_viewmats, wp.mat44) if need_viewmats else None,
-                None,
-            ]
+            adj_in = [g_means, g_covars if covars is not None else None, g_quats if covars is None else None,
+                      g_scales if covars is None else None, None, g_viewmats if need_viewmats else None, None]
             scalars = _projection_scalars(N, width, height, eps2d, near_plane, far_plane, radius_clip,
                                           covars is not None, opacities is not None, calc_comp, 0, 0, 0)
             outs = _projection_outputs(radii, means2d, depths, conics, comps, no_tiles, dev)
-            adj_out = [None, wview(v_means2d, wp.vec2), wview(v_depths), wview(v_conics, wp.vec3),
-                       wview(v_comps) if calc_comp else None, None]
+            adj_out = [None, v_means2d, v_depths, v_conics, v_comps if calc_comp else None, None]
             launch(
                 K.fully_fused_projection_kernel, dim=C * N,
                 inputs=fwd_in + scalars, outputs=outs,
@@ -363,8 +354,8 @@ def pack_visible(visible: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     if nnz:
         with launch_scope(slot) as dev:
             launch(
-                K.compact_kernel, dim=C * N, inputs=[wview(slot), N],
-                outputs=[wview(camera_ids), wview(gaussian_ids), wview(src)], device=dev,
+                K.compact_kernel, dim=C * N, inputs=[slot, N],
+                outputs=[camera_ids, gaussian_ids, src], device=dev,
             )
     return camera_ids, gaussian_ids, src
 
@@ -389,12 +380,9 @@ def _pack_gather_impl(
         with launch_scope(slot) as dev:
             launch(
                 K.pack_gather_kernel, dim=M,
-                inputs=[wview(slot), max(N, 1), wview(radii, wp.vec2i), wview(means2d, wp.vec2), wview(depths),
-                        wview(conics, wp.vec3), wview(opacities),
-                        wview(comps) if comps is not None else dummy(float, dev), int(comps is not None),
-                        wview(counts), wview(cum)],
-                outputs=[wview(out[0]), wview(out[1]), wview(out[2]), wview(out[3], wp.vec2i), wview(out[4], wp.vec2),
-                         wview(out[5]), wview(out[6], wp.vec3), wview(out[7]), wview(out[8]), wview(out[9])],
+                inputs=[slot, max(N, 1), radii, means2d, depths, conics, opacities,
+                        comps if comps is not None else dummy(float, dev), int(comps is not None), counts, cum],
+                outputs=list(out),
                 device=dev,
             )
     return out
@@ -444,11 +432,9 @@ def _pack_gather_bwd_impl(src: Tensor, gaussian_ids: Tensor, opacities: Tensor, 
         with launch_scope(src) as dev:
             launch(
                 K.scatter_packed_grad_kernel, dim=src.shape[0],
-                inputs=[wview(src), wview(gaussian_ids), wview(opacities),
-                        wview(comps) if comps is not None else dummy(float, dev), int(comps is not None),
-                        wview(v_means2d, wp.vec2), wview(v_depths), wview(v_conics, wp.vec3), wview(v_opac)],
-                outputs=[wview(g_means2d, wp.vec2), wview(g_depths), wview(g_conics, wp.vec3), wview(g_opac),
-                         wview(g_comps) if comps is not None else dummy(float, dev)],
+                inputs=[src, gaussian_ids, opacities, comps if comps is not None else dummy(float, dev),
+                        int(comps is not None), v_means2d, v_depths, v_conics, v_opac],
+                outputs=[g_means2d, g_depths, g_conics, g_opac, g_comps if comps is not None else dummy(float, dev)],
                 device=dev,
             )
     return out

@@ -10,7 +10,7 @@ import warp as wp
 from torch import Tensor
 
 from splatkit import _checks, _ops
-from splatkit._warp import dummy, launch, launch_scope, sort_pairs_i64, wview
+from splatkit._warp import dummy, launch, launch_scope, sort_pairs_i64
 from splatkit.kernels import tiles as K
 
 
@@ -26,8 +26,8 @@ def count_tiles(means2d: Tensor, radii: Tensor, tile_size: int, tile_width: int,
         with launch_scope(means2d) as dev:
             launch(
                 K.tiles_per_gauss_kernel, dim=counts.numel(),
-                inputs=[wview(means2d, wp.vec2), wview(radii, wp.vec2i), tile_size, tile_width, tile_height],
-                outputs=[wview(counts)], device=dev,
+                inputs=[means2d, radii, tile_size, tile_width, tile_height],
+                outputs=[counts], device=dev,
             )
     return counts
 
@@ -93,11 +93,10 @@ def _fill_sort_impl(means2d: Tensor, radii: Tensor, depths: Tensor, cum_counts: 
         with launch_scope(means2d) as dev:
             launch(
                 K.isect_fill_kernel, dim=means2d.shape[0],
-                inputs=[wview(means2d, wp.vec2), wview(radii, wp.vec2i), wview(depths.view(torch.int32)),
-                        wview(cum_counts),
-                        wview(image_ids) if image_ids is not None else dummy(wp.int64, dev),
+                inputs=[means2d, radii, depths.view(torch.int32), cum_counts,
+                        image_ids if image_ids is not None else dummy(wp.int64, dev),
                         int(image_ids is not None), n_per_image, tile_size, tile_width, tile_height, tbits],
-                outputs=[wview(keys), wview(vals)], device=dev,
+                outputs=[keys, vals], device=dev,
             )
             if sort_bits:
                 sort_pairs_i64(keys, vals, n_isects, sort_bits)
@@ -192,8 +191,8 @@ def _offsets_impl(isect_ids: Tensor, n_images: int, tile_width: int, tile_height
         with launch_scope(isect_ids) as dev:
             launch(
                 K.isect_offset_kernel, dim=n,
-                inputs=[wview(isect_ids), n, n_tiles, tile_bits(n_tiles)],
-                outputs=[wview(offsets.reshape(-1))], device=dev,
+                inputs=[isect_ids, n, n_tiles, tile_bits(n_tiles)],
+                outputs=[offsets], device=dev,
             )
     return offsets
 

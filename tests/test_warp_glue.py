@@ -1,5 +1,5 @@
-"""The tensor-to-Warp glue: array descriptors from ``wview`` and the lean ``launch`` against
-plain kernels and ``wp.launch``."""
+"""The tensor-to-Warp glue: array descriptors from ``wview``, the lean launcher's parameter block
+against Warp's own argument packing, and ``launch`` against plain kernels and ``wp.launch``."""
 
 from __future__ import annotations
 
@@ -44,7 +44,7 @@ def _mixed_args(
 @pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
     not torch.cuda.is_available(), reason="needs CUDA"))])
 def test_launch_matches_wp_launch(device, monkeypatch):
-    """Arrays (descriptors and a wp.array placeholder), float, int, uint64 and bool-as-int
+    """Tensors (a vec2 table, int64 indices, a placeholder), float, int, uint64 and bool-as-int
     scalars: the lean CUDA launcher packs them as wp.launch does; the CPU path is wp.launch."""
     monkeypatch.setattr(splatkit._warp, "LEAN_LAUNCH", True)
     g = torch.Generator().manual_seed(0)
@@ -52,10 +52,11 @@ def test_launch_matches_wp_launch(device, monkeypatch):
     idx = torch.randint(0, 50, (64,), generator=g).to(device)
     outs = [torch.zeros(64, device=device) for _ in range(2)]
     with launch_scope(a) as dev:
-        ins = [wview(a, wp.vec2), wview(idx), dummy(float, dev), 2.5, -3, 2**40 + 5, True]
-        launch(_mixed_args, 64, ins, [wview(outs[0])], device=dev)
-        wp.launch(_mixed_args, dim=64, inputs=ins, outputs=[wview(outs[1])], device=dev)
-        launch(_mixed_args, 0, ins, [wview(outs[0])], device=dev)  # dim 0: nothing runs
+        ins = [a, idx, dummy(float, dev), 2.5, -3, 2**40 + 5, True]
+        launch(_mixed_args, 64, ins, [outs[0]], device=dev)
+        ref_ins = [wview(a, wp.vec2), wview(idx), wview(dummy(float, dev))] + ins[3:]
+        wp.launch(_mixed_args, dim=64, inputs=ref_ins, outputs=[wview(outs[1])], device=dev)
+        launch(_mixed_args, 0, ins, [outs[0]], device=dev)  # dim 0: nothing runs
         if dev.is_cuda:  # the lean path really ran (a module-level kernel, first launched here)
             assert splatkit._warp._LAUNCHERS.get((_mixed_args, dev.context, 256))
     expected = (a[idx, 0] - a[idx, 1]) * 2.5 - 3.0 + float((2**40 + 5) % 7) + 1.0
@@ -79,8 +80,7 @@ def test_launch_adjoint_matches_analytic(device, monkeypatch):
     v_out = torch.linspace(-1.0, 1.0, 40).to(device)
     v_a = torch.zeros_like(a)
     with launch_scope(a) as dev:
-        launch(_scaled_sq, 40, [wview(a, wp.vec2), 1.5], [wview(out)], device=dev,
-               adj_inputs=[wview(v_a, wp.vec2), None], adj_outputs=[wview(v_out)], adjoint=True)
+        launch(_scaled_sq, 40, [a, 1.5], [out], device=dev, adj_inputs=[v_a, None], adj_outputs=[v_out], adjoint=True)
     torch.testing.assert_close(v_a, 2.0 * 1.5 * a * v_out[:, None])
 
 
@@ -114,17 +114,81 @@ def test_wview_flat_vectors_from_a_non_contiguous_tensor():
     torch.testing.assert_close(out, src * 2.0)
 
 
-def test_wview_keeps_shape_when_not_flat():
+def test_wview_keeps_or_merges_outer_dims():
     src = torch.rand(4, 5, generator=torch.Generator().manual_seed(0))
     out = torch.zeros(4, 5)
     with launch_scope(out) as dev:
-        wp.launch(_copy_2d, dim=(4, 5), inputs=[wview(src, flat=False)], outputs=[wview(out, flat=False)], device=dev)
+        wp.launch(_copy_2d, dim=(4, 5), inputs=[wview(src, ndim=2)], outputs=[wview(out, ndim=None)], device=dev)
     torch.testing.assert_close(out, src + 1.0)
+    d = wview(torch.zeros(2, 3, 4, 3), wp.vec3, ndim=2)  # [2, 3, 4] vec3 -> [6, 4]
+    assert (d.ndim, tuple(d.shape[:2]), tuple(d.strides[:2])) == (2, (6, 4), (48, 12))
 
 
 def test_wview_rejects_bad_inputs():
     with pytest.raises(ValueError, match="trailing shape"):
         wview(torch.zeros(4, 2), wp.vec3)
     with pytest.raises(TypeError, match="unsupported dtype"):
-        wview(torch.zeros(4, dtype=torch.uint8))
+        wview(torch.zeros(4, dtype=torch.bool))
     assert warray(torch.zeros(2, 3), wp.vec3).shape == (2,)
+
+
+@wp.kernel
+def _block_args(
+    a: wp.array(dtype=wp.vec3),
+    m: wp.array2d(dtype=float),
+    r: wp.array(dtype=wp.mat33),
+    n: int,
+    x: float,
+    big: wp.int64,
+    tag: wp.uint64,
+    ids: wp.array(dtype=wp.int32),
+):
+    i = wp.tid()
+    ids[i] = n + int(x) + int(big) + int(tag) + int(a[i][0] + m[i, 0] + r[i][0, 0])
+
+
+@pytest.mark.parametrize("adjoint", [False, True])
+def test_param_block_matches_warp_packing(adjoint):
+    """The lean launcher's parameter block, slot by slot, against Warp's own packing of the same
+    arguments (``pack_arg`` of ``wp.array`` views made by ``wp.from_torch``; its launch bounds):
+    flat vectors from a [C, N, 3] tensor, a 2-D array, matrices, a non-contiguous tensor (copied),
+    None arrays, int / float / int64 / uint64 values and a wp.array."""
+    import ctypes
+
+    from warp._src.context import pack_arg
+    from warp._src.types import array_t, launch_bounds_t
+
+    g = torch.Generator().manual_seed(3)
+    a = torch.rand(2, 5, 3, generator=g)
+    m = torch.rand(3, 10, generator=g).t()  # [10, 3], non-contiguous
+    r = torch.rand(10, 3, 3, generator=g)
+    ids = wp.zeros(10, dtype=wp.int32, device="cpu")
+    values = [a, m, r, 7, 2.5, -(2**40), 2**63 + 11, ids]
+    warp_values = [wp.from_torch(a.reshape(-1, 3), dtype=wp.vec3), wp.from_torch(m.contiguous()),
+                   wp.from_torch(r, dtype=wp.mat33), 7, 2.5, -(2**40), 2**63 + 11, ids]
+    if adjoint:  # adjoints: None arrays and values, one tensor
+        v_r = torch.zeros(10, 3, 3)
+        values = values + [None, None, v_r, None, None, None, None, None]
+        warp_values = warp_values + [None, None, wp.from_torch(v_r, dtype=wp.mat33)] + [None] * 5
+    block = splatkit._warp._ParamBlock(_block_args, adjoint)
+    keep = block.fill(33, values)
+    assert len(keep) == 1 and torch.equal(keep[0], m.contiguous())  # the copy of m, kept alive
+    raw = bytes(block.buf)
+    bounds = launch_bounds_t((33,))
+    assert raw[: ctypes.sizeof(bounds)] == bytes(bounds)
+    args = list(_block_args.adj.args) * (2 if adjoint else 1)
+    for i, (arg, v, ref) in enumerate(zip(args, values, warp_values)):
+        off = block.offsets[i + 1]
+        packed = pack_arg(_block_args, arg.type, arg.label, ref, "cpu", adjoint and i >= len(_block_args.adj.args))
+        if isinstance(packed, array_t):
+            ours = array_t.from_buffer_copy(raw[off: off + ctypes.sizeof(array_t)])
+            k = packed.ndim
+            data = keep[0].data_ptr() if v is m else packed.data  # ours points at the copy of m
+            if isinstance(v, torch.Tensor) and v is not m:
+                assert packed.data == v.data_ptr()
+            assert (ours.data, ours.grad, ours.ndim, list(ours.shape[:k]), list(ours.strides[:k])) == (
+                data, 0, k, list(packed.shape[:k]), list(packed.strides[:k])), arg.label
+        else:
+            assert raw[off: off + ctypes.sizeof(packed)] == bytes(packed), arg.label
+    with pytest.raises(TypeError, match="argument n|argument ids"):
+        block.fill(33, values[:7] + [torch.zeros(10)] + values[8:])  # float32 for an int32 array
