@@ -17,6 +17,8 @@ from torch._subclasses.fake_tensor import is_fake
 
 def _tracing(first: Any) -> bool:
     """Under torch.compile / export / AOT tracing, where only the registered op may be called."""
+    if type(first) is torch.Tensor:  # a plain tensor is never fake (is_fake costs ~1.6 us a call)
+        return torch.compiler.is_compiling()
     return torch.compiler.is_compiling() or (isinstance(first, torch.Tensor) and is_fake(first))
 
 

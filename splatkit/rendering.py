@@ -178,9 +178,10 @@ def rasterization(
         if inputs:  # max |x| is inf or NaN exactly where x holds a non-finite value; one fused launch on CUDA
             with torch.no_grad():
                 norms = torch.stack(torch._foreach_norm(list(inputs.values()), float("inf")))
-            stats.append(torch.isfinite(norms))
-        host = torch.cat(stats).tolist()  # (cat promotes to int64)
-        bad = [k for k, finite in zip(inputs, host[len(host) - len(inputs):]) if not finite]
+            stats.append(norms.view(torch.int32))  # float32 bits: read with the counts, no extra op
+        host = torch.cat(stats).tolist()  # (int32, or int64 where the count is)
+        # a float32 is inf or NaN exactly where its exponent bits are all ones
+        bad = [k for k, bits in zip(inputs, host[len(host) - len(inputs):]) if bits & 0x7F800000 == 0x7F800000]
         if bad:
             raise ValueError(f"{bad[0]}: contains NaN or infinite values")
         n_isects = check_total(host[0])
