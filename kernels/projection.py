@@ -1,7 +1,8 @@
 """Per-Gaussian kernels: quaternion + scale to covariance, and the fused EWA projection.
 
-These kernels have no loops that carry values across iterations, so Warp's generated adjoints
-(``wp.launch(..., adjoint=True)``) are exact for them; the backward pass uses those.
+The projection's backward is written by hand (one thread per Gaussian over its cameras: no
+atomics, no zero-filled buffers, no replayed outputs); the covariance kernel's backward is
+Warp's generated adjoint (``wp.launch(..., adjoint=True)``), exact for a kernel without loops.
 Semantics follow gsplat 1.5.3 (``ProjectionEWA3DGSFused.cu``).
 """
 
@@ -60,6 +61,92 @@ def quat_scale_to_covar_preci_kernel(
     precis[i] = mi * wp.transpose(mi)
 
 
+@wp.func
+def view_transform(vm: wp.mat44) -> tuple[wp.mat33, wp.vec3]:
+    """Rotation and translation of a world-to-camera matrix."""
+    rot = wp.mat33(vm[0, 0], vm[0, 1], vm[0, 2], vm[1, 0], vm[1, 1], vm[1, 2], vm[2, 0], vm[2, 1], vm[2, 2])
+    return rot, wp.vec3(vm[0, 3], vm[1, 3], vm[2, 3])
+
+
+@wp.func
+def jacobian_limits(K: wp.mat33, wf: float, hf: float) -> wp.vec4:
+    """Where the Jacobian's evaluation point is clamped: 1.3x the field of view, as gsplat does
+    (x / z in [-x_neg, x_pos], y / z in [-y_neg, y_pos])."""
+    fx = K[0, 0]
+    fy = K[1, 1]
+    tan_fovx = 0.5 * wf / fx
+    tan_fovy = 0.5 * hf / fy
+    return wp.vec4((wf - K[0, 2]) / fx + 0.3 * tan_fovx, K[0, 2] / fx + 0.3 * tan_fovx,
+                   (hf - K[1, 2]) / fy + 0.3 * tan_fovy, K[1, 2] / fy + 0.3 * tan_fovy)
+
+
+@wp.func
+def ewa_jacobian(p: wp.vec3, K: wp.mat33, lim: wp.vec4) -> wp.mat33:
+    """The perspective Jacobian (2 x 3, as the top rows of a 3 x 3) at the clamped point."""
+    rz = 1.0 / p[2]
+    rz2 = rz * rz
+    tx = p[2] * wp.min(lim[0], wp.max(-lim[1], p[0] * rz))
+    ty = p[2] * wp.min(lim[2], wp.max(-lim[3], p[1] * rz))
+    return wp.mat33(K[0, 0] * rz, 0.0, -K[0, 0] * tx * rz2, 0.0, K[1, 1] * rz, -K[1, 1] * ty * rz2, 0.0, 0.0, 0.0)
+
+
+@wp.func
+def ewa_cov2d(J: wp.mat33, cov_c: wp.mat33) -> wp.vec3:
+    """(a, b, c) of cov2d = J cov_c J^T, written out for the non-zero pattern of J."""
+    j00 = J[0, 0]
+    j02 = J[0, 2]
+    j11 = J[1, 1]
+    j12 = J[1, 2]
+    a = j00 * (j00 * cov_c[0, 0] + j02 * cov_c[0, 2]) + j02 * (j00 * cov_c[2, 0] + j02 * cov_c[2, 2])
+    b = j00 * (j11 * cov_c[0, 1] + j12 * cov_c[0, 2]) + j02 * (j11 * cov_c[2, 1] + j12 * cov_c[2, 2])
+    c = j11 * (j11 * cov_c[1, 1] + j12 * cov_c[1, 2]) + j12 * (j11 * cov_c[2, 1] + j12 * cov_c[2, 2])
+    return wp.vec3(a, b, c)
+
+
+@wp.func
+def footprint(
+    abc: wp.vec3, u: float, v: float, eps2d: float, opacity: float, use_opacities: int, calc_compensations: int,
+    radius_clip: float, wf: float, hf: float,
+) -> tuple[int, float, float, wp.vec2]:
+    """(valid, det of the dilated cov2d, compensation, rx, ry): gsplat's culling by determinant,
+    opacity, radius clip and the image bounds, and its opacity-aware radii."""
+    a = abc[0] + eps2d
+    c = abc[2] + eps2d
+    det = a * c - abc[1] * abc[1]
+    comp = wp.sqrt(wp.max(0.0, (abc[0] * abc[2] - abc[1] * abc[1]) / det))
+    valid = int(1)
+    rx = float(0.0)
+    ry = float(0.0)
+    if det <= 0.0:
+        valid = 0
+    else:
+        extend = float(3.33)
+        if use_opacities == 1:
+            opac = opacity
+            if calc_compensations == 1:
+                opac = opac * comp
+            if opac < ALPHA_THRESHOLD:
+                valid = 0
+            else:
+                extend = wp.min(extend, wp.sqrt(2.0 * wp.log(opac / ALPHA_THRESHOLD)))
+        if valid == 1:
+            rx = wp.ceil(extend * wp.sqrt(a))
+            ry = wp.ceil(extend * wp.sqrt(c))
+            if rx <= radius_clip and ry <= radius_clip:
+                valid = 0
+            if u + rx <= 0.0 or u - rx >= wf or v + ry <= 0.0 or v - ry >= hf:
+                valid = 0
+    return valid, det, comp, wp.vec2(rx, ry)
+
+
+@wp.func
+def gauss_covar(covars: wp.array2d(dtype=float), quats: wp.array(dtype=wp.vec4), scales: wp.array(dtype=wp.vec3),
+                use_covars: int, gid: int) -> wp.mat33:
+    if use_covars == 1:
+        return covar_from_triu(covars, gid)
+    return covar_from_quat_scale(quats[gid], scales[gid])
+
+
 @wp.kernel
 def fully_fused_projection_kernel(
     means: wp.array(dtype=wp.vec3),  # [N]
@@ -94,9 +181,7 @@ def fully_fused_projection_kernel(
     cam = idx // n_gauss
     gid = idx - cam * n_gauss
 
-    vm = viewmats[cam]
-    rot = wp.mat33(vm[0, 0], vm[0, 1], vm[0, 2], vm[1, 0], vm[1, 1], vm[1, 2], vm[2, 0], vm[2, 1], vm[2, 2])
-    t = wp.vec3(vm[0, 3], vm[1, 3], vm[2, 3])
+    rot, t = view_transform(viewmats[cam])
     p = rot * means[gid] + t
     z = p[2]
 
@@ -105,77 +190,30 @@ def fully_fused_projection_kernel(
         valid = 0
 
     if valid == 1:
-        sigma = wp.mat33()
-        if use_covars == 1:
-            sigma = covar_from_triu(covars, gid)
-        else:
-            sigma = covar_from_quat_scale(quats[gid], scales[gid])
-        cov_c = rot * sigma * wp.transpose(rot)
-
+        cov_c = rot * gauss_covar(covars, quats, scales, use_covars, gid) * wp.transpose(rot)
         K = Ks[cam]
-        fx = K[0, 0]
-        fy = K[1, 1]
-        cx = K[0, 2]
-        cy = K[1, 2]
         wf = float(width)
         hf = float(height)
-        # Clamp the Jacobian's evaluation point to 1.3x the field of view, as gsplat does.
-        tan_fovx = 0.5 * wf / fx
-        tan_fovy = 0.5 * hf / fy
-        lim_x_pos = (wf - cx) / fx + 0.3 * tan_fovx
-        lim_x_neg = cx / fx + 0.3 * tan_fovx
-        lim_y_pos = (hf - cy) / fy + 0.3 * tan_fovy
-        lim_y_neg = cy / fy + 0.3 * tan_fovy
+        abc = ewa_cov2d(ewa_jacobian(p, K, jacobian_limits(K, wf, hf)), cov_c)
         rz = 1.0 / z
-        rz2 = rz * rz
-        tx = z * wp.min(lim_x_pos, wp.max(-lim_x_neg, p[0] * rz))
-        ty = z * wp.min(lim_y_pos, wp.max(-lim_y_neg, p[1] * rz))
-        # J is 2x3; cov2d = J cov_c J^T written out for the two non-zero patterns of J.
-        j00 = fx * rz
-        j02 = -fx * tx * rz2
-        j11 = fy * rz
-        j12 = -fy * ty * rz2
-        a = j00 * (j00 * cov_c[0, 0] + j02 * cov_c[0, 2]) + j02 * (j00 * cov_c[2, 0] + j02 * cov_c[2, 2])
-        b = j00 * (j11 * cov_c[0, 1] + j12 * cov_c[0, 2]) + j02 * (j11 * cov_c[2, 1] + j12 * cov_c[2, 2])
-        c = j11 * (j11 * cov_c[1, 1] + j12 * cov_c[1, 2]) + j12 * (j11 * cov_c[2, 1] + j12 * cov_c[2, 2])
-        u = fx * p[0] * rz + cx
-        v = fy * p[1] * rz + cy
-
-        det_orig = a * c - b * b
-        a = a + eps2d
-        c = c + eps2d
-        det = a * c - b * b
-        comp = wp.sqrt(wp.max(0.0, det_orig / det))
-        if det <= 0.0:
-            valid = 0
+        u = K[0, 0] * p[0] * rz + K[0, 2]
+        v = K[1, 1] * p[1] * rz + K[1, 2]
+        opac = float(0.0)
+        if use_opacities == 1:
+            opac = opacities[gid]
+        valid, det, comp, rxy = footprint(abc, u, v, eps2d, opac, use_opacities, calc_compensations, radius_clip,
+                                          wf, hf)
         if valid == 1:
-            extend = float(3.33)
-            if use_opacities == 1:
-                opac = opacities[gid]
-                if calc_compensations == 1:
-                    opac = opac * comp
-                if opac < ALPHA_THRESHOLD:
-                    valid = 0
-                else:
-                    extend = wp.min(extend, wp.sqrt(2.0 * wp.log(opac / ALPHA_THRESHOLD)))
-            if valid == 1:
-                rx = wp.ceil(extend * wp.sqrt(a))
-                ry = wp.ceil(extend * wp.sqrt(c))
-                if rx <= radius_clip and ry <= radius_clip:
-                    valid = 0
-                if u + rx <= 0.0 or u - rx >= wf or v + ry <= 0.0 or v - ry >= hf:
-                    valid = 0
-                if valid == 1:
-                    inv_det = 1.0 / det
-                    r = wp.vec2i(int(rx), int(ry))
-                    radii[idx] = r
-                    means2d[idx] = wp.vec2(u, v)
-                    depths[idx] = z
-                    conics[idx] = wp.vec3(c * inv_det, -b * inv_det, a * inv_det)
-                    if calc_compensations == 1:
-                        compensations[idx] = comp
-                    if tile_size > 0:  # as tiles_per_gauss_kernel
-                        tiles[idx] = tile_count(wp.vec2(u, v), r, tile_size, tile_width, tile_height)
+            inv_det = 1.0 / det
+            r = wp.vec2i(int(rxy[0]), int(rxy[1]))
+            radii[idx] = r
+            means2d[idx] = wp.vec2(u, v)
+            depths[idx] = z
+            conics[idx] = wp.vec3((abc[2] + eps2d) * inv_det, -abc[1] * inv_det, (abc[0] + eps2d) * inv_det)
+            if calc_compensations == 1:
+                compensations[idx] = comp
+            if tile_size > 0:  # as tiles_per_gauss_kernel
+                tiles[idx] = tile_count(wp.vec2(u, v), r, tile_size, tile_width, tile_height)
     if valid == 0:  # every output is written, so the caller need not zero-fill them
         radii[idx] = wp.vec2i(0, 0)
         means2d[idx] = wp.vec2(0.0, 0.0)
@@ -185,6 +223,163 @@ def fully_fused_projection_kernel(
             compensations[idx] = 0.0
         if tile_size > 0:
             tiles[idx] = 0
+
+
+@wp.func
+def quat_rotmat_vjp(q: wp.vec4, v_r: wp.mat33) -> wp.vec4:
+    """d loss / d q (unnormalised wxyz) from d loss / d R of :func:`quat_to_rotmat`."""
+    n = wp.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    w = q[0] / n
+    x = q[1] / n
+    y = q[2] / n
+    z = q[3] / n
+    gw = 2.0 * (-z * v_r[0, 1] + y * v_r[0, 2] + z * v_r[1, 0] - x * v_r[1, 2] - y * v_r[2, 0] + x * v_r[2, 1])
+    gx = 2.0 * (y * v_r[0, 1] + z * v_r[0, 2] + y * v_r[1, 0] - 2.0 * x * v_r[1, 1] - w * v_r[1, 2] + z * v_r[2, 0]
+                + w * v_r[2, 1] - 2.0 * x * v_r[2, 2])
+    gy = 2.0 * (-2.0 * y * v_r[0, 0] + x * v_r[0, 1] + w * v_r[0, 2] + x * v_r[1, 0] + z * v_r[1, 2] - w * v_r[2, 0]
+                + z * v_r[2, 1] - 2.0 * y * v_r[2, 2])
+    gz = 2.0 * (-2.0 * z * v_r[0, 0] - w * v_r[0, 1] + x * v_r[0, 2] + w * v_r[1, 0] - 2.0 * z * v_r[1, 1]
+                + y * v_r[1, 2] + x * v_r[2, 0] + y * v_r[2, 1])
+    g = wp.vec4(gw, gx, gy, gz)
+    qn = wp.vec4(w, x, y, z)
+    return (g - qn * wp.dot(qn, g)) / n  # through the normalisation
+
+
+@wp.kernel
+def fully_fused_projection_bwd_kernel(
+    means: wp.array(dtype=wp.vec3),
+    covars: wp.array2d(dtype=float),
+    quats: wp.array(dtype=wp.vec4),
+    scales: wp.array(dtype=wp.vec3),
+    opacities: wp.array(dtype=float),
+    viewmats: wp.array(dtype=wp.mat44),
+    Ks: wp.array(dtype=wp.mat33),
+    n_gauss: int,
+    n_cams: int,
+    width: int,
+    height: int,
+    eps2d: float,
+    near_plane: float,
+    far_plane: float,
+    radius_clip: float,
+    use_covars: int,
+    use_opacities: int,
+    calc_compensations: int,
+    need_viewmats: int,
+    # incoming gradients, flat over C*N
+    v_means2d: wp.array(dtype=wp.vec2),
+    v_depths: wp.array(dtype=float),
+    v_conics: wp.array(dtype=wp.vec3),
+    v_comps: wp.array(dtype=float),  # read when calc_compensations
+    # outgoing gradients: written (one thread per Gaussian, cameras in order), viewmats accumulated
+    g_means: wp.array(dtype=wp.vec3),
+    g_covars: wp.array2d(dtype=float),  # written when use_covars
+    g_quats: wp.array(dtype=wp.vec4),  # written unless use_covars
+    g_scales: wp.array(dtype=wp.vec3),
+    g_viewmats: wp.array(dtype=wp.mat44),  # [C], zeroed by the caller; when need_viewmats
+):
+    """Backward of :func:`fully_fused_projection_kernel`, by hand: one thread per Gaussian sums
+    its cameras' contributions in a fixed order (no atomics, deterministic), recomputing each
+    entry's forward with the same functions, so that it sees the same culling."""
+    gid = wp.tid()
+    mean = means[gid]
+    sigma = gauss_covar(covars, quats, scales, use_covars, gid)
+    wf = float(width)
+    hf = float(height)
+    v_mean = wp.vec3()
+    v_sigma = wp.mat33()
+    for cam in range(n_cams):
+        idx = cam * n_gauss + gid
+        rot, t = view_transform(viewmats[cam])
+        p = rot * mean + t
+        z = p[2]
+        if z < near_plane or z > far_plane:
+            continue
+        cov_c = rot * sigma * wp.transpose(rot)
+        K = Ks[cam]
+        lim = jacobian_limits(K, wf, hf)
+        J = ewa_jacobian(p, K, lim)
+        abc = ewa_cov2d(J, cov_c)
+        rz = 1.0 / z
+        u = K[0, 0] * p[0] * rz + K[0, 2]
+        v = K[1, 1] * p[1] * rz + K[1, 2]
+        opac = float(0.0)
+        if use_opacities == 1:
+            opac = opacities[gid]
+        valid, det, comp, rxy = footprint(abc, u, v, eps2d, opac, use_opacities, calc_compensations, radius_clip,
+                                          wf, hf)
+        if valid == 0:
+            continue
+        a2 = abc[0] + eps2d
+        b = abc[1]
+        c2 = abc[2] + eps2d
+        inv = 1.0 / det
+        # conic = (c2, -b, a2) / det, det = a2 c2 - b^2
+        g_con = v_conics[idx]
+        v_det = -(g_con[0] * c2 - g_con[1] * b + g_con[2] * a2) * inv * inv
+        v_a = g_con[2] * inv + v_det * c2
+        v_b = -g_con[1] * inv - 2.0 * b * v_det
+        v_c = g_con[0] * inv + v_det * a2
+        if calc_compensations == 1:  # comp = sqrt(ratio), ratio = (a c - b^2) / det
+            if comp > 0.0:
+                ratio = (abc[0] * abc[2] - b * b) * inv
+                v_ratio = v_comps[idx] * 0.5 / comp
+                v_a = v_a + v_ratio * (abc[2] - ratio * c2) * inv
+                v_b = v_b - v_ratio * 2.0 * b * (1.0 - ratio) * inv
+                v_c = v_c + v_ratio * (abc[0] - ratio * a2) * inv
+        # cov2d = J cov_c J^T with G its (symmetric) gradient
+        G = wp.mat33(v_a, 0.5 * v_b, 0.0, 0.5 * v_b, v_c, 0.0, 0.0, 0.0, 0.0)
+        v_cov_c = wp.transpose(J) * G * J
+        v_J = 2.0 * G * J * cov_c
+        # J entries from p (the clamped coordinates move with z only)
+        fx = K[0, 0]
+        fy = K[1, 1]
+        tx = p[2] * wp.min(lim[0], wp.max(-lim[1], p[0] * rz))
+        ty = p[2] * wp.min(lim[2], wp.max(-lim[3], p[1] * rz))
+        g_uv = v_means2d[idx]
+        v_rz = (v_J[0, 0] * fx + v_J[1, 1] * fy - 2.0 * rz * (v_J[0, 2] * fx * tx + v_J[1, 2] * fy * ty)
+                + g_uv[0] * fx * p[0] + g_uv[1] * fy * p[1])
+        v_tx = -v_J[0, 2] * fx * rz * rz
+        v_ty = -v_J[1, 2] * fy * rz * rz
+        v_p = wp.vec3(g_uv[0] * fx * rz, g_uv[1] * fy * rz, v_depths[idx] - v_rz * rz * rz)
+        xs = p[0] * rz
+        if xs < -lim[1] or xs > lim[0]:
+            v_p[2] = v_p[2] + v_tx * tx * rz
+        else:
+            v_p[0] = v_p[0] + v_tx
+        ys = p[1] * rz
+        if ys < -lim[3] or ys > lim[2]:
+            v_p[2] = v_p[2] + v_ty * ty * rz
+        else:
+            v_p[1] = v_p[1] + v_ty
+        # cov_c = R sigma R^T, p = R mean + t
+        v_sigma = v_sigma + wp.transpose(rot) * v_cov_c * rot
+        v_mean = v_mean + wp.transpose(rot) * v_p
+        if need_viewmats == 1:
+            v_rot = 2.0 * v_cov_c * rot * sigma + wp.outer(v_p, mean)
+            wp.atomic_add(g_viewmats, cam, wp.mat44(
+                v_rot[0, 0], v_rot[0, 1], v_rot[0, 2], v_p[0],
+                v_rot[1, 0], v_rot[1, 1], v_rot[1, 2], v_p[1],
+                v_rot[2, 0], v_rot[2, 1], v_rot[2, 2], v_p[2],
+                0.0, 0.0, 0.0, 0.0))
+    g_means[gid] = v_mean
+    if use_covars == 1:
+        g_covars[gid, 0] = v_sigma[0, 0]
+        g_covars[gid, 1] = v_sigma[0, 1] + v_sigma[1, 0]
+        g_covars[gid, 2] = v_sigma[0, 2] + v_sigma[2, 0]
+        g_covars[gid, 3] = v_sigma[1, 1]
+        g_covars[gid, 4] = v_sigma[1, 2] + v_sigma[2, 1]
+        g_covars[gid, 5] = v_sigma[2, 2]
+    else:  # sigma = M M^T, M = R(q) diag(s)
+        q = quats[gid]
+        s = scales[gid]
+        r = quat_to_rotmat(q)
+        m = r * wp.diag(s)
+        v_m = (v_sigma + wp.transpose(v_sigma)) * m
+        g_scales[gid] = wp.vec3(r[0, 0] * v_m[0, 0] + r[1, 0] * v_m[1, 0] + r[2, 0] * v_m[2, 0],
+                                r[0, 1] * v_m[0, 1] + r[1, 1] * v_m[1, 1] + r[2, 1] * v_m[2, 1],
+                                r[0, 2] * v_m[0, 2] + r[1, 2] * v_m[1, 2] + r[2, 2] * v_m[2, 2])
+        g_quats[gid] = quat_rotmat_vjp(q, v_m * wp.diag(s))
 
 
 @wp.func

@@ -162,9 +162,10 @@ def _projection_impl(
             launch(
                 K.fully_fused_projection_kernel, dim=C * N,
                 inputs=_projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
-                + _projection_scalars(N, width, height, eps2d, near_plane, far_plane, radius_clip, covars is not None,
-                                      opacities is not None, calc_compensations, tile_size, tile_width, tile_height),
-                outputs=_projection_outputs(radii, means2d, depths, conics, comps, tiles, dev),
+                + [N, width, height, eps2d, near_plane, far_plane, radius_clip, int(covars is not None),
+                   int(opacities is not None), int(calc_compensations), max(tile_size, 0), tile_width, tile_height],
+                outputs=[radii, means2d, depths, conics, comps if comps.numel() else dummy(float, dev),
+                         tiles if tiles.numel() else dummy(wp.int32, dev)],
                 device=dev,
             )
     return radii, means2d, depths, conics, comps, tiles
@@ -177,17 +178,6 @@ def _projection_buffers(C: int, N: int, calc_comp: bool, tile_size: int, like: T
     return (f((C, N, 2), dtype=i32), f((C, N, 2), dtype=torch.float32), f((C, N), dtype=torch.float32),
             f((C, N, 3), dtype=torch.float32), f((C, N) if calc_comp else (0,), dtype=torch.float32),
             f((C, N) if tile_size > 0 else (0,), dtype=i32))
-
-
-def _projection_scalars(N, width, height, eps2d, near_plane, far_plane, radius_clip, use_covars, use_opacities,
-                        calc_comp, tile_size, tile_width, tile_height) -> list:
-    return [N, width, height, eps2d, near_plane, far_plane, radius_clip, int(use_covars), int(use_opacities),
-            int(calc_comp), max(tile_size, 0), tile_width, tile_height]
-
-
-def _projection_outputs(radii, means2d, depths, conics, comps, tiles, dev) -> list:
-    return [radii, means2d, depths, conics, comps if comps.numel() else dummy(float, dev),
-            tiles if tiles.numel() else dummy(wp.int32, dev)]
 
 
 def _projection_fake(means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d, near_plane, far_plane, radius_clip,
@@ -203,9 +193,9 @@ def _projection_setup(ctx, inputs, output):
     # Unused or integer outputs get None, not zero tensors autograd would allocate and fill (for
     # the int radii alone 8 B per camera and Gaussian); every backward here handles None.
     ctx.set_materialize_grads(False)
-    # Only the inputs: Warp's generated adjoint replays the forward, which rewrites the outputs, so
-    # the backward hands it scratch buffers instead of keeping the [C, N] outputs alive (in packed
-    # mode nothing else needs them after the gather; about 30 MB at 100k Gaussians x 8 views).
+    # Only the inputs: the backward recomputes each entry's forward instead of keeping the [C, N]
+    # outputs alive (in packed mode nothing else needs them after the gather; about 30 MB at 100k
+    # Gaussians x 8 views).
     ctx.save_for_backward(means, covars, quats, scales, opacities, viewmats, Ks)
 
 
@@ -241,25 +231,25 @@ def _projection_bwd_impl(
     g_means, g_covars, g_quats, g_scales, g_viewmats = _projection_bwd_fake(
         means, covars, quats, scales, opacities, viewmats, Ks, v_means2d, v_depths, v_conics, v_comps,
         width, height, eps2d, near_plane, far_plane, radius_clip, calc_comp, need_viewmats)
-    for g in (g_means, g_covars, g_quats, g_scales, g_viewmats):
-        g.zero_()
-    if C * N:
-        # scratch outputs for the replay, which needs no tile counts (tile_size 0)
-        radii, means2d, depths, conics, comps, no_tiles = _projection_buffers(C, N, calc_comp, 0, means)
+    if need_viewmats:
+        g_viewmats.zero_()  # accumulated over Gaussians; every other gradient is written whole
+    if N:
         with launch_scope(means) as dev:
-            fwd_in = _projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
-            adj_in = [g_means, g_covars if covars is not None else None, g_quats if covars is None else None,
-                      g_scales if covars is None else None, None, g_viewmats if need_viewmats else None, None]
-            scalars = _projection_scalars(N, width, height, eps2d, near_plane, far_plane, radius_clip,
-                                          covars is not None, opacities is not None, calc_comp, 0, 0, 0)
-            outs = _projection_outputs(radii, means2d, depths, conics, comps, no_tiles, dev)
-            adj_out = [None, v_means2d, v_depths, v_conics, v_comps if calc_comp else None, None]
+            use_covars = covars is not None
             launch(
-                K.fully_fused_projection_kernel, dim=C * N,
-                inputs=fwd_in + scalars, outputs=outs,
-                adj_inputs=adj_in + [None] * len(scalars), adj_outputs=adj_out,
-                adjoint=True, device=dev,
+                K.fully_fused_projection_bwd_kernel, dim=N,
+                inputs=_projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
+                + [N, C, width, height, eps2d, near_plane, far_plane, radius_clip, int(use_covars),
+                   int(opacities is not None), int(calc_comp), int(need_viewmats),
+                   v_means2d, v_depths, v_conics, v_comps if calc_comp else dummy(float, dev)],
+                outputs=[g_means, g_covars if use_covars else dummy(float, dev, 2),
+                         dummy(wp.vec4, dev) if use_covars else g_quats, dummy(wp.vec3, dev) if use_covars else g_scales,
+                         g_viewmats if need_viewmats else dummy(wp.mat44, dev)],
+                device=dev,
             )
+    else:
+        for g in (g_means, g_covars, g_quats, g_scales, g_viewmats):
+            g.zero_()
     return g_means, g_covars, g_quats, g_scales, g_viewmats
 
 

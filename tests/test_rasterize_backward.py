@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import splatkit
-from conftest import random_scene, to
+from conftest import look_at, random_scene, to
 import reference as ref
 
 DIFF = ("means", "quats", "scales", "opacities", "colors", "viewmats")
@@ -121,6 +121,54 @@ def test_low_level_gradients(device):
     qr, sr = q.double().requires_grad_(), s.double().requires_grad_()
     loss_of(ref.covar_preci, qr, sr).backward()
     _assert_grads_match({"q": qa.grad.cpu().double(), "s": sa.grad.cpu().double()}, {"q": qr.grad, "s": sr.grad})
+
+
+@pytest.mark.parametrize("use_covars", [False, True])
+def test_projection_gradients_with_clamped_jacobian(device, use_covars):
+    """fully_fused_projection's backward on its own (means2d, depths, conics and compensations
+    all weighted) against float64 autograd through the reference, on a scene where many visible
+    Gaussians lie beyond gsplat's 1.3x field-of-view clamp of the Jacobian, in x and in y."""
+    g = torch.Generator().manual_seed(21)
+    n, W, H = 120, 64, 48
+    vm = torch.stack([look_at((2.6, 0.4, 1.2)), look_at((-1.0, 2.4, 1.5))]).double()
+    K = torch.tensor([[0.9 * W, 0, W / 2], [0, 0.95 * W, H / 2], [0, 0, 1]], dtype=torch.float64).expand(2, 3, 3)
+    # camera-0 points at x/z and y/z in [-1.1, 1.1] (the clamp is at about 0.72 and 0.64), 2-3 m away
+    z = torch.rand(n, generator=g, dtype=torch.float64) + 2.0
+    xy = (torch.rand(n, 2, generator=g, dtype=torch.float64) * 2.2 - 1.1) * z[:, None]
+    cam_pts = torch.cat([xy, z[:, None], torch.ones(n, 1, dtype=torch.float64)], 1)
+    means = (torch.linalg.inv(vm[0]) @ cam_pts.T).T[:, :3]
+    quats = torch.randn(n, 4, generator=g, dtype=torch.float64)
+    scales = torch.rand(n, 3, generator=g, dtype=torch.float64) * 0.25 + 0.1
+    opac = torch.rand(n, generator=g, dtype=torch.float64) * 0.9 + 0.05
+    cov = ref.covar_preci(quats, scales)[0]
+    ws = [torch.randn(shape, generator=g, dtype=torch.float64) for shape in ((2, n, 2), (2, n), (2, n, 3), (2, n))]
+
+    def loss(m2, d, c, comp):
+        return sum(((x.double() * w).sum() for x, w in zip((m2, d, c * 10.0, comp), ws)), torch.zeros((), dtype=torch.float64))
+
+    names = ("means", "covars", "viewmats") if use_covars else ("means", "quats", "scales", "viewmats")
+    base = dict(means=means, quats=quats, scales=scales, covars=cov, viewmats=vm)
+    ours = {k: v.float().to(device).requires_grad_(k in names) for k, v in base.items()}
+    _, m2, d, c, comp = splatkit.fully_fused_projection(
+        ours["means"], ours["covars"][:, [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]] if use_covars else None,
+        None if use_covars else ours["quats"], None if use_covars else ours["scales"], ours["viewmats"],
+        K.float().to(device), W, H, opacities=opac.float().to(device), calc_compensations=True)
+    loss(m2, d, c, comp).backward()
+    want = {k: v.clone().requires_grad_(k in names) for k, v in base.items()}
+    r = ref.project(want["means"], want["quats"], want["scales"], opac, want["viewmats"], K, W, H,
+                    calc_compensations=True, covars=want["covars"] if use_covars else None)
+    valid = r["valid"]
+    clamped_x = valid[0] & ((xy[:, 0] / z).abs() > 0.75)
+    clamped_y = valid[0] & ((xy[:, 1] / z).abs() > 0.7)
+    assert clamped_x.sum() >= 5 and clamped_y.sum() >= 5 and valid.sum() >= 60  # the case is really exercised
+    mask = lambda x: x * valid.reshape(valid.shape + (1,) * (x.dim() - 2))
+    loss(mask(r["means2d"]), mask(r["depths"]), mask(r["conics"]), mask(r["comps"])).backward()
+    got = {k: ours[k].grad.cpu().double() for k in names}
+    exp = {k: want[k].grad for k in names}
+    if use_covars:  # the kernel reads the upper triangle: compare symmetrised gradients
+        sym = lambda g: g + g.transpose(-1, -2) - torch.diag_embed(torch.diagonal(g, dim1=-2, dim2=-1))
+        got["covars"], exp["covars"] = sym(got["covars"]), sym(exp["covars"])
+    _assert_grads_match(got, exp)
 
 
 def test_gradients_are_deterministic_on_cpu():
