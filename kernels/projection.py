@@ -461,8 +461,9 @@ def pack_gather_kernel(
 
 @wp.kernel
 def scatter_packed_grad_kernel(
-    src: wp.array(dtype=wp.int32),
-    gids: wp.array(dtype=wp.int64),
+    slot: wp.array(dtype=wp.int32),  # [C*N] inclusive scan of the visibility mask
+    n_gauss: int,
+    n_cams: int,
     opacities: wp.array(dtype=float),
     comps: wp.array(dtype=float),
     use_comps: int,
@@ -470,22 +471,33 @@ def scatter_packed_grad_kernel(
     v_depths_e: wp.array(dtype=float),
     v_conics_e: wp.array(dtype=wp.vec3),
     v_opacities_e: wp.array(dtype=float),
-    v_means2d: wp.array(dtype=wp.vec2),  # dense [C*N] outgoing (entries are distinct: plain stores)
+    v_means2d: wp.array(dtype=wp.vec2),  # dense [C*N] outgoing, every entry written
     v_depths: wp.array(dtype=float),
     v_conics: wp.array(dtype=wp.vec3),
     v_opacities: wp.array(dtype=float),  # [N], summed over cameras
     v_comps: wp.array(dtype=float),  # [C*N], written when use_comps
 ):
-    """Adjoint of :func:`pack_gather_kernel` (the index outputs have none)."""
-    k = wp.tid()
-    i = int(src[k])
-    g = int(gids[k])
-    v_means2d[i] = v_means2d_e[k]
-    v_depths[i] = v_depths_e[k]
-    v_conics[i] = v_conics_e[k]
-    vo = v_opacities_e[k]
-    if use_comps == 1:
-        wp.atomic_add(v_opacities, g, vo * comps[i])
-        v_comps[i] = vo * opacities[g]
-    else:
-        wp.atomic_add(v_opacities, g, vo)
+    """Adjoint of :func:`pack_gather_kernel` (the index outputs have none): one thread per
+    Gaussian over its cameras, so that every output is written once (no zero fills, no atomics)."""
+    g = wp.tid()
+    vo_sum = float(0.0)
+    for cam in range(n_cams):
+        i = cam * n_gauss + g
+        k = packed_slot(slot, i)
+        if k >= 0:
+            v_means2d[i] = v_means2d_e[k]
+            v_depths[i] = v_depths_e[k]
+            v_conics[i] = v_conics_e[k]
+            vo = v_opacities_e[k]
+            if use_comps == 1:
+                vo_sum += vo * comps[i]
+                v_comps[i] = vo * opacities[g]
+            else:
+                vo_sum += vo
+        else:
+            v_means2d[i] = wp.vec2(0.0, 0.0)
+            v_depths[i] = 0.0
+            v_conics[i] = wp.vec3(0.0, 0.0, 0.0)
+            if use_comps == 1:
+                v_comps[i] = 0.0
+    v_opacities[g] = vo_sum

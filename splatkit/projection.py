@@ -393,47 +393,48 @@ def _pack_gather_buffers(nnz: int, like: Tensor) -> tuple[Tensor, ...]:
 def _pack_gather_setup(ctx, inputs, output):
     slot, nnz, radii, means2d, depths, conics, opacities, comps, counts, cum = inputs
     ctx.set_materialize_grads(False)  # six integer outputs: 36 B per entry of zeros otherwise
-    ctx.n_dense = means2d.shape[0]
-    ctx.save_for_backward(output[2], output[1], opacities, comps)
+    ctx.nnz = nnz
+    ctx.save_for_backward(slot, opacities, comps)
 
 
 def _pack_gather_backward(ctx, v_cam, v_gid, v_src, v_radii, v_means2d, v_depths, v_conics, v_opac, v_counts, v_cum):
-    src, gaussian_ids, opacities, comps = ctx.saved_tensors
-    nnz = src.shape[0]
+    slot, opacities, comps = ctx.saved_tensors
+    nnz = ctx.nnz
 
     def grad(v, shape):
         return opacities.new_zeros(shape) if v is None else v.contiguous()
 
     g_means2d, g_depths, g_conics, g_opac, g_comps = _pack_gather_bwd_op(
-        src, gaussian_ids, opacities, comps, grad(v_means2d, (nnz, 2)), grad(v_depths, (nnz,)),
-        grad(v_conics, (nnz, 3)), grad(v_opac, (nnz,)), ctx.n_dense)
+        slot, opacities, comps, grad(v_means2d, (nnz, 2)), grad(v_depths, (nnz,)), grad(v_conics, (nnz, 3)),
+        grad(v_opac, (nnz,)))
     return None, None, None, g_means2d, g_depths, g_conics, g_opac, (g_comps if comps is not None else None), None, None
 
 
-def _pack_gather_bwd_impl(src: Tensor, gaussian_ids: Tensor, opacities: Tensor, comps: Optional[Tensor],
-                          v_means2d: Tensor, v_depths: Tensor, v_conics: Tensor, v_opac: Tensor,
-                          n_dense: int) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """Scatters packed gradients back to the dense entries (and opacities / compensations)."""
-    out = _pack_gather_bwd_fake(src, gaussian_ids, opacities, comps, v_means2d, v_depths, v_conics, v_opac, n_dense)
-    for g in out:
-        g.zero_()
+def _pack_gather_bwd_impl(slot: Tensor, opacities: Tensor, comps: Optional[Tensor], v_means2d: Tensor,
+                          v_depths: Tensor, v_conics: Tensor, v_opac: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Scatters packed gradients back to the dense entries (zero where not visible) and sums the
+    opacities' over cameras (and the compensations')."""
+    out = _pack_gather_bwd_fake(slot, opacities, comps, v_means2d, v_depths, v_conics, v_opac)
     g_means2d, g_depths, g_conics, g_opac, g_comps = out
-    if src.shape[0]:
-        with launch_scope(src) as dev:
+    N = opacities.shape[0]
+    if N:
+        with launch_scope(slot) as dev:
             launch(
-                K.scatter_packed_grad_kernel, dim=src.shape[0],
-                inputs=[src, gaussian_ids, opacities, comps if comps is not None else dummy(float, dev),
+                K.scatter_packed_grad_kernel, dim=N,
+                inputs=[slot, N, slot.shape[0] // N, opacities, comps if comps is not None else dummy(float, dev),
                         int(comps is not None), v_means2d, v_depths, v_conics, v_opac],
                 outputs=[g_means2d, g_depths, g_conics, g_opac, g_comps if comps is not None else dummy(float, dev)],
                 device=dev,
             )
+    else:
+        for g in out:
+            g.zero_()
     return out
 
 
-def _pack_gather_bwd_fake(src, gaussian_ids, opacities, comps, v_means2d, v_depths, v_conics, v_opac, n_dense):
-    f = opacities.new_empty
-    return (f((n_dense, 2)), f((n_dense,)), f((n_dense, 3)), torch.empty_like(opacities),
-            f((n_dense,) if comps is not None else (0,)))
+def _pack_gather_bwd_fake(slot, opacities, comps, v_means2d, v_depths, v_conics, v_opac):
+    f, M = opacities.new_empty, slot.shape[0]
+    return (f((M, 2)), f((M,)), f((M, 3)), torch.empty_like(opacities), f((M,) if comps is not None else (0,)))
 
 
 _pack_gather_bwd_op = _ops.define_plain("splatkit::pack_gather_backward", _pack_gather_bwd_impl, _pack_gather_bwd_fake)
