@@ -176,6 +176,7 @@ def fully_fused_projection_kernel(
     conics: wp.array(dtype=wp.vec3),
     compensations: wp.array(dtype=float),
     tiles: wp.array(dtype=wp.int32),  # written when tile_size > 0
+    visible: wp.array(dtype=wp.int32),  # written when tile_size > 0: 1 where the radii are > 0
 ):
     idx = wp.tid()
     cam = idx // n_gauss
@@ -214,6 +215,7 @@ def fully_fused_projection_kernel(
                 compensations[idx] = comp
             if tile_size > 0:  # as tiles_per_gauss_kernel
                 tiles[idx] = tile_count(wp.vec2(u, v), r, tile_size, tile_width, tile_height)
+                visible[idx] = 1
     if valid == 0:  # every output is written, so the caller need not zero-fill them
         radii[idx] = wp.vec2i(0, 0)
         means2d[idx] = wp.vec2(0.0, 0.0)
@@ -223,6 +225,7 @@ def fully_fused_projection_kernel(
             compensations[idx] = 0.0
         if tile_size > 0:
             tiles[idx] = 0
+            visible[idx] = 0
 
 
 @wp.func

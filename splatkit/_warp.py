@@ -210,6 +210,8 @@ class _ParamBlock:
         specs = list(_kernel_specs(kernel))
         for i, arg in enumerate(kernel.adj.args):
             if specs[i] is None:
+                if isinstance(arg.type, type) and issubclass(arg.type, ctypes.Array | ctypes.Structure):
+                    raise TypeError("composite value argument")  # a vector or struct value (wp.launch packs it)
                 ctype = getattr(arg.type, "_type_", None)
                 code = getattr(ctype, "_type_", None)
                 if not isinstance(code, str) or struct.calcsize("@" + code) != ctypes.sizeof(ctype):

@@ -152,11 +152,11 @@ def _projection_impl(
     tile_size: int = 0,
     tile_width: int = 0,
     tile_height: int = 0,
-) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """The projection's outputs, and with ``tile_size`` > 0 the tiles each entry touches
-    ([C, N] int32, as ``tiles_per_gauss_kernel``; else an empty tensor)."""
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The projection's outputs, and with ``tile_size`` > 0 the tiles each entry touches and its
+    visibility (radii > 0) ([C, N] int32, as ``tiles_per_gauss_kernel``; else empty tensors)."""
     C, N = viewmats.shape[0], means.shape[0]
-    radii, means2d, depths, conics, comps, tiles = _projection_buffers(C, N, calc_compensations, tile_size, means)
+    radii, means2d, depths, conics, comps, tiles, vis = _projection_buffers(C, N, calc_compensations, tile_size, means)
     if C * N:
         with launch_scope(means) as dev:
             launch(
@@ -165,19 +165,19 @@ def _projection_impl(
                 + [N, width, height, eps2d, near_plane, far_plane, radius_clip, int(covars is not None),
                    int(opacities is not None), int(calc_compensations), max(tile_size, 0), tile_width, tile_height],
                 outputs=[radii, means2d, depths, conics, comps if comps.numel() else dummy(float, dev),
-                         tiles if tiles.numel() else dummy(wp.int32, dev)],
+                         tiles if tiles.numel() else dummy(wp.int32, dev), vis if vis.numel() else dummy(wp.int32, dev)],
                 device=dev,
             )
-    return radii, means2d, depths, conics, comps, tiles
+    return radii, means2d, depths, conics, comps, tiles, vis
 
 
 def _projection_buffers(C: int, N: int, calc_comp: bool, tile_size: int, like: Tensor) -> tuple[Tensor, ...]:
     """Uninitialised outputs (the kernel writes every entry): radii, means2d, depths, conics,
-    compensations ([0] unless asked) and tile counts ([0] unless tile_size > 0)."""
+    compensations ([0] unless asked), tile counts and visibility ([0] unless tile_size > 0)."""
     f, i32 = like.new_empty, torch.int32
     return (f((C, N, 2), dtype=i32), f((C, N, 2), dtype=torch.float32), f((C, N), dtype=torch.float32),
             f((C, N, 3), dtype=torch.float32), f((C, N) if calc_comp else (0,), dtype=torch.float32),
-            f((C, N) if tile_size > 0 else (0,), dtype=i32))
+            f((C, N) if tile_size > 0 else (0,), dtype=i32), f((C, N) if tile_size > 0 else (0,), dtype=i32))
 
 
 def _projection_fake(means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d, near_plane, far_plane, radius_clip,
@@ -199,7 +199,7 @@ def _projection_setup(ctx, inputs, output):
     ctx.save_for_backward(means, covars, quats, scales, opacities, viewmats, Ks)
 
 
-def _projection_backward(ctx, v_radii, v_means2d, v_depths, v_conics, v_comps, v_tiles):
+def _projection_backward(ctx, v_radii, v_means2d, v_depths, v_conics, v_comps, v_tiles, v_vis):
     means, covars, quats, scales, opacities, viewmats, Ks = ctx.saved_tensors
     calc_comp = ctx.scalars[-1]
     C, N = viewmats.shape[0], means.shape[0]
@@ -311,7 +311,7 @@ def fully_fused_projection(
     if camera_model != "pinhole":
         raise ValueError(f"camera_model: only 'pinhole' is supported, got {camera_model!r}")
     _checks.projection_inputs(means, covars, quats, scales, opacities, viewmats, Ks, width, height)
-    radii, means2d, depths, conics, comps, _ = _projection_op(
+    radii, means2d, depths, conics, comps, _, _ = _projection_op(
         means.contiguous(), None if covars is None else covars.contiguous(),
         None if covars is not None else quats.contiguous(), None if covars is not None else scales.contiguous(),
         None if opacities is None else opacities.contiguous(), viewmats.contiguous(), Ks.contiguous(),

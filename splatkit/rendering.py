@@ -155,7 +155,7 @@ def rasterization(
         tile_width = math.ceil(width / tile_size)
         tile_height = math.ceil(height / tile_size)
         # the projection also counts the tiles each entry touches (one launch fewer than binning apart)
-        radii, means2d, depths, conics, comps, counts = _projection_op(
+        radii, means2d, depths, conics, comps, counts, visible = _projection_op(
             means.contiguous(), covars6,
             None if covars is not None else quats.contiguous(), None if covars is not None else scales.contiguous(),
             opacities.contiguous(), viewmats.contiguous(), Ks.contiguous(), int(width), int(height), float(eps2d),
@@ -164,7 +164,6 @@ def rasterization(
         )
         counts = counts.reshape(-1)
         cum, total = tile_scan(counts, tile_width * tile_height)
-        visible = (radii > 0).all(dim=-1)  # [C, N]
 
         # The one host read per call: intersection count, packed size and the finiteness flags.
         inputs = {"means": means, "quats": quats, "scales": scales, "covars": covars, "opacities": opacities,
@@ -173,7 +172,7 @@ def rasterization(
         stats = [total]
         slot = None
         if packed:  # the scan that packing needs anyway gives the packed size
-            slot = torch.cumsum(visible.reshape(-1), dim=0, dtype=torch.int32)
+            slot = torch.cumsum(visible.reshape(-1), dim=0, dtype=torch.int32)  # (int32 [C, N]: no conversion)
             stats.append(slot[-1:] if slot.numel() else torch.zeros(1, dtype=torch.int32, device=dev))
         if inputs:  # max |x| is inf or NaN exactly where x holds a non-finite value; one fused launch on CUDA
             with torch.no_grad():
@@ -198,7 +197,7 @@ def rasterization(
                         gaussian_ids=gaussian_ids)
             # the dense [C, N] projection is not needed past the gather (nor kept for the backward):
             # free it before the intersection buffers are allocated
-            del radii, means2d, depths, conics, counts, cum, slot
+            del radii, means2d, depths, conics, counts, cum, slot, visible
         else:
             opac_e = opacities.expand(C, N)
             if comps.numel():
@@ -229,7 +228,7 @@ def rasterization(
                 else:
                     dirs = means[None, :, :] - campos[:, None, :]
                     shs = colors.expand(C, *colors.shape) if colors.dim() == 3 else colors
-                    feats = spherical_harmonics(sh_degree, dirs, shs, masks=visible).reshape(C * N, 3)
+                    feats = spherical_harmonics(sh_degree, dirs, shs, masks=visible.bool()).reshape(C * N, 3)
                 feats = torch.clamp_min(feats + 0.5, 0.0)
 
         isect_ids, flatten_ids = fill_and_sort(

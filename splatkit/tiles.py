@@ -185,8 +185,10 @@ def isect_offset_encode(isect_ids: Tensor, n_images: int, tile_width: int, tile_
 
 def _offsets_impl(isect_ids: Tensor, n_images: int, tile_width: int, tile_height: int) -> Tensor:
     n_tiles = tile_width * tile_height
-    offsets = torch.zeros((n_images, tile_height, tile_width), dtype=torch.int32, device=isect_ids.device)
     n = isect_ids.shape[0]
+    # the kernel writes every tile's offset (empty tiles included) when there is an intersection
+    offsets = (torch.empty if n else torch.zeros)((n_images, tile_height, tile_width), dtype=torch.int32,
+                                                   device=isect_ids.device)
     if n:
         with launch_scope(isect_ids) as dev:
             launch(

@@ -144,7 +144,8 @@ def test_projection_gradients_with_clamped_jacobian(device, use_covars):
     ws = [torch.randn(shape, generator=g, dtype=torch.float64) for shape in ((2, n, 2), (2, n), (2, n, 3), (2, n))]
 
     def loss(m2, d, c, comp):
-        return sum(((x.double() * w).sum() for x, w in zip((m2, d, c * 10.0, comp), ws)), torch.zeros((), dtype=torch.float64))
+        return sum(((x.double().cpu() * w).sum() for x, w in zip((m2, d, c * 10.0, comp), ws)),
+                   torch.zeros((), dtype=torch.float64))
 
     names = ("means", "covars", "viewmats") if use_covars else ("means", "quats", "scales", "viewmats")
     base = dict(means=means, quats=quats, scales=scales, covars=cov, viewmats=vm)

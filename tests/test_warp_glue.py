@@ -192,3 +192,19 @@ def test_param_block_matches_warp_packing(adjoint):
             assert raw[off: off + ctypes.sizeof(packed)] == bytes(packed), arg.label
     with pytest.raises(TypeError, match="argument n|argument ids"):
         block.fill(33, values[:7] + [torch.zeros(10)] + values[8:])  # float32 for an int32 array
+
+
+@wp.kernel
+def _vec_value(a: wp.array(dtype=wp.vec3), offset: wp.vec3, out: wp.array(dtype=wp.vec3)):
+    i = wp.tid()
+    out[i] = a[i] + offset
+
+
+def test_param_block_refuses_composite_values():
+    """A vector value parameter is left to wp.launch (the block packs scalars and arrays only)."""
+    with pytest.raises(TypeError, match="composite"):
+        splatkit._warp._ParamBlock(_vec_value, False)
+    a, out = torch.rand(5, 3), torch.zeros(5, 3)
+    with launch_scope(a) as dev:
+        launch(_vec_value, 5, [a, wp.vec3(1.0, 2.0, 3.0)], [out], device=dev)
+    torch.testing.assert_close(out, a + torch.tensor([1.0, 2.0, 3.0]))
