@@ -192,9 +192,7 @@ def rasterization(
              cum_e) = pack_gather(slot, nnz, radii, means2d, depths, conics, opacities, comps if comps.numel() else None,
                                   counts, cum)
             image_ids = camera_ids
-            # batch_ids are all zero (unbatched): a broadcast view, not nnz int64 zeros
-            meta.update(batch_ids=camera_ids.new_zeros(1).expand(camera_ids.shape[0]), camera_ids=camera_ids,
-                        gaussian_ids=gaussian_ids)
+            meta.update(camera_ids=camera_ids, gaussian_ids=gaussian_ids)
             # the dense [C, N] projection is not needed past the gather (nor kept for the backward):
             # free it before the intersection buffers are allocated
             del radii, means2d, depths, conics, counts, cum, slot, visible
@@ -246,4 +244,7 @@ def rasterization(
             backgrounds=backgrounds if n_feat else None, max_chunk=64 if n_feat >= 64 else min(channel_chunk, 64),
             absgrad_of=means2d_e if absgrad else None,
         )
+        if packed:  # after the compositing launch: the host time before it is the critical path
+            # batch_ids are all zero (unbatched): a broadcast view, not nnz int64 zeros
+            meta["batch_ids"] = camera_ids.new_zeros(1).expand(camera_ids.shape[0])
         return render, alphas, meta
