@@ -147,6 +147,30 @@ def gauss_covar(covars: wp.array2d(dtype=float), quats: wp.array(dtype=wp.vec4),
     return covar_from_quat_scale(quats[gid], scales[gid])
 
 
+@wp.func
+def project_entry(
+    mean: wp.vec3, sigma: wp.mat33, vm: wp.mat44, K: wp.mat33, opacity: float, wf: float, hf: float, eps2d: float,
+    near_plane: float, far_plane: float, radius_clip: float, use_opacities: int, calc_compensations: int,
+):
+    """One (camera, Gaussian) entry of the projection, shared by the forward and the backward so
+    that both see the same culling: (valid, rotation, camera point, camera covariance, Jacobian
+    limits, Jacobian, cov2d (a, b, c) before dilation, pixel mean, dilated det, compensation,
+    radii). Outside the near / far range the other values are meaningless (valid is 0)."""
+    rot, t = view_transform(vm)
+    p = rot * mean + t
+    cov_c = rot * sigma * wp.transpose(rot)
+    lim = jacobian_limits(K, wf, hf)
+    J = ewa_jacobian(p, K, lim)
+    abc = ewa_cov2d(J, cov_c)
+    rz = 1.0 / p[2]
+    uv = wp.vec2(K[0, 0] * p[0] * rz + K[0, 2], K[1, 1] * p[1] * rz + K[1, 2])
+    valid, det, comp, rxy = footprint(abc, uv[0], uv[1], eps2d, opacity, use_opacities, calc_compensations,
+                                      radius_clip, wf, hf)
+    if p[2] < near_plane or p[2] > far_plane:
+        valid = 0
+    return valid, rot, p, cov_c, lim, J, abc, uv, det, comp, rxy
+
+
 @wp.kernel
 def fully_fused_projection_kernel(
     means: wp.array(dtype=wp.vec3),  # [N]
@@ -182,41 +206,25 @@ def fully_fused_projection_kernel(
     cam = idx // n_gauss
     gid = idx - cam * n_gauss
 
-    rot, t = view_transform(viewmats[cam])
-    p = rot * means[gid] + t
-    z = p[2]
-
-    valid = int(1)
-    if z < near_plane or z > far_plane:
-        valid = 0
-
+    opac = float(0.0)
+    if use_opacities == 1:
+        opac = opacities[gid]
+    valid, rot, p, cov_c, lim, J, abc, uv, det, comp, rxy = project_entry(
+        means[gid], gauss_covar(covars, quats, scales, use_covars, gid), viewmats[cam], Ks[cam], opac, float(width),
+        float(height), eps2d, near_plane, far_plane, radius_clip, use_opacities, calc_compensations)
     if valid == 1:
-        cov_c = rot * gauss_covar(covars, quats, scales, use_covars, gid) * wp.transpose(rot)
-        K = Ks[cam]
-        wf = float(width)
-        hf = float(height)
-        abc = ewa_cov2d(ewa_jacobian(p, K, jacobian_limits(K, wf, hf)), cov_c)
-        rz = 1.0 / z
-        u = K[0, 0] * p[0] * rz + K[0, 2]
-        v = K[1, 1] * p[1] * rz + K[1, 2]
-        opac = float(0.0)
-        if use_opacities == 1:
-            opac = opacities[gid]
-        valid, det, comp, rxy = footprint(abc, u, v, eps2d, opac, use_opacities, calc_compensations, radius_clip,
-                                          wf, hf)
-        if valid == 1:
-            inv_det = 1.0 / det
-            r = wp.vec2i(int(rxy[0]), int(rxy[1]))
-            radii[idx] = r
-            means2d[idx] = wp.vec2(u, v)
-            depths[idx] = z
-            conics[idx] = wp.vec3((abc[2] + eps2d) * inv_det, -abc[1] * inv_det, (abc[0] + eps2d) * inv_det)
-            if calc_compensations == 1:
-                compensations[idx] = comp
-            if tile_size > 0:  # as tiles_per_gauss_kernel
-                tiles[idx] = tile_count(wp.vec2(u, v), r, tile_size, tile_width, tile_height)
-                visible[idx] = 1
-    if valid == 0:  # every output is written, so the caller need not zero-fill them
+        inv_det = 1.0 / det
+        r = wp.vec2i(int(rxy[0]), int(rxy[1]))
+        radii[idx] = r
+        means2d[idx] = uv
+        depths[idx] = p[2]
+        conics[idx] = wp.vec3((abc[2] + eps2d) * inv_det, -abc[1] * inv_det, (abc[0] + eps2d) * inv_det)
+        if calc_compensations == 1:
+            compensations[idx] = comp
+        if tile_size > 0:  # as tiles_per_gauss_kernel
+            tiles[idx] = tile_count(uv, r, tile_size, tile_width, tile_height)
+            visible[idx] = 1
+    else:  # every output is written, so the caller need not zero-fill them
         radii[idx] = wp.vec2i(0, 0)
         means2d[idx] = wp.vec2(0.0, 0.0)
         depths[idx] = 0.0
@@ -287,32 +295,20 @@ def fully_fused_projection_bwd_kernel(
     gid = wp.tid()
     mean = means[gid]
     sigma = gauss_covar(covars, quats, scales, use_covars, gid)
-    wf = float(width)
-    hf = float(height)
+    opac = float(0.0)
+    if use_opacities == 1:
+        opac = opacities[gid]
     v_mean = wp.vec3()
     v_sigma = wp.mat33()
     for cam in range(n_cams):
         idx = cam * n_gauss + gid
-        rot, t = view_transform(viewmats[cam])
-        p = rot * mean + t
-        z = p[2]
-        if z < near_plane or z > far_plane:
-            continue
-        cov_c = rot * sigma * wp.transpose(rot)
         K = Ks[cam]
-        lim = jacobian_limits(K, wf, hf)
-        J = ewa_jacobian(p, K, lim)
-        abc = ewa_cov2d(J, cov_c)
-        rz = 1.0 / z
-        u = K[0, 0] * p[0] * rz + K[0, 2]
-        v = K[1, 1] * p[1] * rz + K[1, 2]
-        opac = float(0.0)
-        if use_opacities == 1:
-            opac = opacities[gid]
-        valid, det, comp, rxy = footprint(abc, u, v, eps2d, opac, use_opacities, calc_compensations, radius_clip,
-                                          wf, hf)
+        valid, rot, p, cov_c, lim, J, abc, uv, det, comp, rxy = project_entry(
+            mean, sigma, viewmats[cam], K, opac, float(width), float(height), eps2d, near_plane, far_plane,
+            radius_clip, use_opacities, calc_compensations)
         if valid == 0:
             continue
+        rz = 1.0 / p[2]
         a2 = abc[0] + eps2d
         b = abc[1]
         c2 = abc[2] + eps2d

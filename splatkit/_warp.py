@@ -172,8 +172,7 @@ def wview(t: torch.Tensor, dtype: Any = None, ndim: int | None = 1) -> Any:
 
 def warray(t: torch.Tensor, dtype: Any = None) -> wp.array:
     """A flat ``wp.array`` view of a contiguous tensor, for Warp APIs that need one (radix sort)."""
-    inner = tuple(getattr(dtype, "_shape_", ())) if dtype is not None else ()
-    return wp.from_torch(t.detach().reshape((-1,) + inner), dtype=dtype, requires_grad=False)
+    return wp.from_torch(t.detach().reshape((-1,) + _spec(dtype, 1).inner), dtype=dtype, requires_grad=False)
 
 
 @functools.cache

@@ -139,30 +139,35 @@ def _composite_bwd_impl(
                     tile_offsets, flatten_ids, width, height, tile_size, depth_mode, max_chunk, dev)
         pad = L.n_chunks * L.ch
         fixed = [render, alphas, last_ids, v_render, v_alphas]
+        # means2d, conics, opacities, colours, depths, |means2d|: zeroed where wanted, else a
+        # placeholder the kernel does not write (no allocation or fill)
+        shapes = [(G, 2), (G, 3), (G,), (L.rows, pad) if colors is not None else None, (G,) if depth_mode else None,
+                  (G, 2) if want_abs else None]
+        unused = [None, None, None, dummy(float, dev), dummy(float, dev), dummy(wp.vec2, dev)]
         grads: list[list[Tensor]] = []
 
         def new_buffers() -> list[Tensor]:
-            return [torch.zeros((G, 2), device=dev_t), torch.zeros((G, 3), device=dev_t), torch.zeros(G, device=dev_t),
-                    torch.zeros((max(L.rows, 1), pad), device=dev_t), torch.zeros(G if depth_mode else 1, device=dev_t),
-                    torch.zeros((G, 2) if want_abs else (1, 2), device=dev_t)]
+            return [torch.zeros(s, device=dev_t) if s else u for s, u in zip(shapes, unused)]
 
         def outputs_for(p: int) -> list:
             # CPU atomics are plain read-modify-writes: each piece (thread) gets its own buffers.
             grads.append(new_buffers())
-            g = grads[p]
-            return fixed + [*g, int(want_abs)]
+            return fixed + [*grads[p], int(want_abs)]
 
         L.run(L.bwd, outputs_for)
     total = grads[0] if grads else new_buffers()  # no pixels: zero gradients
     for extra in grads[1:]:  # fixed order: deterministic sums
-        for a, b in zip(total, extra):
-            a += b
-    v_means2d, v_conics, v_opac, v_colors, v_depths, v_abs = total
+        for a, b, s in zip(total, extra, shapes):
+            if s:
+                a += b
+
     def empty() -> Tensor:  # a fresh one per slot: a registered op's outputs may not alias each other
         return means2d.new_empty((0,))
 
-    v_colors = v_colors[: L.rows, : L.n_feat].contiguous() if colors is not None else empty()
-    return v_means2d, v_conics, v_opac, v_colors, (v_depths if depth_mode else empty()), (v_abs if want_abs else empty())
+    v_means2d, v_conics, v_opac, v_colors, v_depths, v_abs = (g if s else empty() for g, s in zip(total, shapes))
+    if colors is not None:
+        v_colors = v_colors[:, : L.n_feat].contiguous()
+    return v_means2d, v_conics, v_opac, v_colors, v_depths, v_abs
 
 
 def _composite_bwd_fake(means2d, conics, opacities, colors, color_rows, depths, backgrounds, tile_offsets, flatten_ids,

@@ -189,7 +189,6 @@ def _projection_setup(ctx, inputs, output):
     (means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d,
      near_plane, far_plane, radius_clip, calc_compensations, *_tiles) = inputs
     ctx.scalars = (width, height, eps2d, near_plane, far_plane, radius_clip, calc_compensations)
-    ctx.has = (covars is not None, quats is not None, scales is not None, opacities is not None)
     # Unused or integer outputs get None, not zero tensors autograd would allocate and fill (for
     # the int radii alone 8 B per camera and Gaussian); every backward here handles None.
     ctx.set_materialize_grads(False)

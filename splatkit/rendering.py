@@ -12,7 +12,7 @@ from torch import Tensor
 from splatkit import _checks
 from splatkit._warp import launch_scope
 from splatkit.compositing import composite
-from splatkit.projection import _projection_op, pack_gather
+from splatkit.projection import _TRIU, _projection_op, pack_gather
 from splatkit.sh import spherical_harmonics
 from splatkit.tiles import check_total, fill_and_sort, isect_offset_encode, tile_scan
 
@@ -150,7 +150,7 @@ def rasterization(
     with contextlib.nullcontext() if torch.compiler.is_compiling() else launch_scope(means):
         C, N = viewmats.shape[0], means.shape[0]
         dev = means.device
-        covars6 = covars[:, [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]].contiguous() if covars is not None else None
+        covars6 = covars[:, _TRIU[0], _TRIU[1]].contiguous() if covars is not None else None
 
         tile_width = math.ceil(width / tile_size)
         tile_height = math.ceil(height / tile_size)
