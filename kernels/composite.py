@@ -44,7 +44,10 @@ vec5i = wp.types.vector(length=5, dtype=wp.int32)
 @wp.func
 def thread_pixel(tid: int, tile_size: int, tile_width: int, n_tiles: int, n_chunks: int) -> vec5i:
     """(image, tile, chunk, row, column) of a thread; the pixel within its tile moves fastest, so
-    one block of tile_size**2 threads is one tile of one image and one channel chunk."""
+    one block of tile_size**2 threads is one tile of one image and one channel chunk. Where
+    tile_size is a multiple of 8, each 32 threads (a CUDA warp) cover an 8x4 block of pixels
+    rather than two 16-pixel rows: a compact footprint, which fewer Gaussians of the tile touch
+    (see ``may_touch``). Elsewhere the tile is row-major."""
     tile_px = tile_size * tile_size
     local = tid % tile_px
     rest = tid // tile_px
@@ -52,8 +55,16 @@ def thread_pixel(tid: int, tile_size: int, tile_width: int, n_tiles: int, n_chun
     rest = rest // n_chunks
     tile = rest % n_tiles
     image = rest // n_tiles
-    i = (tile // tile_width) * tile_size + local // tile_size
-    j = (tile % tile_width) * tile_size + local % tile_size
+    di = local // tile_size
+    dj = local % tile_size
+    if tile_size % 8 == 0:
+        w = local // 32
+        lane = local % 32
+        per_row = tile_size // 8
+        di = (w // per_row) * 4 + lane // 8
+        dj = (w % per_row) * 8 + lane % 8
+    i = (tile // tile_width) * tile_size + di
+    j = (tile % tile_width) * tile_size + dj
     return vec5i(image, tile, chunk, i, j)
 
 
@@ -63,6 +74,43 @@ def gauss_exponent(xy: wp.vec2, co: wp.vec3, px: float, py: float) -> float:
     dx = xy[0] - px
     dy = xy[1] - py
     return 0.5 * (co[0] * dx * dx + co[2] * dy * dy) + co[1] * dx * dy
+
+
+@wp.func
+def edge_min(d: float, lo: float, hi: float, a: float, b: float, c: float) -> float:
+    """min over e in [lo, hi] of 0.5 (a d^2 + c e^2) + b d e (c > 0): the exponent along one
+    edge of a box, d the fixed offset."""
+    e = wp.clamp(-b * d / c, lo, hi)
+    return 0.5 * (a * d * d + c * e * e) + b * d * e
+
+
+@wp.func
+def may_touch(xy: wp.vec2, co: wp.vec3, op: float, x0: float, x1: float, y0: float, y1: float) -> int:
+    """0 only if no point of the box [x0, x1] x [y0, y1] (pixel centres) reaches the alpha
+    threshold: there the compositing loops would skip the Gaussian at every pixel anyway, so
+    dropping it changes nothing. Conservative: 1 for a conic that is not positive definite, and
+    a margin covers rounding. The exponent's minimum over the box lies inside it (the mean) or
+    on an edge, where it is a clamped 1-D minimum."""
+    a = co[0]
+    b = co[1]
+    c = co[2]
+    if not (a > 0.0 and c > 0.0 and a * c - b * b > 0.0):
+        return 1
+    if not (op > 0.0):
+        return 0  # alpha <= 0 everywhere
+    thr = wp.min(SIGMA_CUTOFF, wp.log(255.0 * op))  # skipped where sigma > thr
+    dx0 = x0 - xy[0]
+    dx1 = x1 - xy[0]
+    dy0 = y0 - xy[1]
+    dy1 = y1 - xy[1]
+    if dx0 <= 0.0 and dx1 >= 0.0 and dy0 <= 0.0 and dy1 >= 0.0:
+        return int(thr + 1e-3 >= 0.0)
+    m = wp.min(wp.min(edge_min(dx0, dy0, dy1, a, b, c), edge_min(dx1, dy0, dy1, a, b, c)),
+               wp.min(edge_min(dy0, dx0, dx1, c, b, a), edge_min(dy1, dx0, dx1, c, b, a)))
+    mx = wp.max(wp.abs(dx0), wp.abs(dx1))
+    my = wp.max(wp.abs(dy0), wp.abs(dy1))
+    scale = 0.5 * (a * mx * mx + c * my * my) + wp.abs(b) * mx * my  # size of the rounding
+    return int(m <= thr + 1e-3 + 1e-5 * scale)
 
 
 @wp.func
@@ -110,6 +158,68 @@ def warp_sum(x: float) -> float: ...
 #endif
 """)
 def warp_max(x: int) -> int: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    float v = x;
+    for (int o = 16; o > 0; o >>= 1) v = fminf(v, __shfl_xor_sync(0xffffffff, v, o));
+    return v;
+#else
+    return x;
+#endif
+""")
+def warp_min_f(x: float) -> float: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    float v = x;
+    for (int o = 16; o > 0; o >>= 1) v = fmaxf(v, __shfl_xor_sync(0xffffffff, v, o));
+    return v;
+#else
+    return x;
+#endif
+""")
+def warp_max_f(x: float) -> float: ...
+
+
+# A warp's vote as a bit mask (lane l's vote in bit l; on the CPU one lane, bit 0), and the
+# bit walk over it: lowest set bit, then the mask without it.
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return (int)__ballot_sync(0xffffffff, x != 0);
+#else
+    return x != 0 ? 1 : 0;
+#endif
+""")
+def warp_ballot(x: int) -> int: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __ffs(m) - 1;
+#else
+    return __builtin_ctz((unsigned)m);
+#endif
+""")
+def lowest_bit(m: int) -> int: ...
+
+
+@wp.func_native("""
+    return (int)((unsigned)m & ((unsigned)m - 1u));
+""")
+def clear_lowest(m: int) -> int: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __popc(m);
+#else
+    return __builtin_popcount((unsigned)m);
+#endif
+""")
+def bit_count(m: int) -> int: ...
 
 
 @wp.func_native("""
@@ -171,6 +281,12 @@ def shfl_vec2(v: wp.vec2, src: int) -> wp.vec2:
 @wp.func
 def shfl_vec3(v: wp.vec3, src: int) -> wp.vec3:
     return wp.vec3(shfl_f(v[0], src), shfl_f(v[1], src), shfl_f(v[2], src))
+
+
+@wp.func
+def warp_box(px: float, py: float):
+    """(x0, x1, y0, y1): the box of the pixel centres of the warp's lanes (every lane must call)."""
+    return warp_min_f(px), warp_max_f(px), warp_min_f(py), warp_max_f(py)
 
 
 @wp.func
@@ -413,18 +529,22 @@ def add_geometry(
 
 @functools.cache
 def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] = (0, 0),
-                      stage: tuple[bool, bool] = (False, False), warps: int = 8, stage_colors: bool = True):
+                      stage: tuple[bool, bool] = (False, False), warps: int = 8, stage_colors: bool = True,
+                      cull: bool = True):
     """Forward and backward compositing kernels for a channel chunk of width ``CH``.
 
     With ``lanes`` (used on CUDA) the 32 lanes of a warp load the next 32 intersections of their
     tile together, one each, and hand them round, so that the per-Gaussian loads are issued in
     parallel instead of as one dependent chain per step: by shuffles, or where ``stage`` says so
     (forward, backward) through a per-warp slab of shared memory (blocks of ``warps`` warps;
-    with ``stage_colors`` chunks of <= 3 channels stage their colours there too). On
-    the CPU a "warp" is one thread: the variant is still correct (tests run it) but slower, so the
-    CPU uses the plain loop.
+    with ``stage_colors`` chunks of <= 3 channels stage their colours there too). With ``cull``
+    (lanes only) a warp votes on each batch which of its entries may touch the warp's pixels
+    (:func:`may_touch` on the box of their centres) and walks only those: most entries of a
+    tile's list miss most of its 8x4-pixel warps. On the CPU a "warp" is one thread: the variant
+    is still correct (tests run it) but slower, so the CPU uses the plain loop.
     """
     stage_fwd, stage_bwd = stage[0] and lanes, stage[1] and lanes
+    cull = cull and lanes
     slab_base = entry_slab(warps) if stage_fwd or stage_bwd else None
     color_staged = stage_colors and CH <= 3  # the caller asks only when a colour is one chunk (chunk 0)
     vec_t = chunk_vector(CH)
@@ -562,6 +682,9 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
         lane = lane_id()
         gl, xyl, cnl, opl = no_entry()
         zl = float(0.0)
+        mask = int(0)
+        if wp.static(cull):  # the box of the warp's pixel centres
+            x0, x1, y0, y1 = warp_box(px, py)
         W = batch_width(end - start)  # lanes: each loads one entry of a batch and hands it round
         if wp.static(stage_fwd):
             slab = slab_base()
@@ -584,7 +707,14 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                     if b + lane < end:
                         gl, xyl, cnl, opl = load_entry(b + lane, flatten_ids, means2d, conics, opacities)
                 nb = wp.min(W, end - b)
-            for s in range(nb):
+                if wp.static(cull):  # the batch's entries that may touch this warp's pixels
+                    mask = warp_ballot(int(b + lane < end) * may_touch(xyl, cnl, opl, x0, x1, y0, y1))
+                    nb = bit_count(mask)
+            for t in range(nb):
+                s = t
+                if wp.static(cull):
+                    s = lowest_bit(mask)
+                    mask = clear_lowest(mask)
                 k = b + s
                 if wp.static(stage_fwd):  # a finished lane has nothing to join
                     if done == 1:
@@ -748,6 +878,9 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
         dbuf = float(0.0)
         gl, xyl, cnl, opl = no_entry()
         zl = float(0.0)
+        mask = int(0)
+        if wp.static(cull):
+            x0, x1, y0, y1 = warp_box(px, py)
         W = batch_width(warp_last - start + 1)  # batches from the warp's last contributor down
         if wp.static(stage_bwd):
             slab = slab_base()
@@ -768,7 +901,14 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                     if b - lane >= start:
                         gl, xyl, cnl, opl = load_entry(b - lane, flatten_ids, means2d, conics, opacities)
                 nb = wp.min(W, b - start + 1)
-            for s in range(nb):
+                if wp.static(cull):
+                    mask = warp_ballot(int(b - lane >= start) * may_touch(xyl, cnl, opl, x0, x1, y0, y1))
+                    nb = bit_count(mask)
+            for t in range(nb):
+                s = t
+                if wp.static(cull):
+                    s = lowest_bit(mask)
+                    mask = clear_lowest(mask)
                 k = b - s
                 if wp.static(stage_bwd):
                     e = fetch_geometry(slab, s, pack_geometry(xyl, cnl, opl, zl))

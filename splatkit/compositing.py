@@ -32,6 +32,10 @@ MIN_BLOCKS: dict[int, tuple[int, int]] = {32: (0, 2)}
 # chunks of at most STAGE_FWD_MAX_CH channels (docs/benchmarks.md).
 STAGE: int = int(os.environ.get("SPLATKIT_STAGE", "2"))
 STAGE_FWD_MAX_CH = 4
+# Lanes variant: each warp walks only the entries of a batch that may touch its 8x4 pixels
+# (SPLATKIT_CULL=0 walks them all). The tabletop benchmark scene keeps 25% of (warp, entry)
+# pairs; the renders and gradients are the same either way (docs/benchmarks.md).
+CULL: bool = os.environ.get("SPLATKIT_CULL", "1") == "1"
 
 
 def _chunking(n_feat: int, max_chunk: int) -> tuple[int, int]:
@@ -70,7 +74,7 @@ class _Layout:
         blocks = MIN_BLOCKS.get(self.ch, (0, 0)) if dev.is_cuda and tile_size == 16 else (0, 0)
         # colours are staged only when a colour is one chunk (chunk 0 of its row)
         self.fwd, self.bwd = K.composite_kernels(self.ch, lanes, blocks, stage, max(warps, 1),
-                                                 STAGE >= 2 and self.n_chunks == 1)
+                                                 STAGE >= 2 and self.n_chunks == 1, CULL)
         self.dev = dev
         self.rows = colors.shape[0] if colors is not None else 0
         # Colours and backgrounds as zero-padded [rows, n_chunks * ch] tables. The forward loads a

@@ -286,6 +286,72 @@ def test_empty_and_fully_culled_scenes_render_background(device):
     assert (alpha == 0).all()
 
 
+def test_warp_culling_never_drops_a_contributor():
+    """``may_touch`` (a warp's test whether a Gaussian can reach the alpha threshold anywhere in
+    the box of its pixel centres) against brute force in float64 over the pixel centres: it
+    keeps every Gaussian that contributes to some pixel (else renders would change), and drops
+    most of those that contribute to none (else it would save nothing)."""
+    import warp as wp
+
+    from splatkit.kernels import composite as K
+
+    @wp.kernel
+    def touch(xy: wp.array(dtype=wp.vec2), co: wp.array(dtype=wp.vec3), op: wp.array(dtype=float),
+              box: wp.array(dtype=wp.vec4), out: wp.array(dtype=wp.int32)):
+        t = wp.tid()
+        b = box[t]
+        out[t] = wp.int32(K.may_touch(xy[t], co[t], op[t], b[0], b[1], b[2], b[3]))
+
+    g = torch.Generator().manual_seed(5)
+    n = 6000
+    sizes = torch.tensor([[8, 4], [1, 1], [16, 16], [16, 2]]).repeat(n // 4, 1)  # a warp's pixels, one, a tile
+    x0 = torch.randint(0, 40, (n,), generator=g).double() + 0.5
+    y0 = torch.randint(0, 40, (n,), generator=g).double() + 0.5
+    box = torch.stack([x0, x0 + sizes[:, 0] - 1, y0, y0 + sizes[:, 1] - 1], 1)
+    # anisotropic conics of all orientations, from sub-pixel to tens of pixels; opacities
+    # around the threshold too
+    ang = torch.rand(n, generator=g, dtype=torch.float64) * math.pi
+    s1 = torch.exp(torch.rand(n, generator=g, dtype=torch.float64) * 5 - 1.5)
+    s2 = s1 * torch.exp(-torch.rand(n, generator=g, dtype=torch.float64) * 3)
+    c, s_ = torch.cos(ang), torch.sin(ang)
+    cov = torch.stack([c * c * s1**2 + s_ * s_ * s2**2, c * s_ * (s1**2 - s2**2), s_ * s_ * s1**2 + c * c * s2**2], 1)
+    det = cov[:, 0] * cov[:, 2] - cov[:, 1] ** 2
+    conic = torch.stack([cov[:, 2] / det, -cov[:, 1] / det, cov[:, 0] / det], 1)
+    op = torch.rand(n, generator=g, dtype=torch.float64)
+    op[::7] = 1.0 / 255.0 * (1 + 0.01 * torch.randn(len(op[::7]), generator=g, dtype=torch.float64))
+    op[::11] = 2.0  # above 1: the SIGMA_CUTOFF bound applies
+    centre = box[:, [0, 2]] + torch.rand(n, 2, generator=g, dtype=torch.float64) * 40 - 12
+    xy32, co32, op32 = centre.float(), conic.float(), op.float()
+
+    out = wp.zeros(n, dtype=wp.int32, device="cpu")
+    wp.launch(touch, dim=n, inputs=[wp.from_torch(xy32, dtype=wp.vec2), wp.from_torch(co32, dtype=wp.vec3),
+                                    wp.from_torch(op32), wp.from_torch(box.float().contiguous(), dtype=wp.vec4), out],
+              device="cpu")
+    kept = wp.to_torch(out).bool()
+
+    # brute force: every pixel centre of the box, as the compositing loop tests it (float32 inputs)
+    gx = torch.arange(16, dtype=torch.float64)
+    px = box[:, 0, None, None] + gx[None, None, :]  # [n, 1, 16] columns
+    py = box[:, 2, None, None] + gx[None, :, None]  # [n, 16, 1] rows
+    inside = (px <= box[:, 1, None, None]) & (py <= box[:, 3, None, None])
+    dx = xy32[:, 0, None, None].double() - px
+    dy = xy32[:, 1, None, None].double() - py
+    a, b, cc = (co32[:, i, None, None].double() for i in range(3))
+    sigma = 0.5 * (a * dx * dx + cc * dy * dy) + b * dx * dy
+    alpha = torch.clamp(op32[:, None, None].double() * torch.exp(-sigma), max=0.999)
+    contributes = (inside & (sigma >= 0) & (sigma <= 5.55) & (alpha >= 1.0 / 255.0)).flatten(1).any(1)
+    assert contributes.sum() > n // 5 and (~contributes).sum() > n // 5  # both kinds well represented
+    assert not (contributes & ~kept).any(), "a Gaussian that reaches a pixel of the box was dropped"
+    assert (~kept & ~contributes).sum() >= 0.9 * (~contributes).sum()
+    # not positive definite: always kept; zero opacity: never
+    edge = wp.zeros(2, dtype=wp.int32, device="cpu")
+    wp.launch(touch, dim=2, inputs=[wp.array([[100.0, 100.0]] * 2, dtype=wp.vec2),
+                                    wp.array([[1.0, 2.0, 1.0], [1.0, 0.0, 1.0]], dtype=wp.vec3),
+                                    wp.array([1.0, 0.0], dtype=float), wp.array([[0.5, 7.5, 0.5, 3.5]] * 2, dtype=wp.vec4),
+                                    edge], device="cpu")
+    assert edge.numpy().tolist() == [1, 0]
+
+
 def test_odd_image_sizes_and_tile_sizes(device):
     sc = random_scene(80, n=120, cameras=1, width=37, height=21)
     d = to(sc, device)
