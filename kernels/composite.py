@@ -530,7 +530,7 @@ def add_geometry(
 @functools.cache
 def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] = (0, 0),
                       stage: tuple[bool, bool] = (False, False), warps: int = 8, stage_colors: bool = True,
-                      cull: bool = True, prefetch_bwd: bool = True):
+                      cull: bool = True):
     """Forward and backward compositing kernels for a channel chunk of width ``CH``.
 
     With ``lanes`` (used on CUDA) the 32 lanes of a warp load the next 32 intersections of their
@@ -540,8 +540,7 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
     with ``stage_colors`` chunks of <= 3 channels stage their colours there too). With ``cull``
     (lanes only) a warp votes on each batch which of its entries may touch the warp's pixels
     (:func:`may_touch` on the box of their centres) and walks only those: most entries of a
-    tile's list miss most of its 8x4-pixel warps. ``prefetch_bwd``: the staged backward loads
-    each batch's entries while the previous batch is processed. On the CPU a "warp" is one thread: the variant
+    tile's list miss most of its 8x4-pixel warps. On the CPU a "warp" is one thread: the variant
     is still correct (tests run it) but slower, so the CPU uses the plain loop.
     """
     stage_fwd, stage_bwd = stage[0] and lanes, stage[1] and lanes
@@ -885,21 +884,13 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
         W = batch_width(warp_last - start + 1)  # batches from the warp's last contributor down
         if wp.static(stage_bwd):
             slab = slab_base()
-            if wp.static(prefetch_bwd):
-                gn, xyn, cnn, opn, zn, rn, cn = stage_load(  # prefetched, as in the forward
-                    warp_last - lane, int(warp_last - lane >= start), depth_mode, n_feat, color_mode, n_mod,
-                    color_rows, flatten_ids, means2d, conics, opacities, depths, colors)
         for bb in range(0, warp_last - start + 1, W):
             b = warp_last - bb
             nb = b - start + 1
             if wp.static(lanes):
-                if wp.static(stage_bwd and prefetch_bwd):
-                    gl, xyl, cnl, opl, zl, rl, cl = gn, xyn, cnn, opn, zn, rn, cn
-                    stage_entry(slab, int(b - lane >= start), gl, xyl, cnl, opl, zl, int(color_staged), cl, rl)
-                    gn, xyn, cnn, opn, zn, rn, cn = stage_load(b - W - lane, int(b - W - lane >= start), depth_mode,
-                                                               n_feat, color_mode, n_mod, color_rows, flatten_ids,
-                                                               means2d, conics, opacities, depths, colors)
-                elif wp.static(stage_bwd):  # loaded here: 12 registers fewer across the loop
+                if wp.static(stage_bwd):
+                    # loaded as the batch starts, not prefetched as in the forward: 12 registers
+                    # fewer across the loop. H200, D = 3: forward+backward 3.34-3.38 vs 3.59-3.72 ms.
                     gl, xyl, cnl, opl, zl, rl, cl = stage_load(b - lane, int(b - lane >= start), depth_mode, n_feat,
                                                                color_mode, n_mod, color_rows, flatten_ids, means2d,
                                                                conics, opacities, depths, colors)

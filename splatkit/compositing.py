@@ -36,9 +36,6 @@ STAGE_FWD_MAX_CH = 4
 # (SPLATKIT_CULL=0 walks them all). The tabletop benchmark scene keeps 25% of (warp, entry)
 # pairs; the renders and gradients are the same either way (docs/benchmarks.md).
 CULL: bool = os.environ.get("SPLATKIT_CULL", "1") == "1"
-# Staged backward: load each batch while the previous one is processed (SPLATKIT_PREFETCH_BWD=0
-# loads it when it starts, with 12 registers fewer live across the loop).
-PREFETCH_BWD: bool = os.environ.get("SPLATKIT_PREFETCH_BWD", "1") == "1"
 
 
 def _chunking(n_feat: int, max_chunk: int) -> tuple[int, int]:
@@ -77,8 +74,7 @@ class _Layout:
         blocks = MIN_BLOCKS.get(self.ch, (0, 0)) if dev.is_cuda and tile_size == 16 else (0, 0)
         # colours are staged only when a colour is one chunk (chunk 0 of its row)
         self.fwd, self.bwd = K.composite_kernels(self.ch, lanes, blocks, stage, max(warps, 1),
-                                                 STAGE >= 2 and self.n_chunks == 1, CULL,
-                                                 PREFETCH_BWD)
+                                                 STAGE >= 2 and self.n_chunks == 1, CULL)
         self.dev = dev
         self.rows = colors.shape[0] if colors is not None else 0
         # Colours and backgrounds as zero-padded [rows, n_chunks * ch] tables. The forward loads a

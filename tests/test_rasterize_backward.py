@@ -215,16 +215,13 @@ def test_sparse_grad_gives_dense_result(device):
 @pytest.mark.parametrize("mode,stage,channels,packed", [
     ("RGB+ED", 0, 5, True), ("RGB+D", 0, 5, True), ("RGB+ED", 2, 5, True), ("RGB+ED", 2, 3, True),
     ("RGB+D", 2, 3, False), ("D", 2, 3, True), ("RGB+ED", 1, 3, True), ("RGB+ED", 2, 3, "chunk1"),
-    ("RGB", 2, 5, "chunk2"), ("RGB+ED", 2, 3, "noprefetch")])
+    ("RGB", 2, 5, "chunk2")])
 def test_lanes_variant_matches_plain_loop(monkeypatch, mode, stage, channels, packed):
     """The lane-batched compositing loops (CUDA's, with shuffles or a shared-memory slab, which
     holds the colours too for chunks of <= 3 channels; each warp walking only the entries that
     may touch its pixels) run on the CPU too, as one-lane warps: same results as the plain loop."""
     import splatkit.compositing as comp
 
-    if packed == "noprefetch":  # the staged backward loading each batch as it starts
-        monkeypatch.setattr(comp, "PREFETCH_BWD", False)
-        packed = True
 
     sc = random_scene(190, n=120, cameras=2, channels=channels)
     d = {"D": 1, "RGB": channels}.get(mode, channels + 1)
