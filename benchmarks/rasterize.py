@@ -158,8 +158,8 @@ def main() -> None:
             r = bench_one(impl, scene, args.device, args.repeats, not args.no_backward, args.channel_chunk)
             r.update(cfg, channel_chunk=args.channel_chunk)
             if impl == "splatkit":
-                r.update(stage=compositing.STAGE, lean_launch=_warp.LEAN_LAUNCH,
-                         min_blocks={str(k): v for k, v in bounds.items()})
+                r.update(stage=compositing.STAGE, lean_launch=_warp.LEAN_LAUNCH, cull=compositing.CULL,
+                         block_warps=compositing.BLOCK_WARPS, min_blocks={str(k): v for k, v in bounds.items()})
             results.append(r)
             print(json.dumps(r), flush=True)
     import warp as wp

@@ -593,9 +593,9 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
         return g, xy, co, op, z, row, c3
 
     add_channels = channel_adder(CH)
-    # (forward, backward) CUDA blocks of 256 threads that must fit on one SM (0: the compiler's
-    # choice); a bound caps the registers per thread.
-    bounds = [(256, b) if b else None for b in min_blocks]
+    # (forward, backward) CUDA blocks of ``warps`` warps that must fit on one SM (0: the
+    # compiler's choice); a bound caps the registers per thread.
+    bounds = [(32 * warps, b) if b else None for b in min_blocks]
 
     @wp.func
     def batch_width(n: int) -> int:

@@ -36,6 +36,8 @@ STAGE_FWD_MAX_CH = 4
 # (SPLATKIT_CULL=0 walks them all). The tabletop benchmark scene keeps 25% of (warp, entry)
 # pairs; the renders and gradients are the same either way (docs/benchmarks.md).
 CULL: bool = os.environ.get("SPLATKIT_CULL", "1") == "1"
+# Warps per CUDA compositing block (at most a tile's; SPLATKIT_BLOCK_WARPS).
+BLOCK_WARPS: int = int(os.environ.get("SPLATKIT_BLOCK_WARPS", "8"))
 
 
 def _chunking(n_feat: int, max_chunk: int) -> tuple[int, int]:
@@ -67,11 +69,15 @@ class _Layout:
         self.ch, self.n_chunks = _chunking(self.n_feat, max_chunk)
         self.out_stride = self.n_feat + (1 if depth_mode else 0)
         lanes = dev.is_cuda if FORCE_LANES is None else FORCE_LANES
-        warps = tile_size * tile_size // 32 if dev.is_cuda else 1
+        # A CUDA block is a whole tile, or a part of one of BLOCK_WARPS warps: warps share nothing
+        # but their SM, so smaller blocks only schedule at a finer grain.
+        warps = math.gcd(tile_size * tile_size // 32, BLOCK_WARPS) if dev.is_cuda else 1
+        self.block = 32 * warps
         # the slab (warps x 32 entries x 48 B) must fit beside Warp's own static shared memory
         staged = lanes and STAGE > 0 and warps * K.SLAB_BYTES_PER_WARP <= K.MAX_SLAB_BYTES
         stage = (staged and self.ch <= STAGE_FWD_MAX_CH, staged)
         blocks = MIN_BLOCKS.get(self.ch, (0, 0)) if dev.is_cuda and tile_size == 16 else (0, 0)
+        blocks = tuple(b * 8 // warps for b in blocks)  # MIN_BLOCKS counts blocks of 8 warps
         # colours are staged only when a colour is one chunk (chunk 0 of its row)
         self.fwd, self.bwd = K.composite_kernels(self.ch, lanes, blocks, stage, max(warps, 1),
                                                  STAGE >= 2 and self.n_chunks == 1, CULL)
@@ -99,7 +105,7 @@ class _Layout:
 
     def run(self, kernel, outputs_for: Callable[[int], list]) -> None:
         """Launches over all pixels; on CPU split over threads, piece p writing ``outputs_for(p)``."""
-        dev, block = self.dev, self.tile_size * self.tile_size
+        dev, block = self.dev, self.block
         if dev.is_cpu:  # before the threads start (CUDA launches load on first use)
             wp.load_module(kernel.module, device=dev)
         pieces = split_range(self.threads, dev)
