@@ -22,7 +22,8 @@ from rasterize import make_calls, tabletop_scene
 SECTIONS = ("_validate", "_projection_op", "pack_gather", "fill_and_sort",
             "isect_offset_encode", "composite")
 # timed inside the sections above (reported with a leading "in "; not subtracted from "other")
-NESTED = ("launch", "_Layout", "torch.zeros", "torch.empty")
+NESTED = ("launch", "_Layout", "torch.zeros", "torch.empty", "torch.cumsum", "torch._foreach_norm", "torch.stack",
+          "torch.cat")
 
 
 def main() -> None:
@@ -50,8 +51,10 @@ def main() -> None:
     for mod in (compositing, projection, tiles):
         mod.launch = timed("in launch", mod.launch)
     compositing._Layout.__init__ = timed("in _Layout", compositing._Layout.__init__)
-    zeros, empty = torch.zeros, torch.empty
-    torch.zeros, torch.empty = timed("in torch.zeros", zeros), timed("in torch.empty", empty)
+    # torch ops called from rendering.py itself (part of "other")
+    wrapped = {name: getattr(torch, name) for name in ("zeros", "empty", "cumsum", "_foreach_norm", "stack", "cat")}
+    for name, fn in wrapped.items():
+        setattr(torch, name, timed(f"in torch.{name}", fn))
     tolist = torch.Tensor.tolist
     torch.Tensor.tolist = timed("sync", tolist)
     try:
@@ -105,7 +108,8 @@ def main() -> None:
                 print(f"  {k:22s} {v / args.repeats * 1e3:8.3f}")
     finally:
         torch.Tensor.tolist = tolist
-        torch.zeros, torch.empty = zeros, empty
+        for name, fn in wrapped.items():
+            setattr(torch, name, fn)
 
 
 if __name__ == "__main__":

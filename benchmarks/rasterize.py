@@ -85,19 +85,20 @@ def make_calls(impl: str, scene: dict, channel_chunk: int = 32):
     return fwd, fwd_bwd
 
 
-def bench_one(impl: str, scene: dict, device: str, repeats: int, backward: bool, channel_chunk: int = 32) -> dict:
+def bench_one(impl: str, scene: dict, device: str, repeats: int, backward: bool, channel_chunk: int = 32,
+              warmup: int = 2) -> dict:
     fwd, fwd_bwd = make_calls(impl, scene, channel_chunk)
     out = {"impl": impl}
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
         base = torch.cuda.memory_allocated()
-    out["forward_s"], out["forward_min_s"] = time_call(fwd, device, repeats)
+    out["forward_s"], out["forward_min_s"] = time_call(fwd, device, repeats, warmup)
     if device.startswith("cuda"):
         out["forward_peak_mib"] = (torch.cuda.max_memory_allocated() - base) / 2**20
     if backward:
         if device.startswith("cuda"):
             torch.cuda.reset_peak_memory_stats()
-        out["fwd_bwd_s"], out["fwd_bwd_min_s"] = time_call(fwd_bwd, device, repeats)
+        out["fwd_bwd_s"], out["fwd_bwd_min_s"] = time_call(fwd_bwd, device, repeats, warmup)
         if device.startswith("cuda"):
             out["fwd_bwd_peak_mib"] = (torch.cuda.max_memory_allocated() - base) / 2**20
     return out
@@ -132,6 +133,7 @@ def main() -> None:
     ap.add_argument("--no-backward", action="store_true")
     ap.add_argument("--channel-chunk", type=int, default=32, help="rasterization(channel_chunk=...) for every impl")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--warmup", type=int, default=2, help="untimed calls before each timing")
     ap.add_argument("--min-blocks", nargs="*", default=[], metavar="CH:FWD,BWD",
                     help="CUDA blocks per SM asked of splatkit's compositing kernels, e.g. 32:3,2")
     ap.add_argument("--channels", type=int, nargs="*", default=None, help="only these D of the suite")
@@ -155,7 +157,7 @@ def main() -> None:
             continue
         scene = tabletop_scene(device=args.device, **cfg)
         for impl in impls:
-            r = bench_one(impl, scene, args.device, args.repeats, not args.no_backward, args.channel_chunk)
+            r = bench_one(impl, scene, args.device, args.repeats, not args.no_backward, args.channel_chunk, args.warmup)
             r.update(cfg, channel_chunk=args.channel_chunk)
             if impl == "splatkit":
                 r.update(stage=compositing.STAGE, lean_launch=_warp.LEAN_LAUNCH, cull=compositing.CULL,
@@ -168,6 +170,7 @@ def main() -> None:
         "device": torch.cuda.get_device_name() if args.device.startswith("cuda") else platform.processor() or platform.machine(),
         "torch": torch.__version__, "warp": wp.__version__, "splatkit": splatkit.__version__,
         "cpu_threads": __import__("splatkit._warp", fromlist=["cpu_threads"]).cpu_threads(),
+        "repeats": args.repeats, "warmup": args.warmup,
     }
     try:
         import gsplat

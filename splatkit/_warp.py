@@ -237,36 +237,63 @@ class _ParamBlock:
         self.buf = ctypes.create_string_buffer(off)
         base = ctypes.addressof(self.buf)
         self.ptrs = (ctypes.c_void_p * len(offsets))(*[base + o for o in offsets])
+        self._fill = self._compile_fill()
 
     def fill(self, dim: int, values: list) -> list:
         """Packs ``dim`` and ``values`` (one per parameter); returns the contiguous copies made of
         non-contiguous tensors, which must stay alive until the launch is queued."""
-        vals: list = [dim, dim, 1]
-        keep = []
-        for i, (s, a) in enumerate(zip(self.specs, values)):
+        return self._fill(dim, values)
+
+    def _fields(self, i: int, a: Any, keep: list) -> tuple:
+        """The packed fields of argument ``i`` (any kind: tensor, None, descriptor, wp.array)."""
+        s = self.specs[i]
+        if isinstance(a, torch.Tensor):
+            if a.dtype is not s.dtype:
+                _check_dtype(self.kernel, i % self.n_args, a, s)
+            if not a.is_contiguous():
+                a = a.contiguous()
+                keep.append(a)
+            if s.ndim == 1 and (not s.inner or a.shape[a.dim() - len(s.inner):] == s.inner):
+                return (a.data_ptr(), a.numel() // s.n_inner, s.elem, 1)
+            shape, strides = _layout(a, s)
+            return (a.data_ptr(), *shape, *strides, s.ndim)
+        if a is None:  # a null array, as Warp packs one
+            return (0,) * (1 + 2 * s.ndim) + (s.ndim,)
+        d = a if isinstance(a, array_t) else a.__ctype__()  # an array descriptor or a wp.array
+        if d.ndim != s.ndim:
+            raise ValueError(f"{self.kernel.key}: argument {i % self.n_args} has {d.ndim} dimensions, "
+                             f"expected {s.ndim}")
+        return (d.data, *d.shape[: s.ndim], *d.strides[: s.ndim], d.ndim)
+
+    def _compile_fill(self) -> Callable[[int, list], list]:
+        """``fill`` as straight-line code for this parameter list: a plain contiguous tensor of
+        the right dtype in a 1-D array slot is packed inline, anything else by ``_fields``. The
+        per-argument loop and dispatch cost more host time than the packing itself."""
+        env: dict[str, Any] = {"T": torch.Tensor, "fields": self._fields, "pack": self.struct.pack_into,
+                               "buf": self.buf}
+        lines = ["def fill(dim, v):", "    keep = []"]
+        parts = ["dim", "dim", "1"]
+        for i, s in enumerate(self.specs):
             if s.__class__ is str:
-                vals.append(0 if a is None else a)
-            elif isinstance(a, torch.Tensor):
-                if a.dtype is not s.dtype:
-                    _check_dtype(self.kernel, i % self.n_args, a, s)
-                if not a.is_contiguous():
-                    a = a.contiguous()
-                    keep.append(a)
-                if s.ndim == 1 and (not s.inner or a.shape[a.dim() - len(s.inner):] == s.inner):
-                    vals += (a.data_ptr(), a.numel() // s.n_inner, s.elem, 1)
-                else:
-                    shape, strides = _layout(a, s)
-                    vals += (a.data_ptr(), *shape, *strides, s.ndim)
-            elif a is None:  # a null array, as Warp packs one
-                vals += (0,) * (1 + 2 * s.ndim) + (s.ndim,)
-            else:  # an array descriptor or a wp.array
-                d = a if isinstance(a, array_t) else a.__ctype__()
-                if d.ndim != s.ndim:
-                    raise ValueError(f"{self.kernel.key}: argument {i % self.n_args} has {d.ndim} dimensions, "
-                                     f"expected {s.ndim}")
-                vals += (d.data, *d.shape[: s.ndim], *d.strides[: s.ndim], d.ndim)
-        self.struct.pack_into(self.buf, 0, *vals)
-        return keep
+                lines.append(f"    x{i} = v[{i}]")
+                parts.append(f"0 if x{i} is None else x{i}")
+                continue
+            lines.append(f"    a = v[{i}]")
+            if s.ndim == 1 and len(s.inner) <= 1:
+                env[f"D{i}"] = s.dtype
+                cond = f"a.__class__ is T and a.dtype is D{i} and a.is_contiguous()"
+                if s.inner:
+                    cond += f" and a.dim() > 0 and a.shape[-1] == {s.inner[0]}"
+                lines += [f"    if {cond}:",
+                          f"        f{i} = (a.data_ptr(), a.numel() // {s.n_inner}, {s.elem}, 1)",
+                          "    else:",
+                          f"        f{i} = fields({i}, a, keep)"]
+            else:
+                lines.append(f"    f{i} = fields({i}, a, keep)")
+            parts.append(f"*f{i}")
+        lines += [f"    pack(buf, 0, {', '.join(parts)})", "    return keep"]
+        exec("\n".join(lines), env)  # noqa: S102 - generated from the kernel's own parameter specs
+        return env["fill"]
 
 
 class _CudaLauncher:

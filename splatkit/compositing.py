@@ -37,7 +37,7 @@ STAGE_FWD_MAX_CH = 4
 # pairs; the renders and gradients are the same either way (docs/benchmarks.md).
 CULL: bool = os.environ.get("SPLATKIT_CULL", "1") == "1"
 # Warps per CUDA compositing block (at most a tile's; SPLATKIT_BLOCK_WARPS).
-BLOCK_WARPS: int = int(os.environ.get("SPLATKIT_BLOCK_WARPS", "8"))
+BLOCK_WARPS: int = int(os.environ.get("SPLATKIT_BLOCK_WARPS", "4"))
 
 
 def _chunking(n_feat: int, max_chunk: int) -> tuple[int, int]:
