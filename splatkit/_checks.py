@@ -16,6 +16,15 @@ def tensor(
     finite: bool = True,
 ) -> None:
     """Checks type, rank, fixed sizes (ints; None = any; a leading ``...`` = any batch) and dtype."""
+    # fast path (this runs for every input of every call): a plain tensor that matches exactly
+    if t.__class__ is torch.Tensor and (dtype is None or t.dtype is dtype) and not (finite and t.is_floating_point()):
+        ts = t.shape
+        if len(ts) == len(shape):
+            for s, d in zip(shape, ts):
+                if s is not None and s != d:
+                    break
+            else:
+                return
     if not isinstance(t, torch.Tensor):
         raise ValueError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
     shape = list(shape)
