@@ -208,3 +208,45 @@ def test_param_block_refuses_composite_values():
     with launch_scope(a) as dev:
         launch(_vec_value, 5, [a, wp.vec3(1.0, 2.0, 3.0)], [out], device=dev)
     torch.testing.assert_close(out, a + torch.tensor([1.0, 2.0, 3.0]))
+
+
+def test_generated_fill_matches_generic_packing():
+    """The parameter block's fill, generated per kernel (plain contiguous tensors packed inline),
+    writes the same bytes as the generic per-argument path, for the compositing kernels' real
+    arguments, also with a Parameter, a non-contiguous tensor and None among them."""
+    import ctypes
+
+    from splatkit import compositing as comp
+    from splatkit._warp import _ParamBlock, device_of
+    from splatkit.kernels import composite as K
+
+    g = torch.Generator().manual_seed(4)
+    means2d, conics = torch.rand(30, 2, generator=g) * 32, torch.rand(30, 3, generator=g)
+    opac, colors, depths = torch.rand(30, generator=g), torch.rand(30, 3, generator=g), torch.rand(30, generator=g)
+    offsets = torch.zeros(1, 2, 2, dtype=torch.int32)
+    flat = torch.arange(30, dtype=torch.int32)
+    dev = device_of(means2d)
+    L = comp._Layout(means2d, conics, opac, colors, None, 0, depths, None, offsets, flat, 32, 32, 16, 2, 32, dev)
+    outs = [torch.empty(1, 32, 32, 4), torch.empty(1, 32, 32, 1), torch.empty(1, 32, 32, dtype=torch.int32)]
+    fwd_args = [*L.args[:3], L.colors_fwd, *L.args[4:], 0, *outs]
+    lanes_fwd, _ = K.composite_kernels(3, True, (0, 0), (True, True), 4, True, True)
+    variants = [fwd_args, list(fwd_args), list(fwd_args)]
+    variants[1][0] = torch.nn.Parameter(means2d.clone())  # a subclass: the generic path
+    variants[2][1] = torch.rand(3, 30, generator=g).t()  # non-contiguous: copied
+    variants[2][6] = None  # a null array
+    for kernel in (L.fwd, lanes_fwd):
+        block = _ParamBlock(kernel, False)
+        for values in variants:
+            keep = block.fill(1024, values)
+            generated = bytes(block.buf)
+            fields, keep2 = [1024, 1024, 1], []
+            for i, (spec, a) in enumerate(zip(block.specs, values)):
+                fields += [0 if a is None else a] if spec.__class__ is str else list(block._fields(i, a, keep2))
+            ref = ctypes.create_string_buffer(block.struct.size)
+            block.struct.pack_into(ref, 0, *fields)
+            n_copies = int(not values[1].is_contiguous())
+            assert len(keep) == len(keep2) == n_copies
+            if n_copies:  # the copies differ in address only: compare with ours patched in
+                fields[fields.index(keep2[0].data_ptr())] = keep[0].data_ptr()
+                block.struct.pack_into(ref, 0, *fields)
+            assert generated == bytes(ref)
