@@ -1,7 +1,8 @@
 """Per-pixel front-to-back compositing of features, depth and alpha (gsplat 1.5.3 semantics).
 
-Threads are laid out so that one CUDA block of ``tile_size**2`` threads is one tile of one image
-and one channel chunk: every thread of a block walks the same depth-sorted Gaussian list. On CUDA
+Threads are laid out so that each ``tile_size**2`` consecutive threads are one tile of one image
+and one channel chunk (a CUDA block is that tile or a part of it, in whole warps): every thread of
+a tile walks the same depth-sorted Gaussian list. On CUDA
 the 32 lanes of a warp load the next 32 entries of that list together and hand them round by
 shuffles (``lanes`` variant); on the CPU each thread loads its own. Features are processed in chunks of ``CH``
 channels held in registers (a compile-time vector length); images with more channels run several
@@ -44,7 +45,7 @@ vec5i = wp.types.vector(length=5, dtype=wp.int32)
 @wp.func
 def thread_pixel(tid: int, tile_size: int, tile_width: int, n_tiles: int, n_chunks: int) -> vec5i:
     """(image, tile, chunk, row, column) of a thread; the pixel within its tile moves fastest, so
-    one block of tile_size**2 threads is one tile of one image and one channel chunk. Where
+    tile_size**2 consecutive threads are one tile of one image and one channel chunk. Where
     tile_size is a multiple of 8, each 32 threads (a CUDA warp) cover an 8x4 block of pixels
     rather than two 16-pixel rows: a compact footprint, which fewer Gaussians of the tile touch
     (see ``may_touch``). Elsewhere the tile is row-major."""
@@ -88,17 +89,17 @@ def edge_min(d: float, lo: float, hi: float, a: float, b: float, c: float) -> fl
 def may_touch(xy: wp.vec2, co: wp.vec3, op: float, x0: float, x1: float, y0: float, y1: float) -> int:
     """0 only if no point of the box [x0, x1] x [y0, y1] (pixel centres) reaches the alpha
     threshold: there the compositing loops would skip the Gaussian at every pixel anyway, so
-    dropping it changes nothing. Conservative: 1 for a conic that is not positive definite, and
-    a margin covers rounding. The exponent's minimum over the box lies inside it (the mean) or
+    dropping it changes nothing. Conservative: 1 for a conic that is not positive definite or
+    NaN values, and a margin covers rounding. The exponent's minimum over the box lies inside it (the mean) or
     on an edge, where it is a clamped 1-D minimum."""
     a = co[0]
     b = co[1]
     c = co[2]
     if not (a > 0.0 and c > 0.0 and a * c - b * b > 0.0):
         return 1
-    if not (op > 0.0):
-        return 0  # alpha <= 0 everywhere
-    thr = wp.min(SIGMA_CUTOFF, wp.log(255.0 * op))  # skipped where sigma > thr
+    if op <= 0.0:
+        return 0  # alpha <= 0 everywhere (a NaN opacity goes on: the loops' min(0.999, NaN) is 0.999)
+    thr = wp.min(SIGMA_CUTOFF, wp.log(255.0 * op))  # skipped where sigma > thr (fmin: 5.55 for NaN)
     dx0 = x0 - xy[0]
     dx1 = x1 - xy[0]
     dy0 = y0 - xy[1]
@@ -110,7 +111,7 @@ def may_touch(xy: wp.vec2, co: wp.vec3, op: float, x0: float, x1: float, y0: flo
     mx = wp.max(wp.abs(dx0), wp.abs(dx1))
     my = wp.max(wp.abs(dy0), wp.abs(dy1))
     scale = 0.5 * (a * mx * mx + c * my * my) + wp.abs(b) * mx * my  # size of the rounding
-    return int(m <= thr + 1e-3 + 1e-5 * scale)
+    return int(not (m > thr + 1e-3 + 1e-5 * scale))  # (a NaN keeps the entry, as the loops would)
 
 
 @wp.func
@@ -318,7 +319,7 @@ vec8 = wp.types.vector(length=8, dtype=wp.float32)
 SLOT = 3  # float4s per staged entry
 SLAB_BYTES_PER_WARP = 32 * SLOT * 16
 # Static shared memory is limited to 48 KiB per block and Warp takes some of it (2 KiB on sm_90):
-# blocks of more than 21 warps (tile_size 32) composite with shuffles instead.
+# blocks of more than 21 warps composite with shuffles instead.
 MAX_SLAB_BYTES = 32 * 1024
 
 

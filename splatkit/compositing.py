@@ -62,7 +62,7 @@ class _Layout:
                  tile_offsets, flatten_ids, width, height, tile_size, depth_mode, max_chunk, dev):
         I, th, tw = tile_offsets.shape
         if dev.is_cuda and (tile_size * tile_size) % 32:
-            # One CUDA block per tile: the backward's warp reductions need whole 32-lane warps.
+            # Tiles of whole warps: the warp reductions and ballots need all 32 lanes in one tile.
             raise ValueError(f"tile_size: on CUDA tile_size**2 must be a multiple of 32 (8, 16, 24, 32), got {tile_size}")
         self.I, self.width, self.height, self.tile_size = I, width, height, tile_size
         self.n_feat = colors.shape[-1] if colors is not None else 0

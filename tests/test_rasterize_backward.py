@@ -222,7 +222,6 @@ def test_lanes_variant_matches_plain_loop(monkeypatch, mode, stage, channels, pa
     may touch its pixels) run on the CPU too, as one-lane warps: same results as the plain loop."""
     import splatkit.compositing as comp
 
-
     sc = random_scene(190, n=120, cameras=2, channels=channels)
     d = {"D": 1, "RGB": channels}.get(mode, channels + 1)
     w, wa = _weights((2, 48, 64, d), 3), _weights((2, 48, 64, 1), 4)

@@ -343,13 +343,15 @@ def test_warp_culling_never_drops_a_contributor():
     assert contributes.sum() > n // 5 and (~contributes).sum() > n // 5  # both kinds well represented
     assert not (contributes & ~kept).any(), "a Gaussian that reaches a pixel of the box was dropped"
     assert (~kept & ~contributes).sum() >= 0.9 * (~contributes).sum()
-    # not positive definite: always kept; zero opacity: never
-    edge = wp.zeros(2, dtype=wp.int32, device="cpu")
-    wp.launch(touch, dim=2, inputs=[wp.array([[100.0, 100.0]] * 2, dtype=wp.vec2),
-                                    wp.array([[1.0, 2.0, 1.0], [1.0, 0.0, 1.0]], dtype=wp.vec3),
-                                    wp.array([1.0, 0.0], dtype=float), wp.array([[0.5, 7.5, 0.5, 3.5]] * 2, dtype=wp.vec4),
-                                    edge], device="cpu")
-    assert edge.numpy().tolist() == [1, 0]
+    # not positive definite: always kept; zero opacity: never; a NaN opacity or mean: kept, as
+    # the loops' min(0.999, NaN) = 0.999 lets it through (the public API refuses NaN inputs)
+    nan = float("nan")
+    edge = wp.zeros(4, dtype=wp.int32, device="cpu")
+    wp.launch(touch, dim=4, inputs=[wp.array([[100.0, 100.0]] * 2 + [[3.0, 2.0], [nan, 2.0]], dtype=wp.vec2),
+                                    wp.array([[1.0, 2.0, 1.0]] + [[1.0, 0.0, 1.0]] * 3, dtype=wp.vec3),
+                                    wp.array([1.0, 0.0, nan, 0.5], dtype=float),
+                                    wp.array([[0.5, 7.5, 0.5, 3.5]] * 4, dtype=wp.vec4), edge], device="cpu")
+    assert edge.numpy().tolist() == [1, 0, 1, 1]
 
 
 def test_odd_image_sizes_and_tile_sizes(device):
