@@ -124,6 +124,20 @@ def color_row(g: int, color_mode: int, n_mod: int, color_rows: wp.array(dtype=wp
     return g
 
 
+def _butterfly(ctype: str, combine: str) -> str:
+    """CUDA body of a warp-wide reduction of ``x`` (every lane gets the result): ``combine`` joins
+    this lane's ``v`` with its partner's ``p`` at each butterfly step. The identity on the CPU."""
+    return f"""
+#if defined(__CUDA_ARCH__)
+    {ctype} v = x;
+    for (int o = 16; o > 0; o >>= 1) {{ const {ctype} p = __shfl_xor_sync(0xffffffff, v, o); v = {combine}; }}
+    return v;
+#else
+    return x;
+#endif
+"""
+
+
 # Warp-level (32-lane) helpers for the backward pass. On CUDA they reduce across the lanes of a
 # warp so that one lane issues the atomics for all 32 pixels (as gsplat does); on the CPU a
 # "warp" is a single thread and they are the identity.
@@ -137,51 +151,19 @@ def color_row(g: int, color_mode: int, n_mod: int, color_rows: wp.array(dtype=wp
 def lane_id() -> int: ...
 
 
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-    float v = x;
-    for (int o = 16; o > 0; o >>= 1) v += __shfl_xor_sync(0xffffffff, v, o);
-    return v;
-#else
-    return x;
-#endif
-""")
+@wp.func_native(_butterfly("float", "v + p"))
 def warp_sum(x: float) -> float: ...
 
 
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-    int v = x;
-    for (int o = 16; o > 0; o >>= 1) v = max(v, __shfl_xor_sync(0xffffffff, v, o));
-    return v;
-#else
-    return x;
-#endif
-""")
+@wp.func_native(_butterfly("int", "max(v, p)"))
 def warp_max(x: int) -> int: ...
 
 
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-    float v = x;
-    for (int o = 16; o > 0; o >>= 1) v = fminf(v, __shfl_xor_sync(0xffffffff, v, o));
-    return v;
-#else
-    return x;
-#endif
-""")
+@wp.func_native(_butterfly("float", "fminf(v, p)"))
 def warp_min_f(x: float) -> float: ...
 
 
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-    float v = x;
-    for (int o = 16; o > 0; o >>= 1) v = fmaxf(v, __shfl_xor_sync(0xffffffff, v, o));
-    return v;
-#else
-    return x;
-#endif
-""")
+@wp.func_native(_butterfly("float", "fmaxf(v, p)"))
 def warp_max_f(x: float) -> float: ...
 
 
@@ -608,6 +590,14 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
         return wp.max(n, 1)
 
     @wp.func
+    def batch_slot(t: int, mask: int):
+        """Slot of the t-th entry a warp visits in its batch and the mask left after it: with
+        ``cull`` the set bits of the warp's vote in order, else every slot."""
+        if wp.static(cull):
+            return lowest_bit(mask), clear_lowest(mask)
+        return t, mask
+
+    @wp.func
     def batch_entry(
         s: int,
         k: int,
@@ -712,10 +702,7 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                     mask = warp_ballot(int(b + lane < end) * may_touch(xyl, cnl, opl, x0, x1, y0, y1))
                     nb = bit_count(mask)
             for t in range(nb):
-                s = t
-                if wp.static(cull):
-                    s = lowest_bit(mask)
-                    mask = clear_lowest(mask)
+                s, mask = batch_slot(t, mask)
                 k = b + s
                 if wp.static(stage_fwd):  # a finished lane has nothing to join
                     if done == 1:
@@ -904,10 +891,7 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                     mask = warp_ballot(int(b - lane >= start) * may_touch(xyl, cnl, opl, x0, x1, y0, y1))
                     nb = bit_count(mask)
             for t in range(nb):
-                s = t
-                if wp.static(cull):
-                    s = lowest_bit(mask)
-                    mask = clear_lowest(mask)
+                s, mask = batch_slot(t, mask)
                 k = b - s
                 if wp.static(stage_bwd):
                     e = fetch_geometry(slab, s, pack_geometry(xyl, cnl, opl, zl))

@@ -81,13 +81,19 @@ def jacobian_limits(K: wp.mat33, wf: float, hf: float) -> wp.vec4:
 
 
 @wp.func
+def clamped_xy(p: wp.vec3, lim: wp.vec4) -> wp.vec2:
+    """(tx, ty): the camera point's x and y with x / z and y / z clamped to ``lim``."""
+    rz = 1.0 / p[2]
+    return wp.vec2(p[2] * wp.min(lim[0], wp.max(-lim[1], p[0] * rz)), p[2] * wp.min(lim[2], wp.max(-lim[3], p[1] * rz)))
+
+
+@wp.func
 def ewa_jacobian(p: wp.vec3, K: wp.mat33, lim: wp.vec4) -> wp.mat33:
     """The perspective Jacobian (2 x 3, as the top rows of a 3 x 3) at the clamped point."""
     rz = 1.0 / p[2]
     rz2 = rz * rz
-    tx = p[2] * wp.min(lim[0], wp.max(-lim[1], p[0] * rz))
-    ty = p[2] * wp.min(lim[2], wp.max(-lim[3], p[1] * rz))
-    return wp.mat33(K[0, 0] * rz, 0.0, -K[0, 0] * tx * rz2, 0.0, K[1, 1] * rz, -K[1, 1] * ty * rz2, 0.0, 0.0, 0.0)
+    t = clamped_xy(p, lim)
+    return wp.mat33(K[0, 0] * rz, 0.0, -K[0, 0] * t[0] * rz2, 0.0, K[1, 1] * rz, -K[1, 1] * t[1] * rz2, 0.0, 0.0, 0.0)
 
 
 @wp.func
@@ -333,8 +339,9 @@ def fully_fused_projection_bwd_kernel(
         # J entries from p (the clamped coordinates move with z only)
         fx = K[0, 0]
         fy = K[1, 1]
-        tx = p[2] * wp.min(lim[0], wp.max(-lim[1], p[0] * rz))
-        ty = p[2] * wp.min(lim[2], wp.max(-lim[3], p[1] * rz))
+        txy = clamped_xy(p, lim)
+        tx = txy[0]
+        ty = txy[1]
         g_uv = v_means2d[idx]
         v_rz = (v_J[0, 0] * fx + v_J[1, 1] * fy - 2.0 * rz * (v_J[0, 2] * fx * tx + v_J[1, 2] * fy * ty)
                 + g_uv[0] * fx * p[0] + g_uv[1] * fy * p[1])

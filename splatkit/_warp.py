@@ -237,12 +237,9 @@ class _ParamBlock:
         self.buf = ctypes.create_string_buffer(off)
         base = ctypes.addressof(self.buf)
         self.ptrs = (ctypes.c_void_p * len(offsets))(*[base + o for o in offsets])
-        self._fill = self._compile_fill()
-
-    def fill(self, dim: int, values: list) -> list:
-        """Packs ``dim`` and ``values`` (one per parameter); returns the contiguous copies made of
-        non-contiguous tensors, which must stay alive until the launch is queued."""
-        return self._fill(dim, values)
+        # fill(dim, values): packs dim and one value per parameter; returns the contiguous copies
+        # made of non-contiguous tensors, which must stay alive until the launch is queued
+        self.fill = self._compile_fill()
 
     def _fields(self, i: int, a: Any, keep: list) -> tuple:
         """The packed fields of argument ``i`` (any kind: tensor, None, descriptor, wp.array)."""

@@ -147,17 +147,44 @@ def _block_args(
     ids[i] = n + int(x) + int(big) + int(tag) + int(a[i][0] + m[i, 0] + r[i][0, 0])
 
 
+def _assert_packed_as_warp(kernel, block, dim, values, warp_values, keep, adjoint=False):
+    """``block`` (filled with ``values``, ``keep`` its copies of the non-contiguous tensors, in
+    order) holds, slot by slot, what Warp's own ``pack_arg`` makes of ``warp_values`` (``wp.array``
+    views made by ``wp.from_torch``), after Warp's launch bounds for ``dim``."""
+    import ctypes
+
+    from warp._src.context import pack_arg
+    from warp._src.types import array_t, launch_bounds_t
+
+    raw = bytes(block.buf)
+    bounds = launch_bounds_t((dim,))
+    assert raw[: ctypes.sizeof(bounds)] == bytes(bounds)
+    args = list(kernel.adj.args) * (2 if adjoint else 1)
+    copies = iter(keep)
+    for i, (arg, v, ref) in enumerate(zip(args, values, warp_values)):
+        off = block.offsets[i + 1]
+        packed = pack_arg(kernel, arg.type, arg.label, ref, "cpu", adjoint and i >= len(kernel.adj.args))
+        if isinstance(packed, array_t):
+            ours = array_t.from_buffer_copy(raw[off: off + ctypes.sizeof(array_t)])
+            k = packed.ndim
+            data = packed.data
+            if isinstance(v, torch.Tensor):
+                if v.is_contiguous():
+                    assert packed.data == v.data_ptr(), arg.label  # the reference views the tensor itself
+                else:
+                    data = next(copies).data_ptr()  # ours points at its contiguous copy
+            assert (ours.data, ours.grad, ours.ndim, list(ours.shape[:k]), list(ours.strides[:k])) == (
+                data, 0, k, list(packed.shape[:k]), list(packed.strides[:k])), arg.label
+        else:
+            assert raw[off: off + ctypes.sizeof(packed)] == bytes(packed), arg.label
+
+
 @pytest.mark.parametrize("adjoint", [False, True])
 def test_param_block_matches_warp_packing(adjoint):
     """The lean launcher's parameter block, slot by slot, against Warp's own packing of the same
     arguments (``pack_arg`` of ``wp.array`` views made by ``wp.from_torch``; its launch bounds):
     flat vectors from a [C, N, 3] tensor, a 2-D array, matrices, a non-contiguous tensor (copied),
     None arrays, int / float / int64 / uint64 values and a wp.array."""
-    import ctypes
-
-    from warp._src.context import pack_arg
-    from warp._src.types import array_t, launch_bounds_t
-
     g = torch.Generator().manual_seed(3)
     a = torch.rand(2, 5, 3, generator=g)
     m = torch.rand(3, 10, generator=g).t()  # [10, 3], non-contiguous
@@ -173,23 +200,7 @@ def test_param_block_matches_warp_packing(adjoint):
     block = splatkit._warp._ParamBlock(_block_args, adjoint)
     keep = block.fill(33, values)
     assert len(keep) == 1 and torch.equal(keep[0], m.contiguous())  # the copy of m, kept alive
-    raw = bytes(block.buf)
-    bounds = launch_bounds_t((33,))
-    assert raw[: ctypes.sizeof(bounds)] == bytes(bounds)
-    args = list(_block_args.adj.args) * (2 if adjoint else 1)
-    for i, (arg, v, ref) in enumerate(zip(args, values, warp_values)):
-        off = block.offsets[i + 1]
-        packed = pack_arg(_block_args, arg.type, arg.label, ref, "cpu", adjoint and i >= len(_block_args.adj.args))
-        if isinstance(packed, array_t):
-            ours = array_t.from_buffer_copy(raw[off: off + ctypes.sizeof(array_t)])
-            k = packed.ndim
-            data = keep[0].data_ptr() if v is m else packed.data  # ours points at the copy of m
-            if isinstance(v, torch.Tensor) and v is not m:
-                assert packed.data == v.data_ptr()
-            assert (ours.data, ours.grad, ours.ndim, list(ours.shape[:k]), list(ours.strides[:k])) == (
-                data, 0, k, list(packed.shape[:k]), list(packed.strides[:k])), arg.label
-        else:
-            assert raw[off: off + ctypes.sizeof(packed)] == bytes(packed), arg.label
+    _assert_packed_as_warp(_block_args, block, 33, values, warp_values, keep, adjoint)
     with pytest.raises(TypeError, match="argument n|argument ids"):
         block.fill(33, values[:7] + [torch.zeros(10)] + values[8:])  # float32 for an int32 array
 
@@ -210,12 +221,10 @@ def test_param_block_refuses_composite_values():
     torch.testing.assert_close(out, a + torch.tensor([1.0, 2.0, 3.0]))
 
 
-def test_generated_fill_matches_generic_packing():
-    """The parameter block's fill, generated per kernel (plain contiguous tensors packed inline),
-    writes the same bytes as the generic per-argument path, for the compositing kernels' real
-    arguments, also with a Parameter, a non-contiguous tensor and None among them."""
-    import ctypes
-
+def test_param_block_packs_compositing_arguments_as_warp():
+    """The parameter block's fill (generated per kernel: plain contiguous tensors packed inline)
+    against Warp's own packing, for the compositing kernels' real arguments, also with a
+    Parameter, a non-contiguous tensor and None among them."""
     from splatkit import compositing as comp
     from splatkit._warp import _ParamBlock, device_of
     from splatkit.kernels import composite as K
@@ -238,15 +247,14 @@ def test_generated_fill_matches_generic_packing():
         block = _ParamBlock(kernel, False)
         for values in variants:
             keep = block.fill(1024, values)
-            generated = bytes(block.buf)
-            fields, keep2 = [1024, 1024, 1], []
-            for i, (spec, a) in enumerate(zip(block.specs, values)):
-                fields += [0 if a is None else a] if spec.__class__ is str else list(block._fields(i, a, keep2))
-            ref = ctypes.create_string_buffer(block.struct.size)
-            block.struct.pack_into(ref, 0, *fields)
-            n_copies = int(not values[1].is_contiguous())
-            assert len(keep) == len(keep2) == n_copies
-            if n_copies:  # the copies differ in address only: compare with ours patched in
-                fields[fields.index(keep2[0].data_ptr())] = keep[0].data_ptr()
-                block.struct.pack_into(ref, 0, *fields)
-            assert generated == bytes(ref)
+            assert len(keep) == int(not values[1].is_contiguous())
+            refs = []
+            for arg, v in zip(kernel.adj.args, values):
+                if isinstance(v, torch.Tensor):
+                    inner = tuple(getattr(arg.type.dtype, "_shape_", ()))
+                    t = v.detach().contiguous()
+                    refs.append(wp.from_torch(t.reshape((-1,) + inner) if arg.type.ndim == 1 else t,
+                                              dtype=arg.type.dtype))
+                else:
+                    refs.append(v)
+            _assert_packed_as_warp(kernel, block, 1024, values, refs, keep)
