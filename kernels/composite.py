@@ -43,17 +43,22 @@ vec5i = wp.types.vector(length=5, dtype=wp.int32)
 
 
 @wp.func
-def thread_pixel(tid: int, tile_size: int, tile_width: int, n_tiles: int, n_chunks: int) -> vec5i:
+def thread_pixel(tid: int, tile_size: int, tile_width: int, n_tiles: int, n_chunks: int,
+                 tile_order: wp.array(dtype=wp.int32), use_order: int) -> vec5i:
     """(image, tile, chunk, row, column) of a thread; the pixel within its tile moves fastest, so
     tile_size**2 consecutive threads are one tile of one image and one channel chunk. Where
     tile_size is a multiple of 8, each 32 threads (a CUDA warp) cover an 8x4 block of pixels
     rather than two 16-pixel rows: a compact footprint, which fewer Gaussians of the tile touch
-    (see ``may_touch``). Elsewhere the tile is row-major."""
+    (see ``may_touch``). Elsewhere the tile is row-major. With ``use_order`` the i-th tile of the
+    launch is ``tile_order[i]`` (flat over images): the busiest tiles first, so that their long
+    walks start early instead of trailing the launch (the results are the same in any order)."""
     tile_px = tile_size * tile_size
     local = tid % tile_px
     rest = tid // tile_px
     chunk = rest % n_chunks
     rest = rest // n_chunks
+    if use_order == 1:
+        rest = int(tile_order[rest])
     tile = rest % n_tiles
     image = rest // n_tiles
     di = local // tile_size
@@ -629,6 +634,8 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
         backgrounds: wp.array(dtype=float),  # [I * n_chunks * CH], read when has_bg
         has_bg: int,
         tile_offsets: wp.array(dtype=wp.int32),  # [I * n_tiles]
+        tile_order: wp.array(dtype=wp.int32),  # [I * n_tiles] launch order of the tiles, read when use_order
+        use_order: int,
         flatten_ids: wp.array(dtype=wp.int32),  # [n_isects]
         n_isects: int,
         width: int,
@@ -645,7 +652,7 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
         alphas: wp.array(dtype=float),  # [I * H * W]
         last_ids: wp.array(dtype=wp.int32),  # [I * H * W]
     ):
-        loc = thread_pixel(wp.tid() + tid_offset, tile_size, tile_width, n_tiles, n_chunks)
+        loc = thread_pixel(wp.tid() + tid_offset, tile_size, tile_width, n_tiles, n_chunks, tile_order, use_order)
         image = loc[0]
         tile = loc[1]
         chunk = loc[2]
@@ -782,6 +789,8 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
         backgrounds: wp.array(dtype=float),
         has_bg: int,
         tile_offsets: wp.array(dtype=wp.int32),
+        tile_order: wp.array(dtype=wp.int32),
+        use_order: int,
         flatten_ids: wp.array(dtype=wp.int32),
         n_isects: int,
         width: int,
@@ -816,7 +825,7 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
         the warp's last contributor down, so that their gradients can be summed across lanes and
         written with one set of atomics per warp. Lanes therefore never leave the loop early.
         """
-        loc = thread_pixel(wp.tid() + tid_offset, tile_size, tile_width, n_tiles, n_chunks)
+        loc = thread_pixel(wp.tid() + tid_offset, tile_size, tile_width, n_tiles, n_chunks, tile_order, use_order)
         image = loc[0]
         tile = loc[1]
         chunk = loc[2]

@@ -106,3 +106,20 @@ def isect_offset_kernel(
     if i == n_isects - 1:
         for t in range(cur + 1, offsets.shape[0]):
             offsets[t] = wp.int32(n_isects)
+
+
+@wp.kernel
+def tile_order_keys_kernel(
+    offsets: wp.array(dtype=wp.int32),  # [T] flat isect_offsets
+    n_tiles_all: int,
+    n_isects: int,
+    keys: wp.array(dtype=wp.int32),  # [2 T] (the sort's scratch behind)
+    tiles: wp.array(dtype=wp.int32),  # [2 T]
+):
+    """Sort key of tile t that puts the busiest tiles first (n_isects - its intersections), and t."""
+    t = wp.tid()
+    end = n_isects
+    if t + 1 < n_tiles_all:
+        end = int(offsets[t + 1])
+    keys[t] = wp.int32(n_isects - (end - int(offsets[t])))
+    tiles[t] = wp.int32(t)

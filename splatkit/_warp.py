@@ -382,16 +382,19 @@ def launch(
               adjoint=adjoint, device=device, block_dim=block_dim)
 
 
-def sort_pairs_i64(keys: torch.Tensor, values: torch.Tensor, count: int, end_bit: int) -> None:
-    """In-place radix sort of int64 ``keys`` with int32 ``values`` by key bits [0, end_bit), as
-    ``wp.utils.radix_sort_pairs`` (both tensors hold 2 * count). On CUDA it calls Warp's native
-    sort on the tensors' pointers, skipping two ``wp.array`` views (host time)."""
+_SORT_NATIVE = {torch.int64: "wp_radix_sort_pairs_int64_device", torch.int32: "wp_radix_sort_pairs_int_device"}
+
+
+def sort_pairs(keys: torch.Tensor, values: torch.Tensor, count: int, end_bit: int) -> None:
+    """In-place radix sort of int64 or int32 ``keys`` with int32 ``values`` by key bits
+    [0, end_bit), as ``wp.utils.radix_sort_pairs`` (both tensors hold 2 * count). On CUDA it
+    calls Warp's native sort on the tensors' pointers, skipping two ``wp.array`` views (host time)."""
     if count == 0:
         return
     if LEAN_LAUNCH and keys.is_cuda and array_t is not None:
         from warp._src import context as wpc
 
-        native = getattr(wpc.runtime.core, "wp_radix_sort_pairs_int64_device", None)
+        native = getattr(wpc.runtime.core, _SORT_NATIVE.get(keys.dtype, ""), None)
         capture = getattr(wpc, "_get_apic_capture_for_device", None)
         if native is not None and capture is not None and capture(device_of(keys)) is None:
             native(keys.data_ptr(), values.data_ptr(), count, 0, end_bit, 4)

@@ -36,6 +36,9 @@ STAGE_FWD_MAX_CH = 4
 # (SPLATKIT_CULL=0 walks them all). The tabletop benchmark scene keeps 25% of (warp, entry)
 # pairs; the renders and gradients are the same either way (docs/benchmarks.md).
 CULL: bool = os.environ.get("SPLATKIT_CULL", "1") == "1"
+# CUDA: composite the tiles busiest first (see splatkit.tiles.tile_order; SPLATKIT_TILE_ORDER=0
+# keeps the image-major order).
+TILE_ORDER: bool = os.environ.get("SPLATKIT_TILE_ORDER", "1") == "1"
 # Warps per CUDA compositing block (at most a tile's; SPLATKIT_BLOCK_WARPS).
 BLOCK_WARPS: int = int(os.environ.get("SPLATKIT_BLOCK_WARPS", "4"))
 
@@ -59,7 +62,7 @@ class _Layout:
     """Kernel arguments shared by the forward and backward launches of one compositing call."""
 
     def __init__(self, means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds,
-                 tile_offsets, flatten_ids, width, height, tile_size, depth_mode, max_chunk, dev):
+                 tile_offsets, tile_order, flatten_ids, width, height, tile_size, depth_mode, max_chunk, dev):
         I, th, tw = tile_offsets.shape
         if dev.is_cuda and (tile_size * tile_size) % 32:
             # Tiles of whole warps: the warp reductions and ballots need all 32 lanes in one tile.
@@ -97,7 +100,8 @@ class _Layout:
             means2d, conics, opacities, None, color_mode, max(color_mod, 1),
             color_rows if color_rows is not None else dummy(wp.int64, dev),
             depths if depth_mode else dummy(float, dev), bg_w, int(backgrounds is not None),
-            tile_offsets, flatten_ids if flatten_ids.numel() else dummy(wp.int32, dev),
+            tile_offsets, tile_order if tile_order is not None else dummy(wp.int32, dev), int(tile_order is not None),
+            flatten_ids if flatten_ids.numel() else dummy(wp.int32, dev),
             flatten_ids.shape[0], width, height, tile_size, tw, th * tw, self.n_chunks, self.n_feat, self.out_stride,
             depth_mode,
         ]
@@ -122,10 +126,10 @@ class _Layout:
 
 
 def _launch_forward(means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds,
-                    tile_offsets, flatten_ids, width, height, tile_size, depth_mode, max_chunk):
+                    tile_offsets, tile_order, flatten_ids, width, height, tile_size, depth_mode, max_chunk):
     with launch_scope(means2d) as dev:
         L = _Layout(means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds,
-                    tile_offsets, flatten_ids, width, height, tile_size, depth_mode, max_chunk, dev)
+                    tile_offsets, tile_order, flatten_ids, width, height, tile_size, depth_mode, max_chunk, dev)
         dev_t = means2d.device
         render = torch.empty((L.I, height, width, L.out_stride), dtype=torch.float32, device=dev_t)
         alphas = torch.empty((L.I, height, width, 1), dtype=torch.float32, device=dev_t)
@@ -137,8 +141,8 @@ def _launch_forward(means2d, conics, opacities, colors, color_rows, color_mod, d
 
 def _composite_bwd_impl(
     means2d: Tensor, conics: Tensor, opacities: Tensor, colors: Optional[Tensor], color_rows: Optional[Tensor],
-    depths: Optional[Tensor], backgrounds: Optional[Tensor], tile_offsets: Tensor, flatten_ids: Tensor,
-    render: Tensor, alphas: Tensor, last_ids: Tensor, v_render: Tensor, v_alphas: Tensor,
+    depths: Optional[Tensor], backgrounds: Optional[Tensor], tile_offsets: Tensor, tile_order: Optional[Tensor],
+    flatten_ids: Tensor, render: Tensor, alphas: Tensor, last_ids: Tensor, v_render: Tensor, v_alphas: Tensor,
     color_mod: int, width: int, height: int, tile_size: int, depth_mode: int, max_chunk: int, want_abs: bool,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Gradients of means2d, conics, opacities, colours, depths and |means2d| ([0] where not wanted)."""
@@ -146,7 +150,7 @@ def _composite_bwd_impl(
     G = means2d.shape[0]
     with launch_scope(means2d) as dev:
         L = _Layout(means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds,
-                    tile_offsets, flatten_ids, width, height, tile_size, depth_mode, max_chunk, dev)
+                    tile_offsets, tile_order, flatten_ids, width, height, tile_size, depth_mode, max_chunk, dev)
         pad = L.n_chunks * L.ch
         fixed = [render, alphas, last_ids, v_render, v_alphas]
         # means2d, conics, opacities, colours, depths, |means2d|: zeroed where wanted, else a
@@ -180,8 +184,8 @@ def _composite_bwd_impl(
     return v_means2d, v_conics, v_opac, v_colors, v_depths, v_abs
 
 
-def _composite_bwd_fake(means2d, conics, opacities, colors, color_rows, depths, backgrounds, tile_offsets, flatten_ids,
-                        render, alphas, last_ids, v_render, v_alphas, color_mod, width, height, tile_size, depth_mode,
+def _composite_bwd_fake(means2d, conics, opacities, colors, color_rows, depths, backgrounds, tile_offsets, tile_order,
+                        flatten_ids, render, alphas, last_ids, v_render, v_alphas, color_mod, width, height, tile_size, depth_mode,
                         max_chunk, want_abs):
     f, G = means2d.new_empty, means2d.shape[0]
     return (f((G, 2)), f((G, 3)), f((G,)), f(colors.shape) if colors is not None else f((0,)),
@@ -201,6 +205,7 @@ def _composite_impl(
     depths: Optional[Tensor],
     backgrounds: Optional[Tensor],
     tile_offsets: Tensor,
+    tile_order: Optional[Tensor],
     flatten_ids: Tensor,
     width: int,
     height: int,
@@ -211,12 +216,12 @@ def _composite_impl(
 ) -> tuple[Tensor, Tensor, Tensor]:
     return _launch_forward(
         means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds,
-        tile_offsets, flatten_ids, width, height, tile_size, depth_mode, max_chunk,
+        tile_offsets, tile_order, flatten_ids, width, height, tile_size, depth_mode, max_chunk,
     )
 
 
-def _composite_fake(means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds, tile_offsets, flatten_ids,
-      width, height, tile_size, depth_mode, max_chunk, absgrad_sink):
+def _composite_fake(means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds, tile_offsets,
+                    tile_order, flatten_ids, width, height, tile_size, depth_mode, max_chunk, absgrad_sink):
     I = tile_offsets.shape[0]
     d = (colors.shape[-1] if colors is not None else 0) + (1 if depth_mode else 0)
     f = means2d.new_empty
@@ -224,18 +229,18 @@ def _composite_fake(means2d, conics, opacities, colors, color_rows, color_mod, d
 
 
 def _composite_setup(ctx, inputs, output):
-    (means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds, tile_offsets, flatten_ids,
-     width, height, tile_size, depth_mode, max_chunk, absgrad_sink) = inputs
+    (means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds, tile_offsets, tile_order,
+     flatten_ids, width, height, tile_size, depth_mode, max_chunk, absgrad_sink) = inputs
     ctx.scalars = (color_mod, width, height, tile_size, depth_mode, max_chunk)
     ctx.want_abs = absgrad_sink is not None
     ctx.set_materialize_grads(False)  # no zero tensor for the int last_ids (or an unused output)
     ctx.save_for_backward(means2d, conics, opacities, colors, color_rows, depths, backgrounds, tile_offsets,
-                          flatten_ids, *output)
+                          tile_order, flatten_ids, *output)
 
 
 def _composite_backward(ctx, v_render, v_alphas, v_last_ids):
     saved = ctx.saved_tensors
-    render, alphas = saved[9], saved[10]
+    render, alphas = saved[10], saved[11]
     v_render = torch.zeros_like(render) if v_render is None else v_render.contiguous()
     v_alphas = torch.zeros_like(alphas) if v_alphas is None else v_alphas.contiguous()
     v_means2d, v_conics, v_opac, v_colors, v_depths, v_abs = _composite_bwd_op(
@@ -247,7 +252,7 @@ def _composite_backward(ctx, v_render, v_alphas, v_last_ids):
         v_bg = (v_render[..., :n_feat] * (1.0 - alphas)).sum(dim=(1, 2))
     return (v_means2d, v_conics, v_opac, v_colors if saved[3] is not None else None, None, None,
             v_depths if saved[5] is not None and ctx.scalars[4] else None, v_bg,
-            None, None, None, None, None, None, None, v_abs if ctx.want_abs else None)
+            None, None, None, None, None, None, None, None, v_abs if ctx.want_abs else None)
 
 
 _composite_op = _ops.define(
@@ -273,13 +278,16 @@ def composite(
     backgrounds: Optional[Tensor] = None,
     max_chunk: int = 32,
     absgrad_of: Optional[Tensor] = None,
+    tile_order: Optional[Tensor] = None,
 ) -> tuple[Tensor, Tensor]:
     """Composites flat projected Gaussians into images; the engine behind ``rasterization``.
 
     ``means2d`` [G,2], ``conics`` [G,3], ``opacities`` [G], ``depths`` [G] are flat over
     images. ``colors`` [R, D] are looked up per entry g as row g, ``g % color_mod`` (when
     ``color_mod`` > 0: colours shared by all cameras) or ``color_rows[g]``. With ``depth_mode``
-    "D" or "ED" one depth channel (no background) follows the D feature channels.
+    "D" or "ED" one depth channel (no background) follows the D feature channels. ``tile_order``
+    (int32 [I * n_tiles], a permutation of the flat tiles, e.g. :func:`splatkit.tiles.tile_order`)
+    is the order in which the launch takes the tiles; it changes the speed only.
 
     Returns (render [I,H,W,D(+1)], alphas [I,H,W,1]).
     """
@@ -299,8 +307,8 @@ def composite(
         None if color_rows is None else color_rows.contiguous(), int(color_mod),
         None if depths is None else depths.contiguous(),
         None if backgrounds is None else backgrounds.contiguous(),
-        tile_offsets.contiguous(), flatten_ids.contiguous(), int(width), int(height), int(tile_size),
-        DEPTH_MODES[depth_mode], int(max_chunk), sink,
+        tile_offsets.contiguous(), None if tile_order is None else tile_order.contiguous(), flatten_ids.contiguous(),
+        int(width), int(height), int(tile_size), DEPTH_MODES[depth_mode], int(max_chunk), sink,
     )
     return render, alphas
 

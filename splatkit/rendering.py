@@ -11,10 +11,11 @@ from torch import Tensor
 
 from splatkit import _checks
 from splatkit._warp import launch_scope
+from splatkit import compositing
 from splatkit.compositing import composite
 from splatkit.projection import _TRIU, _projection_op, pack_gather
 from splatkit.sh import spherical_harmonics
-from splatkit.tiles import check_total, fill_and_sort, isect_offset_encode, tile_scan
+from splatkit.tiles import check_total, fill_and_sort, isect_offset_encode, tile_order, tile_scan
 
 RENDER_MODES = ("RGB", "D", "ED", "RGB+D", "RGB+ED")
 
@@ -237,12 +238,15 @@ def rasterization(
                     isect_ids=isect_ids, flatten_ids=flatten_ids, isect_offsets=isect_offsets,
                     width=width, height=height, tile_size=tile_size, n_batches=1, n_cameras=C)
 
+        # (the CPU splits a launch into contiguous ranges, one per thread: busy tiles first would
+        # put them all in the first thread's)
+        order = tile_order(isect_offsets, n_isects) if compositing.TILE_ORDER and dev.type == "cuda" else None
         depth_mode = {"D": "D", "ED": "ED", "RGB+D": "D", "RGB+ED": "ED"}.get(render_mode)
         render, alphas = composite(
             flat[1], flat[3], opac_e.reshape(-1), feats, isect_offsets, flatten_ids, width, height, tile_size,
             color_rows=color_rows, color_mod=color_mod, depths=flat[2] if depth_mode else None, depth_mode=depth_mode,
             backgrounds=backgrounds if n_feat else None, max_chunk=64 if n_feat >= 64 else min(channel_chunk, 64),
-            absgrad_of=means2d_e if absgrad else None,
+            absgrad_of=means2d_e if absgrad else None, tile_order=order,
         )
         if packed:  # after the compositing launch: the host time before it is the critical path
             # batch_ids are all zero (unbatched): a broadcast view, not nnz int64 zeros

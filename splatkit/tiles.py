@@ -10,7 +10,7 @@ import warp as wp
 from torch import Tensor
 
 from splatkit import _checks, _ops
-from splatkit._warp import dummy, launch, launch_scope, sort_pairs_i64
+from splatkit._warp import dummy, launch, launch_scope, sort_pairs
 from splatkit.kernels import tiles as K
 
 
@@ -99,7 +99,7 @@ def _fill_sort_impl(means2d: Tensor, radii: Tensor, depths: Tensor, cum_counts: 
                 outputs=[keys, vals], device=dev,
             )
             if sort_bits:
-                sort_pairs_i64(keys, vals, n_isects, sort_bits)
+                sort_pairs(keys, vals, n_isects, sort_bits)
     return keys, vals
 
 
@@ -204,3 +204,30 @@ def _offsets_fake(isect_ids, n_images, tile_width, tile_height):
 
 
 _offsets_op = _ops.define_plain("splatkit::isect_offset_encode", _offsets_impl, _offsets_fake)
+
+
+def tile_order(offsets: Tensor, n_isects: int) -> Tensor:
+    """The tiles (flat over images) by decreasing intersection count, ties by index: int32 [T].
+
+    A launch order for the compositing kernels: on CUDA a busy tile's warps walk lists many times
+    longer than the average, and started last they trail the launch (renders do not depend on
+    the order)."""
+    T = offsets.numel()
+    return _tile_order_op(offsets.reshape(-1).contiguous(), int(n_isects))[:T]  # the rest is the sort's scratch
+
+
+def _tile_order_impl(offsets: Tensor, n_isects: int) -> Tensor:
+    T = offsets.shape[0]
+    keys, tiles = offsets.new_empty(2 * T), offsets.new_empty(2 * T)
+    if T:
+        with launch_scope(offsets) as dev:
+            launch(K.tile_order_keys_kernel, dim=T, inputs=[offsets, T, n_isects], outputs=[keys, tiles], device=dev)
+            sort_pairs(keys, tiles, T, max(n_isects.bit_length(), 1))
+    return tiles
+
+
+def _tile_order_fake(offsets, n_isects):
+    return offsets.new_empty(2 * offsets.shape[0])
+
+
+_tile_order_op = _ops.define_plain("splatkit::tile_order", _tile_order_impl, _tile_order_fake)

@@ -243,6 +243,44 @@ def test_lanes_variant_matches_plain_loop(monkeypatch, mode, stage, channels, pa
         torch.testing.assert_close(out[True][2][k], out[False][2][k], atol=1e-6, rtol=1e-6)
 
 
+@pytest.mark.parametrize("lanes", [False, True])
+def test_tile_order_changes_only_the_launch_order(monkeypatch, lanes):
+    """``tile_order`` ranks the tiles by decreasing intersection count (ties by index, as a stable
+    sort); compositing the tiles in that order, or any other, renders the same images and
+    gradients as the image-major order."""
+    import splatkit.compositing as comp
+    from splatkit.tiles import tile_order
+
+    monkeypatch.setattr(comp, "FORCE_LANES", lanes)
+    sc = random_scene(191, n=150, cameras=2, channels=4)
+    _, _, meta = splatkit.rasterization(**sc, packed=False)
+    offsets, n = meta["isect_offsets"], meta["isect_ids"].shape[0]
+    flat = offsets.reshape(-1).long()
+    counts = torch.diff(flat, append=torch.tensor([n]))
+    assert counts.unique().numel() > 5  # the ranking is not trivial
+    order = tile_order(offsets, n)
+    assert order.dtype == torch.int32
+    assert torch.equal(order.long(), torch.sort(-counts, stable=True).indices)
+    perm = torch.randperm(flat.numel(), generator=torch.Generator().manual_seed(5)).to(torch.int32)
+    G = meta["means2d"].reshape(-1, 2).shape[0]
+    w = _weights((2, 48, 64, 5), 9)
+    results = []
+    for o in (None, order, perm):
+        leaves = [meta["means2d"].reshape(-1, 2).detach().clone().requires_grad_(),
+                  meta["conics"].reshape(-1, 3).detach().clone().requires_grad_(),
+                  meta["opacities"].reshape(-1).detach().clone().requires_grad_(),
+                  sc["colors"].detach().clone().requires_grad_()]
+        img, alpha = comp.composite(*leaves[:3], leaves[3], offsets, meta["flatten_ids"], 64, 48, 16,
+                                    color_mod=150, depths=meta["depths"].reshape(-1), depth_mode="ED", tile_order=o)
+        ((img.double() * w).sum() + alpha.double().sum()).backward()
+        results.append((img, alpha, [t.grad for t in leaves]))
+    assert G == 300
+    for img, alpha, grads in results[1:]:
+        assert torch.equal(img, results[0][0]) and torch.equal(alpha, results[0][1])  # pixels are independent
+        for a, b in zip(grads, results[0][2]):  # (the gradient sums take the tiles in another order)
+            torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
 def test_custom_ops_pass_opcheck():
     sc = random_scene(180, n=40, cameras=1, width=32, height=32)
     from splatkit.projection import _projection_op
@@ -257,25 +295,26 @@ def test_compositing_and_binning_ops_pass_opcheck():
     """The compositing op, its backward op and the binning ops: schema, autograd registration
     and fake (meta) implementations that match the real outputs."""
     from splatkit.compositing import _composite_bwd_op, _composite_op
-    from splatkit.tiles import _fill_sort_op, _offsets_op
+    from splatkit.tiles import _fill_sort_op, _offsets_op, _tile_order_op, tile_order
 
     sc = random_scene(181, n=50, cameras=2, width=32, height=32, channels=5)
     _, _, meta = splatkit.rasterization(**sc, packed=False)
     utils = ("test_schema", "test_autograd_registration", "test_faketensor")
     flat = [meta["means2d"].reshape(-1, 2).requires_grad_(), meta["conics"].reshape(-1, 3),
             meta["opacities"].reshape(-1).contiguous(), sc["colors"].requires_grad_()]
-    args = (*flat, None, 50, meta["depths"].reshape(-1), None, meta["isect_offsets"], meta["flatten_ids"],
+    order = tile_order(meta["isect_offsets"], meta["isect_ids"].shape[0])
+    args = (*flat, None, 50, meta["depths"].reshape(-1), None, meta["isect_offsets"], order, meta["flatten_ids"],
             32, 32, 16, 2, 32, None)
     torch.library.opcheck(_composite_op.op, args, test_utils=utils)
     render, alphas, last_ids = _composite_op.op(*args)
-    bwd_args = (*[t.detach() for t in flat], None, meta["depths"].reshape(-1), None, meta["isect_offsets"],
+    bwd_args = (*[t.detach() for t in flat], None, meta["depths"].reshape(-1), None, meta["isect_offsets"], order,
                 meta["flatten_ids"], render, alphas, last_ids, torch.rand_like(render), torch.rand_like(alphas),
                 50, 32, 32, 16, 2, 32, True)
     torch.library.opcheck(_composite_bwd_op.op, bwd_args, test_utils=utils)
     # without depth and absgrad: several empty outputs, which must not alias each other
-    rgb_args = args[:6] + (None, None) + args[8:13] + (0, 32, None)
+    rgb_args = args[:6] + (None, None, args[8], None) + args[10:14] + (0, 32, None)  # image-major order too
     render, alphas, last_ids = _composite_op.op(*rgb_args)
-    bwd_rgb = bwd_args[:5] + (None,) + bwd_args[6:9] + (render, alphas, last_ids, torch.rand_like(render),
+    bwd_rgb = bwd_args[:5] + (None, None, bwd_args[7], None, bwd_args[9]) + (render, alphas, last_ids, torch.rand_like(render),
                                                       torch.rand_like(alphas), 50, 32, 32, 16, 0, 32, False)
     torch.library.opcheck(_composite_bwd_op.op, bwd_rgb, test_utils=utils)
     cum = torch.cumsum(meta["tiles_per_gauss"].reshape(-1), 0, dtype=torch.int32)
@@ -284,6 +323,8 @@ def test_compositing_and_binning_ops_pass_opcheck():
                  cum, n, None, 50, 16, 2, 2, 3, 37)
     torch.library.opcheck(_fill_sort_op.op, fill_args, test_utils=utils)
     torch.library.opcheck(_offsets_op.op, (meta["isect_ids"], 2, 2, 2), test_utils=utils)
+    torch.library.opcheck(_tile_order_op.op, (meta["isect_offsets"].reshape(-1), meta["isect_ids"].shape[0]),
+                          test_utils=utils)
 
 
 def test_pack_gather_op_gradients_and_opcheck():

@@ -10,7 +10,7 @@ import torch
 import warp as wp
 
 import splatkit._warp
-from splatkit._warp import dummy, launch, launch_scope, sort_pairs_i64, warray, wview
+from splatkit._warp import dummy, launch, launch_scope, sort_pairs, warray, wview
 
 
 @wp.kernel
@@ -86,20 +86,22 @@ def test_launch_adjoint_matches_analytic(device, monkeypatch):
 
 @pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
     not torch.cuda.is_available(), reason="needs CUDA"))])
-def test_sort_pairs_i64_is_a_stable_sort_by_the_low_bits(device, monkeypatch):
+@pytest.mark.parametrize("dtype,end_bit", [(torch.int64, 44), (torch.int32, 13)])
+def test_sort_pairs_is_a_stable_sort_by_the_low_bits(device, dtype, end_bit, monkeypatch):
     monkeypatch.setattr(splatkit._warp, "LEAN_LAUNCH", True)
     g = torch.Generator().manual_seed(2)
     n = 3000
-    keys = torch.randint(0, 1 << 40, (2 * n,), generator=g)
-    keys[:n] = keys[:n] | (torch.randint(0, 4, (n,), generator=g) << 44)  # bits above end_bit: ignored
+    keys = torch.randint(0, 1 << (end_bit - 4), (2 * n,), generator=g)  # many ties
+    keys[:n] = keys[:n] | (torch.randint(0, 4, (n,), generator=g) << end_bit)  # bits above end_bit: ignored
+    keys = keys.to(dtype)
     vals = torch.arange(2 * n, dtype=torch.int32)
     k, v = keys.clone().to(device), vals.clone().to(device)
     with launch_scope(k):
-        sort_pairs_i64(k, v, n, 44)
-    low = keys[:n] & ((1 << 44) - 1)
+        sort_pairs(k, v, n, end_bit)
+    low = keys[:n] & ((1 << end_bit) - 1)
     order = torch.sort(low, stable=True).indices
     assert torch.equal(v[:n].cpu(), vals[:n][order])
-    assert torch.equal(k[:n].cpu() & ((1 << 44) - 1), low[order])
+    assert torch.equal(k[:n].cpu() & ((1 << end_bit) - 1), low[order])
 
 
 def test_wview_flat_vectors_from_a_non_contiguous_tensor():
@@ -235,7 +237,7 @@ def test_param_block_packs_compositing_arguments_as_warp():
     offsets = torch.zeros(1, 2, 2, dtype=torch.int32)
     flat = torch.arange(30, dtype=torch.int32)
     dev = device_of(means2d)
-    L = comp._Layout(means2d, conics, opac, colors, None, 0, depths, None, offsets, flat, 32, 32, 16, 2, 32, dev)
+    L = comp._Layout(means2d, conics, opac, colors, None, 0, depths, None, offsets, None, flat, 32, 32, 16, 2, 32, dev)
     outs = [torch.empty(1, 32, 32, 4), torch.empty(1, 32, 32, 1), torch.empty(1, 32, 32, dtype=torch.int32)]
     fwd_args = [*L.args[:3], L.colors_fwd, *L.args[4:], 0, *outs]
     lanes_fwd, _ = K.composite_kernels(3, True, (0, 0), (True, True), 4, True, True)
