@@ -518,7 +518,7 @@ def add_geometry(
 @functools.cache
 def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] = (0, 0),
                       stage: tuple[bool, bool] = (False, False), warps: int = 8, stage_colors: bool = True,
-                      cull: bool = True):
+                      cull: bool = True, pairs: bool = True):
     """Forward and backward compositing kernels for a channel chunk of width ``CH``.
 
     With ``lanes`` (used on CUDA) the 32 lanes of a warp load the next 32 intersections of their
@@ -528,11 +528,16 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
     with ``stage_colors`` chunks of <= 3 channels stage their colours there too). With ``cull``
     (lanes only) a warp votes on each batch which of its entries may touch the warp's pixels
     (:func:`may_touch` on the box of their centres) and walks only those: most entries of a
-    tile's list miss most of its 8x4-pixel warps. On the CPU a "warp" is one thread: the variant
-    is still correct (tests run it) but slower, so the CPU uses the plain loop.
+    tile's list miss most of its 8x4-pixel warps. With ``pairs`` (staged forward only) the
+    forward takes the entries two at a time: both are fetched and their alphas computed before
+    either is blended, so the two chains of loads, exponent and exp overlap instead of running
+    one after the other (the blending order, and so the result, is the same). On the CPU a
+    "warp" is one thread: the variant is still correct (tests run it) but slower, so the CPU
+    uses the plain loop.
     """
     stage_fwd, stage_bwd = stage[0] and lanes, stage[1] and lanes
     cull = cull and lanes
+    pairs = pairs and stage_fwd
     slab_base = entry_slab(warps) if stage_fwd or stage_bwd else None
     color_staged = stage_colors and CH <= 3  # the caller asks only when a colour is one chunk (chunk 0)
     vec_t = chunk_vector(CH)
@@ -601,6 +606,45 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
         if wp.static(cull):
             return lowest_bit(mask), clear_lowest(mask)
         return t, mask
+
+    @wp.func
+    def staged_alpha(e: vec8, px: float, py: float):
+        """(alpha, 1) of staged entry e at pixel centre (px, py) where the loop would blend it
+        (before the transmittance test), else (0, 0): the same skips as the one-at-a-time loop."""
+        sigma = gauss_exponent(wp.vec2(e[0], e[1]), wp.vec3(e[4], e[5], e[6]), px, py)
+        alpha = wp.min(MAX_ALPHA, e[2] * wp.exp(-sigma))
+        if sigma > SIGMA_CUTOFF or sigma < 0.0 or alpha < ALPHA_THRESHOLD:
+            return float(0.0), int(0)
+        return alpha, int(1)
+
+    @wp.func
+    def staged_color(slab: wp.uint64, s: int, own_color: wp.vec3, own_g: int, colors: wp.array2d(dtype=vec_t),
+                     color_mode: int, n_mod: int, color_rows: wp.array(dtype=wp.int64), chunk: int) -> vec_t:
+        """The colour chunk of slot s: staged (<= 3 channels) or read by its staged Gaussian index."""
+        if wp.static(color_staged):
+            c3 = fetch_color(slab, s, own_color)
+            v = vec_t()
+            for c in range(CH):
+                v[c] = c3[c]
+            return v
+        return colors[color_row(fetch_id(slab, s, own_g), color_mode, n_mod, color_rows), chunk]
+
+    @wp.func
+    def blend(acc: vec_t, depth_acc: float, T: float, last: int, alpha: float, color: vec_t, z: float, k: int,
+              n_feat: int, depth_mode: int):
+        """One entry blended front to back: (acc, depth, T, last, done) after it; done (and the
+        entry left out) where it would take T to T_EPS or below."""
+        next_T = T * (1.0 - alpha)
+        if next_T <= T_EPS:
+            return acc, depth_acc, T, last, int(1)
+        vis = alpha * T
+        a = acc
+        if n_feat > 0:
+            a = acc + vis * color
+        d = depth_acc
+        if depth_mode > 0:
+            d = depth_acc + vis * z
+        return a, d, next_T, k, int(0)
 
     @wp.func
     def batch_entry(
@@ -708,53 +752,76 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                 if wp.static(cull):  # the batch's entries that may touch this warp's pixels
                     mask = warp_ballot(int(b + lane < end) * may_touch(xyl, cnl, opl, x0, x1, y0, y1))
                     nb = bit_count(mask)
-            for t in range(nb):
-                s, mask = batch_slot(t, mask)
-                k = b + s
-                if wp.static(stage_fwd):  # a finished lane has nothing to join
+            if wp.static(pairs):
+                for t in range(0, nb, 2):
+                    s, mask = batch_slot(t, mask)
+                    s2 = s
+                    two = int(t + 1 < nb)
+                    if two == 1:
+                        s2, mask = batch_slot(t + 1, mask)
                     if done == 1:
                         continue
-                    e = fetch_geometry(slab, s, pack_geometry(xyl, cnl, opl, zl))
-                    xy = wp.vec2(e[0], e[1])
-                    op = e[2]
-                    co = wp.vec3(e[4], e[5], e[6])
-                else:
-                    g, xy, co, op = batch_entry(s, k, gl, xyl, cnl, opl, flatten_ids, means2d, conics, opacities)
-                    if wp.static(lanes):  # a finished lane stays in step with its warp
+                    own = pack_geometry(xyl, cnl, opl, zl)
+                    e = fetch_geometry(slab, s, own)
+                    e2 = fetch_geometry(slab, s2, own)
+                    a1, ok1 = staged_alpha(e, px, py)
+                    a2, ok2 = staged_alpha(e2, px, py)
+                    c1 = staged_color(slab, s, cl, gl, colors, color_mode, n_mod, color_rows, chunk)
+                    c2 = staged_color(slab, s2, cl, gl, colors, color_mode, n_mod, color_rows, chunk)
+                    if ok1 == 1:
+                        acc, depth_acc, T, last, done = blend(acc, depth_acc, T, last, a1, c1, e[3], b + s, n_feat,
+                                                              depth_mode)
+                    if ok2 == 1 and two == 1 and done == 0:
+                        acc, depth_acc, T, last, done = blend(acc, depth_acc, T, last, a2, c2, e2[3], b + s2, n_feat,
+                                                              depth_mode)
+            else:
+                for t in range(nb):
+                    s, mask = batch_slot(t, mask)
+                    k = b + s
+                    if wp.static(stage_fwd):  # a finished lane has nothing to join
                         if done == 1:
                             continue
-                sigma = gauss_exponent(xy, co, px, py)
-                if sigma > SIGMA_CUTOFF:
-                    continue
-                alpha = wp.min(MAX_ALPHA, op * wp.exp(-sigma))
-                if sigma < 0.0 or alpha < ALPHA_THRESHOLD:
-                    continue
-                next_T = T * (1.0 - alpha)
-                if next_T <= T_EPS:
-                    done = 1
-                    if wp.static(lanes):  # the lanes stay in step with the warp
-                        continue
+                        e = fetch_geometry(slab, s, pack_geometry(xyl, cnl, opl, zl))
+                        xy = wp.vec2(e[0], e[1])
+                        op = e[2]
+                        co = wp.vec3(e[4], e[5], e[6])
                     else:
-                        break
-                vis = alpha * T
-                if wp.static(stage_fwd):
-                    if n_feat > 0:
-                        if wp.static(color_staged):
-                            c3 = fetch_color(slab, s, cl)
-                            for c in range(CH):
-                                acc[c] = acc[c] + vis * c3[c]
+                        g, xy, co, op = batch_entry(s, k, gl, xyl, cnl, opl, flatten_ids, means2d, conics, opacities)
+                        if wp.static(lanes):  # a finished lane stays in step with its warp
+                            if done == 1:
+                                continue
+                    sigma = gauss_exponent(xy, co, px, py)
+                    if sigma > SIGMA_CUTOFF:
+                        continue
+                    alpha = wp.min(MAX_ALPHA, op * wp.exp(-sigma))
+                    if sigma < 0.0 or alpha < ALPHA_THRESHOLD:
+                        continue
+                    next_T = T * (1.0 - alpha)
+                    if next_T <= T_EPS:
+                        done = 1
+                        if wp.static(lanes):  # the lanes stay in step with the warp
+                            continue
                         else:
-                            acc = acc + vis * colors[color_row(fetch_id(slab, s, gl), color_mode, n_mod, color_rows),
-                                                     chunk]
-                    if depth_mode > 0:
-                        depth_acc = depth_acc + vis * e[3]
-                else:
-                    if n_feat > 0:
-                        acc = acc + vis * colors[color_row(g, color_mode, n_mod, color_rows), chunk]
-                    if depth_mode > 0:
-                        depth_acc = depth_acc + vis * depths[g]
-                last = k
-                T = next_T
+                            break
+                    vis = alpha * T
+                    if wp.static(stage_fwd):
+                        if n_feat > 0:
+                            if wp.static(color_staged):
+                                c3 = fetch_color(slab, s, cl)
+                                for c in range(CH):
+                                    acc[c] = acc[c] + vis * c3[c]
+                            else:
+                                acc = acc + vis * colors[color_row(fetch_id(slab, s, gl), color_mode, n_mod, color_rows),
+                                                         chunk]
+                        if depth_mode > 0:
+                            depth_acc = depth_acc + vis * e[3]
+                    else:
+                        if n_feat > 0:
+                            acc = acc + vis * colors[color_row(g, color_mode, n_mod, color_rows), chunk]
+                        if depth_mode > 0:
+                            depth_acc = depth_acc + vis * depths[g]
+                    last = k
+                    T = next_T
 
         if wp.static(lanes):
             if not inside:

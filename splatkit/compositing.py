@@ -36,6 +36,9 @@ STAGE_FWD_MAX_CH = 4
 # (SPLATKIT_CULL=0 walks them all). The tabletop benchmark scene keeps 25% of (warp, entry)
 # pairs; the renders and gradients are the same either way (docs/benchmarks.md).
 CULL: bool = os.environ.get("SPLATKIT_CULL", "1") == "1"
+# Staged forward: take the entries two at a time, overlapping their loads and exps (SPLATKIT_PAIRS=0:
+# one at a time; the results are the same).
+PAIRS: bool = os.environ.get("SPLATKIT_PAIRS", "1") == "1"
 # CUDA: composite the tiles busiest first (see splatkit.tiles.tile_order; SPLATKIT_TILE_ORDER=0
 # keeps the image-major order).
 TILE_ORDER: bool = os.environ.get("SPLATKIT_TILE_ORDER", "1") == "1"
@@ -83,7 +86,7 @@ class _Layout:
         blocks = tuple(b * 8 // warps for b in blocks)  # MIN_BLOCKS counts blocks of 8 warps
         # colours are staged only when a colour is one chunk (chunk 0 of its row)
         self.fwd, self.bwd = K.composite_kernels(self.ch, lanes, blocks, stage, max(warps, 1),
-                                                 STAGE >= 2 and self.n_chunks == 1, CULL)
+                                                 STAGE >= 2 and self.n_chunks == 1, CULL, PAIRS)
         self.dev = dev
         self.rows = colors.shape[0] if colors is not None else 0
         # Colours and backgrounds as zero-padded [rows, n_chunks * ch] tables. The forward loads a
