@@ -82,44 +82,45 @@ def isect_fill_kernel(
             cur = cur + 1
 
 
+@wp.func
+def tile_prefix(t: int, n_tiles: int, tile_bits: int) -> wp.int64:
+    """The smallest key of flat tile t (tile t % n_tiles of image t // n_tiles)."""
+    image = t // n_tiles
+    return (wp.int64(image) << wp.int64(32 + tile_bits)) | (wp.int64(t - image * n_tiles) << wp.int64(32))
+
+
+@wp.func
+def lower_bound(keys: wp.array(dtype=wp.int64), n: int, target: wp.int64) -> int:
+    """First index of the sorted keys[:n] whose key is >= target (n if none)."""
+    lo = int(0)
+    hi = n
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if keys[mid] < target:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
 @wp.kernel
-def isect_offset_kernel(
-    isect_ids: wp.array(dtype=wp.int64),
+def tile_offsets_kernel(
+    isect_ids: wp.array(dtype=wp.int64),  # sorted keys
     n_isects: int,
     n_tiles: int,
     tile_bits: int,
+    with_order: int,
     offsets: wp.array(dtype=wp.int32),  # [I * n_tiles]
+    order_keys: wp.array(dtype=wp.int32),  # written when with_order: [I * n_tiles] (+ the sort's scratch)
+    order_tiles: wp.array(dtype=wp.int32),
 ):
-    """offsets[t] = first sorted intersection of (image, tile) t; empty tiles point at the next one."""
-    i = wp.tid()
-    key = isect_ids[i]
-    tile_mask = (wp.int64(1) << wp.int64(tile_bits)) - wp.int64(1)
-    cur = int((key >> wp.int64(32 + tile_bits))) * n_tiles + int((key >> wp.int64(32)) & tile_mask)
-    if i == 0:
-        for t in range(0, cur + 1):
-            offsets[t] = 0
-    else:
-        prev_key = isect_ids[i - 1]
-        prev = int((prev_key >> wp.int64(32 + tile_bits))) * n_tiles + int((prev_key >> wp.int64(32)) & tile_mask)
-        for t in range(prev + 1, cur + 1):
-            offsets[t] = wp.int32(i)
-    if i == n_isects - 1:
-        for t in range(cur + 1, offsets.shape[0]):
-            offsets[t] = wp.int32(n_isects)
-
-
-@wp.kernel
-def tile_order_keys_kernel(
-    offsets: wp.array(dtype=wp.int32),  # [T] flat isect_offsets
-    n_tiles_all: int,
-    n_isects: int,
-    keys: wp.array(dtype=wp.int32),  # [2 T] (the sort's scratch behind)
-    tiles: wp.array(dtype=wp.int32),  # [2 T]
-):
-    """Sort key of tile t that puts the busiest tiles first (n_isects - its intersections), and t."""
+    """offsets[t] = first sorted intersection of flat tile t (empty tiles point at the next one),
+    by binary search; with_order also the key that sorts the busiest tiles first (n_isects minus
+    the tile's intersections) and t."""
     t = wp.tid()
-    end = n_isects
-    if t + 1 < n_tiles_all:
-        end = int(offsets[t + 1])
-    keys[t] = wp.int32(n_isects - (end - int(offsets[t])))
-    tiles[t] = wp.int32(t)
+    start = lower_bound(isect_ids, n_isects, tile_prefix(t, n_tiles, tile_bits))
+    offsets[t] = wp.int32(start)
+    if with_order == 1:
+        end = lower_bound(isect_ids, n_isects, tile_prefix(t + 1, n_tiles, tile_bits))
+        order_keys[t] = wp.int32(n_isects - (end - start))
+        order_tiles[t] = wp.int32(t)

@@ -39,7 +39,7 @@ CULL: bool = os.environ.get("SPLATKIT_CULL", "1") == "1"
 # Staged forward: take the entries two at a time, overlapping their loads and exps (SPLATKIT_PAIRS=0:
 # one at a time; the results are the same).
 PAIRS: bool = os.environ.get("SPLATKIT_PAIRS", "1") == "1"
-# CUDA: composite the tiles busiest first (see splatkit.tiles.tile_order; SPLATKIT_TILE_ORDER=0
+# CUDA: composite the tiles busiest first (see splatkit.tiles.offsets_and_order; SPLATKIT_TILE_ORDER=0
 # keeps the image-major order).
 TILE_ORDER: bool = os.environ.get("SPLATKIT_TILE_ORDER", "1") == "1"
 # Warps per CUDA compositing block (at most a tile's; SPLATKIT_BLOCK_WARPS).
@@ -289,7 +289,7 @@ def composite(
     images. ``colors`` [R, D] are looked up per entry g as row g, ``g % color_mod`` (when
     ``color_mod`` > 0: colours shared by all cameras) or ``color_rows[g]``. With ``depth_mode``
     "D" or "ED" one depth channel (no background) follows the D feature channels. ``tile_order``
-    (int32 [I * n_tiles], a permutation of the flat tiles, e.g. :func:`splatkit.tiles.tile_order`)
+    (int32 [I * n_tiles], a permutation of the flat tiles, e.g. from :func:`splatkit.tiles.offsets_and_order`)
     is the order in which the launch takes the tiles; it changes the speed only.
 
     Returns (render [I,H,W,D(+1)], alphas [I,H,W,1]).

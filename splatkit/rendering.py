@@ -15,7 +15,7 @@ from splatkit import compositing
 from splatkit.compositing import composite
 from splatkit.projection import _TRIU, _projection_op, pack_gather
 from splatkit.sh import spherical_harmonics
-from splatkit.tiles import check_total, fill_and_sort, isect_offset_encode, tile_order, tile_scan
+from splatkit.tiles import check_total, fill_and_sort, isect_offset_encode, offsets_and_order, tile_scan
 
 RENDER_MODES = ("RGB", "D", "ED", "RGB+D", "RGB+ED")
 
@@ -233,14 +233,15 @@ def rasterization(
         isect_ids, flatten_ids = fill_and_sort(
             flat[1], flat[0], flat[2], cum_e, n_isects, C, N, image_ids, tile_size, tile_width, tile_height,
         )
-        isect_offsets = isect_offset_encode(isect_ids, C, tile_width, tile_height)
+        order = None  # (the CPU splits a launch into contiguous ranges, one per thread: busy tiles
+        if compositing.TILE_ORDER and dev.type == "cuda":  # first would put them all in the first's)
+            isect_offsets, order = offsets_and_order(isect_ids, C, tile_width, tile_height)
+        else:
+            isect_offsets = isect_offset_encode(isect_ids, C, tile_width, tile_height)
         meta.update(tile_width=tile_width, tile_height=tile_height, tiles_per_gauss=tiles_per_gauss,
                     isect_ids=isect_ids, flatten_ids=flatten_ids, isect_offsets=isect_offsets,
                     width=width, height=height, tile_size=tile_size, n_batches=1, n_cameras=C)
 
-        # (the CPU splits a launch into contiguous ranges, one per thread: busy tiles first would
-        # put them all in the first thread's)
-        order = tile_order(isect_offsets, n_isects) if compositing.TILE_ORDER and dev.type == "cuda" else None
         depth_mode = {"D": "D", "ED": "ED", "RGB+D": "D", "RGB+ED": "ED"}.get(render_mode)
         render, alphas = composite(
             flat[1], flat[3], opac_e.reshape(-1), feats, isect_offsets, flatten_ids, width, height, tile_size,

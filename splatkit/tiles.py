@@ -180,54 +180,44 @@ def isect_offset_encode(isect_ids: Tensor, n_images: int, tile_width: int, tile_
     Tile t of image i owns ``isect_ids[offsets[i, t] : next offset)`` (``n_isects`` after the last).
     """
     _checks.tensor("isect_ids", isect_ids, (None,), dtype=torch.int64)
-    return _offsets_op(isect_ids.contiguous(), int(n_images), int(tile_width), int(tile_height))
+    return _offsets_op(isect_ids.contiguous(), int(n_images), int(tile_width), int(tile_height), False)[0]
 
 
-def _offsets_impl(isect_ids: Tensor, n_images: int, tile_width: int, tile_height: int) -> Tensor:
+def offsets_and_order(isect_ids: Tensor, n_images: int, tile_width: int, tile_height: int) -> tuple[Tensor, Tensor]:
+    """:func:`isect_offset_encode` and the tiles (flat over images) by decreasing intersection
+    count, ties by index (int32 [I * n_tiles]), from one launch and a radix sort.
+
+    The order is a launch order for the compositing kernels: on CUDA a busy tile's warps walk
+    lists many times longer than the average, and started last they trail the launch (renders
+    do not depend on the order)."""
+    offsets, order = _offsets_op(isect_ids, n_images, tile_width, tile_height, True)
+    return offsets, order[: offsets.numel()]  # the rest is the sort's scratch
+
+
+def _offsets_impl(isect_ids: Tensor, n_images: int, tile_width: int, tile_height: int,
+                  with_order: bool) -> tuple[Tensor, Tensor]:
+    offsets, order_tiles = _offsets_fake(isect_ids, n_images, tile_width, tile_height, with_order)
     n_tiles = tile_width * tile_height
-    n = isect_ids.shape[0]
-    # the kernel writes every tile's offset (empty tiles included) when there is an intersection
-    offsets = (torch.empty if n else torch.zeros)((n_images, tile_height, tile_width), dtype=torch.int32,
-                                                   device=isect_ids.device)
-    if n:
+    T, n = offsets.numel(), isect_ids.shape[0]
+    if T:
+        order_keys = torch.empty_like(order_tiles)
         with launch_scope(isect_ids) as dev:
             launch(
-                K.isect_offset_kernel, dim=n,
-                inputs=[isect_ids, n, n_tiles, tile_bits(n_tiles)],
-                outputs=[offsets], device=dev,
+                K.tile_offsets_kernel, dim=T,
+                inputs=[isect_ids if n else dummy(wp.int64, dev), n, n_tiles, tile_bits(n_tiles), int(with_order)],
+                outputs=[offsets, order_keys if with_order else dummy(wp.int32, dev),
+                         order_tiles if with_order else dummy(wp.int32, dev)],
+                device=dev,
             )
-    return offsets
+            if with_order:
+                sort_pairs(order_keys, order_tiles, T, max(n.bit_length(), 1))
+    return offsets, order_tiles
 
 
-def _offsets_fake(isect_ids, n_images, tile_width, tile_height):
-    return isect_ids.new_empty((n_images, tile_height, tile_width), dtype=torch.int32)
+def _offsets_fake(isect_ids, n_images, tile_width, tile_height, with_order):
+    T = n_images * tile_width * tile_height
+    return (isect_ids.new_empty((n_images, tile_height, tile_width), dtype=torch.int32),
+            isect_ids.new_empty(2 * T if with_order else 0, dtype=torch.int32))
 
 
 _offsets_op = _ops.define_plain("splatkit::isect_offset_encode", _offsets_impl, _offsets_fake)
-
-
-def tile_order(offsets: Tensor, n_isects: int) -> Tensor:
-    """The tiles (flat over images) by decreasing intersection count, ties by index: int32 [T].
-
-    A launch order for the compositing kernels: on CUDA a busy tile's warps walk lists many times
-    longer than the average, and started last they trail the launch (renders do not depend on
-    the order)."""
-    T = offsets.numel()
-    return _tile_order_op(offsets.reshape(-1).contiguous(), int(n_isects))[:T]  # the rest is the sort's scratch
-
-
-def _tile_order_impl(offsets: Tensor, n_isects: int) -> Tensor:
-    T = offsets.shape[0]
-    keys, tiles = offsets.new_empty(2 * T), offsets.new_empty(2 * T)
-    if T:
-        with launch_scope(offsets) as dev:
-            launch(K.tile_order_keys_kernel, dim=T, inputs=[offsets, T, n_isects], outputs=[keys, tiles], device=dev)
-            sort_pairs(keys, tiles, T, max(n_isects.bit_length(), 1))
-    return tiles
-
-
-def _tile_order_fake(offsets, n_isects):
-    return offsets.new_empty(2 * offsets.shape[0])
-
-
-_tile_order_op = _ops.define_plain("splatkit::tile_order", _tile_order_impl, _tile_order_fake)

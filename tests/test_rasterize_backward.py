@@ -245,11 +245,11 @@ def test_lanes_variant_matches_plain_loop(monkeypatch, mode, stage, channels, pa
 
 @pytest.mark.parametrize("lanes", [False, True])
 def test_tile_order_changes_only_the_launch_order(monkeypatch, lanes):
-    """``tile_order`` ranks the tiles by decreasing intersection count (ties by index, as a stable
-    sort); compositing the tiles in that order, or any other, renders the same images and
-    gradients as the image-major order."""
+    """``offsets_and_order`` gives isect_offset_encode's offsets and ranks the tiles by decreasing
+    intersection count (ties by index, as a stable sort); compositing the tiles in that order, or
+    any other, renders the same images and gradients as the image-major order."""
     import splatkit.compositing as comp
-    from splatkit.tiles import tile_order
+    from splatkit.tiles import offsets_and_order
 
     monkeypatch.setattr(comp, "FORCE_LANES", lanes)
     sc = random_scene(191, n=150, cameras=2, channels=4)
@@ -258,8 +258,8 @@ def test_tile_order_changes_only_the_launch_order(monkeypatch, lanes):
     flat = offsets.reshape(-1).long()
     counts = torch.diff(flat, append=torch.tensor([n]))
     assert counts.unique().numel() > 5  # the ranking is not trivial
-    order = tile_order(offsets, n)
-    assert order.dtype == torch.int32
+    offsets2, order = offsets_and_order(meta["isect_ids"], 2, 4, 3)
+    assert torch.equal(offsets2, offsets) and order.dtype == torch.int32
     assert torch.equal(order.long(), torch.sort(-counts, stable=True).indices)
     perm = torch.randperm(flat.numel(), generator=torch.Generator().manual_seed(5)).to(torch.int32)
     G = meta["means2d"].reshape(-1, 2).shape[0]
@@ -295,14 +295,14 @@ def test_compositing_and_binning_ops_pass_opcheck():
     """The compositing op, its backward op and the binning ops: schema, autograd registration
     and fake (meta) implementations that match the real outputs."""
     from splatkit.compositing import _composite_bwd_op, _composite_op
-    from splatkit.tiles import _fill_sort_op, _offsets_op, _tile_order_op, tile_order
+    from splatkit.tiles import _fill_sort_op, _offsets_op, offsets_and_order
 
     sc = random_scene(181, n=50, cameras=2, width=32, height=32, channels=5)
     _, _, meta = splatkit.rasterization(**sc, packed=False)
     utils = ("test_schema", "test_autograd_registration", "test_faketensor")
     flat = [meta["means2d"].reshape(-1, 2).requires_grad_(), meta["conics"].reshape(-1, 3),
             meta["opacities"].reshape(-1).contiguous(), sc["colors"].requires_grad_()]
-    order = tile_order(meta["isect_offsets"], meta["isect_ids"].shape[0])
+    order = offsets_and_order(meta["isect_ids"], 2, 2, 2)[1]
     args = (*flat, None, 50, meta["depths"].reshape(-1), None, meta["isect_offsets"], order, meta["flatten_ids"],
             32, 32, 16, 2, 32, None)
     torch.library.opcheck(_composite_op.op, args, test_utils=utils)
@@ -322,9 +322,8 @@ def test_compositing_and_binning_ops_pass_opcheck():
     fill_args = (meta["means2d"].reshape(-1, 2).detach(), meta["radii"].reshape(-1, 2), meta["depths"].reshape(-1),
                  cum, n, None, 50, 16, 2, 2, 3, 37)
     torch.library.opcheck(_fill_sort_op.op, fill_args, test_utils=utils)
-    torch.library.opcheck(_offsets_op.op, (meta["isect_ids"], 2, 2, 2), test_utils=utils)
-    torch.library.opcheck(_tile_order_op.op, (meta["isect_offsets"].reshape(-1), meta["isect_ids"].shape[0]),
-                          test_utils=utils)
+    for with_order in (False, True):
+        torch.library.opcheck(_offsets_op.op, (meta["isect_ids"], 2, 2, 2, with_order), test_utils=utils)
 
 
 def test_pack_gather_op_gradients_and_opcheck():
