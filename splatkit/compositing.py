@@ -39,8 +39,9 @@ CULL: bool = os.environ.get("SPLATKIT_CULL", "1") == "1"
 # Staged forward: take the entries two at a time, overlapping their loads and exps (SPLATKIT_PAIRS=0:
 # one at a time; the results are the same).
 PAIRS: bool = os.environ.get("SPLATKIT_PAIRS", "1") == "1"
-# CUDA: composite the tiles busiest first (see splatkit.tiles.offsets_and_order; SPLATKIT_TILE_ORDER=0
-# keeps the image-major order).
+# Composite the tiles busiest first, on the CPU dealt round its threads (see
+# splatkit.tiles.offsets_and_order; SPLATKIT_TILE_ORDER=0 keeps the image-major order). CPU, 20k
+# Gaussians, 256x256, D = 32, 2 threads: forward 56-62 -> 49 ms, forward+backward 160-184 -> 139-142 ms.
 TILE_ORDER: bool = os.environ.get("SPLATKIT_TILE_ORDER", "1") == "1"
 # Warps per CUDA compositing block (at most a tile's; SPLATKIT_BLOCK_WARPS).
 BLOCK_WARPS: int = int(os.environ.get("SPLATKIT_BLOCK_WARPS", "4"))

@@ -260,12 +260,15 @@ def test_tile_order_changes_only_the_launch_order(monkeypatch, lanes):
     assert counts.unique().numel() > 5  # the ranking is not trivial
     offsets2, order = offsets_and_order(meta["isect_ids"], 2, 4, 3)
     assert torch.equal(offsets2, offsets) and order.dtype == torch.int32
-    assert torch.equal(order.long(), torch.sort(-counts, stable=True).indices)
+    ranked = torch.sort(-counts, stable=True).indices
+    assert torch.equal(order.long(), ranked)
+    dealt = offsets_and_order(meta["isect_ids"], 2, 4, 3, parts=3)[1]  # 24 tiles: pieces of 8
+    assert torch.equal(dealt.long(), torch.cat([ranked[0::3], ranked[1::3], ranked[2::3]]))
     perm = torch.randperm(flat.numel(), generator=torch.Generator().manual_seed(5)).to(torch.int32)
     G = meta["means2d"].reshape(-1, 2).shape[0]
     w = _weights((2, 48, 64, 5), 9)
     results = []
-    for o in (None, order, perm):
+    for o in (None, order, dealt, perm):
         leaves = [meta["means2d"].reshape(-1, 2).detach().clone().requires_grad_(),
                   meta["conics"].reshape(-1, 3).detach().clone().requires_grad_(),
                   meta["opacities"].reshape(-1).detach().clone().requires_grad_(),
@@ -322,7 +325,7 @@ def test_compositing_and_binning_ops_pass_opcheck():
     fill_args = (meta["means2d"].reshape(-1, 2).detach(), meta["radii"].reshape(-1, 2), meta["depths"].reshape(-1),
                  cum, n, None, 50, 16, 2, 2, 3, 37)
     torch.library.opcheck(_fill_sort_op.op, fill_args, test_utils=utils)
-    for with_order in (False, True):
+    for with_order in (0, 1, 2):  # offsets only, the ranking, the ranking dealt round 2 pieces
         torch.library.opcheck(_offsets_op.op, (meta["isect_ids"], 2, 2, 2, with_order), test_utils=utils)
 
 
