@@ -36,13 +36,14 @@ STAGE_FWD_MAX_CH = 4
 # (SPLATKIT_CULL=0 walks them all). The tabletop benchmark scene keeps 25% of (warp, entry)
 # pairs; the renders and gradients are the same either way (docs/benchmarks.md).
 CULL: bool = os.environ.get("SPLATKIT_CULL", "1") == "1"
-# Staged forward: take the entries two at a time, overlapping their loads and exps (SPLATKIT_PAIRS=0:
-# one at a time; the results are the same).
-PAIRS: bool = os.environ.get("SPLATKIT_PAIRS", "1") == "1"
-# Composite the tiles busiest first, on the CPU dealt round its threads (see
-# splatkit.tiles.offsets_and_order; SPLATKIT_TILE_ORDER=0 keeps the image-major order). CPU, 20k
-# Gaussians, 256x256, D = 32, 2 threads: forward 56-62 -> 49 ms, forward+backward 160-184 -> 139-142 ms.
-TILE_ORDER: bool = os.environ.get("SPLATKIT_TILE_ORDER", "1") == "1"
+# Staged forward (CUDA): take the entries two at a time, overlapping their loads and exps; the
+# results are the same. Not yet timed on a GPU, so off unless SPLATKIT_PAIRS=1.
+PAIRS: bool = os.environ.get("SPLATKIT_PAIRS", "0") == "1"
+# Devices that composite the tiles busiest first, on the CPU dealt round its threads (see
+# splatkit.tiles.offsets_and_order). CPU, 20k Gaussians, 256x256, D = 32, 2 threads: forward 56-62
+# -> 49 ms, forward+backward 160-184 -> 140 ms. On CUDA it is meant to shorten the launch's tail
+# but is not yet timed there: SPLATKIT_TILE_ORDER=1 for every device, 0 for none.
+TILE_ORDER: tuple[str, ...] = {"0": (), "1": ("cpu", "cuda")}.get(os.environ.get("SPLATKIT_TILE_ORDER", ""), ("cpu",))
 # Warps per CUDA compositing block (at most a tile's; SPLATKIT_BLOCK_WARPS).
 BLOCK_WARPS: int = int(os.environ.get("SPLATKIT_BLOCK_WARPS", "4"))
 

@@ -234,7 +234,7 @@ def rasterization(
             flat[1], flat[0], flat[2], cum_e, n_isects, C, N, image_ids, tile_size, tile_width, tile_height,
         )
         order = None  # the tiles' launch order: busiest first, dealt round the CPU's threads
-        if compositing.TILE_ORDER:
+        if dev.type in compositing.TILE_ORDER:
             isect_offsets, order = offsets_and_order(isect_ids, C, tile_width, tile_height,
                                                      cpu_threads() if dev.type == "cpu" else 1)
         else:

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import splatkit
-from conftest import random_scene, to
+from conftest import CUDA, random_scene, to
 import reference as ref
 
 
@@ -159,6 +159,31 @@ def test_rasterization_matches_reference(device, render_mode, packed):
                 "isect_offsets", "width", "height", "tile_size", "n_cameras", "camera_ids", "gaussian_ids"):
         assert key in meta
     assert meta["n_cameras"] == 3 and meta["isect_offsets"].shape == (3, 3, 4)
+
+
+@pytest.mark.skipif(not CUDA, reason="needs CUDA")
+@pytest.mark.parametrize("channels", [3, 4])  # colours staged (<= 3 channels) or read by index
+def test_cuda_tile_order_and_pairs_match_reference(monkeypatch, channels):
+    """The CUDA paths not on by default there (tiles busiest first; the staged forward taking two
+    entries at a time) render as the reference, with the default path's gradients."""
+    import splatkit.compositing as comp
+
+    sc = random_scene(80 + channels, n=400, cameras=2, channels=channels)
+    d = to(sc, "cuda")
+    r_img, r_alpha, _ = ref.render(**sc, render_mode="RGB+ED")
+    grads = []
+    for experimental in (False, True):
+        monkeypatch.setattr(comp, "TILE_ORDER", ("cpu", "cuda") if experimental else ("cpu",))
+        monkeypatch.setattr(comp, "PAIRS", experimental)
+        leaves = {k: (v.detach().clone().requires_grad_(True) if k in ("means", "colors", "opacities") else v)
+                  for k, v in d.items()}
+        img, alpha, _ = splatkit.rasterization(**leaves, render_mode="RGB+ED")
+        assert (img.cpu().double() - r_img).abs().max() < 1e-4
+        assert (alpha.cpu().double() - r_alpha).abs().max() < 1e-4
+        (img.square().sum() + alpha.sum()).backward()
+        grads.append([leaves[k].grad for k in ("means", "colors", "opacities")])
+    for a, b in zip(*grads):  # (CUDA float atomics sum in no fixed order)
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
 
 
 @pytest.mark.parametrize("channels", [1, 32, 64, 129])
