@@ -619,8 +619,12 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
 
     @wp.func
     def staged_color(slab: wp.uint64, s: int, own_color: wp.vec3, own_g: int, colors: wp.array2d(dtype=vec_t),
-                     color_mode: int, n_mod: int, color_rows: wp.array(dtype=wp.int64), chunk: int) -> vec_t:
-        """The colour chunk of slot s: staged (<= 3 channels) or read by its staged Gaussian index."""
+                     color_mode: int, n_mod: int, color_rows: wp.array(dtype=wp.int64), chunk: int,
+                     n_feat: int) -> vec_t:
+        """The colour chunk of slot s: staged (<= 3 channels) or read by its staged Gaussian index
+        (zeros without features: the colour table is then a placeholder)."""
+        if n_feat == 0:
+            return vec_t()
         if wp.static(color_staged):
             c3 = fetch_color(slab, s, own_color)
             v = vec_t()
@@ -766,12 +770,12 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                     e2 = fetch_geometry(slab, s2, own)
                     a1, ok1 = staged_alpha(e, px, py)
                     a2, ok2 = staged_alpha(e2, px, py)
-                    c1 = staged_color(slab, s, cl, gl, colors, color_mode, n_mod, color_rows, chunk)
-                    c2 = staged_color(slab, s2, cl, gl, colors, color_mode, n_mod, color_rows, chunk)
-                    if ok1 == 1:
+                    if ok1 == 1:  # (colours read only for entries that blend, as the loop below)
+                        c1 = staged_color(slab, s, cl, gl, colors, color_mode, n_mod, color_rows, chunk, n_feat)
                         acc, depth_acc, T, last, done = blend(acc, depth_acc, T, last, a1, c1, e[3], b + s, n_feat,
                                                               depth_mode)
                     if ok2 == 1 and two == 1 and done == 0:
+                        c2 = staged_color(slab, s2, cl, gl, colors, color_mode, n_mod, color_rows, chunk, n_feat)
                         acc, depth_acc, T, last, done = blend(acc, depth_acc, T, last, a2, c2, e2[3], b + s2, n_feat,
                                                               depth_mode)
             else:

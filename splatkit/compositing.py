@@ -292,10 +292,14 @@ def composite(
     ``color_mod`` > 0: colours shared by all cameras) or ``color_rows[g]``. With ``depth_mode``
     "D" or "ED" one depth channel (no background) follows the D feature channels. ``tile_order``
     (int32 [I * n_tiles], a permutation of the flat tiles, e.g. from :func:`splatkit.tiles.offsets_and_order`)
-    is the order in which the launch takes the tiles; it changes the speed only.
+    is the order in which the launch takes the tiles; it changes the speed only (a list that is not
+    a permutation leaves pixels unwritten).
 
     Returns (render [I,H,W,D(+1)], alphas [I,H,W,1]).
     """
+    if tile_order is not None:  # (a permutation of the flat tiles is the caller's to ensure)
+        _checks.tensor("tile_order", tile_order, (tile_offsets.numel(),), dtype=torch.int32)
+        _checks.same_device(tile_offsets=tile_offsets, tile_order=tile_order)
     sink = None
     if absgrad_of is not None and torch.is_grad_enabled():
         # The op reports |d loss / d means2d| as the "gradient" of this leaf; a hook moves it onto

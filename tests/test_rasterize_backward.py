@@ -215,7 +215,7 @@ def test_sparse_grad_gives_dense_result(device):
 @pytest.mark.parametrize("mode,stage,channels,packed", [
     ("RGB+ED", 0, 5, True), ("RGB+D", 0, 5, True), ("RGB+ED", 2, 5, True), ("RGB+ED", 2, 3, True),
     ("RGB+D", 2, 3, False), ("D", 2, 3, True), ("RGB+ED", 1, 3, True), ("RGB+ED", 2, 3, "chunk1"),
-    ("RGB", 2, 5, "chunk2"), ("RGB+ED", 2, 3, "pairs"), ("RGB+D", 2, 4, "pairs")])
+    ("RGB", 2, 5, "chunk2"), ("RGB+ED", 2, 3, "pairs"), ("RGB+D", 2, 4, "pairs"), ("D", 1, 3, "pairs")])
 def test_lanes_variant_matches_plain_loop(monkeypatch, mode, stage, channels, packed):
     """The lane-batched compositing loops (CUDA's, with shuffles or a shared-memory slab, which
     holds the colours too for chunks of <= 3 channels; each warp walking only the entries that

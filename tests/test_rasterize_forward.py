@@ -106,6 +106,31 @@ def test_isect_tiles_and_offsets_match_brute_force(device, tile_size):
     assert torch.equal(offsets.cpu().reshape(-1).long(), want)
 
 
+def test_offsets_and_order_on_skewed_keys(device):
+    """Offsets (a binary search per tile) and the busiest-first ranking on synthetic sorted keys:
+    one tile holds most intersections, some tiles none (first and last included), and some
+    depths are 0, i.e. keys equal to their tile's smallest key."""
+    from splatkit.tiles import offsets_and_order, tile_bits
+
+    g = torch.Generator().manual_seed(8)
+    I, tw, th = 3, 5, 4
+    T, tb = I * tw * th, tile_bits(tw * th)
+    counts = torch.randint(0, 4, (T,), generator=g)
+    counts[0], counts[7], counts[11], counts[T - 1] = 0, 600, 150, 0  # sort keys on both sides of 512
+    flat = torch.repeat_interleave(torch.arange(T), counts)
+    depth = torch.randint(0, 2**31, (flat.numel(),), generator=g)
+    depth[::5] = 0
+    prefix = ((torch.arange(T) // (tw * th)) << (32 + tb)) | ((torch.arange(T) % (tw * th)) << 32)
+    keys = torch.sort(prefix[flat] | depth).values
+    offsets, order = offsets_and_order(keys.to(device), I, tw, th)
+    assert offsets.shape == (I, th, tw)
+    assert torch.equal(offsets.cpu().reshape(-1).long(), torch.searchsorted(keys, prefix))
+    assert torch.equal(splatkit.isect_offset_encode(keys.to(device), I, tw, th).cpu(), offsets.cpu())
+    assert torch.equal(order.cpu().long(), torch.sort(-counts, stable=True).indices)
+    empty, identity = offsets_and_order(keys[:0].to(device), I, tw, th)
+    assert not empty.any() and torch.equal(identity.cpu().long(), torch.arange(T))
+
+
 def test_isect_tiles_packed_equals_unpacked(device):
     sc = to(random_scene(12, n=120, cameras=2), device)
     W, H = sc["width"], sc["height"]
@@ -162,26 +187,32 @@ def test_rasterization_matches_reference(device, render_mode, packed):
 
 
 @pytest.mark.skipif(not CUDA, reason="needs CUDA")
-@pytest.mark.parametrize("channels", [3, 4])  # colours staged (<= 3 channels) or read by index
-def test_cuda_tile_order_and_pairs_match_reference(monkeypatch, channels):
+@pytest.mark.parametrize("channels,mode,stage", [(3, "RGB+ED", 2), (4, "RGB+ED", 2), (3, "D", 1)])
+def test_cuda_tile_order_and_pairs_match_reference(monkeypatch, channels, mode, stage):
     """The CUDA paths not on by default there (tiles busiest first; the staged forward taking two
-    entries at a time) render as the reference, with the default path's gradients."""
+    entries at a time) render as the reference and as the default path (colours staged, read by
+    index, or none), with the default path's gradients."""
     import splatkit.compositing as comp
 
+    monkeypatch.setattr(comp, "STAGE", stage)
     sc = random_scene(80 + channels, n=400, cameras=2, channels=channels)
     d = to(sc, "cuda")
-    r_img, r_alpha, _ = ref.render(**sc, render_mode="RGB+ED")
-    grads = []
+    r_img, r_alpha, _ = ref.render(**sc, render_mode=mode)
+    out, grads = [], []
+    names = ("means", "opacities") + (("colors",) if mode != "D" else ())
     for experimental in (False, True):
         monkeypatch.setattr(comp, "TILE_ORDER", ("cpu", "cuda") if experimental else ("cpu",))
         monkeypatch.setattr(comp, "PAIRS", experimental)
-        leaves = {k: (v.detach().clone().requires_grad_(True) if k in ("means", "colors", "opacities") else v)
-                  for k, v in d.items()}
-        img, alpha, _ = splatkit.rasterization(**leaves, render_mode="RGB+ED")
+        leaves = {k: (v.detach().clone().requires_grad_(True) if k in names else v) for k, v in d.items()}
+        img, alpha, _ = splatkit.rasterization(**leaves, render_mode=mode)
         assert (img.cpu().double() - r_img).abs().max() < 1e-4
         assert (alpha.cpu().double() - r_alpha).abs().max() < 1e-4
         (img.square().sum() + alpha.sum()).backward()
-        grads.append([leaves[k].grad for k in ("means", "colors", "opacities")])
+        out.append((img.detach(), alpha.detach()))
+        grads.append([leaves[k].grad for k in names])
+    # the same blending order: the same values, up to the compiler's contractions
+    torch.testing.assert_close(out[1][0], out[0][0], atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(out[1][1], out[0][1], atol=1e-6, rtol=1e-6)
     for a, b in zip(*grads):  # (CUDA float atomics sum in no fixed order)
         torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
 
