@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 from typing import Callable, Optional
@@ -105,12 +106,13 @@ class _Layout:
             means2d, conics, opacities, None, color_mode, max(color_mod, 1),
             color_rows if color_rows is not None else dummy(wp.int64, dev),
             depths if depth_mode else dummy(float, dev), bg_w, int(backgrounds is not None),
-            tile_offsets, tile_order if tile_order is not None else dummy(wp.int32, dev), int(tile_order is not None),
+            tile_offsets, dummy(wp.int32, dev) if tile_order is None else tile_order, int(tile_order is not None),
             flatten_ids if flatten_ids.numel() else dummy(wp.int32, dev),
             flatten_ids.shape[0], width, height, tile_size, tw, th * tw, self.n_chunks, self.n_feat, self.out_stride,
             depth_mode,
         ]
         self.threads = I * th * tw * self.n_chunks * tile_size * tile_size
+        self.tile_order = tile_order
 
     def run(self, kernel, outputs_for: Callable[[int], list]) -> None:
         """Launches over all pixels; on CPU split over threads, piece p writing ``outputs_for(p)``."""
@@ -122,12 +124,26 @@ class _Layout:
 
         args = list(self.args)
         args[3] = self.colors_fwd if kernel is self.fwd else self.colors_bwd
+        if self.tile_order is not None:  # each CPU thread takes a like share of the busy tiles
+            args[_param_index(kernel, "tile_order")] = deal(self.tile_order, len(pieces))
 
         def piece(p: int, offset: int, count: int) -> None:
             launch(kernel, dim=count, inputs=args + [offset] + outs[p], device=dev,
                    block_dim=block if dev.is_cuda else None)
 
         run_pieces(piece, pieces)
+
+
+@functools.cache
+def _param_index(kernel, name: str) -> int:
+    return [a.label for a in kernel.adj.args].index(name)
+
+
+def deal(order: Tensor, parts: int) -> Tensor:
+    """``order`` dealt round ``parts`` contiguous pieces of a launch: its entries p, p + parts, ...
+    form piece p, so that each piece gets a like share of a ranking's top (``order`` itself for
+    one piece)."""
+    return torch.cat([order[p::parts] for p in range(parts)]) if parts > 1 else order
 
 
 def _launch_forward(means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds,
@@ -292,8 +308,9 @@ def composite(
     ``color_mod`` > 0: colours shared by all cameras) or ``color_rows[g]``. With ``depth_mode``
     "D" or "ED" one depth channel (no background) follows the D feature channels. ``tile_order``
     (int32 [I * n_tiles], a permutation of the flat tiles, e.g. from :func:`splatkit.tiles.offsets_and_order`)
-    is the order in which the launch takes the tiles; it changes the speed only (a list that is not
-    a permutation leaves pixels unwritten).
+    is the order in which the launch takes the tiles (on the CPU dealt round the launch's
+    threads, see :func:`deal`); it changes the speed only (a list that is not a permutation
+    leaves pixels unwritten).
 
     Returns (render [I,H,W,D(+1)], alphas [I,H,W,1]).
     """

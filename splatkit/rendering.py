@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 from splatkit import _checks
-from splatkit._warp import cpu_threads, launch_scope
+from splatkit._warp import launch_scope
 from splatkit import compositing
 from splatkit.compositing import composite
 from splatkit.projection import _TRIU, _projection_op, pack_gather
@@ -233,10 +233,9 @@ def rasterization(
         isect_ids, flatten_ids = fill_and_sort(
             flat[1], flat[0], flat[2], cum_e, n_isects, C, N, image_ids, tile_size, tile_width, tile_height,
         )
-        order = None  # the tiles' launch order: busiest first, dealt round the CPU's threads
+        order = None  # the tiles' launch order: busiest first
         if dev.type in compositing.TILE_ORDER:
-            isect_offsets, order = offsets_and_order(isect_ids, C, tile_width, tile_height,
-                                                     cpu_threads() if dev.type == "cpu" else 1)
+            isect_offsets, order = offsets_and_order(isect_ids, C, tile_width, tile_height)
         else:
             isect_offsets = isect_offset_encode(isect_ids, C, tile_width, tile_height)
         meta.update(tile_width=tile_width, tile_height=tile_height, tiles_per_gauss=tiles_per_gauss,

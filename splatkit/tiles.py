@@ -10,7 +10,7 @@ import warp as wp
 from torch import Tensor
 
 from splatkit import _checks, _ops
-from splatkit._warp import dummy, launch, launch_scope, sort_pairs
+from splatkit._warp import device_of, dummy, launch, launch_scope, sort_pairs
 from splatkit.kernels import tiles as K
 
 
@@ -180,53 +180,46 @@ def isect_offset_encode(isect_ids: Tensor, n_images: int, tile_width: int, tile_
     Tile t of image i owns ``isect_ids[offsets[i, t] : next offset)`` (``n_isects`` after the last).
     """
     _checks.tensor("isect_ids", isect_ids, (None,), dtype=torch.int64)
-    return _offsets_op(isect_ids.contiguous(), int(n_images), int(tile_width), int(tile_height), 0)[0]
+    return _offsets_op(isect_ids.contiguous(), int(n_images), int(tile_width), int(tile_height), False)[0]
 
 
-def offsets_and_order(isect_ids: Tensor, n_images: int, tile_width: int, tile_height: int,
-                      parts: int = 1) -> tuple[Tensor, Tensor]:
-    """:func:`isect_offset_encode` and a launch order of the tiles (flat over images; int32
-    [I * n_tiles]) from one launch and a radix sort: by decreasing intersection count, ties by
-    index; with ``parts`` > 1 that ranking dealt round ``parts`` contiguous pieces (ranks p,
-    p + parts, ... form piece p).
+def offsets_and_order(isect_ids: Tensor, n_images: int, tile_width: int, tile_height: int) -> tuple[Tensor, Tensor]:
+    """:func:`isect_offset_encode` and the tiles (flat over images; int32 [I * n_tiles]) by
+    decreasing intersection count, ties by index, from one launch and a radix sort: a launch
+    order for the compositing kernels (see ``splatkit.compositing.composite``).
 
     A busy tile's pixels walk lists many times longer than the average. On CUDA, started last
     they trail the launch; on the CPU, whose launches are split into one contiguous range per
     thread, image-major order leaves the threads unevenly loaded (renders do not depend on the
     order)."""
-    offsets, order = _offsets_op(isect_ids, n_images, tile_width, tile_height, max(int(parts), 1))
+    offsets, order = _offsets_op(isect_ids, n_images, tile_width, tile_height, True)
     return offsets, order[: offsets.numel()]  # the rest is the sort's scratch
 
 
 def _offsets_impl(isect_ids: Tensor, n_images: int, tile_width: int, tile_height: int,
-                  order_parts: int) -> tuple[Tensor, Tensor]:
-    """Offsets, and with ``order_parts`` > 0 the launch order dealt round that many pieces."""
-    with_order = order_parts > 0
-    offsets, order_tiles = _offsets_fake(isect_ids, n_images, tile_width, tile_height, order_parts)
+                  with_order: bool) -> tuple[Tensor, Tensor]:
+    """Offsets, and with ``with_order`` the ranking (followed by the sort's scratch; else [0])."""
+    offsets, order_tiles = _offsets_fake(isect_ids, n_images, tile_width, tile_height, with_order)
     n_tiles = tile_width * tile_height
     T, n = offsets.numel(), isect_ids.shape[0]
     if T:
-        order_keys = torch.empty_like(order_tiles)
+        order_keys = torch.empty_like(order_tiles) if with_order else dummy(wp.int32, device_of(offsets))
         with launch_scope(isect_ids) as dev:
             launch(
                 K.tile_offsets_kernel, dim=T,
                 inputs=[isect_ids if n else dummy(wp.int64, dev), n, n_tiles, tile_bits(n_tiles), int(with_order)],
-                outputs=[offsets, order_keys if with_order else dummy(wp.int32, dev),
-                         order_tiles if with_order else dummy(wp.int32, dev)],
+                outputs=[offsets, order_keys, order_tiles if with_order else order_keys],
                 device=dev,
             )
             if with_order:
                 sort_pairs(order_keys, order_tiles, T, max(n.bit_length(), 1))
-        if order_parts > 1:
-            ranked = order_tiles[:T].clone()
-            order_tiles[:T] = torch.cat([ranked[p::order_parts] for p in range(order_parts)])
     return offsets, order_tiles
 
 
-def _offsets_fake(isect_ids, n_images, tile_width, tile_height, order_parts):
+def _offsets_fake(isect_ids, n_images, tile_width, tile_height, with_order):
     T = n_images * tile_width * tile_height
     return (isect_ids.new_empty((n_images, tile_height, tile_width), dtype=torch.int32),
-            isect_ids.new_empty(2 * T if order_parts > 0 else 0, dtype=torch.int32))
+            isect_ids.new_empty(2 * T if with_order else 0, dtype=torch.int32))
 
 
 _offsets_op = _ops.define_plain("splatkit::isect_offset_encode", _offsets_impl, _offsets_fake)

@@ -248,24 +248,28 @@ def test_lanes_variant_matches_plain_loop(monkeypatch, mode, stage, channels, pa
 @pytest.mark.parametrize("lanes", [False, True])
 def test_tile_order_changes_only_the_launch_order(monkeypatch, lanes):
     """``offsets_and_order`` gives isect_offset_encode's offsets and ranks the tiles by decreasing
-    intersection count (ties by index, as a stable sort); compositing the tiles in that order, or
-    any other, renders the same images and gradients as the image-major order."""
+    intersection count (ties by index, as a stable sort); ``deal`` spreads a ranking round a
+    launch's pieces; compositing the tiles in that order, or any other, renders the same images
+    and gradients as the image-major order."""
     import splatkit.compositing as comp
-    from splatkit.tiles import offsets_and_order
+    from splatkit.tiles import offsets_and_order, tile_bits
 
     monkeypatch.setattr(comp, "FORCE_LANES", lanes)
     sc = random_scene(191, n=150, cameras=2, channels=4)
     _, _, meta = splatkit.rasterization(**sc, packed=False)
-    offsets, n = meta["isect_offsets"], meta["isect_ids"].shape[0]
-    flat = offsets.reshape(-1).long()
-    counts = torch.diff(flat, append=torch.tensor([n]))
+    ids = meta["isect_ids"]
+    tbits = tile_bits(12)  # 4 x 3 tiles of 16 px
+    flat_tile = (ids >> (32 + tbits)) * 12 + ((ids >> 32) & ((1 << tbits) - 1))  # from the keys alone
+    counts = torch.bincount(flat_tile, minlength=24)
     assert counts.unique().numel() > 5  # the ranking is not trivial
-    offsets2, order = offsets_and_order(meta["isect_ids"], 2, 4, 3)
-    assert torch.equal(offsets2, offsets) and order.dtype == torch.int32
+    offsets, order = offsets_and_order(ids, 2, 4, 3)
+    assert torch.equal(offsets.reshape(-1).long(), torch.cumsum(counts, 0) - counts) and order.dtype == torch.int32
+    flat = offsets.reshape(-1)
     ranked = torch.sort(-counts, stable=True).indices
     assert torch.equal(order.long(), ranked)
-    dealt = offsets_and_order(meta["isect_ids"], 2, 4, 3, parts=3)[1]  # 24 tiles: pieces of 8
+    dealt = comp.deal(order, 3)  # 24 tiles: pieces of 8
     assert torch.equal(dealt.long(), torch.cat([ranked[0::3], ranked[1::3], ranked[2::3]]))
+    assert comp.deal(order, 1) is order
     perm = torch.randperm(flat.numel(), generator=torch.Generator().manual_seed(5)).to(torch.int32)
     G = meta["means2d"].reshape(-1, 2).shape[0]
     w = _weights((2, 48, 64, 5), 9)
@@ -327,7 +331,7 @@ def test_compositing_and_binning_ops_pass_opcheck():
     fill_args = (meta["means2d"].reshape(-1, 2).detach(), meta["radii"].reshape(-1, 2), meta["depths"].reshape(-1),
                  cum, n, None, 50, 16, 2, 2, 3, 37)
     torch.library.opcheck(_fill_sort_op.op, fill_args, test_utils=utils)
-    for with_order in (0, 1, 2):  # offsets only, the ranking, the ranking dealt round 2 pieces
+    for with_order in (False, True):
         torch.library.opcheck(_offsets_op.op, (meta["isect_ids"], 2, 2, 2, with_order), test_utils=utils)
 
 
