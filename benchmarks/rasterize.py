@@ -161,7 +161,7 @@ def main() -> None:
             r.update(cfg, channel_chunk=args.channel_chunk)
             if impl == "splatkit":
                 r.update(stage=compositing.STAGE, lean_launch=_warp.LEAN_LAUNCH, cull=compositing.CULL,
-                         block_warps=compositing.BLOCK_WARPS, tile_order=args.device.split(":")[0] in compositing.TILE_ORDER,
+                         block_warps=compositing.BLOCK_WARPS, tile_order=compositing.use_tile_order(args.device.split(":")[0], cfg["channels"]),
                          pairs=compositing.PAIRS, min_blocks={str(k): v for k, v in bounds.items()})
             results.append(r)
             print(json.dumps(r), flush=True)

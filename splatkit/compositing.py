@@ -38,13 +38,28 @@ STAGE_FWD_MAX_CH = 4
 # pairs; the renders and gradients are the same either way (docs/benchmarks.md).
 CULL: bool = os.environ.get("SPLATKIT_CULL", "1") == "1"
 # Staged forward (CUDA): take the entries two at a time, overlapping their loads and exps; the
-# results are the same. Not yet timed on a GPU, so off unless SPLATKIT_PAIRS=1.
-PAIRS: bool = os.environ.get("SPLATKIT_PAIRS", "0") == "1"
-# Devices that composite the tiles busiest first, on the CPU dealt round its threads (see
-# splatkit.tiles.offsets_and_order). CPU, 20k Gaussians, 256x256, D = 32, 2 threads: forward 56-62
-# -> 49 ms, forward+backward 160-184 -> 140 ms. On CUDA it is meant to shorten the launch's tail
-# but is not yet timed there: SPLATKIT_TILE_ORDER=1 for every device, 0 for none.
-TILE_ORDER: tuple[str, ...] = {"0": (), "1": ("cpu", "cuda")}.get(os.environ.get("SPLATKIT_TILE_ORDER", ""), ("cpu",))
+# results are the same. H100, workload at D = 3: forward 1.37 -> 1.34 ms alone, 1.30 ms with the
+# tile order below (docs/benchmarks.md). SPLATKIT_PAIRS=0 turns it off.
+PAIRS: bool = os.environ.get("SPLATKIT_PAIRS", "1") == "1"
+# Composite the tiles busiest first (see splatkit.tiles.offsets_and_order; on the CPU dealt round
+# its threads). CPU, 20k Gaussians, 256x256, D = 32, 2 threads: forward 56.5 -> 50.7 ms,
+# forward+backward 164 -> 143 ms. H100, workload: at D = 3 forward 1.37 -> 1.35 ms (1.30 with
+# pairs), at D = 32 no change, at D = 64 / 128 2.46 -> 2.54 / 3.89 -> 4.10 ms slower (wide colour
+# rows, where image-major order keeps neighbouring tiles, which share Gaussians, in L2 together).
+# So CUDA ranks only colours of at most ORDER_MAX_FEAT_CUDA channels. SPLATKIT_TILE_ORDER=1 ranks
+# on every device and width, 0 nowhere.
+TILE_ORDER: Optional[tuple[str, ...]] = {"0": (), "1": ("cpu", "cuda")}.get(os.environ.get("SPLATKIT_TILE_ORDER", ""))
+ORDER_MAX_FEAT_CUDA = 4
+
+
+def use_tile_order(device_type: str, n_feat: int) -> bool:
+    """Whether a compositing launch of ``n_feat`` colour channels on ``device_type`` ("cpu",
+    "cuda") takes its tiles busiest first (:data:`TILE_ORDER`)."""
+    if TILE_ORDER is not None:
+        return device_type in TILE_ORDER
+    return device_type == "cpu" or n_feat <= ORDER_MAX_FEAT_CUDA
+
+
 # Warps per CUDA compositing block (at most a tile's; SPLATKIT_BLOCK_WARPS).
 BLOCK_WARPS: int = int(os.environ.get("SPLATKIT_BLOCK_WARPS", "4"))
 

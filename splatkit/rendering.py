@@ -234,7 +234,7 @@ def rasterization(
             flat[1], flat[0], flat[2], cum_e, n_isects, C, N, image_ids, tile_size, tile_width, tile_height,
         )
         order = None  # the tiles' launch order: busiest first
-        if dev.type in compositing.TILE_ORDER:
+        if compositing.use_tile_order(dev.type, n_feat):
             isect_offsets, order = offsets_and_order(isect_ids, C, tile_width, tile_height)
         else:
             isect_offsets = isect_offset_encode(isect_ids, C, tile_width, tile_height)
