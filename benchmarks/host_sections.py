@@ -19,8 +19,8 @@ import splatkit.rendering as R
 from _timing import sync
 from rasterize import make_calls, tabletop_scene
 
-SECTIONS = ("_validate", "_projection_op", "pack_gather", "fill_and_sort", "offsets_and_order",
-            "isect_offset_encode", "composite")
+SECTIONS = ("_validate", "_projection_op", "tile_scan", "host_stats", "pack_gather", "fill_and_sort",
+            "offsets_and_order", "isect_offset_encode", "composite")
 # timed inside the sections above (reported with a leading "in "; not subtracted from "other")
 NESTED = ("launch", "_Layout", "torch.zeros", "torch.empty", "torch.cumsum", "torch._foreach_norm", "torch.stack",
           "torch.cat")
@@ -48,7 +48,8 @@ def main() -> None:
     for name in SECTIONS:
         setattr(R, name, timed(name, getattr(R, name)))
     from splatkit import compositing, projection, tiles
-    for mod in (compositing, projection, tiles):
+    from splatkit import _host_read
+    for mod in (compositing, projection, tiles, _host_read):
         mod.launch = timed("in launch", mod.launch)
     compositing._Layout.__init__ = timed("in _Layout", compositing._Layout.__init__)
     # torch ops called from rendering.py itself (part of "other")

@@ -10,6 +10,7 @@ import torch
 from torch import Tensor
 
 from splatkit import _checks
+from splatkit._host_read import host_stats, non_finite
 from splatkit._warp import launch_scope
 from splatkit import compositing
 from splatkit.compositing import composite
@@ -164,28 +165,19 @@ def rasterization(
             int(tile_size), tile_width, tile_height,
         )
         counts = counts.reshape(-1)
-        cum, total = tile_scan(counts, tile_width * tile_height)
+        cum, exact = tile_scan(counts, tile_width * tile_height)
+        # the scan that packing needs anyway gives the packed size (int32 [C, N]: no conversion)
+        slot = torch.cumsum(visible.reshape(-1), dim=0, dtype=torch.int32) if packed else None
 
         # The one host read per call: intersection count, packed size and the finiteness flags.
         inputs = {"means": means, "quats": quats, "scales": scales, "covars": covars, "opacities": opacities,
                   "colors": colors, "viewmats": viewmats, "Ks": Ks, "backgrounds": backgrounds}
-        inputs = {k: v for k, v in inputs.items() if v is not None and v.numel()}
-        stats = [total]
-        slot = None
-        if packed:  # the scan that packing needs anyway gives the packed size
-            slot = torch.cumsum(visible.reshape(-1), dim=0, dtype=torch.int32)  # (int32 [C, N]: no conversion)
-            stats.append(slot[-1:] if slot.numel() else torch.zeros(1, dtype=torch.int32, device=dev))
-        if inputs:  # max |x| is inf or NaN exactly where x holds a non-finite value; one fused launch on CUDA
-            with torch.no_grad():
-                norms = torch.stack(torch._foreach_norm(list(inputs.values()), float("inf")))
-            stats.append(norms.view(torch.int32))  # float32 bits: read with the counts, no extra op
-        host = torch.cat(stats).tolist()  # (int32, or int64 where the count is)
-        # a float32 is inf or NaN exactly where its exponent bits are all ones
-        bad = [k for k, bits in zip(inputs, host[len(host) - len(inputs):]) if bits & 0x7F800000 == 0x7F800000]
+        # (the read stays in this frame: torch.compile breaks the graph here, and only here)
+        total, nnz, *flags = host_stats(cum, exact, slot, inputs).tolist()
+        bad = non_finite(flags)
         if bad:
             raise ValueError(f"{bad[0]}: contains NaN or infinite values")
-        n_isects = check_total(host[0])
-        nnz = host[1] if packed else 0
+        n_isects = check_total(total)
 
         meta: dict[str, Any] = {}
         if packed:

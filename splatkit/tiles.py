@@ -37,18 +37,12 @@ def count_tiles(means2d: Tensor, radii: Tensor, tile_size: int, tile_width: int,
 INT32_LIMIT = 2**30
 
 
-def tile_scan(counts: Tensor, n_tiles: int) -> tuple[Tensor, Tensor]:
+def tile_scan(counts: Tensor, n_tiles: int) -> tuple[Tensor, Optional[Tensor]]:
     """Inclusive int32 scan of tiles per entry (int32 halves the packed copy; flatten ids are int32
-    too), and the intersection count [1] to read back: the scan's last value, or an exact int64
-    sum where int32 could overflow. Pass the read value through :func:`check_total`."""
-    if counts.numel() * n_tiles >= INT32_LIMIT:
-        total = counts.sum(dtype=torch.int64).reshape(1)
-    elif counts.numel():
-        total = None
-    else:
-        total = torch.zeros(1, dtype=torch.int32, device=counts.device)
-    cum = torch.cumsum(counts, dim=0, dtype=torch.int32)
-    return cum, (cum[-1:] if total is None else total)
+    too), and, where int32 could overflow, the exact int64 sum [1] (else None: the scan's last
+    value is the intersection count). Pass the read count through :func:`check_total`."""
+    exact = counts.sum(dtype=torch.int64).reshape(1) if counts.numel() * n_tiles >= INT32_LIMIT else None
+    return torch.cumsum(counts, dim=0, dtype=torch.int32), exact
 
 
 def check_total(total: int) -> int:
@@ -164,8 +158,8 @@ def isect_tiles(
     m2 = means2d.reshape(-1, 2).contiguous()
     r2 = radii.reshape(-1, 2).contiguous()
     counts = count_tiles(m2, r2, tile_size, tile_width, tile_height)
-    cum, total = tile_scan(counts, tile_width * tile_height)
-    n_isects = check_total(int(total))
+    cum, exact = tile_scan(counts, tile_width * tile_height)
+    n_isects = check_total(int(exact) if exact is not None else int(cum[-1]) if cum.numel() else 0)
     isect_ids, flatten_ids = fill_and_sort(
         m2, r2, depths.reshape(-1).contiguous(), cum, n_isects, I, n_per_image,
         image_ids.contiguous() if packed else None, tile_size, tile_width, tile_height, sort,

@@ -333,6 +333,10 @@ def test_compositing_and_binning_ops_pass_opcheck():
     torch.library.opcheck(_fill_sort_op.op, fill_args, test_utils=utils)
     for with_order in (False, True):
         torch.library.opcheck(_offsets_op.op, (meta["isect_ids"], 2, 2, 2, with_order), test_utils=utils)
+    from splatkit._host_read import _host_stats_op
+    stats_args = (cum, None, cum, sc["means"], sc["quats"], sc["scales"], None, sc["opacities"], sc["colors"].detach(),
+                  sc["viewmats"], sc["Ks"], None)
+    torch.library.opcheck(_host_stats_op.op, stats_args, test_utils=utils)
 
 
 def test_pack_gather_op_gradients_and_opcheck():

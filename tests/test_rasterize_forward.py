@@ -455,6 +455,13 @@ def _with(t, index, value):
     (lambda sc: _bad(sc, means=_with(sc["means"], (3, 1), float("nan"))), r"means: contains NaN or infinite"),
     (lambda sc: _bad(sc, colors=_with(sc["colors"], (7, 2), float("inf"))), r"colors: contains NaN or infinite"),
     (lambda sc: _bad(sc, viewmats=_with(sc["viewmats"], (0, 0, 3), float("-inf"))), r"viewmats: contains NaN"),
+    (lambda sc: _bad(sc, quats=_with(sc["quats"], (19, 3), float("nan"))), r"quats: contains NaN"),
+    (lambda sc: _bad(sc, scales=_with(sc["scales"], (0, 0), float("inf"))), r"scales: contains NaN"),
+    (lambda sc: _bad(sc, opacities=_with(sc["opacities"], 19, float("nan"))), r"opacities: contains NaN"),
+    (lambda sc: _bad(sc, Ks=_with(sc["Ks"], (0, 2, 2), float("nan"))), r"Ks: contains NaN"),
+    (lambda sc: _bad(sc, backgrounds=torch.tensor([[0.0, float("inf"), 0.0]])), r"backgrounds: contains NaN"),
+    (lambda sc: _bad(sc, quats=None, scales=None, covars=torch.eye(3).expand(20, 3, 3).clone().index_put_(
+        (torch.tensor(5), torch.tensor(1), torch.tensor(0)), torch.tensor(float("nan")))), r"covars: contains NaN"),
 ])
 def test_rasterization_bad_input_raises_value_error(case, match):
     """Bad input: a ValueError naming the argument and what was expected (before any kernel
@@ -462,6 +469,37 @@ def test_rasterization_bad_input_raises_value_error(case, match):
     sc = random_scene(300, n=20, cameras=1, width=16, height=16)
     with pytest.raises(ValueError, match=match):
         splatkit.rasterization(**case(sc))
+
+
+@pytest.mark.parametrize("name", ["means", "quats", "scales", "covars", "opacities", "colors", "viewmats", "Ks",
+                                  "backgrounds"])
+def test_host_read_flags_exactly_the_non_finite_inputs(device, name, monkeypatch):
+    """The one host read (one launch over the longest input, split over CPU threads): a NaN or an
+    infinity anywhere in one input (first, last, or deep in a later thread's piece) flags that
+    input and no other; the scan totals are their last values, or the exact int64 sum."""
+    from splatkit._host_read import INPUTS, host_stats, non_finite
+
+    def host_read(scan0, exact0, scan1, inputs):
+        total, nnz, *flags = host_stats(scan0, exact0, scan1, inputs).tolist()
+        return total, nnz, non_finite(flags)
+
+    monkeypatch.setenv("SPLATKIT_CPU_THREADS", "3")
+    g = torch.Generator().manual_seed(INPUTS.index(name))
+    sizes = {"means": (700, 3), "quats": (700, 4), "scales": (700, 3), "covars": (700, 3, 3), "opacities": (700,),
+             "colors": (700, 300), "viewmats": (2, 4, 4), "Ks": (2, 3, 3), "backgrounds": (2, 300)}
+    clean = {k: torch.randn(v, generator=g).to(device) for k, v in sizes.items()}
+    counts = torch.randint(0, 9, (5000,), generator=g, dtype=torch.int32)
+    scan0 = torch.cumsum(counts, 0, dtype=torch.int32).to(device)
+    scan1 = torch.cumsum(counts % 2, 0, dtype=torch.int32).to(device)
+    assert host_read(scan0, None, scan1, clean) == (int(counts.sum()), int((counts % 2).sum()), [])
+    big = torch.tensor([5_000_000_123], dtype=torch.int64, device=device)  # past int32
+    assert host_read(scan0[:0], big, None, {**clean, "covars": None}) == (5_000_000_123, 0, [])
+    assert host_read(scan0[:0], None, scan1[:0], {}) == (0, 0, [])
+    n = clean[name].numel()
+    for index, value in ((0, float("nan")), (n - 1, float("inf")), ((2 * n) // 3, float("-inf"))):
+        bad = clean[name].clone()
+        bad.view(-1)[index] = value
+        assert host_read(scan0, None, None, {**clean, name: bad}) == (int(counts.sum()), 0, [name]), (index, value)
 
 
 def test_low_level_functions_bad_input_raise_value_error():

@@ -1,0 +1,75 @@
+"""The one host read of a rasterization: the intersection count, the packed size and which
+inputs hold NaN or infinite values, gathered by one launch (``kernels/stats.py``) and read back
+with one copy."""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+import warp as wp
+from torch import Tensor
+
+from splatkit import _ops
+from splatkit._warp import dummy, launch, launch_scope, run_pieces, split_range
+from splatkit.kernels import stats as K
+
+# the float32 inputs checked, in the kernel's order
+INPUTS = ("means", "quats", "scales", "covars", "opacities", "colors", "viewmats", "Ks", "backgrounds")
+assert len(INPUTS) == K.N_INPUTS
+GRID = 1 << 18  # CUDA threads at most (a few waves of the largest GPUs)
+CPU_RUN = 1 << 14  # elements per CPU thread index
+
+
+def _host_stats_impl(scan0: Tensor, exact0: Optional[Tensor], scan1: Optional[Tensor], means: Optional[Tensor],
+                     quats: Optional[Tensor], scales: Optional[Tensor], covars: Optional[Tensor],
+                     opacities: Optional[Tensor], colors: Optional[Tensor], viewmats: Optional[Tensor],
+                     Ks: Optional[Tensor], backgrounds: Optional[Tensor]) -> Tensor:
+    out = torch.zeros(2 + K.N_INPUTS, dtype=torch.int64, device=scan0.device)
+    arrays = (means, quats, scales, covars, opacities, colors, viewmats, Ks, backgrounds)
+    with launch_scope(scan0) as dev:
+        flat: list = []
+        for a in arrays:
+            present = a is not None and a.numel() > 0
+            flat += [a if present else dummy(wp.float32, dev), a.numel() if present else 0]
+        args = [scan0 if scan0.numel() else dummy(wp.int32, dev), scan0.numel(),
+                exact0 if exact0 is not None else dummy(wp.int64, dev),
+                int(exact0 is not None),
+                scan1 if scan1 is not None and scan1.numel() else dummy(wp.int32, dev),
+                scan1.numel() if scan1 is not None else 0, *flat]
+        longest = max(1, *flat[1::2])
+        if dev.is_cuda:  # a grid of at most GRID threads, neighbours reading neighbouring elements
+            threads = min(longest, GRID)
+            per_thread = -(-longest // threads)
+            steps = [per_thread, 1, threads]
+        else:  # runs of CPU_RUN elements, the threads split over the cores
+            threads = -(-longest // CPU_RUN)
+            steps = [CPU_RUN, CPU_RUN, 1]
+
+        def piece(p: int, offset: int, count: int) -> None:
+            launch(K.host_stats_kernel, dim=count, inputs=[*args, *steps, offset], outputs=[out], device=dev)
+
+        run_pieces(piece, split_range(threads, dev, min_per_thread=4))
+    return out
+
+
+def _host_stats_fake(scan0, exact0, scan1, means, quats, scales, covars, opacities, colors, viewmats, Ks,
+                     backgrounds):
+    return scan0.new_empty(2 + K.N_INPUTS, dtype=torch.int64)
+
+
+_host_stats_op = _ops.define_plain("splatkit::host_stats", _host_stats_impl, _host_stats_fake)
+
+
+def host_stats(scan0: Tensor, exact0: Optional[Tensor], scan1: Optional[Tensor],
+               inputs: dict[str, Optional[Tensor]]) -> Tensor:
+    """int64 [2 + len(INPUTS)], to read with one ``.tolist()``: the last value of the int32 scan
+    ``scan0`` (or ``exact0`` [1] int64 where given), the last value of ``scan1`` (0 without one),
+    then 1 for each of ``inputs`` (float32 tensors named as in :data:`INPUTS`, or None) that holds
+    NaN or infinite values, in :data:`INPUTS` order (see :func:`non_finite`)."""
+    return _host_stats_op(scan0, exact0, scan1, *(inputs.get(k) for k in INPUTS))
+
+
+def non_finite(flags: list[int]) -> list[str]:
+    """The names of the flagged inputs, from the read ``host_stats(...)[2:]``."""
+    return [k for k, bad in zip(INPUTS, flags) if bad]
