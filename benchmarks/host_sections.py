@@ -46,10 +46,13 @@ def main() -> None:
         return wrapper
 
     for name in SECTIONS:
-        setattr(R, name, timed(name, getattr(R, name)))
-    from splatkit import compositing, projection, tiles
-    from splatkit import _host_read
-    for mod in (compositing, projection, tiles, _host_read):
+        if hasattr(R, name):  # (older versions of the package lack some)
+            setattr(R, name, timed(name, getattr(R, name)))
+    import importlib
+    from splatkit import compositing
+    mods = [importlib.import_module(f"splatkit.{m}") for m in ("compositing", "projection", "tiles", "_host_read")
+            if importlib.util.find_spec(f"splatkit.{m}") is not None]
+    for mod in mods:
         mod.launch = timed("in launch", mod.launch)
     compositing._Layout.__init__ = timed("in _Layout", compositing._Layout.__init__)
     # torch ops called from rendering.py itself (part of "other")
