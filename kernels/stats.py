@@ -7,6 +7,8 @@ call on the H100 host, on the critical path of a forward at few channels.
 
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})
+
 N_INPUTS = 9  # means, quats, scales, covars, opacities, colors, viewmats, Ks, backgrounds
 
 
@@ -15,11 +17,11 @@ def flag_if_bad(a: wp.array(dtype=float), n: int, first: int, step: int, count: 
                 out: wp.array(dtype=wp.int64), slot: int):
     """Sets out[slot] to 1 if a[first + j * step] is NaN or infinite for some j < count (indices
     past n are skipped); any thread may write the same 1, so the race is harmless."""
-    if first >= n:
+    if first >= n:  # (m below would be <= 0 anyway: this only saves the work)
         return
     m = wp.min(count, (n - 1 - first) // step + 1)
     # x * 0 is 0 for a finite x and NaN otherwise: one branch-free sum instead of a test per
-    # element (the module is compiled without fast math, which could fold it away)
+    # element (the module is compiled without fast math, which may fold it away)
     acc = float(0.0)
     for j in range(m):
         acc += a[first + j * step] * 0.0

@@ -17,8 +17,21 @@ from splatkit.kernels import stats as K
 # the float32 inputs checked, in the kernel's order
 INPUTS = ("means", "quats", "scales", "covars", "opacities", "colors", "viewmats", "Ks", "backgrounds")
 assert len(INPUTS) == K.N_INPUTS
-GRID = 1 << 18  # CUDA threads at most (a few waves of the largest GPUs)
+GRID = 1 << 18  # CUDA threads at most (about one wave of an H100: 132 SMs x 2048)
 CPU_RUN = 1 << 14  # elements per CPU thread index
+# Tests set this to run the CUDA thread layout (a grid-strided walk) on the CPU.
+FORCE_GRID_LAYOUT = False
+MAX_ELEMENTS = 2**31 - 1  # the kernel's sizes are int32
+
+
+def _layout(longest: int, grid: bool) -> tuple[int, list[int]]:
+    """(threads, [per_thread, thread_step, elem_step]) that cover ``longest`` elements: on CUDA
+    (``grid``) at most GRID threads, neighbours reading neighbouring elements; on the CPU runs of
+    CPU_RUN elements, the threads split over the cores."""
+    if grid:
+        threads = min(longest, GRID)
+        return threads, [-(-longest // threads), 1, threads]
+    return -(-longest // CPU_RUN), [CPU_RUN, CPU_RUN, 1]
 
 
 def _host_stats_impl(scan0: Tensor, exact0: Optional[Tensor], scan1: Optional[Tensor], means: Optional[Tensor],
@@ -37,14 +50,8 @@ def _host_stats_impl(scan0: Tensor, exact0: Optional[Tensor], scan1: Optional[Te
                 int(exact0 is not None),
                 scan1 if scan1 is not None and scan1.numel() else dummy(wp.int32, dev),
                 scan1.numel() if scan1 is not None else 0, *flat]
-        longest = max(1, *flat[1::2])
-        if dev.is_cuda:  # a grid of at most GRID threads, neighbours reading neighbouring elements
-            threads = min(longest, GRID)
-            per_thread = -(-longest // threads)
-            steps = [per_thread, 1, threads]
-        else:  # runs of CPU_RUN elements, the threads split over the cores
-            threads = -(-longest // CPU_RUN)
-            steps = [CPU_RUN, CPU_RUN, 1]
+        longest = max(1, *flat[1::2])  # at least thread 0, which writes the totals
+        threads, steps = _layout(longest, dev.is_cuda or FORCE_GRID_LAYOUT)
 
         def piece(p: int, offset: int, count: int) -> None:
             launch(K.host_stats_kernel, dim=count, inputs=[*args, *steps, offset], outputs=[out], device=dev)
@@ -67,6 +74,9 @@ def host_stats(scan0: Tensor, exact0: Optional[Tensor], scan1: Optional[Tensor],
     ``scan0`` (or ``exact0`` [1] int64 where given), the last value of ``scan1`` (0 without one),
     then 1 for each of ``inputs`` (float32 tensors named as in :data:`INPUTS`, or None) that holds
     NaN or infinite values, in :data:`INPUTS` order (see :func:`non_finite`)."""
+    for k, t in inputs.items():
+        if t is not None and t.numel() > MAX_ELEMENTS:
+            raise ValueError(f"{k}: {t.numel()} elements; at most {MAX_ELEMENTS} are supported")
     return _host_stats_op(scan0, exact0, scan1, *(inputs.get(k) for k in INPUTS))
 
 

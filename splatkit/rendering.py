@@ -170,8 +170,11 @@ def rasterization(
         slot = torch.cumsum(visible.reshape(-1), dim=0, dtype=torch.int32) if packed else None
 
         # The one host read per call: intersection count, packed size and the finiteness flags.
-        inputs = {"means": means, "quats": quats, "scales": scales, "covars": covars, "opacities": opacities,
-                  "colors": colors, "viewmats": viewmats, "Ks": Ks, "backgrounds": backgrounds}
+        # (quats and scales are ignored where covars are given, as gsplat does)
+        inputs = {"means": means, "covars": covars, "opacities": opacities, "colors": colors, "viewmats": viewmats,
+                  "Ks": Ks, "backgrounds": backgrounds}
+        if covars is None:
+            inputs.update(quats=quats, scales=scales)
         # (the read stays in this frame: torch.compile breaks the graph here, and only here)
         total, nnz, *flags = host_stats(cum, exact, slot, inputs).tolist()
         bad = non_finite(flags)

@@ -209,7 +209,8 @@ def test_sparse_grad_gives_dense_result(device):
         if device == "cpu":
             assert torch.equal(a[k], b[k])
         else:  # CUDA float atomics sum in no fixed order: a rounding error that scales with the
-            # summed terms, not with the element (one quat gradient of 2.7 differed by 5e-5 once)
+            # summed terms, not with the element (one quat gradient of 2.7 differed by 5e-5 once);
+            # elements far below the largest are checked loosely, which the CPU's bitwise check covers
             torch.testing.assert_close(a[k], b[k], atol=1e-5 * float(a[k].abs().max()), rtol=1e-5)
 
 

@@ -460,6 +460,11 @@ def _with(t, index, value):
     (lambda sc: _bad(sc, opacities=_with(sc["opacities"], 19, float("nan"))), r"opacities: contains NaN"),
     (lambda sc: _bad(sc, Ks=_with(sc["Ks"], (0, 2, 2), float("nan"))), r"Ks: contains NaN"),
     (lambda sc: _bad(sc, backgrounds=torch.tensor([[0.0, float("inf"), 0.0]])), r"backgrounds: contains NaN"),
+    # two bad inputs: the first in the documented order is named
+    (lambda sc: _bad(sc, means=_with(sc["means"], (0, 0), float("nan")), colors=_with(sc["colors"], (0, 0), float("nan"))),
+     r"^means: contains NaN"),
+    (lambda sc: _bad(sc, Ks=_with(sc["Ks"], (0, 0, 0), float("inf")), backgrounds=torch.tensor([[float("nan")] * 3])),
+     r"^Ks: contains NaN"),
     (lambda sc: _bad(sc, quats=None, scales=None, covars=torch.eye(3).expand(20, 3, 3).clone().index_put_(
         (torch.tensor(5), torch.tensor(1), torch.tensor(0)), torch.tensor(float("nan")))), r"covars: contains NaN"),
 ])
@@ -471,13 +476,22 @@ def test_rasterization_bad_input_raises_value_error(case, match):
         splatkit.rasterization(**case(sc))
 
 
+@pytest.mark.parametrize("grid", [False, True])
 @pytest.mark.parametrize("name", ["means", "quats", "scales", "covars", "opacities", "colors", "viewmats", "Ks",
                                   "backgrounds"])
-def test_host_read_flags_exactly_the_non_finite_inputs(device, name, monkeypatch):
+def test_host_read_flags_exactly_the_non_finite_inputs(device, name, grid, monkeypatch):
     """The one host read (one launch over the longest input, split over CPU threads): a NaN or an
     infinity anywhere in one input (first, last, or deep in a later thread's piece) flags that
-    input and no other; the scan totals are their last values, or the exact int64 sum."""
+    input and no other; the scan totals are their last values, or the exact int64 sum. Small
+    GRID and CPU_RUN make threads walk several elements in both layouts (``grid``: CUDA's
+    strided walk, on the CPU too; else contiguous runs, split over 3 CPU threads), and the
+    longest input (210,700 elements) does not divide into them."""
+    from splatkit import _host_read
     from splatkit._host_read import INPUTS, host_stats, non_finite
+
+    monkeypatch.setattr(_host_read, "GRID", 1000)
+    monkeypatch.setattr(_host_read, "CPU_RUN", 1000)
+    monkeypatch.setattr(_host_read, "FORCE_GRID_LAYOUT", grid)
 
     def host_read(scan0, exact0, scan1, inputs):
         total, nnz, *flags = host_stats(scan0, exact0, scan1, inputs).tolist()
@@ -486,7 +500,7 @@ def test_host_read_flags_exactly_the_non_finite_inputs(device, name, monkeypatch
     monkeypatch.setenv("SPLATKIT_CPU_THREADS", "3")
     g = torch.Generator().manual_seed(INPUTS.index(name))
     sizes = {"means": (700, 3), "quats": (700, 4), "scales": (700, 3), "covars": (700, 3, 3), "opacities": (700,),
-             "colors": (700, 300), "viewmats": (2, 4, 4), "Ks": (2, 3, 3), "backgrounds": (2, 300)}
+             "colors": (700, 301), "viewmats": (2, 4, 4), "Ks": (2, 3, 3), "backgrounds": (2, 301)}
     clean = {k: torch.randn(v, generator=g).to(device) for k, v in sizes.items()}
     counts = torch.randint(0, 9, (5000,), generator=g, dtype=torch.int32)
     scan0 = torch.cumsum(counts, 0, dtype=torch.int32).to(device)
@@ -500,6 +514,39 @@ def test_host_read_flags_exactly_the_non_finite_inputs(device, name, monkeypatch
         bad = clean[name].clone()
         bad.view(-1)[index] = value
         assert host_read(scan0, None, None, {**clean, name: bad}) == (int(counts.sum()), 0, [name]), (index, value)
+
+
+def test_host_read_refuses_inputs_past_int32_sizes():
+    from splatkit._host_read import host_stats
+
+    huge = torch.zeros(1).expand(2**31)  # (no memory behind it)
+    with pytest.raises(ValueError, match=r"colors: 2147483648 elements; at most 2147483647"):
+        host_stats(torch.zeros(1, dtype=torch.int32), None, None, {"colors": huge})
+
+
+def test_tile_scan_gives_the_exact_total_past_int32():
+    """Where the int32 scan could overflow, tile_scan adds the exact int64 sum (the scan's last
+    value has wrapped) and check_total refuses it; below that, no extra sum."""
+    from splatkit.tiles import check_total, tile_scan
+
+    counts = torch.full((3,), 2**30, dtype=torch.int32)
+    cum, exact = tile_scan(counts, 2**29)
+    assert exact is not None and int(exact) == 3 * 2**30 and int(cum[-1]) != 3 * 2**30
+    with pytest.raises(ValueError, match="tile intersections"):
+        check_total(int(exact))
+    cum, exact = tile_scan(torch.tensor([3, 0, 5], dtype=torch.int32), 16)
+    assert exact is None and cum.tolist() == [3, 3, 8]
+
+
+def test_covars_make_quats_and_scales_ignored(device):
+    """With covars, quats and scales are not read (as in gsplat): not checked for values or dtype."""
+    sc = to(random_scene(302, n=30, cameras=1, width=32, height=32), device)
+    covars = ref.covar_preci(sc["quats"].double(), sc["scales"].double())[0].float()
+    base = {k: v for k, v in sc.items() if k not in ("quats", "scales")}
+    img, alpha, _ = splatkit.rasterization(**base, quats=None, scales=None, covars=covars)
+    junk = torch.full((30, 4), float("nan"), dtype=torch.float64, device=device)
+    img2, alpha2, _ = splatkit.rasterization(**base, quats=junk, scales=junk[:, :3], covars=covars)
+    assert torch.equal(img, img2) and torch.equal(alpha, alpha2)
 
 
 def test_low_level_functions_bad_input_raise_value_error():
