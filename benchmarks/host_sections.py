@@ -48,7 +48,7 @@ def main() -> None:
     for name in SECTIONS:
         if hasattr(R, name):  # (older versions of the package lack some)
             setattr(R, name, timed(name, getattr(R, name)))
-    import importlib
+    import importlib.util
     from splatkit import compositing
     mods = [importlib.import_module(f"splatkit.{m}") for m in ("compositing", "projection", "tiles", "_host_read")
             if importlib.util.find_spec(f"splatkit.{m}") is not None]

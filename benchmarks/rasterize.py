@@ -162,7 +162,7 @@ def main() -> None:
             if impl == "splatkit":
                 r.update(stage=compositing.STAGE, lean_launch=_warp.LEAN_LAUNCH, cull=compositing.CULL,
                          block_warps=compositing.BLOCK_WARPS, tile_order=compositing.use_tile_order(args.device.split(":")[0], cfg["channels"]),
-                         pairs=compositing.PAIRS, min_blocks={str(k): v for k, v in bounds.items()})
+                         min_blocks={str(k): v for k, v in bounds.items()})
             results.append(r)
             print(json.dumps(r), flush=True)
     import warp as wp

@@ -518,7 +518,7 @@ def add_geometry(
 @functools.cache
 def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] = (0, 0),
                       stage: tuple[bool, bool] = (False, False), warps: int = 8, stage_colors: bool = True,
-                      cull: bool = True, pairs: bool = True):
+                      cull: bool = True):
     """Forward and backward compositing kernels for a channel chunk of width ``CH``.
 
     With ``lanes`` (used on CUDA) the 32 lanes of a warp load the next 32 intersections of their
@@ -528,8 +528,8 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
     with ``stage_colors`` chunks of <= 3 channels stage their colours there too). With ``cull``
     (lanes only) a warp votes on each batch which of its entries may touch the warp's pixels
     (:func:`may_touch` on the box of their centres) and walks only those: most entries of a
-    tile's list miss most of its 8x4-pixel warps. With ``pairs`` (staged forward only) the
-    forward takes the entries two at a time: both are fetched and their alphas computed before
+    tile's list miss most of its 8x4-pixel warps. The staged forward takes the entries two at
+    a time: both are fetched and their alphas computed before
     either is blended, so the two chains of loads, exponent and exp overlap instead of running
     one after the other (the blending order, and so the result, is the same). On the CPU a
     "warp" is one thread: the variant is still correct (tests run it) but slower, so the CPU
@@ -537,7 +537,6 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
     """
     stage_fwd, stage_bwd = stage[0] and lanes, stage[1] and lanes
     cull = cull and lanes
-    pairs = pairs and stage_fwd
     slab_base = entry_slab(warps) if stage_fwd or stage_bwd else None
     color_staged = stage_colors and CH <= 3  # the caller asks only when a colour is one chunk (chunk 0)
     vec_t = chunk_vector(CH)
@@ -756,7 +755,7 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                 if wp.static(cull):  # the batch's entries that may touch this warp's pixels
                     mask = warp_ballot(int(b + lane < end) * may_touch(xyl, cnl, opl, x0, x1, y0, y1))
                     nb = bit_count(mask)
-            if wp.static(pairs):
+            if wp.static(stage_fwd):  # two entries at a time
                 for t in range(0, nb, 2):
                     s, mask = batch_slot(t, mask)
                     s2 = s
@@ -782,18 +781,10 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                 for t in range(nb):
                     s, mask = batch_slot(t, mask)
                     k = b + s
-                    if wp.static(stage_fwd):  # a finished lane has nothing to join
+                    g, xy, co, op = batch_entry(s, k, gl, xyl, cnl, opl, flatten_ids, means2d, conics, opacities)
+                    if wp.static(lanes):  # a finished lane stays in step with its warp
                         if done == 1:
                             continue
-                        e = fetch_geometry(slab, s, pack_geometry(xyl, cnl, opl, zl))
-                        xy = wp.vec2(e[0], e[1])
-                        op = e[2]
-                        co = wp.vec3(e[4], e[5], e[6])
-                    else:
-                        g, xy, co, op = batch_entry(s, k, gl, xyl, cnl, opl, flatten_ids, means2d, conics, opacities)
-                        if wp.static(lanes):  # a finished lane stays in step with its warp
-                            if done == 1:
-                                continue
                     sigma = gauss_exponent(xy, co, px, py)
                     if sigma > SIGMA_CUTOFF:
                         continue
@@ -808,22 +799,10 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                         else:
                             break
                     vis = alpha * T
-                    if wp.static(stage_fwd):
-                        if n_feat > 0:
-                            if wp.static(color_staged):
-                                c3 = fetch_color(slab, s, cl)
-                                for c in range(CH):
-                                    acc[c] = acc[c] + vis * c3[c]
-                            else:
-                                acc = acc + vis * colors[color_row(fetch_id(slab, s, gl), color_mode, n_mod, color_rows),
-                                                         chunk]
-                        if depth_mode > 0:
-                            depth_acc = depth_acc + vis * e[3]
-                    else:
-                        if n_feat > 0:
-                            acc = acc + vis * colors[color_row(g, color_mode, n_mod, color_rows), chunk]
-                        if depth_mode > 0:
-                            depth_acc = depth_acc + vis * depths[g]
+                    if n_feat > 0:
+                        acc = acc + vis * colors[color_row(g, color_mode, n_mod, color_rows), chunk]
+                    if depth_mode > 0:
+                        depth_acc = depth_acc + vis * depths[g]
                     last = k
                     T = next_T
 

@@ -30,22 +30,20 @@ MIN_BLOCKS: dict[int, tuple[int, int]] = {32: (0, 2)}
 # colours of chunks of <= 3 channels). H100, 100k Gaussians x 8 views, geometry only: the
 # backward composite 2.33 -> 2.26 ms at D = 3 and 4.08 -> 3.90 ms at D = 32; the forward 1.14 ->
 # 0.94 ms at D = 3 but 1.63 -> 1.83 ms at D = 32 (more registers), so the forward stages only
-# chunks of at most STAGE_FWD_MAX_CH channels (docs/benchmarks.md).
+# chunks of at most STAGE_FWD_MAX_CH channels (docs/benchmarks.md). The staged forward takes the
+# entries two at a time, overlapping their loads and exps (same results; H100, workload at D = 3:
+# forward 1.37 -> 1.34 ms, session 8).
 STAGE: int = int(os.environ.get("SPLATKIT_STAGE", "2"))
 STAGE_FWD_MAX_CH = 4
 # Lanes variant: each warp walks only the entries of a batch that may touch its 8x4 pixels
 # (SPLATKIT_CULL=0 walks them all). The tabletop benchmark scene keeps 25% of (warp, entry)
 # pairs; the renders and gradients are the same either way (docs/benchmarks.md).
 CULL: bool = os.environ.get("SPLATKIT_CULL", "1") == "1"
-# Staged forward (CUDA): take the entries two at a time, overlapping their loads and exps; the
-# results are the same. H100, workload at D = 3: forward 1.37 -> 1.34 ms alone, 1.30 ms with the
-# tile order below (docs/benchmarks.md). SPLATKIT_PAIRS=0 turns it off.
-PAIRS: bool = os.environ.get("SPLATKIT_PAIRS", "1") == "1"
 # Composite the tiles busiest first (see splatkit.tiles.offsets_and_order; on the CPU dealt round
 # its threads). CPU, 20k Gaussians, 256x256, D = 32, 2 threads: forward 56.5 -> 50.7 ms,
-# forward+backward 164 -> 143 ms. H100, workload: at D = 3 forward 1.37 -> 1.35 ms (1.30 with
-# pairs), at D = 32 no change, at D = 64 / 128 2.46 -> 2.54 / 3.89 -> 4.10 ms slower (wide colour
-# rows, where image-major order keeps neighbouring tiles, which share Gaussians, in L2 together).
+# forward+backward 164 -> 143 ms. H100, workload: at D = 3 forward 1.34 -> 1.30 ms, at D = 32 no
+# change, at D = 64 / 128 2.46 -> 2.54 / 3.89 -> 4.10 ms slower (wide colour rows, where
+# image-major order keeps neighbouring tiles, which share Gaussians, in L2 together).
 # So CUDA ranks only colours of at most ORDER_MAX_FEAT_CUDA channels. SPLATKIT_TILE_ORDER=1 ranks
 # on every device and width, 0 nowhere.
 TILE_ORDER: Optional[tuple[str, ...]] = {"0": (), "1": ("cpu", "cuda")}.get(os.environ.get("SPLATKIT_TILE_ORDER", ""))
@@ -104,7 +102,7 @@ class _Layout:
         blocks = tuple(b * 8 // warps for b in blocks)  # MIN_BLOCKS counts blocks of 8 warps
         # colours are staged only when a colour is one chunk (chunk 0 of its row)
         self.fwd, self.bwd = K.composite_kernels(self.ch, lanes, blocks, stage, max(warps, 1),
-                                                 STAGE >= 2 and self.n_chunks == 1, CULL, PAIRS)
+                                                 STAGE >= 2 and self.n_chunks == 1, CULL)
         self.dev = dev
         self.rows = colors.shape[0] if colors is not None else 0
         # Colours and backgrounds as zero-padded [rows, n_chunks * ch] tables. The forward loads a

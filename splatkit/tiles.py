@@ -10,6 +10,7 @@ import warp as wp
 from torch import Tensor
 
 from splatkit import _checks, _ops
+from splatkit._host_read import host_stats
 from splatkit._warp import device_of, dummy, launch, launch_scope, sort_pairs
 from splatkit.kernels import tiles as K
 
@@ -159,7 +160,7 @@ def isect_tiles(
     r2 = radii.reshape(-1, 2).contiguous()
     counts = count_tiles(m2, r2, tile_size, tile_width, tile_height)
     cum, exact = tile_scan(counts, tile_width * tile_height)
-    n_isects = check_total(int(exact) if exact is not None else int(cum[-1]) if cum.numel() else 0)
+    n_isects = check_total(int(host_stats(cum, exact, None, {})[0]))
     isect_ids, flatten_ids = fill_and_sort(
         m2, r2, depths.reshape(-1).contiguous(), cum, n_isects, I, n_per_image,
         image_ids.contiguous() if packed else None, tile_size, tile_width, tile_height, sort,

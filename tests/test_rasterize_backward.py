@@ -217,12 +217,12 @@ def test_sparse_grad_gives_dense_result(device):
 @pytest.mark.parametrize("mode,stage,channels,packed", [
     ("RGB+ED", 0, 5, True), ("RGB+D", 0, 5, True), ("RGB+ED", 2, 5, True), ("RGB+ED", 2, 3, True),
     ("RGB+D", 2, 3, False), ("D", 2, 3, True), ("RGB+ED", 1, 3, True), ("RGB+ED", 2, 3, "chunk1"),
-    ("RGB", 2, 5, "chunk2"), ("RGB+ED", 2, 3, "pairs"), ("RGB+D", 2, 4, "pairs"), ("D", 1, 3, "pairs")])
+    ("RGB", 2, 5, "chunk2"), ("RGB+D", 2, 4, True), ("D", 1, 3, True)])
 def test_lanes_variant_matches_plain_loop(monkeypatch, mode, stage, channels, packed):
     """The lane-batched compositing loops (CUDA's, with shuffles or a shared-memory slab, which
     holds the colours too for chunks of <= 3 channels; each warp walking only the entries that
-    may touch its pixels; "pairs": the staged forward two entries at a time) run on the CPU too,
-    as one-lane warps: same results as the plain loop."""
+    may touch its pixels; the staged forward two entries at a time) run on the CPU too, as
+    one-lane warps: same results as the plain loop."""
     import splatkit.compositing as comp
 
     sc = random_scene(190, n=120, cameras=2, channels=channels)
@@ -231,7 +231,6 @@ def test_lanes_variant_matches_plain_loop(monkeypatch, mode, stage, channels, pa
     diff = [k for k in DIFF if not (mode == "D" and k == "colors")]
     monkeypatch.setattr(comp, "STAGE", stage)
     monkeypatch.setattr(comp, "STAGE_FWD_MAX_CH", 64 if stage else 0)  # both kernels staged
-    monkeypatch.setattr(comp, "PAIRS", packed == "pairs")
     out = {}
     for lanes in (False, True):
         monkeypatch.setattr(comp, "FORCE_LANES", lanes)

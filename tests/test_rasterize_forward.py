@@ -188,10 +188,11 @@ def test_rasterization_matches_reference(device, render_mode, packed):
 
 @pytest.mark.skipif(not CUDA, reason="needs CUDA")
 @pytest.mark.parametrize("channels,mode,stage", [(3, "RGB+ED", 2), (4, "RGB+ED", 2), (3, "D", 1)])
-def test_cuda_tile_order_and_pairs_match_reference(monkeypatch, channels, mode, stage):
-    """The CUDA paths not on by default there (tiles busiest first; the staged forward taking two
-    entries at a time) render as the reference and as the default path (colours staged, read by
-    index, or none), with the default path's gradients."""
+def test_cuda_tile_order_matches_reference(monkeypatch, channels, mode, stage):
+    """On CUDA, tiles in image-major order and busiest first (the default for these widths) both
+    render as the reference, the same pixels bit for bit (colours staged, read by index, or none;
+    the staged forward takes its entries two at a time), with the same gradients up to the order
+    of the atomics."""
     import splatkit.compositing as comp
 
     monkeypatch.setattr(comp, "STAGE", stage)
@@ -200,9 +201,8 @@ def test_cuda_tile_order_and_pairs_match_reference(monkeypatch, channels, mode, 
     r_img, r_alpha, _ = ref.render(**sc, render_mode=mode)
     out, grads = [], []
     names = ("means", "opacities") + (("colors",) if mode != "D" else ())
-    for experimental in (False, True):
-        monkeypatch.setattr(comp, "TILE_ORDER", ("cpu", "cuda") if experimental else ("cpu",))
-        monkeypatch.setattr(comp, "PAIRS", experimental)
+    for ordered in (False, True):
+        monkeypatch.setattr(comp, "TILE_ORDER", ("cpu", "cuda") if ordered else ("cpu",))
         leaves = {k: (v.detach().clone().requires_grad_(True) if k in names else v) for k, v in d.items()}
         img, alpha, _ = splatkit.rasterization(**leaves, render_mode=mode)
         assert (img.cpu().double() - r_img).abs().max() < 1e-4
@@ -210,9 +210,8 @@ def test_cuda_tile_order_and_pairs_match_reference(monkeypatch, channels, mode, 
         (img.square().sum() + alpha.sum()).backward()
         out.append((img.detach(), alpha.detach()))
         grads.append([leaves[k].grad for k in names])
-    # the same blending order: the same values, up to the compiler's contractions
-    torch.testing.assert_close(out[1][0], out[0][0], atol=1e-6, rtol=1e-6)
-    torch.testing.assert_close(out[1][1], out[0][1], atol=1e-6, rtol=1e-6)
+    # the launch order changes no pixel's computation
+    assert torch.equal(out[1][0], out[0][0]) and torch.equal(out[1][1], out[0][1])
     for a, b in zip(*grads):  # (CUDA float atomics sum in no fixed order)
         torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
 
