@@ -40,6 +40,16 @@ TABLE_THICKNESS = 0.04  # [m]
 FLOOR_Z = -0.75  # [m] floor surface height (table top is z = 0)
 FLOOR_HALF = 2.0  # [m] floor half extent
 _MESH_SECTIONS = 20  # revolution segments: smooth enough at the resolutions rendered, small files
+# Decimals kept of every number the generator writes. libm and numpy's trigonometry differ in the
+# last float64 bits between machines; rounding makes the written scenes byte-stable across them.
+DECIMALS = 6
+
+
+def _round(v, decimals: int = DECIMALS):
+    """``v`` (a float or a nested tuple/list/array of floats) rounded to ``decimals`` places."""
+    if isinstance(v, (tuple, list, np.ndarray)):
+        return tuple(_round(x, decimals) for x in v)
+    return float(round(float(v), decimals)) + 0.0  # + 0.0: no "-0" in the file
 
 
 @dataclass
@@ -299,15 +309,16 @@ def sample_scene(
         else:
             quat = _random_quat(rng)
             z = lift + r
+        dims = _round(dims)
         objects.append(
             ObjectSpec(
                 name=f"obj_{i:02d}_{kind}",
                 kind=kind,
-                dims=tuple(float(d) for d in dims),
-                color=_random_color(rng),
-                mass=float(_density(kind) * _approx_volume(kind, dims)),
-                position=(float(xy[0]), float(xy[1]), float(z)),
-                orientation=quat,
+                dims=dims,
+                color=_round(_random_color(rng)),
+                mass=_round(_density(kind) * _approx_volume(kind, dims)),
+                position=_round((xy[0], xy[1], z)),
+                orientation=_round(quat),
             )
         )
 
@@ -316,13 +327,13 @@ def sample_scene(
         az = 2 * math.pi * (k + rng.uniform(-0.1, 0.1)) / max(num_cameras, 1) + 0.3
         el = math.radians(rng.uniform(35.0, 55.0))
         dist = rng.uniform(0.9, 1.1)
-        eyes.append((dist * math.cos(el) * math.cos(az), dist * math.cos(el) * math.sin(az), dist * math.sin(el)))
+        eyes.append(_round((dist * math.cos(el) * math.cos(az), dist * math.cos(el) * math.sin(az), dist * math.sin(el))))
     wood = rng.uniform(0.85, 1.15)
     return SceneSpec(
         name=name or f"scene_{seed}",
         seed=seed,
-        table_size=(float(table_size[0]), float(table_size[1])),
-        table_color=(0.30 * wood, 0.20 * wood, 0.12 * wood),
+        table_size=_round(table_size),
+        table_color=_round((0.30 * wood, 0.20 * wood, 0.12 * wood)),
         floor_color=(0.35, 0.35, 0.38),
         objects=objects,
         camera_eyes=eyes,
@@ -362,12 +373,12 @@ def _xform(prim_api, translate=(0.0, 0.0, 0.0), orient_wxyz=None, scale=None) ->
     from pxr import Gf
 
     x = prim_api
-    x.AddTranslateOp().Set(Gf.Vec3d(*translate))
+    x.AddTranslateOp().Set(Gf.Vec3d(*_round(translate)))
     if orient_wxyz is not None:
-        w, i, j, k = orient_wxyz
-        x.AddOrientOp().Set(Gf.Quatf(float(w), float(i), float(j), float(k)))
+        w, i, j, k = _round(orient_wxyz)
+        x.AddOrientOp().Set(Gf.Quatf(w, i, j, k))
     if scale is not None:
-        x.AddScaleOp().Set(Gf.Vec3f(*scale))
+        x.AddScaleOp().Set(Gf.Vec3f(*_round(scale)))
 
 
 def _author_extent(gprim) -> None:
@@ -392,12 +403,15 @@ def _mesh_prim(stage, path: str, mesh: trimesh.Trimesh):
     from pxr import UsdGeom, Vt
 
     m = UsdGeom.Mesh.Define(stage, path)
-    m.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.asarray(mesh.vertices, dtype=np.float32)))
+    # one more decimal than the spec: vertices come from trigonometry of the (rounded) dims
+    verts = np.round(np.asarray(mesh.vertices, dtype=np.float64), DECIMALS + 1) + 0.0
+    m.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(verts.astype(np.float32)))
     m.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(mesh.faces), 3, dtype=np.int32)))
     m.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(np.asarray(mesh.faces, dtype=np.int32).reshape(-1)))
     m.CreateSubdivisionSchemeAttr("none")
-    lo, hi = mesh.bounds
-    m.CreateExtentAttr([tuple(float(v) for v in lo), tuple(float(v) for v in hi)])
+    scale = 10.0**DECIMALS  # the extent rounded outwards, so that it still holds every point
+    lo, hi = np.floor(verts.min(0) * scale) / scale + 0.0, np.ceil(verts.max(0) * scale) / scale + 0.0
+    m.CreateExtentAttr([_round(lo), _round(hi)])
     return m
 
 
@@ -486,10 +500,11 @@ def write_scene_usd(spec: SceneSpec, path: str | Path) -> Path:
         vertical_aperture = 20.955
         cam.CreateVerticalApertureAttr(vertical_aperture)
         cam.CreateHorizontalApertureAttr(vertical_aperture * 4.0 / 3.0)
-        cam.CreateFocalLengthAttr(0.5 * vertical_aperture / math.tan(0.5 * spec.camera_fovy))
+        cam.CreateFocalLengthAttr(_round(0.5 * vertical_aperture / math.tan(0.5 * spec.camera_fovy)))
         cam.CreateClippingRangeAttr(Gf.Vec2f(0.01, 100.0))
         look = Gf.Matrix4d().SetLookAt(Gf.Vec3d(*eye), target, Gf.Vec3d(0.0, 0.0, 1.0))  # world-to-camera
-        cam.AddTransformOp().Set(look.GetInverse())
+        c2w = np.round(np.array(look.GetInverse(), dtype=np.float64), DECIMALS + 3) + 0.0
+        cam.AddTransformOp().Set(Gf.Matrix4d(c2w.tolist()))
 
     text = stage.GetRootLayer().ExportToString()
     tmp = path.with_name(path.name + ".tmp")

@@ -7,6 +7,7 @@ through three frames (drop, push, re-drop) and rendered at 64x48 from four views
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -107,13 +108,38 @@ def test_usd_has_physics_apis_colors_and_cameras(sim_run):
     assert len(cams) == len(SPEC.camera_eyes)
 
 
+_NUMBER = re.compile(r"[-+]?(?:\d+\.\d*|\.\d+|\d+)(?:[eE][-+]?\d+)?")
+
+
+def _split_numbers(text: str) -> tuple[list[str], np.ndarray]:
+    return _NUMBER.split(text), np.array([float(x) for x in _NUMBER.findall(text)])
+
+
 def test_bundled_scenes_are_small_and_reproducible(tmp_path):
     paths = generate.bundled_scene_paths()
     assert len(paths) >= 2
     fresh = generate.regenerate_bundled(tmp_path)
     for (name, p), q in zip(paths.items(), fresh):
         assert p.is_file() and p.stat().st_size < 1_000_000, name
-        assert p.read_text() == q.read_text(), f"{name}: committed file differs from the generator's output"
+        # Every number is written rounded (byte-stable across machines); a last-bit libm difference
+        # that lands on a rounding boundary moves one number by one unit of the last decimal.
+        text_c, num_c = _split_numbers(p.read_text())
+        text_f, num_f = _split_numbers(q.read_text())
+        assert text_c == text_f, f"{name}: committed file differs from the generator's output"
+        assert num_c.shape == num_f.shape, name
+        np.testing.assert_allclose(num_f, num_c, rtol=0, atol=1.5 * 10.0 ** -generate.DECIMALS, err_msg=name)
+
+
+def test_generator_rounds_what_it_writes(tmp_path):
+    # a generated scene carries no float digits beyond the documented decimals (points and the
+    # camera matrices carry a few more, as written by the generator)
+    text = write_scene_usd(SPEC, tmp_path / "s.usda").read_text()
+    for line in text.splitlines():
+        if "points =" in line or "matrix4d" in line:
+            continue
+        for x in _NUMBER.findall(line):
+            if "." in x and "e" not in x.lower():
+                assert len(x.split(".")[1]) <= generate.DECIMALS, line
 
 
 def test_usd_camera_rig_converts_to_opencv(sim_run):
