@@ -11,6 +11,11 @@ import warp as wp
 from .tiles import tile_count
 
 ALPHA_THRESHOLD = wp.constant(1.0 / 255.0)
+# Largest radius written [px]: int32 with room for a mean offset, exactly representable in float32.
+MAX_RADIUS = wp.constant(float(2**30))
+# Largest finite float32: a 2D covariance whose determinant overflows is culled (its gradients
+# would be inf * 0).
+MAX_DET = wp.constant(3.4028234663852886e38)
 
 
 @wp.func
@@ -123,7 +128,7 @@ def footprint(
     valid = int(1)
     rx = float(0.0)
     ry = float(0.0)
-    if det <= 0.0:
+    if not (det > 0.0 and det <= MAX_DET):  # also culls NaN (a zero quaternion) and overflow
         valid = 0
     else:
         extend = float(3.33)
@@ -136,9 +141,12 @@ def footprint(
             else:
                 extend = wp.min(extend, wp.sqrt(2.0 * wp.log(opac / ALPHA_THRESHOLD)))
         if valid == 1:
-            rx = wp.ceil(extend * wp.sqrt(a))
-            ry = wp.ceil(extend * wp.sqrt(c))
+            # clamped so that the int32 radii cannot overflow (a box this size covers any image)
+            rx = wp.min(wp.ceil(extend * wp.sqrt(a)), MAX_RADIUS)
+            ry = wp.min(wp.ceil(extend * wp.sqrt(c)), MAX_RADIUS)
             if rx <= radius_clip and ry <= radius_clip:
+                valid = 0
+            if rx <= 0.0 or ry <= 0.0:  # touches no tile: culled, as the tile count has it
                 valid = 0
             if u + rx <= 0.0 or u - rx >= wf or v + ry <= 0.0 or v - ry >= hf:
                 valid = 0
@@ -306,6 +314,7 @@ def fully_fused_projection_bwd_kernel(
         opac = opacities[gid]
     v_mean = wp.vec3()
     v_sigma = wp.mat33()
+    seen = int(0)  # whether any camera kept this Gaussian
     for cam in range(n_cams):
         idx = cam * n_gauss + gid
         K = Ks[cam]
@@ -314,6 +323,7 @@ def fully_fused_projection_bwd_kernel(
             radius_clip, use_opacities, calc_compensations)
         if valid == 0:
             continue
+        seen = 1
         rz = 1.0 / p[2]
         a2 = abc[0] + eps2d
         b = abc[1]
@@ -369,6 +379,14 @@ def fully_fused_projection_bwd_kernel(
                 v_rot[2, 0], v_rot[2, 1], v_rot[2, 2], v_p[2],
                 0.0, 0.0, 0.0, 0.0))
     g_means[gid] = v_mean
+    if seen == 0:  # culled everywhere: zero gradients (a zero quaternion would give 0 / 0 below)
+        if use_covars == 1:
+            for j in range(6):
+                g_covars[gid, j] = 0.0
+        else:
+            g_scales[gid] = wp.vec3()
+            g_quats[gid] = wp.vec4()
+        return
     if use_covars == 1:
         g_covars[gid, 0] = v_sigma[0, 0]
         g_covars[gid, 1] = v_sigma[0, 1] + v_sigma[1, 0]

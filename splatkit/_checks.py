@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import operator
 from typing import Any, Optional, Sequence
 
 import torch
@@ -59,13 +61,45 @@ def same_device(**tensors: Optional[Tensor]) -> torch.device:
     return first
 
 
-def image_size(width: Any, height: Any) -> None:
-    for name, v in (("width", width), ("height", height)):
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
+def integer(name: str, v: Any, lo: int = 1, hi: Optional[int] = None) -> int:
+    """``v`` as a Python int (numpy and torch integers too, never bools or floats) in [lo, hi]."""
+    try:
+        iv = operator.index(v) if not isinstance(v, bool) else None
+    except TypeError:
+        iv = None
+    if iv is None or iv < lo or (hi is not None and iv > hi):
+        want = f"in {lo}..{hi}" if hi is not None else f">= {lo}"
+        raise ValueError(f"{name}: expected an integer {want}, got {v!r}")
+    return iv
 
 
-def projection_inputs(means, covars, quats, scales, opacities, viewmats, Ks, width, height) -> None:
+def number(name: str, v: Any, lo: float = -math.inf, allow_inf: bool = False) -> float:
+    """``v`` as a Python float, not NaN, >= ``lo``, and finite unless ``allow_inf``."""
+    try:
+        fv = float(v) if not isinstance(v, (bool, str, bytes)) else None
+    except (TypeError, ValueError):
+        fv = None
+    if fv is None or math.isnan(fv) or fv < lo or (math.isinf(fv) and not allow_inf):
+        want = "a finite number" if not allow_inf else "a number"
+        raise ValueError(f"{name}: expected {want}{f' >= {lo}' if lo > -math.inf else ''}, got {v!r}")
+    return fv
+
+
+def image_size(width: Any, height: Any) -> tuple[int, int]:
+    """(width, height) as Python ints >= 1."""
+    return integer("width", width), integer("height", height)
+
+
+def planes(near_plane: Any, far_plane: Any, radius_clip: Any, eps2d: Any) -> tuple[float, float, float, float]:
+    """The projection's scalar settings as floats: near < far, radius_clip and eps2d >= 0."""
+    near = number("near_plane", near_plane)
+    far = number("far_plane", far_plane, allow_inf=True)
+    if not far > near:
+        raise ValueError(f"far_plane: expected a value above near_plane ({near}), got {far_plane!r}")
+    return near, far, number("radius_clip", radius_clip, lo=0.0), number("eps2d", eps2d, lo=0.0)
+
+
+def projection_inputs(means, covars, quats, scales, opacities, viewmats, Ks) -> None:
     tensor("means", means, (None, 3))
     n = means.shape[0]
     if covars is not None:
@@ -79,5 +113,4 @@ def projection_inputs(means, covars, quats, scales, opacities, viewmats, Ks, wid
         tensor("opacities", opacities, (n,))
     tensor("viewmats", viewmats, (None, 4, 4))
     tensor("Ks", Ks, (viewmats.shape[0], 3, 3))
-    image_size(width, height)
     same_device(means=means, covars=covars, quats=quats, scales=scales, opacities=opacities, viewmats=viewmats, Ks=Ks)

@@ -43,6 +43,9 @@ def define(name: str, impl: Callable, fake: Callable, setup_context: Callable, b
         return out
 
     def backward_(ctx: Any, *grads: Any) -> Any:
+        if torch.is_grad_enabled():  # create_graph=True: the gradients would be constants, silently
+            raise RuntimeError(f"{name}: double backward (create_graph=True) is not supported; the backward "
+                               "kernels have no derivative of their own")
         return tuple(backward(ctx, *grads))[: ctx.n_args]
 
     # Named after the op, so that profiles and autograd graphs show "splatkit_composite" and

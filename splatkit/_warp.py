@@ -417,7 +417,13 @@ def cpu_threads() -> int:
     """Threads used to split CPU launches (``SPLATKIT_CPU_THREADS``; default: the usable cores)."""
     env = os.environ.get("SPLATKIT_CPU_THREADS")
     if env:
-        return max(1, int(env))
+        try:
+            n = int(env)
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise ValueError(f"SPLATKIT_CPU_THREADS: expected an integer >= 1, got {env!r}")
+        return n
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover - not on Linux
@@ -425,6 +431,16 @@ def cpu_threads() -> int:
 
 
 _POOL: ThreadPoolExecutor | None = None
+
+
+def _forget_pool() -> None:
+    # A forked child has none of the parent's worker threads: its copy of the pool would wait
+    # forever on futures nobody runs. The child makes its own on first use.
+    global _POOL
+    _POOL = None
+
+
+os.register_at_fork(after_in_child=_forget_pool)
 
 
 def split_range(total: int, device: wp.context.Device, min_per_thread: int = 4096) -> list[tuple[int, int]]:

@@ -352,6 +352,26 @@ def composite(
     return render, alphas
 
 
+def _check_ranges(isect_offsets: Tensor, flatten_ids: Tensor, n_entries: int) -> None:
+    """What the kernels index with must index inside (one host read): ``flatten_ids`` in
+    [0, n_entries), and ``isect_offsets`` non-decreasing in [0, len(flatten_ids)] over the flat tiles."""
+    n_isects = flatten_ids.numel()
+    offs = isect_offsets.reshape(-1)
+    if offs.numel() == 0:
+        return
+    checks = [offs[0] < 0, offs[-1] > n_isects]
+    if offs.numel() > 1:
+        checks.append((offs[1:] < offs[:-1]).any())
+    if n_isects:
+        checks += [flatten_ids.min() < 0, flatten_ids.max() >= n_entries]
+    bad = torch.stack(checks).tolist()
+    if any(bad[:3]):
+        raise ValueError(f"isect_offsets: expected non-decreasing offsets in [0, {n_isects}] (the number of "
+                         "flatten_ids), as isect_offset_encode gives")
+    if any(bad[3:]):
+        raise ValueError(f"flatten_ids: expected indices in [0, {n_entries}) (the flattened entries of means2d)")
+
+
 def rasterize_to_pixels(
     means2d: Tensor,
     conics: Tensor,
@@ -382,7 +402,8 @@ def rasterize_to_pixels(
     """
     if masks is not None:
         raise ValueError("masks: tile masks are not supported; pass None")
-    _checks.image_size(image_width, image_height)
+    image_width, image_height = _checks.image_size(image_width, image_height)
+    tile_size = _checks.integer("tile_size", tile_size)
     _checks.tensor("isect_offsets", isect_offsets, (..., None, None), dtype=torch.int32, finite=False)
     _checks.tensor("flatten_ids", flatten_ids, (None,), dtype=torch.int32, finite=False)
     if packed:
@@ -404,6 +425,9 @@ def rasterize_to_pixels(
     _checks.same_device(means2d=means2d, conics=conics, colors=colors, opacities=opacities,
                         isect_offsets=isect_offsets, flatten_ids=flatten_ids, backgrounds=backgrounds)
     d = colors.shape[-1]
+    if d < 1:
+        raise ValueError("colors: expected at least one channel, got D = 0")
+    _check_ranges(isect_offsets, flatten_ids, math.prod(lead))
     render, alphas = composite(
         means2d.reshape(-1, 2), conics.reshape(-1, 3), opacities.reshape(-1), colors.reshape(-1, d),
         isect_offsets.reshape(I, th, tw), flatten_ids, image_width, image_height, tile_size,

@@ -309,7 +309,9 @@ def fully_fused_projection(
     """
     if camera_model != "pinhole":
         raise ValueError(f"camera_model: only 'pinhole' is supported, got {camera_model!r}")
-    _checks.projection_inputs(means, covars, quats, scales, opacities, viewmats, Ks, width, height)
+    _checks.projection_inputs(means, covars, quats, scales, opacities, viewmats, Ks)
+    width, height = _checks.image_size(width, height)
+    near_plane, far_plane, radius_clip, eps2d = _checks.planes(near_plane, far_plane, radius_clip, eps2d)
     radii, means2d, depths, conics, comps, _, _ = _projection_op(
         means.contiguous(), None if covars is None else covars.contiguous(),
         None if covars is not None else quats.contiguous(), None if covars is not None else scales.contiguous(),

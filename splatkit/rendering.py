@@ -21,7 +21,7 @@ from splatkit.tiles import check_total, fill_and_sort, isect_offset_encode, offs
 RENDER_MODES = ("RGB", "D", "ED", "RGB+D", "RGB+ED")
 
 
-def _validate(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree, covars,
+def _validate(means, quats, scales, opacities, colors, viewmats, Ks, sh_degree, covars,
               backgrounds, render_mode, rasterize_mode, tile_size, channel_chunk):
     # Finiteness is checked later on the device, read back with the intersection count.
     _checks.tensor("means", means, (None, 3), finite=False)
@@ -37,15 +37,10 @@ def _validate(means, quats, scales, opacities, colors, viewmats, Ks, width, heig
     if c < 1:
         raise ValueError("viewmats: expected at least one camera, got shape [0, 4, 4]")
     _checks.tensor("Ks", Ks, (c, 3, 3), finite=False)
-    _checks.image_size(width, height)
     if render_mode not in RENDER_MODES:
         raise ValueError(f"render_mode: expected one of {RENDER_MODES}, got {render_mode!r}")
     if rasterize_mode not in ("classic", "antialiased"):
         raise ValueError(f"rasterize_mode: expected 'classic' or 'antialiased', got {rasterize_mode!r}")
-    if isinstance(tile_size, bool) or not isinstance(tile_size, int) or not 1 <= tile_size <= 32:
-        raise ValueError(f"tile_size: expected an integer in 1..32, got {tile_size!r}")
-    if isinstance(channel_chunk, bool) or not isinstance(channel_chunk, int) or channel_chunk < 1:
-        raise ValueError(f"channel_chunk: expected an integer >= 1, got {channel_chunk!r}")
     if sh_degree is None:
         if not isinstance(colors, torch.Tensor) or colors.dim() not in (2, 3):
             raise ValueError(f"colors: expected [N, D] or [C, N, D], got {_shape(colors)}")
@@ -145,7 +140,11 @@ def rasterization(
             raise ValueError(f"{name}: not supported by splatkit.rasterization (pass False)")
     if camera_model != "pinhole":
         raise ValueError(f"camera_model: only 'pinhole' is supported, got {camera_model!r}")
-    n_feat = _validate(means, quats, scales, opacities, colors, viewmats, Ks, width, height, sh_degree, covars,
+    width, height = _checks.image_size(width, height)
+    near_plane, far_plane, radius_clip, eps2d = _checks.planes(near_plane, far_plane, radius_clip, eps2d)
+    tile_size = _checks.integer("tile_size", tile_size, 1, 32)
+    channel_chunk = _checks.integer("channel_chunk", channel_chunk)
+    n_feat = _validate(means, quats, scales, opacities, colors, viewmats, Ks, sh_degree, covars,
                        backgrounds, render_mode, rasterize_mode, tile_size, channel_chunk)
     # One stream scope for all the ops below (each op's own scope then costs nothing). Not under
     # torch.compile: dynamo cannot break a graph inside it (the ops open their own scopes anyway).

@@ -140,6 +140,9 @@ def isect_tiles(
         tiles_per_gauss int32 [I, N] or [nnz]; isect_ids int64 [n_isects]
         (image | tile | depth bits); flatten_ids int32 [n_isects] into the flat entries.
     """
+    tile_size = _checks.integer("tile_size", tile_size)
+    tile_width = _checks.integer("tile_width", tile_width)
+    tile_height = _checks.integer("tile_height", tile_height)
     if packed:
         _checks.tensor("means2d", means2d, (None, 2))
         nnz = means2d.shape[0]
@@ -148,7 +151,9 @@ def isect_tiles(
         if n_images is None or image_ids is None:
             raise ValueError("n_images, image_ids: required when packed=True")
         _checks.tensor("image_ids", image_ids, (nnz,), dtype=torch.int64)
-        I, n_per_image, lead = int(n_images), nnz, (nnz,)
+        I, n_per_image, lead = _checks.integer("n_images", n_images), nnz, (nnz,)
+        if nnz and bool(((image_ids < 0) | (image_ids >= I)).any()):
+            raise ValueError(f"image_ids: expected values in [0, n_images = {I})")
     else:
         _checks.tensor("means2d", means2d, (..., None, 2))
         lead = means2d.shape[:-1]
@@ -175,7 +180,10 @@ def isect_offset_encode(isect_ids: Tensor, n_images: int, tile_width: int, tile_
     Tile t of image i owns ``isect_ids[offsets[i, t] : next offset)`` (``n_isects`` after the last).
     """
     _checks.tensor("isect_ids", isect_ids, (None,), dtype=torch.int64)
-    return _offsets_op(isect_ids.contiguous(), int(n_images), int(tile_width), int(tile_height), False)[0]
+    n_images = _checks.integer("n_images", n_images)
+    tile_width = _checks.integer("tile_width", tile_width)
+    tile_height = _checks.integer("tile_height", tile_height)
+    return _offsets_op(isect_ids.contiguous(), n_images, tile_width, tile_height, False)[0]
 
 
 def offsets_and_order(isect_ids: Tensor, n_images: int, tile_width: int, tile_height: int) -> tuple[Tensor, Tensor]:

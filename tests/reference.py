@@ -67,6 +67,8 @@ def project(means, quats, scales, opacities, viewmats, Ks, width, height, eps2d=
     rx = torch.ceil(extend * torch.sqrt(cov2d[..., 0, 0]))
     ry = torch.ceil(extend * torch.sqrt(cov2d[..., 1, 1]))
     valid &= ~((rx <= radius_clip) & (ry <= radius_clip))
+    valid &= (rx > 0) & (ry > 0)  # a box without area touches no tile
+    rx, ry = torch.clamp(rx, max=float(2**30)), torch.clamp(ry, max=float(2**30))  # int32 radii
     u, v = means2d.unbind(-1)
     valid &= ~((u + rx <= 0) | (u - rx >= width) | (v + ry <= 0) | (v - ry >= height))
     radii = torch.stack([rx, ry], -1).detach().long() * valid[..., None]
