@@ -210,7 +210,7 @@ def rasterization(
                     feats = colors
                     color_rows, color_mod = (gaussian_ids, 0) if packed else (None, N)
                 else:
-                    feats = colors.reshape(C * N, -1)
+                    feats = colors.reshape(C * N, colors.shape[-1])
                     color_rows = src.long() if packed else None
             else:
                 campos = torch.inverse(viewmats)[:, :3, 3]
