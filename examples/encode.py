@@ -11,12 +11,37 @@ Prints the shapes and writes z_f [M, L], z_p [M, 3] (normalised coordinates), ce
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import numpy as np
 import torch
 from safetensors.torch import save_file
 
 from splatkit.pretrain import encode, load_pretrained
+
+
+def load_points(path: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """(xyz [N, 3], rgb [N, 3]) float32 from an .npy / .npz file; errors name ``--points`` and the file."""
+    p = Path(path)
+    if not p.is_file():
+        what = "a folder" if p.is_dir() else "not a file"
+        raise ValueError(f"--points: {p} is {what}; expected an .npy or .npz array")
+    try:
+        arr = np.load(p, allow_pickle=False)
+        if hasattr(arr, "files"):
+            if not arr.files:
+                raise ValueError("the .npz archive holds no array")
+            arr = arr[arr.files[0]]
+    except (ValueError, OSError, EOFError) as e:
+        raise ValueError(f"--points: cannot read {p} as .npy / .npz ({e})") from None
+    if arr.ndim != 2 or arr.shape[1] not in (3, 6):
+        raise ValueError(f"--points: expected an array [N, 3] or [N, 6], got shape {arr.shape}")
+    if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise ValueError(f"--points: expected a numeric array, got dtype {arr.dtype}")
+    xyz = torch.from_numpy(np.ascontiguousarray(arr[:, :3], dtype=np.float32))
+    rgb = torch.from_numpy(np.ascontiguousarray(arr[:, 3:6], dtype=np.float32)) if arr.shape[1] == 6 \
+        else torch.full_like(xyz, 0.5)
+    return xyz, rgb
 
 
 def main() -> None:
@@ -29,20 +54,26 @@ def main() -> None:
     ap.add_argument("--out", default="z_vae.safetensors")
     args = ap.parse_args()
 
-    module = load_pretrained(args.checkpoint, device=args.device)
-    if args.points is None:
-        from splatkit.data import TabletopDataset
+    # bad input ends in one line naming the flag or file, not a traceback
+    try:
+        module = load_pretrained(args.checkpoint, device=args.device)
+    except (ValueError, OSError) as e:
+        ap.error(f"--checkpoint: {e}")
+    try:
+        if args.points is None:
+            from splatkit.data import TabletopDataset
 
-        s = TabletopDataset(args.data_dir, voxel_size=module.cfg.voxel_size)[args.sample]
-        xyz, rgb = s["points"], s["colors"]
-    else:
-        arr = np.load(args.points)
-        arr = arr[arr.files[0]] if hasattr(arr, "files") else arr
-        if arr.ndim != 2 or arr.shape[1] not in (3, 6):
-            raise ValueError(f"--points: expected an array [N, 3] or [N, 6], got shape {arr.shape}")
-        xyz = torch.from_numpy(arr[:, :3]).float()
-        rgb = torch.from_numpy(arr[:, 3:6]).float() if arr.shape[1] == 6 else torch.full_like(xyz, 0.5)
-    z = encode(module, xyz.to(args.device), rgb.to(args.device))
+            ds = TabletopDataset(args.data_dir, voxel_size=module.cfg.voxel_size)
+            if not 0 <= args.sample < len(ds):
+                raise ValueError(f"--sample: expected 0..{len(ds) - 1} ({args.data_dir} has {len(ds)} samples), "
+                                 f"got {args.sample}")
+            s = ds[args.sample]
+            xyz, rgb = s["points"], s["colors"]
+        else:
+            xyz, rgb = load_points(args.points)
+        z = encode(module, xyz.to(args.device), rgb.to(args.device))
+    except (ValueError, TypeError, OSError) as e:
+        ap.error(f"--points {args.points}: {e}" if args.points and not str(e).startswith("--") else str(e))
     for k, v in z.items():
         print(f"{k}: {list(v.shape)} {v.dtype}")
     save_file({k: v.detach().cpu().contiguous() for k, v in z.items()}, args.out)

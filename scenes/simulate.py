@@ -152,6 +152,9 @@ class TabletopSim:
         builder.default_shape_cfg.mu_rolling = cfg.rolling_friction
         builder.default_shape_cfg.mu_torsional = cfg.torsional_friction
         stage = Usd.Stage.Open(str(self.usd_path))  # parsed once, for Newton and for our custom data
+        if not stage.GetDefaultPrim():
+            raise ValueError(f"usd_path: {self.usd_path} has no default prim (an empty stage?); expected a "
+                             "tabletop scene as splatkit.scenes.generate writes it")
         result = builder.add_usd(stage)
         size = stage.GetDefaultPrim().GetCustomDataByKey("splatkit:tableSize")
         self.table_size = (float(size[0]), float(size[1])) if size is not None else self._table_size_from_builder(builder, result)

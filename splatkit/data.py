@@ -22,6 +22,7 @@ import json
 import math
 import os
 import shutil
+import struct
 import time
 import zlib
 from collections.abc import Callable, Sequence
@@ -59,13 +60,66 @@ def _imwrite(path: Path, img: np.ndarray) -> None:
         raise OSError(f"could not write {path}")
 
 
-def _imread(path: Path, flags: int) -> np.ndarray:
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_CHANNELS = {0: 1, 2: 3, 4: 2, 6: 4}  # PNG colour type -> channels
+
+
+def _png_header(path: Path) -> tuple[int, int, int, int]:
+    """(width, height, bit depth, channels) from a PNG's IHDR chunk, without decoding the image."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(26)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: missing (every view of a frame has rgb, depth and seg images)") from None
+    except IsADirectoryError:
+        raise ValueError(f"{path}: expected a PNG file, found a folder") from None
+    # 8-byte signature, then the IHDR chunk: length, b"IHDR", width, height (big-endian), depth, colour type
+    if len(head) < 26 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
+        raise ValueError(f"{path}: not a PNG file (bad signature or header)")
+    width, height = struct.unpack(">II", head[16:24])
+    return width, height, head[24], _PNG_CHANNELS.get(head[25], -1)
+
+
+def _imread(path: Path, flags: int, size: tuple[int, int] | None = None, bits: int | None = None,
+            channels: int | None = None) -> np.ndarray:
+    """Decode an image; with ``size`` (W, H), ``bits`` and ``channels`` the PNG header is checked
+    first, so a corrupt or foreign file never makes the decoder allocate for the size it claims."""
     import cv2
 
+    if size is not None or bits is not None or channels is not None:
+        w, h, depth, ch = _png_header(path)
+        if size is not None and (w, h) != tuple(size):
+            raise ValueError(f"{path}: image is {w}x{h}, expected {size[0]}x{size[1]} (the frame's size)")
+        if bits is not None and depth != bits:
+            raise ValueError(f"{path}: {depth}-bit PNG, expected {bits}-bit")
+        if channels is not None and ch != channels:
+            raise ValueError(f"{path}: PNG with {ch} channel(s), expected {channels}")
     img = cv2.imread(str(path), flags)
     if img is None:
         raise OSError(f"could not read {path}")
+    if size is not None and img.shape[:2] != (size[1], size[0]):
+        raise ValueError(f"{path}: decoded to {img.shape[1]}x{img.shape[0]}, expected {size[0]}x{size[1]}")
     return img
+
+
+def _read_json(path: Path) -> dict:
+    """A JSON object from ``path``; a corrupt or non-object file raises ``ValueError`` naming it."""
+    path = Path(path)
+    try:
+        obj = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no such file") from None
+    except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
+        raise ValueError(f"{path}: not valid JSON ({e}); the file is corrupt") from None
+    if not isinstance(obj, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(obj).__name__}")
+    return obj
+
+
+def _check_scenes_arg(scenes) -> None:
+    if isinstance(scenes, (str, bytes, os.PathLike)):
+        raise TypeError(f"scenes: expected a sequence of scene names or paths, got the single value {scenes!r}; "
+                        f"pass [{str(scenes)!r}]")
 
 
 def _frame_name(k: int) -> str:
@@ -80,10 +134,13 @@ def complete_frames(scene_dir: str | Path) -> list[int]:
         return out
     for p in scene_dir.iterdir():
         if p.is_dir() and p.name.startswith(FRAME_PREFIX) and (p / "meta.json").is_file():
-            try:
-                out.append(int(p.name[len(FRAME_PREFIX) :]))
-            except ValueError:
+            digits = p.name[len(FRAME_PREFIX) :]
+            if not (digits.isascii() and digits.isdigit()):
                 continue
+            # frame_00000 or frame_1 would alias another frame's index: refuse rather than load a frame twice
+            if p.name != _frame_name(int(digits)):
+                raise ValueError(f"{p}: not a frame folder name; frame {int(digits)} is {_frame_name(int(digits))}")
+            out.append(int(digits))
     return sorted(out)
 
 
@@ -224,7 +281,7 @@ def write_scene(
     }
     scene_json = scene_dir / "scene.json"
     if scene_json.is_file():
-        old = json.loads(scene_json.read_text())
+        old = _read_json(scene_json)
         old_identity = {k: old.get(k) for k in identity}
         if json.loads(json.dumps(identity)) != old_identity:
             raise ValueError(
@@ -240,6 +297,11 @@ def write_scene(
         return []
 
     sim = TabletopSim(usd_path, device=device, config=sim_config, seed=_seed_of(seed, name))
+    classes = [i.cls for i in sim.instances[:2]]
+    if classes != ["table", "floor"]:
+        # the documented ids (0 = table, 1 = floor) and the workspace crop both assume a table
+        raise ValueError(f"usd_path: scene {name!r} ({usd_path}) must hold a table and a floor (instances 0 and 1), "
+                         f"got instance classes {[i.cls for i in sim.instances]}")
     if not scene_json.is_file():
         _write_json_atomic(
             scene_json,
@@ -255,9 +317,16 @@ def write_scene(
             },
         )
     if done > 0:
-        last = json.loads((scene_dir / _frame_name(done - 1) / "meta.json").read_text())
-        st = last["sim_state"]
-        sim.restore(done - 1, np.asarray(st["body_q"]), np.asarray(st["body_qd"]), st["time"])
+        last_path = scene_dir / _frame_name(done - 1) / "meta.json"
+        st = _read_json(last_path).get("sim_state")
+        if not isinstance(st, dict) or not {"time", "body_q", "body_qd"} <= st.keys():
+            raise ValueError(f"{last_path}: expected 'sim_state' with time, body_q and body_qd to resume from; "
+                             "delete the frame folder to rebuild it")
+        try:
+            sim.restore(done - 1, np.asarray(st["body_q"]), np.asarray(st["body_qd"]), st["time"])
+        except (ValueError, TypeError) as e:
+            raise ValueError(f"{last_path}: sim_state does not fit the scene's {sim.model.body_count} bodies ({e}); "
+                             "delete the frame folder to rebuild it") from None
     renderer = SceneRenderer(sim.model, settings.width, settings.height, settings.fovy, shadows=settings.shadows)
     shape_lut = sim.shape_to_instance()
     written = []
@@ -305,6 +374,7 @@ def _resolve_scenes(scenes) -> list[tuple[str, Path]]:
     bundled = bundled_scene_paths()
     if scenes is None:
         return list(bundled.items())
+    _check_scenes_arg(scenes)
     out = []
     for s in scenes:
         p = Path(s)
@@ -432,35 +502,103 @@ def _existing_scene_names(root: Path) -> list[str]:
 # reading
 
 
-def read_frame(frame_dir: str | Path, normals: bool = False, shapes: bool = False) -> dict[str, Tensor]:
+def _frame_cameras(meta: dict, meta_path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Validated ``(Ks [V, 3, 3], viewmats [V, 4, 4])`` float32 of a frame's ``meta.json``."""
+    cams = meta.get("cameras")
+    if not isinstance(cams, list) or not cams:
+        got = "no 'cameras' key" if cams is None else f"cameras = {cams!r}"[:80]
+        raise ValueError(f"{meta_path}: expected 'cameras', a non-empty list of {{K, viewmat}}, got {got}")
+    Ks, viewmats = [], []
+    for v, cam in enumerate(cams):
+        try:
+            K = np.asarray(cam["K"], dtype=np.float64)
+            vm = np.asarray(cam["viewmat"], dtype=np.float64)
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"{meta_path}: cameras[{v}]: expected numeric 'K' [3, 3] and 'viewmat' [4, 4] "
+                             f"({e!r})") from None
+        if K.shape != (3, 3) or vm.shape != (4, 4):
+            raise ValueError(f"{meta_path}: cameras[{v}]: expected K [3, 3] and viewmat [4, 4], got "
+                             f"{list(K.shape)}, {list(vm.shape)}")
+        if not (np.isfinite(K).all() and np.isfinite(vm).all()):
+            raise ValueError(f"{meta_path}: cameras[{v}]: K and viewmat must be finite")
+        if not (K[0, 0] > 0 and K[1, 1] > 0) or not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
+            raise ValueError(f"{meta_path}: cameras[{v}].K: expected pinhole intrinsics "
+                             f"[[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, got {K.tolist()}")
+        R = vm[:3, :3]
+        if not np.allclose(vm[3], [0, 0, 0, 1]) or not np.allclose(R @ R.T, np.eye(3), atol=1e-3) \
+                or np.linalg.det(R) <= 0:
+            raise ValueError(f"{meta_path}: cameras[{v}].viewmat: expected a rigid world-to-camera transform "
+                             f"(rotation, translation, last row [0, 0, 0, 1]), got {vm.tolist()}")
+        Ks.append(K)
+        viewmats.append(vm)
+    return np.stack(Ks).astype(np.float32), np.stack(viewmats).astype(np.float32)
+
+
+def _render_size(info: dict, path: Path) -> tuple[int, int] | None:
+    """(width, height) from a scene.json's ``render`` settings, None if it has none."""
+    render = info.get("render")
+    if not isinstance(render, dict) or "width" not in render or "height" not in render:
+        return None
+    w, h = render["width"], render["height"]
+    if not (isinstance(w, int) and isinstance(h, int) and w > 0 and h > 0):
+        raise ValueError(f"{path}: render width and height must be positive integers, got {w!r} x {h!r}")
+    return w, h
+
+
+def read_frame(frame_dir: str | Path, normals: bool = False, shapes: bool = False,
+               size: tuple[int, int] | None = None) -> dict[str, Tensor]:
     """Load one frame folder as CPU tensors.
+
+    Args:
+        frame_dir: a ``frame_XXXX`` folder.
+        normals, shapes: also load the normal and shape-index images.
+        size: expected (width, height); default the scene's ``scene.json`` render size, else the
+            size the intrinsics imply (principal point at the image centre, as the writer makes it).
 
     Returns:
         ``images`` [V, H, W, 3] float32 in [0, 1]; ``depths`` [V, H, W] float32 [m] (0 = no hit);
         ``segmentation`` [V, H, W] int64 instance ids (-1 background); ``Ks`` [V, 3, 3];
         ``viewmats`` [V, 4, 4] (OpenCV world-to-camera); optionally ``normals`` [V, H, W, 3] float32
         world-space (0 background) and ``shapes`` [V, H, W] int64 Newton shape index (-1 background).
+
+    Raises:
+        ValueError: naming the file, if ``meta.json`` is corrupt or its cameras are not valid, or an
+            image is not a PNG of the expected size, bit depth and channels (checked from its header
+            before it is decoded).
     """
     import cv2
 
     frame_dir = Path(frame_dir)
-    meta = json.loads((frame_dir / "meta.json").read_text())
-    V = len(meta["cameras"])
+    if not frame_dir.is_dir():
+        raise FileNotFoundError(f"frame_dir: no such folder {frame_dir}")
+    meta_path = frame_dir / "meta.json"
+    Ks, viewmats = _frame_cameras(_read_json(meta_path), meta_path)
+    if size is None:
+        scene_json = frame_dir.parent / "scene.json"
+        size = _render_size(_read_json(scene_json), scene_json) if scene_json.is_file() else None
+    if size is None:
+        size = (int(round(2 * float(Ks[0, 0, 2]))), int(round(2 * float(Ks[0, 1, 2]))))
+    W, H = int(size[0]), int(size[1])
+    for v in range(len(Ks)):
+        cx, cy = float(Ks[v, 0, 2]), float(Ks[v, 1, 2])
+        if abs(2 * cx - W) > 1 or abs(2 * cy - H) > 1:
+            raise ValueError(f"{meta_path}: cameras[{v}].K has its principal point at ({cx:g}, {cy:g}), "
+                             f"which implies {2 * cx:g}x{2 * cy:g} images, but the frame's images are {W}x{H}")
     rgb, depth, seg, nrm, shp = [], [], [], [], []
-    for v in range(V):
-        rgb.append(_imread(frame_dir / f"rgb_{v:02d}.png", cv2.IMREAD_COLOR)[..., ::-1])
-        depth.append(_imread(frame_dir / f"depth_{v:02d}.png", cv2.IMREAD_UNCHANGED))
-        seg.append(_imread(frame_dir / f"seg_{v:02d}.png", cv2.IMREAD_UNCHANGED))
+    for v in range(len(Ks)):
+        rgb.append(_imread(frame_dir / f"rgb_{v:02d}.png", cv2.IMREAD_COLOR, (W, H), 8, 3)[..., ::-1])
+        depth.append(_imread(frame_dir / f"depth_{v:02d}.png", cv2.IMREAD_UNCHANGED, (W, H), 16, 1))
+        seg.append(_imread(frame_dir / f"seg_{v:02d}.png", cv2.IMREAD_UNCHANGED, (W, H), 16, 1))
         if normals:
-            nrm.append(_imread(frame_dir / f"normal_{v:02d}.png", cv2.IMREAD_COLOR)[..., ::-1])
+            nrm.append(_imread(frame_dir / f"normal_{v:02d}.png", cv2.IMREAD_COLOR, (W, H), 8, 3)[..., ::-1])
         if shapes:
-            shp.append(_imread(frame_dir / f"shape_{v:02d}.png", cv2.IMREAD_UNCHANGED))
+            shp.append(_imread(frame_dir / f"shape_{v:02d}.png", cv2.IMREAD_UNCHANGED, (W, H), 16, 1))
     out = {
         "images": torch.from_numpy(np.stack(rgb).astype(np.float32) / 255.0),
         "depths": torch.from_numpy(np.stack(depth).astype(np.float32) / 1000.0),
         "segmentation": torch.from_numpy(np.stack(seg).astype(np.int64) - 1),
-        "Ks": torch.tensor([c["K"] for c in meta["cameras"]], dtype=torch.float32),
-        "viewmats": torch.tensor([c["viewmat"] for c in meta["cameras"]], dtype=torch.float32),
+        "Ks": torch.from_numpy(Ks),
+        "viewmats": torch.from_numpy(viewmats),
     }
     if normals:
         n = torch.from_numpy(np.stack(nrm).astype(np.float32) / 127.5 - 1.0)
@@ -541,6 +679,33 @@ def fuse_views(
     return FusedCloud(points.float(), colors.float(), sources, inverse)
 
 
+def _read_scene_info(scene_dir: Path) -> dict:
+    """A scene folder's ``scene.json``, checked for what the reader relies on."""
+    path = scene_dir / "scene.json"
+    info = _read_json(path)
+    missing = [k for k in ("workspace", "instances") if k not in info]
+    if missing:
+        raise ValueError(f"{path}: missing key(s) {missing}")
+    try:
+        ws = np.asarray(info["workspace"], dtype=np.float64)
+    except (TypeError, ValueError):
+        ws = None
+    if ws is None or ws.shape != (2, 3) or not np.isfinite(ws).all() or not (ws[0] < ws[1]).all():
+        raise ValueError(f"{path}: workspace: expected [[xmin, ymin, zmin], [xmax, ymax, zmax]] with min < max, "
+                         f"got {info['workspace']!r}")
+    inst = info["instances"]
+    keys = {"id", "class", "class_id"}
+    if not isinstance(inst, list) or not all(isinstance(i, dict) and keys <= i.keys() for i in inst):
+        raise ValueError(f"{path}: instances: expected a list of {{id, class, class_id, ...}}")
+    if [i["id"] for i in inst] != list(range(len(inst))):
+        raise ValueError(f"{path}: instances: expected ids 0..{len(inst) - 1} in order, got {[i['id'] for i in inst]}")
+    if [i["class"] for i in inst[:2]] != ["table", "floor"]:
+        raise ValueError(f"{path}: scene {scene_dir.name!r} must have instance 0 = table and 1 = floor "
+                         f"(docs/dataset.md), got classes {[i['class'] for i in inst]}")
+    _render_size(info, path)
+    return info
+
+
 class TabletopDataset(torch.utils.data.Dataset):
     """Multi-view samples of a dataset folder, one per (scene, frame).
 
@@ -574,12 +739,15 @@ class TabletopDataset(torch.utils.data.Dataset):
             raise ValueError(f"root: no such folder {self.root}")
         names = sorted(_existing_scene_names(self.root))
         if scenes is not None:
+            _check_scenes_arg(scenes)
+            scenes = [str(n) for n in scenes]
             missing = sorted(set(scenes) - set(names))
             if missing:
                 raise ValueError(f"scenes: not in {self.root}: {missing}")
             names = [n for n in names if n in set(scenes)]
         self.scene_names = names
-        self.scene_info = [json.loads((self.root / n / "scene.json").read_text()) for n in names]
+        self.scene_info = [_read_scene_info(self.root / n) for n in names]
+        self._sizes = [_render_size(info, self.root / n / "scene.json") for info, n in zip(self.scene_info, names)]
         self.items = [(si, k) for si, n in enumerate(names) for k in complete_frames(self.root / n)]
         if not self.items:
             raise ValueError(f"root: {self.root} holds no complete frames")
@@ -617,7 +785,7 @@ class TabletopDataset(torch.utils.data.Dataset):
         index %= len(self)
         si, k = self.items[index]
         info = self.scene_info[si]
-        sample = read_frame(self.frame_dir(index), normals=self.normals)
+        sample = read_frame(self.frame_dir(index), normals=self.normals, size=self._sizes[si])
         V = sample["images"].shape[0]
         inp, tgt = self.split_views(V)
         ws = torch.tensor(info["workspace"], dtype=torch.float32)
@@ -630,6 +798,10 @@ class TabletopDataset(torch.utils.data.Dataset):
             workspace=ws if self.crop else None,
             voxel_size=self.voxel_size,
         )
+        if cloud.points.shape[0] == 0:
+            where = f" in the workspace {info['workspace']}" if self.crop else ""
+            raise ValueError(f"{self.frame_dir(index)}: P_raw is empty: no pixel with depth in input views "
+                             f"{inp.tolist()}{where} (scene {self.scene_names[si]!r})")
         classes = torch.full((len(info["instances"]),), -1, dtype=torch.long)
         for inst in info["instances"]:
             classes[inst["id"]] = inst["class_id"]

@@ -8,7 +8,13 @@ views, plus the reconstruction, VAE and KL terms (``splatkit.models.total_loss``
 
 Determinism and exact resume: the sample order is a pure function of (seed, step), every random
 draw comes from torch's global generator, and checkpoints hold the model, optimiser, scheduler and
-RNG states. Under ``torchrun`` each rank takes its own samples and DDP averages the gradients.
+RNG states and the loss history. Under ``torchrun`` each rank takes its own samples and DDP
+averages the gradients.
+
+Resuming (``train(cfg, resume=True)`` with a checkpoint in ``cfg.out_dir``): the settings in
+``MODEL_DATA_FIELDS`` must equal the checkpoint's (else ``ValueError`` listing them); the schedule
+settings in ``SCHEDULE_FIELDS`` may differ and take effect from the checkpoint's step on (recorded
+in ``config.json`` under ``schedule_changes``); ``steps`` below the checkpoint's step is an error.
 """
 
 from __future__ import annotations
@@ -70,6 +76,32 @@ class PretrainConfig:
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+    def check(self) -> None:
+        """Raise ``ValueError`` naming the first setting out of its range."""
+        ints = dict(steps=1, batch_size=1, semantic_dim=1, warmup_steps=0, w_steps=0, max_points=0, log_every=1,
+                    image_every=0, ckpt_every=1)
+        for name, lo in ints.items():
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ValueError(f"{name}: expected an int >= {lo}, got {v!r}")
+        for name in ("lr", "weight_decay", "render_scale", "w_start", "w_end"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"{name}: expected a finite number, got {v!r}")
+        for name, ok in (("lr", self.lr > 0), ("render_scale", self.render_scale > 0)):
+            if not ok:
+                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)!r}")
+        if self.weight_decay < 0:
+            raise ValueError(f"weight_decay: expected >= 0, got {self.weight_decay!r}")
+
+
+#: settings that define the network or the samples it trains on: a resume must use the checkpoint's
+MODEL_DATA_FIELDS = ("model", "semantic_dim", "plvae", "reasoned_geometry", "splat_color", "seed", "batch_size",
+                     "voxel_size", "max_points", "render_scale")
+#: settings of the lr and loss-weight schedules: a resume that changes them follows the new values
+#: from the checkpoint's step on
+SCHEDULE_FIELDS = ("steps", "lr", "weight_decay", "warmup_steps", "w_start", "w_end", "w_steps", "w_kind")
 
 
 class Pretrainer(nn.Module):
@@ -185,9 +217,18 @@ def _unflatten_optimizer(tensors: dict[str, Tensor], meta: dict) -> dict:
     return {"state": state, "param_groups": meta["param_groups"]}
 
 
+def _history_tensor(history: list[dict[str, float]]) -> tuple[Tensor, list[str]]:
+    keys = sorted({k for h in history for k in h})
+    rows = [[float(h.get(k, math.nan)) for k in keys] for h in history]
+    return torch.tensor(rows, dtype=torch.float64).reshape(len(history), len(keys)), keys
+
+
 def save_checkpoint(path: str | os.PathLike, module: Pretrainer, optimizer: torch.optim.Optimizer,
-                    scheduler: torch.optim.lr_scheduler.LRScheduler, step: int) -> None:
-    """safetensors file: weights, optimiser tensors, RNG states; JSON metadata for the rest.
+                    scheduler: torch.optim.lr_scheduler.LRScheduler, step: int,
+                    history: Optional[list[dict[str, float]]] = None, train_seconds: float = 0.0,
+                    schedule_changes: Optional[list[dict]] = None) -> None:
+    """safetensors file: weights, optimiser tensors, RNG states, the per-step log ``history`` of
+    steps 0..step-1; JSON metadata for the rest.
 
     Written to a temporary file and renamed, so a crash never leaves a half-written checkpoint.
     """
@@ -206,22 +247,73 @@ def save_checkpoint(path: str | os.PathLike, module: Pretrainer, optimizer: torc
         "scheduler": json.dumps(scheduler.state_dict()),
         "rng.python": json.dumps(random.getstate()),
         "rng.numpy": json.dumps([np_state[0], np_state[1].tolist(), *np_state[2:]]),
+        "train_seconds": repr(float(train_seconds)),
+        "schedule_changes": json.dumps(schedule_changes or []),
     }
+    if history is not None:
+        # a tensor, not metadata: the header of a long run's JSON history would outgrow safetensors' limit
+        tensors["history"], keys = _history_tensor(history)
+        meta["history_keys"] = json.dumps(keys)
     path = Path(path)
     tmp = path.with_suffix(".tmp")
     save_file(tensors, str(tmp), metadata=meta)
     os.replace(tmp, path)
 
 
-def load_checkpoint(path: str | os.PathLike, module: Pretrainer, optimizer: Optional[torch.optim.Optimizer] = None,
-                    scheduler: Optional[torch.optim.lr_scheduler.LRScheduler] = None, restore_rng: bool = True) -> int:
-    """Restores what ``save_checkpoint`` wrote; returns the step to continue from."""
+def _read_checkpoint(path: str | os.PathLike, hint: str = "",
+                     tensors: bool = True) -> tuple[dict[str, str], dict[str, Tensor]]:
+    """(metadata, tensors) of a checkpoint; any unreadable file raises an error naming ``path``."""
     from safetensors import safe_open
 
-    with safe_open(str(path), framework="pt") as f:
-        meta = f.metadata()
-        tensors = {k: f.get_tensor(k) for k in f.keys()}
-    module.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such checkpoint")
+    if path.is_dir():
+        raise IsADirectoryError(f"{path}: is a folder, expected a checkpoint file (checkpoint.safetensors)")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata()
+            data = {k: f.get_tensor(k) for k in f.keys()} if tensors else {}
+    except Exception as e:  # safetensors raises its own SafetensorError, or OSError
+        raise ValueError(f"{path}: not a readable safetensors checkpoint ({type(e).__name__}: {e}); it may be "
+                         f"truncated or corrupt{hint}") from None
+    missing = [k for k in ("step", "config", "optimizer", "scheduler") if k not in (meta or {})]
+    if missing:
+        raise ValueError(f"{path}: not a splatkit pretraining checkpoint (metadata lacks {missing}){hint}")
+    return meta, data
+
+
+def _config_of(meta: dict[str, str], path: Path, hint: str = "") -> PretrainConfig:
+    try:
+        saved = json.loads(meta["config"])
+        names = {f.name for f in dataclasses.fields(PretrainConfig)}
+        unknown = sorted(set(saved) - names)
+        if unknown:
+            raise ValueError(f"unknown settings {unknown}")
+        return PretrainConfig(**saved)
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"{path}: the checkpoint's config is not a PretrainConfig ({e}){hint}") from None
+
+
+_FRESH_HINT = "; pass --fresh (train(..., resume=False)) to start over, which replaces it"
+
+
+def load_checkpoint(path: str | os.PathLike, module: Pretrainer, optimizer: Optional[torch.optim.Optimizer] = None,
+                    scheduler: Optional[torch.optim.lr_scheduler.LRScheduler] = None, restore_rng: bool = True) -> int:
+    """Restores what ``save_checkpoint`` wrote; returns the step to continue from.
+
+    Raises:
+        FileNotFoundError, ValueError: naming ``path``, for a missing, truncated or foreign file, or
+            weights that do not fit ``module``.
+    """
+    path = Path(path)
+    meta, tensors = _read_checkpoint(path)
+    try:
+        module.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    except RuntimeError as e:
+        first = str(e).strip().splitlines()[0]
+        raise ValueError(f"{path}: the checkpoint's weights do not fit this model ({first}); it was written with "
+                         f"config {meta['config']}") from None
     if optimizer is not None:
         optimizer.load_state_dict(_unflatten_optimizer(tensors, json.loads(meta["optimizer"])))
     if scheduler is not None:
@@ -239,10 +331,77 @@ def load_checkpoint(path: str | os.PathLike, module: Pretrainer, optimizer: Opti
 
 
 def config_from_checkpoint(path: str | os.PathLike) -> PretrainConfig:
-    from safetensors import safe_open
+    """The ``PretrainConfig`` a checkpoint was written with."""
+    meta, _ = _read_checkpoint(path, tensors=False)
+    return _config_of(meta, Path(path))
 
-    with safe_open(str(path), framework="pt") as f:
-        return PretrainConfig(**json.loads(f.metadata()["config"]))
+
+@dataclass
+class ResumePoint:
+    """Where ``train`` continues a run: the checkpoint's step, config, history and the schedule
+    settings that change (name -> (checkpoint's value, new value))."""
+
+    step: int = 0
+    config: Optional[PretrainConfig] = None
+    history: list[dict[str, float]] = field(default_factory=list)
+    train_seconds: float = 0.0
+    schedule_changes: list[dict] = field(default_factory=list)
+    changed: dict[str, tuple[Any, Any]] = field(default_factory=dict)
+
+
+def resume_point(cfg: PretrainConfig, resume: bool = True) -> ResumePoint:
+    """What ``train(cfg, resume=resume)`` would continue from (step 0 without a checkpoint).
+
+    Raises:
+        ValueError: the checkpoint in ``cfg.out_dir`` is unreadable, was trained with other
+            ``MODEL_DATA_FIELDS`` settings (all differing ones are listed), or has passed ``cfg.steps``.
+    """
+    ckpt = Path(cfg.out_dir) / "checkpoint.safetensors"
+    if not resume or not ckpt.exists():
+        return ResumePoint()
+    meta, _ = _read_checkpoint(ckpt, _FRESH_HINT, tensors=False)
+    saved = _config_of(meta, ckpt, _FRESH_HINT)
+    step = int(meta["step"])
+    diff = {f.name: (getattr(saved, f.name), getattr(cfg, f.name)) for f in dataclasses.fields(PretrainConfig)
+            if getattr(saved, f.name) != getattr(cfg, f.name)}
+    bad = [f"{k}: checkpoint {a!r}, asked {b!r}" for k, (a, b) in diff.items() if k in MODEL_DATA_FIELDS]
+    if bad:
+        raise ValueError(f"{ckpt}: cannot resume a run trained with other model/data settings ({'; '.join(bad)}); "
+                         f"use the checkpoint's values, another --out-dir, or --fresh (train(..., resume=False)) "
+                         f"to start over in this one")
+    if cfg.steps < step:
+        raise ValueError(f"steps: {cfg.steps} is below the step {step} of the checkpoint {ckpt}; ask for at least "
+                         f"{step} steps to continue the run, or pass --fresh (train(..., resume=False)) to start over")
+    point = ResumePoint(step=step, config=saved, changed={k: v for k, v in diff.items() if k in SCHEDULE_FIELDS})
+    point.train_seconds = float(meta.get("train_seconds", 0.0))
+    point.schedule_changes = json.loads(meta.get("schedule_changes", "[]"))
+    if "history_keys" in meta:
+        from safetensors import safe_open
+
+        with safe_open(str(ckpt), framework="pt") as f:
+            hist = f.get_tensor("history")
+        keys = json.loads(meta["history_keys"])
+        point.history = [{k: (int(v) if k == "step" else v) for k, v in zip(keys, row) if not math.isnan(v)}
+                         for row in hist.tolist()]
+    return point
+
+
+def _apply_schedule(opt: torch.optim.Optimizer, sched: torch.optim.lr_scheduler.LambdaLR, cfg: PretrainConfig) -> None:
+    """Make a restored optimiser and scheduler follow ``cfg``'s lr and weight decay (the restored
+    state holds the checkpoint's); the lr lambda already reads ``cfg``'s steps and warm-up."""
+    for g in opt.param_groups:
+        g["initial_lr"] = cfg.lr
+        g["weight_decay"] = cfg.weight_decay
+    sched.base_lrs = [cfg.lr] * len(opt.param_groups)
+    for g, lam in zip(opt.param_groups, sched.lr_lambdas):
+        g["lr"] = cfg.lr * lam(sched.last_epoch)
+    sched._last_lr = [g["lr"] for g in opt.param_groups]
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".tmp-{path.name}.{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -278,17 +437,42 @@ def make_optimizer(module: nn.Module, cfg: PretrainConfig):
 
 @dataclass
 class TrainResult:
+    """What ``train`` did.
+
+    Attributes:
+        history: per-step logs of the steps this call trained.
+        checkpoint: the checkpoint written, None if no step was trained.
+        seconds: wall time of this call's loop.
+        start_step: the step this call continued from (0 for a new run).
+        run_history: per-step logs of the whole run so far (the checkpoint's and this call's), from
+            step 0, or from the first resume of a checkpoint written before checkpoints kept them.
+        run_seconds: training wall time of the whole run so far.
+        schedule_changes: every resume that changed schedule settings: ``{"step", name: [old, new]}``.
+    """
+
     history: list[dict[str, float]] = field(default_factory=list)
     checkpoint: Optional[str] = None
     seconds: float = 0.0
+    start_step: int = 0
+    run_history: list[dict[str, float]] = field(default_factory=list)
+    run_seconds: float = 0.0
+    schedule_changes: list[dict] = field(default_factory=list)
 
 
 def train(cfg: PretrainConfig, dataset, resume: bool = True, stop_at: Optional[int] = None,
           writer: Any = None) -> TrainResult:
     """Runs (or resumes) pretraining; returns the per-step loss history of this process.
 
-    ``stop_at`` ends the run early at that step (tests use it to simulate an interruption).
+    With ``resume`` and a checkpoint in ``cfg.out_dir`` the run continues from it (see the module
+    docstring and ``resume_point`` for what may differ from the checkpoint's config); ``config.json``
+    records ``cfg`` and the schedule changes of every resume. A call with nothing left to train
+    writes nothing. ``stop_at`` ends the run early at that step (tests use it to simulate an
+    interruption).
     """
+    cfg.check()
+    if len(dataset) < 1:
+        raise ValueError("dataset: expected at least one sample")
+    point = resume_point(cfg, resume)  # before anything is built or written
     distributed = dist.is_available() and dist.is_initialized()
     rank, world = (dist.get_rank(), dist.get_world_size()) if distributed else (0, 1)
     device = torch.device(cfg.device)
@@ -300,24 +484,34 @@ def train(cfg: PretrainConfig, dataset, resume: bool = True, stop_at: Optional[i
     out_dir = Path(cfg.out_dir)
     ckpt = out_dir / "checkpoint.safetensors"
     start = 0
-    if resume and ckpt.exists():
+    if point.config is not None:
         start = load_checkpoint(ckpt, module, opt, sched)
+    end = cfg.steps if stop_at is None else min(cfg.steps, stop_at)
+    result = TrainResult(start_step=start, run_history=list(point.history[:start]), run_seconds=point.train_seconds,
+                         schedule_changes=list(point.schedule_changes))
+    if start >= end:  # nothing to train: leave config.json, checkpoint and logs as they are
+        return result
+    if point.changed:
+        _apply_schedule(opt, sched, cfg)
+        result.schedule_changes.append({"step": start, **{k: list(v) for k, v in point.changed.items()}})
+        if rank == 0:
+            changes = ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in point.changed.items())
+            print(f"resuming {ckpt} at step {start} with changed schedule settings: {changes}", flush=True)
     net: nn.Module = module
     if distributed:
         net = nn.parallel.DistributedDataParallel(module, device_ids=[device.index] if device.type == "cuda" else None)
     schedule = AnnealSchedule(cfg.w_start, cfg.w_end, cfg.w_steps or cfg.steps, cfg.w_kind)
     if rank == 0:
         out_dir.mkdir(parents=True, exist_ok=True)
-        (out_dir / "config.json").write_text(cfg.to_json())
+        record = {**dataclasses.asdict(cfg), "schedule_changes": result.schedule_changes}
+        _write_text_atomic(out_dir / "config.json", json.dumps(record, sort_keys=True))
         if writer is None:
             from torch.utils.tensorboard import SummaryWriter
 
             writer = SummaryWriter(str(out_dir / "tb"))
     from tqdm import tqdm
 
-    result = TrainResult()
     t0 = time.perf_counter()
-    end = cfg.steps if stop_at is None else min(cfg.steps, stop_at)
     bar = tqdm(range(start, end), desc="pretrain", initial=start, total=cfg.steps,
                disable=not (cfg.progress and rank == 0))
     for step in bar:
@@ -337,6 +531,7 @@ def train(cfg: PretrainConfig, dataset, resume: bool = True, stop_at: Optional[i
         sched.step()
         logs.update(step=step, w=w, lr=sched.get_last_lr()[0], seconds=time.perf_counter() - tic)
         result.history.append(logs)
+        result.run_history.append(logs)
         if rank == 0:
             bar.set_postfix(total=f"{logs['total']:.4f}", render=f"{logs['render']:.4f}")
             if step % cfg.log_every == 0 or step == end - 1:
@@ -349,11 +544,14 @@ def train(cfg: PretrainConfig, dataset, resume: bool = True, stop_at: Optional[i
 
                 render_grid(renders, out_dir / "images" / f"step_{step:06d}.png")
             if (step + 1) % cfg.ckpt_every == 0 or step == end - 1:
-                save_checkpoint(ckpt, module, opt, sched, step + 1)
+                save_checkpoint(ckpt, module, opt, sched, step + 1, history=result.run_history,
+                                train_seconds=point.train_seconds + time.perf_counter() - t0,
+                                schedule_changes=result.schedule_changes)
                 result.checkpoint = str(ckpt)
     if rank == 0 and writer is not None:
         writer.flush()
     result.seconds = time.perf_counter() - t0
+    result.run_seconds = point.train_seconds + result.seconds
     return result
 
 
@@ -395,12 +593,45 @@ def evaluate(module: Pretrainer, dataset, indices: Optional[Iterable[int]] = Non
 
 
 def load_pretrained(path: str | os.PathLike, device: str = "cpu") -> Pretrainer:
-    """The pretrained pipeline from a checkpoint, in eval mode."""
+    """The pretrained pipeline from a checkpoint, in eval mode.
+
+    Raises:
+        FileNotFoundError, IsADirectoryError, ValueError: naming ``path``, if it is missing, a folder,
+            unreadable, or not a checkpoint written by ``train``.
+    """
     cfg = config_from_checkpoint(path)
     cfg = dataclasses.replace(cfg, device=device)
     module = Pretrainer(cfg).to(device)
     load_checkpoint(path, module, restore_rng=False)
     return module.eval()
+
+
+def _check_cloud(points: Tensor, colors: Tensor) -> None:
+    """Raise ``ValueError``/``TypeError`` naming ``points`` or ``colors`` unless they are a non-empty,
+    finite [N, 3] cloud with colours in [0, 1]."""
+    for name, t in (("points", points), ("colors", colors)):
+        if not isinstance(t, Tensor):
+            raise TypeError(f"{name}: expected a torch.Tensor [N, 3], got {type(t).__name__}")
+        if t.dim() != 2 or t.shape[1] != 3 or not t.is_floating_point():
+            raise ValueError(f"{name}: expected a float tensor [N, 3], got {t.dtype} {list(t.shape)}")
+    n = points.shape[0]
+    if n == 0:
+        raise ValueError("points: the cloud is empty (N = 0); expected at least one point")
+    if colors.shape[0] != n:
+        raise ValueError(f"colors: expected [{n}, 3] like points, got {list(colors.shape)}")
+    for name, t in (("points", points), ("colors", colors)):
+        bad = ~torch.isfinite(t).all(1)
+        if bool(bad.any()):
+            raise ValueError(f"{name}: {int(bad.sum())} of {n} rows are not finite (NaN or inf), the first is row "
+                             f"{int(bad.nonzero()[0, 0])}")
+    extent = points.float().amax(0) - points.float().amin(0)  # the model normalises in float32
+    if not bool(torch.isfinite(extent).all()):
+        raise ValueError(f"points: the cloud's extent overflows float32 (coordinates up to "
+                         f"{float(points.abs().max()):g}); expected coordinates in metres")
+    lo, hi = float(colors.min()), float(colors.max())
+    if lo < -1e-4 or hi > 1.0 + 1e-4:  # a little slack for colours that went through float arithmetic
+        hint = " (8-bit colours? divide by 255)" if 1.0 < hi <= 255.0 and lo >= 0.0 else ""
+        raise ValueError(f"colors: expected values in [0, 1], got [{lo:g}, {hi:g}]{hint}")
 
 
 @torch.no_grad()
@@ -409,7 +640,17 @@ def encode(module: Pretrainer | nn.Module, points: Tensor, colors: Tensor) -> di
 
     Args:
         module: a ``Pretrainer`` (``load_pretrained``) or its ``.model``.
-        points: [N, 3] world xyz (metres). colors: [N, 3] in [0, 1].
+        points: [N, 3] world xyz (metres), N >= 1, finite. colors: [N, 3] in [0, 1].
+
+    Raises:
+        ValueError: naming ``points`` or ``colors`` for an empty, non-finite or out-of-range cloud,
+            or if the encoding is not finite.
     """
+    _check_cloud(points, colors)
     model = module.model if isinstance(module, Pretrainer) else module
-    return model.encode({"coord": points, "color": colors})
+    z = model.encode({"coord": points, "color": colors})
+    for k in ("z_f", "z_p"):
+        if not bool(torch.isfinite(z[k]).all()):
+            raise ValueError(f"encode: {k} is not finite for this cloud of {points.shape[0]} points "
+                             f"(the checkpoint's weights may be diverged)")
+    return z

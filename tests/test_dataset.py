@@ -292,3 +292,171 @@ def test_build_dataset_argument_errors(tmp_path):
         data.build_dataset(tmp_path, frames_per_scene=0, progress=False)
     with pytest.raises(ValueError, match="views"):
         data.build_dataset(tmp_path, views=0, progress=False)
+
+
+# --------------------------------------------------------------------------------------------
+# the reader does not trust file contents (issue 18, items 8 and 9)
+
+
+def _copy_scene(built, tmp_path, frames=(0,)):
+    """A dataset root holding a copy of the scene folder with ``frames``, for corrupting."""
+    src = built["root"] / "tiny"
+    dst = tmp_path / "ds" / "tiny"
+    dst.mkdir(parents=True)
+    shutil.copy(src / "scene.json", dst / "scene.json")
+    for k in frames:
+        shutil.copytree(src / f"frame_{k:04d}", dst / f"frame_{k:04d}")
+    return dst.parent, dst
+
+
+def _png_with_size(path, width, height):
+    """Rewrite a PNG's IHDR to declare another size (valid CRC; the pixel data stays small)."""
+    import struct
+    import zlib
+
+    raw = bytearray(path.read_bytes())
+    raw[16:24] = struct.pack(">II", width, height)
+    raw[29:33] = struct.pack(">I", zlib.crc32(bytes(raw[12:29])))
+    path.write_bytes(bytes(raw))
+
+
+def test_png_headers_are_checked_before_decoding(built, tmp_path, monkeypatch):
+    import cv2
+
+    root, scene = _copy_scene(built, tmp_path)
+    frame = scene / "frame_0000"
+    _png_with_size(frame / "rgb_01.png", 20000, 20000)
+    decoded = []
+    real = cv2.imread
+
+    def guarded(path, *args):
+        assert "rgb_01" not in str(path), "decoded an image whose header declares 20000x20000"
+        decoded.append(path)
+        return real(path, *args)
+
+    monkeypatch.setattr(cv2, "imread", guarded)
+    with pytest.raises(ValueError, match=r"rgb_01\.png: image is 20000x20000, expected 64x48"):
+        data.read_frame(frame)
+    with pytest.raises(ValueError, match=r"rgb_01\.png: image is 20000x20000"):
+        data.TabletopDataset(root)[0]
+
+
+def test_images_of_another_size_or_bit_depth_are_refused(built, tmp_path):
+    import cv2
+
+    root, scene = _copy_scene(built, tmp_path)
+    frame = scene / "frame_0000"
+    small = cv2.resize(cv2.imread(str(frame / "seg_02.png"), cv2.IMREAD_UNCHANGED), (32, 24),
+                       interpolation=cv2.INTER_NEAREST)
+    cv2.imwrite(str(frame / "seg_02.png"), small)
+    with pytest.raises(ValueError, match=r"seg_02\.png: image is 32x24, expected 64x48"):
+        data.TabletopDataset(root)[0]
+    shutil.copy(built["root"] / "tiny" / "frame_0000" / "seg_02.png", frame / "seg_02.png")
+    depth8 = (cv2.imread(str(frame / "depth_01.png"), cv2.IMREAD_UNCHANGED) // 256).astype(np.uint8)
+    cv2.imwrite(str(frame / "depth_01.png"), depth8)
+    with pytest.raises(ValueError, match=r"depth_01\.png: 8-bit PNG, expected 16-bit"):
+        data.read_frame(frame)
+    # every image resized together: the intrinsics (and scene.json) say 64x48
+    for p in frame.glob("*.png"):
+        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(p), cv2.resize(img, (32, 24), interpolation=cv2.INTER_NEAREST))
+    (scene / "scene.json").unlink()  # no render size to go by: K's principal point implies 64x48
+    with pytest.raises(ValueError, match=r"rgb_00\.png: image is 32x24, expected 64x48"):
+        data.read_frame(frame)
+    with pytest.raises(ValueError, match=r"meta\.json: cameras\[0\]\.K has its principal point .* implies 64x48 "
+                                         r"images, but the frame's images are 32x24"):
+        data.read_frame(frame, size=(32, 24))
+
+
+def test_bad_cameras_in_meta_json_are_named(built, tmp_path):
+    root, scene = _copy_scene(built, tmp_path)
+    meta_path = scene / "frame_0000" / "meta.json"
+    good = json.loads(meta_path.read_text())
+
+    def expect(edit, pattern):
+        meta = json.loads(json.dumps(good))
+        edit(meta)
+        meta_path.write_text(json.dumps(meta))
+        with pytest.raises(ValueError, match=pattern):
+            data.TabletopDataset(root)[0]
+
+    def set_cam(v, key, value):
+        return lambda m: m["cameras"][v].__setitem__(key, value)
+
+    expect(lambda m: m["cameras"][1]["K"][0].__setitem__(0, float("nan")),
+           r"meta\.json: cameras\[1\]: K and viewmat must be finite")
+    expect(set_cam(2, "K", [[0.0] * 3] * 3), r"meta\.json: cameras\[2\]\.K: expected pinhole intrinsics")
+    expect(set_cam(0, "viewmat", [[0.0] * 4] * 4), r"meta\.json: cameras\[0\]\.viewmat: expected a rigid")
+    expect(lambda m: m["cameras"][3]["viewmat"][0].__setitem__(0, float("nan")),
+           r"meta\.json: cameras\[3\]: K and viewmat must be finite")
+    expect(set_cam(1, "K", [[1.0, 0.0]]), r"meta\.json: cameras\[1\]: expected K \[3, 3\]")
+    expect(lambda m: m.pop("cameras"), r"meta\.json: expected 'cameras'.*no 'cameras' key")
+    expect(lambda m: m.__setitem__("cameras", []), r"meta\.json: expected 'cameras', a non-empty list")
+    meta_path.write_text('{"cameras": [')
+    with pytest.raises(ValueError, match=r"meta\.json: not valid JSON"):
+        data.TabletopDataset(root)[0]
+
+
+def test_corrupt_scene_json_and_scenes_without_a_table_are_named(built, tmp_path):
+    root, scene = _copy_scene(built, tmp_path)
+    good = json.loads((scene / "scene.json").read_text())
+    (scene / "scene.json").write_text(json.dumps(good)[:-10])
+    with pytest.raises(ValueError, match=r"scene\.json: not valid JSON"):
+        data.TabletopDataset(root)
+    no_table = dict(good, instances=[dict(i, id=i["id"] - 1) for i in good["instances"][1:]])
+    (scene / "scene.json").write_text(json.dumps(no_table))
+    with pytest.raises(ValueError, match=r"scene 'tiny' must have instance 0 = table and 1 = floor"):
+        data.TabletopDataset(root)
+    (scene / "scene.json").write_text(json.dumps({k: v for k, v in good.items() if k != "workspace"}))
+    with pytest.raises(ValueError, match=r"scene\.json: missing key\(s\) \['workspace'\]"):
+        data.TabletopDataset(root)
+
+
+def test_a_usd_scene_without_a_table_is_refused_by_the_writer(built, tmp_path):
+    from pxr import Usd
+
+    stage = Usd.Stage.Open(str(built["usd"]))
+    table = [p for p in stage.Traverse() if p.GetCustomDataByKey("splatkit:class") == "table"]
+    assert table
+    stage.RemovePrim(table[0].GetPath())
+    usd = tmp_path / "tableless.usda"
+    stage.GetRootLayer().Export(str(usd))
+    with pytest.raises(ValueError, match=r"usd_path: scene 'tableless' .* must hold a table and a floor"):
+        data.write_scene(usd, tmp_path / "out" / "tableless", 1, data.RenderSettings(views=1, width=16, height=12))
+    assert not (tmp_path / "out" / "tableless" / "scene.json").exists()
+
+
+def test_an_empty_usd_stage_is_named(tmp_path):
+    from splatkit.scenes.simulate import TabletopSim
+
+    (tmp_path / "empty.usda").write_text("#usda 1.0\n")
+    with pytest.raises(ValueError, match=r"usd_path: .*empty\.usda has no default prim"):
+        TabletopSim(tmp_path / "empty.usda")
+
+
+def test_an_empty_input_cloud_is_an_error(built, tmp_path):
+    import cv2
+
+    root, scene = _copy_scene(built, tmp_path)
+    for v in range(V):
+        p = scene / "frame_0000" / f"depth_{v:02d}.png"
+        cv2.imwrite(str(p), np.zeros((H, W), np.uint16))
+    with pytest.raises(ValueError, match=r"frame_0000: P_raw is empty"):
+        data.TabletopDataset(root)[0]
+
+
+def test_a_frame_folder_that_aliases_another_is_refused(built, tmp_path):
+    root, scene = _copy_scene(built, tmp_path, frames=(0, 1))
+    shutil.copytree(scene / "frame_0001", scene / "frame_00000")
+    with pytest.raises(ValueError, match=r"frame_00000: not a frame folder name; frame 0 is frame_0000"):
+        data.complete_frames(scene)
+    with pytest.raises(ValueError, match=r"frame_00000: not a frame folder name"):
+        data.TabletopDataset(root)
+
+
+def test_scenes_given_as_one_string_is_a_type_error(built, tmp_path):
+    with pytest.raises(TypeError, match=r"scenes: expected a sequence .*'tiny'.*\['tiny'\]"):
+        data.TabletopDataset(built["root"], scenes="tiny")
+    with pytest.raises(TypeError, match=r"scenes: expected a sequence .*'tabletop_b'"):
+        data.build_dataset(tmp_path, scenes="tabletop_b", progress=False)
+    assert len(data.TabletopDataset(built["root"], scenes=["tiny"])) == FRAMES

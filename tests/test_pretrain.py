@@ -117,3 +117,178 @@ def test_encode_returns_z_vae_from_a_checkpoint(dataset, tmp_path):
     assert z1["z_f"].shape == (m, module.model.cfg.latent_dim) and z1["z_p"].shape == (m, 3) and m > 0
     assert torch.equal(z1["z_f"], z2["z_f"]) and torch.equal(z1["z_p"], z2["z_p"])  # eval mode uses mu
     assert torch.isfinite(z1["z_f"]).all()
+
+
+# ------------------------------------------------------------------------------------------------
+# resume semantics and bad input (issue 18, items 7 and 9)
+# ------------------------------------------------------------------------------------------------
+
+
+def _read(path):
+    with open(path, "rb") as f:
+        return f.read()
+
+
+def test_resume_with_a_new_lr_trains_at_it_and_records_it(dataset, tmp_path):
+    import json
+
+    from splatkit.pretrain import make_optimizer
+
+    cfg = _cfg(tmp_path, steps=4)
+    train(cfg, dataset, resume=False, stop_at=2)
+    new = _cfg(tmp_path, steps=4, lr=0.1)
+    rest = train(new, dataset, resume=True).history
+    _, sched = make_optimizer(torch.nn.Linear(1, 1), new)
+    want = [0.1 * sched.lr_lambdas[0](s + 1) for s in (2, 3)]  # the logged lr is the one after the step
+    assert [h["step"] for h in rest] == [2, 3]
+    assert [h["lr"] for h in rest] == pytest.approx(want, rel=1e-12)
+    from safetensors import safe_open
+
+    with safe_open(os.path.join(cfg.out_dir, "checkpoint.safetensors"), framework="pt") as f:
+        groups = json.loads(f.metadata()["optimizer"])["param_groups"]
+    assert groups[0]["lr"] == pytest.approx(want[-1], rel=1e-12)  # the optimiser itself, not just the log
+    recorded = json.loads(open(os.path.join(cfg.out_dir, "config.json")).read())
+    assert recorded["lr"] == 0.1
+    assert recorded["schedule_changes"] == [{"step": 2, "lr": [3e-3, 0.1]}]
+
+
+def test_resume_refuses_fewer_steps_than_the_checkpoint_and_keeps_the_outputs(dataset, tmp_path):
+    cfg = _cfg(tmp_path, steps=3)
+    train(cfg, dataset, resume=False)
+    files = {n: _read(os.path.join(cfg.out_dir, n)) for n in ("config.json", "checkpoint.safetensors")}
+    with pytest.raises(ValueError, match=r"steps: 2 is below the step 3 .*--fresh"):
+        train(_cfg(tmp_path, steps=2), dataset, resume=True)
+    assert {n: _read(os.path.join(cfg.out_dir, n)) for n in files} == files
+    # as many steps as the checkpoint has: nothing to train, nothing rewritten
+    result = train(_cfg(tmp_path, steps=3, log_every=5), dataset, resume=True)
+    assert result.history == [] and result.start_step == 3 and [h["step"] for h in result.run_history] == [0, 1, 2]
+    assert {n: _read(os.path.join(cfg.out_dir, n)) for n in files} == files
+
+
+def test_resume_refuses_a_checkpoint_of_another_model_config(dataset, tmp_path):
+    train(_cfg(tmp_path, steps=2), dataset, resume=False, stop_at=1)
+    with pytest.raises(ValueError, match=r"semantic_dim: checkpoint 8, asked 4.*plvae: checkpoint True, asked False"
+                                         r".*--fresh"):
+        train(_cfg(tmp_path, steps=2, semantic_dim=4, plvae=False), dataset, resume=True)
+    train(_cfg(tmp_path, steps=2, semantic_dim=4, plvae=False), dataset, resume=False)  # --fresh starts over
+
+
+def test_truncated_or_foreign_checkpoints_are_named(dataset, tmp_path):
+    cfg = _cfg(tmp_path, steps=1)
+    train(cfg, dataset, resume=False)
+    ckpt = os.path.join(cfg.out_dir, "checkpoint.safetensors")
+    data = _read(ckpt)
+    with open(ckpt, "wb") as f:
+        f.write(data[: len(data) // 2])
+    with pytest.raises(ValueError, match=r"checkpoint\.safetensors: not a readable .*truncated.*--fresh"):
+        train(cfg, dataset, resume=True)
+    with pytest.raises(ValueError, match=r"checkpoint\.safetensors: not a readable"):
+        load_pretrained(ckpt)
+    from safetensors.torch import save_file
+
+    save_file({"a": torch.zeros(2)}, str(tmp_path / "plain.safetensors"))
+    with pytest.raises(ValueError, match=r"plain\.safetensors: not a splatkit pretraining checkpoint"):
+        load_pretrained(tmp_path / "plain.safetensors")
+    with pytest.raises(IsADirectoryError, match=r"is a folder"):
+        load_pretrained(tmp_path)
+    with pytest.raises(FileNotFoundError, match=r"nothing\.safetensors"):
+        load_pretrained(tmp_path / "nothing.safetensors")
+
+
+def test_encode_rejects_empty_non_finite_and_out_of_range_clouds(dataset, tmp_path):
+    cfg = _cfg(tmp_path, steps=1)
+    train(cfg, dataset, resume=False)
+    module = load_pretrained(os.path.join(cfg.out_dir, "checkpoint.safetensors"))
+    s = dataset[0]
+    pts, cols = s["points"], s["colors"]
+    with pytest.raises(ValueError, match=r"points: the cloud is empty"):
+        encode(module, pts[:0], cols[:0])
+    nan = pts.clone()
+    nan[5, 1] = float("nan")
+    with pytest.raises(ValueError, match=r"points: 1 of .* not finite.*row 5"):
+        encode(module, nan, cols)
+    with pytest.raises(ValueError, match=r"colors: expected values in \[0, 1\]"):
+        encode(module, pts, torch.full_like(cols, 1e30))
+    with pytest.raises(ValueError, match=r"colors: expected \[%d, 3\]" % len(pts)):
+        encode(module, pts, cols[:3])
+
+
+def test_serialize_names_non_finite_coordinates():
+    from splatkit.models.point import Point
+    from splatkit.models.serialization import serialize
+
+    grid = torch.floor(torch.tensor([[0.0, 1.0, 2.0], [float("nan"), 0.0, 0.0]])).long()
+    point = Point(coord=torch.zeros(2, 3), feat=torch.zeros(2, 1), batch=torch.zeros(2, dtype=torch.long),
+                  grid_coord=grid)
+    with pytest.raises(ValueError, match=r"grid_coord: .*non-negative.*finite"):
+        serialize(point)
+
+
+def _run_example(monkeypatch, name: str, argv: list[str]) -> None:
+    """Runs examples/<name>.py's main() in this process with ``argv``."""
+    import importlib.util
+    import sys
+
+    path = os.path.join(os.path.dirname(__file__), os.pardir, "examples", f"{name}.py")
+    spec = importlib.util.spec_from_file_location(f"_example_{name}", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    if hasattr(mod, "build_dataset"):
+        monkeypatch.setattr(mod, "build_dataset", lambda *a, **k: None)  # the fixture's dataset is complete
+    monkeypatch.setattr(sys, "argv", [f"{name}.py", *argv])
+    mod.main()
+
+
+def test_pretrain_cli_resume_keeps_what_was_asked_and_never_loses_metrics(dataset, tmp_path, monkeypatch, capsys):
+    import json
+
+    out = tmp_path / "cli"
+    common = ["--data-dir", str(dataset.root), "--out-dir", str(out), "--no-progress", "--image-every", "0",
+              "--max-points", "800", "--semantic-dim", "8", "--voxel-size", "0.02", "--warmup-steps", "1"]
+    _run_example(monkeypatch, "pretrain", [*common, "--steps", "2", "--lr", "0.01"])
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert {"render_loss_first10", "train_seconds", "steps_per_s", "depth_l1_m"} <= metrics.keys()
+    # a plain rerun with the run complete: the checkpoint's settings, nothing trained, nothing lost
+    config = (out / "config.json").read_text()
+    _run_example(monkeypatch, "pretrain", ["--data-dir", str(dataset.root), "--out-dir", str(out), "--no-progress"])
+    assert (out / "config.json").read_text() == config and json.loads(config)["lr"] == 0.01
+    again = json.loads((out / "metrics.json").read_text())
+    assert again.keys() >= metrics.keys()
+    assert again["render_loss_first10"] == metrics["render_loss_first10"]
+    # fewer steps than the checkpoint's: a clear error, outputs untouched
+    before = {p: p.read_bytes() for p in (out / "config.json", out / "metrics.json", out / "checkpoint.safetensors")}
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        _run_example(monkeypatch, "pretrain", [*common, "--steps", "1"])
+    assert exc.value.code != 0
+    assert "steps: 1 is below the step 2" in capsys.readouterr().err
+    assert {p: p.read_bytes() for p in before} == before
+    # another model: the differing settings are listed, with the way out
+    with pytest.raises(SystemExit):
+        _run_example(monkeypatch, "pretrain", [*common, "--steps", "3", "--no-plvae"])
+    err = capsys.readouterr().err
+    assert "plvae: checkpoint True, asked False" in err and "--fresh" in err
+
+
+def test_encode_cli_names_the_bad_argument(dataset, tmp_path, monkeypatch, capsys):
+    import numpy as np
+    from safetensors.torch import save_file
+
+    cfg = _cfg(tmp_path, steps=1)
+    train(cfg, dataset, resume=False)
+    ckpt = os.path.join(cfg.out_dir, "checkpoint.safetensors")
+    save_file({"a": torch.zeros(2)}, str(tmp_path / "plain.safetensors"))
+    np.save(tmp_path / "bright.npy", np.concatenate([np.random.rand(50, 3), np.full((50, 3), 1e30)], 1))
+    np.save(tmp_path / "empty.npy", np.zeros((0, 6), np.float32))
+    cases = [(["--checkpoint", str(tmp_path)], "--checkpoint: %s: is a folder" % tmp_path),
+             (["--checkpoint", str(tmp_path / "plain.safetensors")], "not a splatkit pretraining checkpoint"),
+             (["--checkpoint", ckpt, "--points", str(tmp_path)], "--points: %s is a folder" % tmp_path),
+             (["--checkpoint", ckpt, "--points", str(tmp_path / "empty.npy")], "the cloud is empty"),
+             (["--checkpoint", ckpt, "--points", str(tmp_path / "bright.npy")], "colors: expected values in [0, 1]")]
+    for argv, message in cases:
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as exc:
+            _run_example(monkeypatch, "encode", [*argv, "--out", str(tmp_path / "z.safetensors")])
+        assert exc.value.code == 2, argv
+        assert message in capsys.readouterr().err, argv
+    assert not (tmp_path / "z.safetensors").exists()

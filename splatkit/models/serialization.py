@@ -48,10 +48,19 @@ def serialize(point: Point, orders: Sequence[str] = ORDERS, shuffle: bool = Fals
     bad = [o for o in orders if o not in ORDERS]
     if not orders or bad:
         raise ValueError(f"orders: expected a non-empty subset of {ORDERS}, got {list(orders)}")
-    depth = serialization_depth(point.grid_coord)
+    if point.grid_coord.numel():
+        lo, hi = torch.stack(point.grid_coord.aminmax()).tolist()  # one host read, as before
+        if lo < 0:
+            # floor(NaN) cast to int64 is its minimum: non-finite coordinates land here
+            raise ValueError(f"grid_coord: expected non-negative voxel coordinates, got a minimum of {lo}; "
+                             "are the point coordinates finite?")
+        depth = max(1, (hi + 1).bit_length())
+    else:
+        depth = 1
     batch_bits = max(1, point.num_batches).bit_length()
     if depth > 16 or 3 * depth + batch_bits > 63:
-        raise ValueError(f"grid_coord: needs {depth} bits per axis (max 16); use a coarser grid_size")
+        raise ValueError(f"grid_coord: needs {depth} bits per axis (max 16): the cloud spans up to {hi + 1} voxels "
+                         "along an axis; use a coarser grid_size")
     code = torch.stack([curve_codes(point.grid_coord.long(), o, depth=depth, batch=point.batch)
                         for o in orders])
     order = torch.argsort(code, dim=1, stable=True)
