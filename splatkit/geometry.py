@@ -251,11 +251,19 @@ def voxel_downsample(
 
     if not bool(torch.isfinite(points).all()):
         raise ValueError("points must be finite")
-    grid = torch.floor(points.detach().double() / float(voxel_size)).long()
-    grid = grid - grid.min(0).values
-    ext = (grid.max(0).values + 1).cpu().tolist()
+    cells = torch.floor(points.detach().double() / float(voxel_size))
+    # range-check in float64 first: .long() of a value beyond int64 is undefined (merges voxels)
+    lo, hi = torch.stack([cells.min(0).values, cells.max(0).values]).cpu().tolist()
+    if not all(-(2.0**62) < c < 2.0**62 for c in lo + hi):
+        big = max(abs(c) for c in lo + hi)
+        raise ValueError(
+            f"voxel_size {voxel_size} too small for these points: voxel indices |points / voxel_size| "
+            f"reach {big:.3g}, beyond int64 keys (2**62); increase voxel_size"
+        )
+    ext = [int(h) - int(l) + 1 for l, h in zip(lo, hi)]
     if nb * ext[0] * ext[1] * ext[2] >= 2**62:
         raise ValueError("voxel grid too fine for int64 keys: increase voxel_size")
+    grid = cells.long() - torch.tensor([int(l) for l in lo], dtype=torch.long, device=dev)
     key = ((batch * ext[0] + grid[:, 0]) * ext[1] + grid[:, 1]) * ext[2] + grid[:, 2]
     uniq, inverse, counts = torch.unique(key, sorted=True, return_inverse=True, return_counts=True)
     m = counts.numel()
@@ -333,8 +341,12 @@ def knn(
         When a query's cloud has fewer than k points, the missing columns hold sqdist ``inf``
         and idx ``-1``. No gradient flows (recompute distances from ``idx`` for one).
 
-    The result is exact for any input (duplicates, planes, lines, outliers). On the CPU the
-    search runs on ``SPLATKIT_CPU_THREADS`` threads (default: the available cores, at most 8).
+    The result is exact for any input (duplicates, planes, lines, outliers, tiny clouds). Exact
+    duplicates, when many, are searched once per position: they cost no more than distinct points.
+    Raises ValueError naming ``points`` (or ``queries``) when squared distances within a cloud
+    (its bounding-box diagonal, with its queries, squared) would overflow float32, i.e. beyond
+    about 1.8e19 units. On the CPU the search runs on ``SPLATKIT_CPU_THREADS`` threads (default:
+    the available cores, at most 8).
     """
     from splatkit.kernels.knn import knn_search
 

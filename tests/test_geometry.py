@@ -186,6 +186,20 @@ def test_voxel_downsample_bad_input():
         voxel_downsample(p, 0.1, offsets=torch.tensor([4, 9]))
 
 
+@pytest.mark.parametrize("scale", [1e15, 1e16, -1e16, 1e20, 1e300])
+def test_voxel_downsample_rejects_indices_beyond_int64(scale):
+    # past the int64 range, .long() would map every point to one voxel
+    g = torch.Generator().manual_seed(4)
+    p = (torch.rand(10, 3, generator=g, dtype=torch.float64) + 1.0) * scale
+    with pytest.raises(ValueError, match="voxel_size"):
+        voxel_downsample(p, 1e-3)
+    # large indices that fit stay distinct
+    q = torch.tensor([[1e12, 0.0, 0.0], [1e12 + 1.0, 0.0, 0.0], [1e12, 0.0, 0.0]], dtype=torch.float64)
+    vp, _, inv = voxel_downsample(q, 1e-3)
+    assert inv.tolist() == [0, 1, 0]
+    assert torch.equal(vp, q[:2])
+
+
 # ------------------------------------------------------------------ local geometry
 
 from splatkit.geometry import (  # noqa: E402
