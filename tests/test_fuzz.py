@@ -169,3 +169,69 @@ def test_bad_input_raises_an_error_naming_the_argument(case):
     with pytest.raises((ValueError, TypeError)) as e:
         splatkit.rasterization(**kw)
     assert str(e.value).startswith(name), str(e.value)
+
+
+# ------------------------------------------------------------------------------------------------
+# geometry: kNN against brute force, voxel downsampling against a numpy grid
+
+
+@st.composite
+def clouds(draw):
+    """Point clouds with duplicates, lattices, planes, far outliers and mixed scales."""
+    n = draw(st.integers(1, 400))
+    seed = draw(st.integers(0, 2**31 - 1))
+    g = torch.Generator().manual_seed(seed)
+    kind = draw(st.sampled_from(["uniform", "lattice", "plane", "clustered", "duplicates"]))
+    scale = draw(st.sampled_from([1e-6, 1e-2, 1.0, 1e3, 1e6]))
+    if kind == "uniform":
+        p = torch.rand(n, 3, generator=g)
+    elif kind == "lattice":
+        p = torch.randint(0, 5, (n, 3), generator=g).float()
+    elif kind == "plane":
+        p = torch.rand(n, 3, generator=g) * torch.tensor([1.0, 1.0, 0.0])
+    elif kind == "clustered":
+        p = torch.randn(n, 3, generator=g) * torch.where(torch.rand(n, 1, generator=g) < 0.5, 1e-3, 1.0)
+    else:
+        p = torch.rand(max(1, n // 10), 3, generator=g)[torch.randint(0, max(1, n // 10), (n,), generator=g)]
+    offset = draw(st.sampled_from([0.0, 10.0, -1e3]))
+    return p * scale + offset * scale, draw(st.integers(1, 24))
+
+
+@FUZZ
+@given(clouds())
+def test_knn_is_exact_against_brute_force(case):
+    points, k = case
+    sqd, idx = splatkit.knn(points, k)
+    n = points.shape[0]
+    assert sqd.shape == (n, k) and idx.shape == (n, k)
+    kk = min(k, n)
+    assert (idx[:, kk:] == -1).all() and torch.isinf(sqd[:, kk:]).all()
+    d = torch.cdist(points.double(), points.double()).square()
+    # the returned neighbours are at the distances reported, ascending, and no point is nearer
+    got = d.gather(1, idx[:, :kk])
+    span = float((points.double().amax(0) - points.double().amin(0)).square().sum()) + 1e-30
+    tol = 1e-5 * span  # float32 distances of the cloud's extent
+    assert (got - sqd[:, :kk].double()).abs().max() <= tol
+    assert (sqd[:, 1:kk] >= sqd[:, : kk - 1]).all()
+    kth = torch.sort(d, dim=1).values[:, kk - 1]
+    assert (got[:, -1] - kth).abs().max() <= tol
+    assert all(len(set(r)) == kk for r in idx[:, :kk].tolist())  # no neighbour twice
+
+
+@FUZZ
+@given(clouds(), st.sampled_from([0.05, 0.3, 1.0]))
+def test_voxel_downsample_matches_a_numpy_grid(case, rel_voxel):
+    points, _ = case
+    pd = points.double()
+    extent = float((pd.amax(0) - pd.amin(0)).max())
+    voxel = rel_voxel * (extent if extent > 0 else 1.0)
+    vox, _, inverse = splatkit.voxel_downsample(points, voxel)
+    keys = np.floor(pd.numpy() / voxel).astype(np.int64)
+    uniq, inv = np.unique(keys, axis=0, return_inverse=True)
+    assert vox.shape[0] == uniq.shape[0]
+    # the same partition of the points (voxel ids may be numbered differently)
+    pairs = set(zip(inverse.tolist(), inv.reshape(-1).tolist()))
+    assert len(pairs) == uniq.shape[0]
+    means = np.stack([pd.numpy()[inv.reshape(-1) == j].mean(0) for j in range(uniq.shape[0])])
+    order = [j for _, j in sorted(pairs)]
+    np.testing.assert_allclose(vox.double().numpy(), means[order], rtol=1e-5, atol=1e-6 * (abs(pd).max().item() + 1))
