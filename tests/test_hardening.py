@@ -215,3 +215,44 @@ def test_gaussian_covering_the_image_is_rendered_as_the_reference():
     torch.testing.assert_close(alpha.double(), ref_a, atol=1e-5, rtol=0)
     torch.testing.assert_close(render.double(), ref_r, atol=1e-5, rtol=0)
     assert float(alpha.min()) > 0.5 * float(leaves[3][0].detach())
+
+
+# ------------------------------------------------------------------------------------------------
+# scalar arguments and autograd misuse
+
+
+def test_scalar_arguments_are_checked_and_numpy_ints_accepted():
+    means, quats, scales, opac, colors, vm, K = _scene()
+    args = (means, quats, scales, opac, colors, vm, K)
+    ref_img, _, _ = rasterization(*args, 64, 64)
+    img, _, _ = rasterization(*args, np.int64(64), torch.tensor(64))
+    assert torch.equal(img, ref_img)
+    for kw, name in ((dict(near_plane="a"), "near_plane"), (dict(eps2d=float("nan")), "eps2d"),
+                     (dict(eps2d=-1.0), "eps2d"), (dict(radius_clip=-2.0), "radius_clip"),
+                     (dict(near_plane=2.0, far_plane=1.0), "far_plane"), (dict(tile_size=16.5), "tile_size"),
+                     (dict(tile_size=0), "tile_size"), (dict(channel_chunk=True), "channel_chunk")):
+        with pytest.raises(ValueError, match=f"^{name}"):
+            rasterization(*args, 64, 64, **kw)
+    _, _, meta = rasterization(*args, 64, 64, packed=False)
+    for kw, name in ((dict(tile_size=0), "tile_size"), (dict(tile_width=0), "tile_width"),
+                     (dict(tile_height=-1), "tile_height")):
+        full = dict(tile_size=16, tile_width=4, tile_height=4)
+        full.update(kw)
+        with pytest.raises(ValueError, match=f"^{name}"):
+            isect_tiles(meta["means2d"], meta["radii"], meta["depths"], **full)
+    with pytest.raises(ValueError, match="^n_images"):
+        isect_offset_encode(meta["isect_ids"], 0, 4, 4)
+    with pytest.raises(ValueError, match="^colors"):
+        rasterize_to_pixels(meta["means2d"], meta["conics"], torch.zeros(1, means.shape[0], 0), meta["opacities"],
+                            64, 64, 16, meta["isect_offsets"], meta["flatten_ids"])
+
+
+def test_double_backward_raises_instead_of_returning_constants():
+    means, quats, scales, opac, colors, vm, K = _scene()
+    m = means.clone().requires_grad_()
+    img, _, _ = rasterization(m, quats, scales, opac, colors, vm, K, 64, 64)
+    with pytest.raises(RuntimeError, match="double backward"):
+        torch.autograd.grad(img.sum(), m, create_graph=True)
+    img, _, _ = rasterization(m, quats, scales, opac, colors, vm, K, 64, 64)
+    (g,) = torch.autograd.grad(img.sum(), m)  # a plain backward still works
+    assert torch.isfinite(g).all() and g.abs().sum() > 0
