@@ -30,7 +30,7 @@ import torch
 import torch.distributed as dist
 
 from splatkit.data import TabletopDataset, build_dataset
-from splatkit.pretrain import (PretrainConfig, config_from_checkpoint, evaluate, load_pretrained, resume_point, train,
+from splatkit.pretrain import (PretrainConfig, latent_diagnostics, config_from_checkpoint, evaluate, load_pretrained, resume_point, train,
                                to_device)
 from splatkit.visualize import render_grid
 
@@ -89,6 +89,17 @@ def _history_metrics(result) -> dict:
     return out
 
 
+def _rounded(x):
+    """Floats to 6 significant digits (the file reads the same on machines whose last bits differ)."""
+    if isinstance(x, float):
+        return float(f"{x:.6g}")
+    if isinstance(x, dict):
+        return {k: _rounded(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_rounded(v) for v in x]
+    return x
+
+
 def main() -> None:
     cfg, args = parse_args()
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -121,12 +132,13 @@ def main() -> None:
                 old = json.loads(metrics_path.read_text())
             except ValueError:  # a corrupt file holds nothing worth keeping
                 old = {}
-        metrics = {**(old if isinstance(old, dict) else {}), **evaluate(module, dataset), **_history_metrics(result)}
+        metrics = {**(old if isinstance(old, dict) else {}), **evaluate(module, dataset), **_history_metrics(result),
+                   **latent_diagnostics(module, dataset, seed=cfg.seed)}
         metrics["samples"] = len(dataset)
         metrics["steps"] = result.start_step + len(result.history)
         metrics["schedule_changes"] = result.schedule_changes
         tmp = metrics_path.with_name(f".tmp-metrics.json.{os.getpid()}")
-        tmp.write_text(json.dumps(metrics, indent=1))
+        tmp.write_text(json.dumps(_rounded(metrics), indent=1))
         os.replace(tmp, metrics_path)
         with torch.no_grad():
             _, renders = module(to_device(dataset[0], torch.device(cfg.device)), 0.0)

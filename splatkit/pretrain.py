@@ -36,8 +36,8 @@ from safetensors.torch import save_file
 from torch import Tensor, nn
 
 from splatkit.cameras import backproject
-from splatkit.models import AnnealSchedule, build_model, total_loss
-from splatkit.models.teacher import SegmentationEmbeddingTeacher
+from splatkit.models import AnnealSchedule, build_model, kl_per_dim, total_loss
+from splatkit.models.teacher import load_teacher
 from splatkit.rendering import rasterization
 
 
@@ -57,11 +57,21 @@ class PretrainConfig:
     w_end: float = 0.1
     w_steps: int = 0  # 0: anneal over the whole run
     w_kind: str = "cosine"
-    semantic_dim: int = 16
+    semantic_dim: int = 64
+    # the semantic target F^s: "efficientnet-lite0" (ImageNet features, the default), "class" or
+    # "segmentation" (embeddings per object class / instance: ablations), or a local checkpoint
+    teacher: str = "efficientnet-lite0"
     voxel_size: float = 0.01  # P_raw downsampling (metres)
     max_points: int = 6000  # random subset of P_raw per sample (0: all)
     render_scale: float = 1.0  # render the target views at this fraction of the dataset resolution
     plvae: bool = True  # ablation: False removes the PL-VAE
+    # decoder levels whose skips carry encoder features (finest first; see PTv3Config.skip_levels):
+    # 0 routes everything but the points' positions through the latent
+    skip_levels: int = 0
+    detach_vae_target: bool = True  # L_vae reconstructs P_sparse as a fixed target
+    kl_weight: float = 1.0  # the paper's L_KL weight
+    kl_warmup_steps: int = 0  # the KL weight ramps linearly from 0 over these steps
+    kl_free_bits: float = 0.0  # nats per latent dimension the KL leaves free
     reasoned_geometry: bool = True  # ablation: False uses opacity 1, scale 0.001, identity rotation
     splat_color: bool = False  # ablation: splat colour beside the features
     seed: int = 0
@@ -80,28 +90,36 @@ class PretrainConfig:
     def check(self) -> None:
         """Raise ``ValueError`` naming the first setting out of its range."""
         ints = dict(steps=1, batch_size=1, semantic_dim=1, warmup_steps=0, w_steps=0, max_points=0, log_every=1,
-                    image_every=0, ckpt_every=1)
+                    image_every=0, ckpt_every=1, skip_levels=0, kl_warmup_steps=0)
         for name, lo in ints.items():
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"{name}: expected an int >= {lo}, got {v!r}")
-        for name in ("lr", "weight_decay", "render_scale", "w_start", "w_end"):
+        for name in ("lr", "weight_decay", "render_scale", "w_start", "w_end", "kl_weight", "kl_free_bits"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f"{name}: expected a finite number, got {v!r}")
         for name, ok in (("lr", self.lr > 0), ("render_scale", self.render_scale > 0)):
             if not ok:
                 raise ValueError(f"{name}: expected > 0, got {getattr(self, name)!r}")
-        if self.weight_decay < 0:
-            raise ValueError(f"weight_decay: expected >= 0, got {self.weight_decay!r}")
+        for name in ("weight_decay", "kl_weight", "kl_free_bits"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)!r}")
+
+    def kl_at(self, step: int) -> float:
+        """The KL weight at ``step`` (the warm-up ramp, then ``kl_weight``)."""
+        if self.kl_warmup_steps <= 0:
+            return self.kl_weight
+        return self.kl_weight * min(1.0, step / self.kl_warmup_steps)
 
 
 #: settings that define the network or the samples it trains on: a resume must use the checkpoint's
-MODEL_DATA_FIELDS = ("model", "semantic_dim", "plvae", "reasoned_geometry", "splat_color", "seed", "batch_size",
-                     "voxel_size", "max_points", "render_scale")
+MODEL_DATA_FIELDS = ("model", "semantic_dim", "teacher", "plvae", "reasoned_geometry", "splat_color", "seed", "batch_size",
+                     "voxel_size", "max_points", "render_scale", "skip_levels", "detach_vae_target", "kl_free_bits")
 #: settings of the lr and loss-weight schedules: a resume that changes them follows the new values
 #: from the checkpoint's step on
-SCHEDULE_FIELDS = ("steps", "lr", "weight_decay", "warmup_steps", "w_start", "w_end", "w_steps", "w_kind")
+SCHEDULE_FIELDS = ("steps", "lr", "weight_decay", "warmup_steps", "w_start", "w_end", "w_steps", "w_kind",
+                   "kl_weight", "kl_warmup_steps")
 
 
 class Pretrainer(nn.Module):
@@ -111,14 +129,19 @@ class Pretrainer(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.model = build_model(cfg.model, plvae=cfg.plvae, splat_color=cfg.splat_color,
-                                 reasoned_geometry=cfg.reasoned_geometry, semantic_dim=cfg.semantic_dim)
+                                 reasoned_geometry=cfg.reasoned_geometry, semantic_dim=cfg.semantic_dim,
+                                 skip_levels=cfg.skip_levels)
         self.reasoning = self.model.build_reasoning()
-        self.teacher = SegmentationEmbeddingTeacher(dim=cfg.semantic_dim, seed=cfg.seed)
+        self.teacher = make_teacher(cfg.teacher, cfg.semantic_dim, cfg.seed)
 
-    def forward(self, sample: dict[str, Tensor], w: float) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
-        """Losses and renders of one sample (``TabletopDataset`` item, tensors on the device)."""
+    def forward(self, sample: dict[str, Tensor], w: float, kl_weight: Optional[float] = None,
+                latent: str = "posterior") -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        """Losses and renders of one sample (``TabletopDataset`` item, tensors on the device).
+
+        ``kl_weight`` defaults to the config's; ``latent="prior"`` decodes z ~ N(0, I) instead of
+        the posterior (see ``StructuralLatentModel.forward``)."""
         points, colors = sample["points"], sample["colors"]
-        out = self.model({"coord": points, "color": colors})
+        out = self.model({"coord": points, "color": colors}, latent=latent)
         g = self.reasoning(points, out["feat"])
         views = sample["target_views"]
         Ks, viewmats = sample["Ks"][views], sample["viewmats"][views]
@@ -131,8 +154,9 @@ class Pretrainer(nn.Module):
         renders = {"rgb": heads["rgb"], "semantic": heads["semantic"], "depth": feats[..., -1],
                    "feat": feats[..., :-1], "alpha": alphas[..., 0]}
         targets = self.targets(sample, views, (h, w_px), Ks, viewmats)
-        losses = total_loss(out, renders, targets, w)
-        return losses, {**renders, **{f"gt_{k}": v for k, v in targets.items()}}
+        losses = total_loss(out, renders, targets, w, kl_weight=self.cfg.kl_weight if kl_weight is None else kl_weight,
+                            kl_free_bits=self.cfg.kl_free_bits, detach_vae_target=self.cfg.detach_vae_target)
+        return losses, {**renders, **{f"gt_{k}": v for k, v in targets.items()}, "latent": out}
 
     def targets(self, sample: dict[str, Tensor], views: Tensor, size: tuple[int, int], Ks: Tensor,
                 viewmats: Tensor) -> dict[str, Tensor]:
@@ -146,9 +170,22 @@ class Pretrainer(nn.Module):
             rgb = torch.nn.functional.interpolate(rgb.permute(0, 3, 1, 2), size=size, mode="area").permute(0, 2, 3, 1)
             depth = torch.nn.functional.interpolate(depth[:, None], size=size, mode="nearest")[:, 0]
             seg = torch.nn.functional.interpolate(seg[:, None].float(), size=size, mode="nearest")[:, 0].long()
-        semantic = self.teacher(rgb, seg)
+        semantic = self.teacher(rgb, seg, instance_classes=sample.get("instance_classes"))
         return {"rgb": rgb, "depth": depth, "semantic": semantic,
                 "depth_valid": in_workspace(depth, Ks, viewmats, sample["workspace"])}
+
+
+#: views whose teacher features a CNN teacher keeps (the target views of a dataset repeat every epoch)
+TEACHER_CACHE_VIEWS = 1024
+
+
+def make_teacher(spec: str, dim: int, seed: int):
+    """The semantic teacher of a run (see ``PretrainConfig.teacher`` and ``models.load_teacher``)."""
+    if spec == "efficientnet-lite0":
+        return load_teacher(spec, dim=dim, cache_size=TEACHER_CACHE_VIEWS)
+    if spec in ("class", "segmentation"):
+        return load_teacher(spec, dim=dim, seed=seed)
+    return load_teacher(spec, dim=dim)
 
 
 def Ks_at(Ks: Tensor, size: tuple[int, int], new_size: tuple[int, int]) -> Tensor:
@@ -523,13 +560,14 @@ def train(cfg: PretrainConfig, dataset, resume: bool = True, stop_at: Optional[i
         logs: dict[str, float] = {}
         for i in idx:
             sample = to_device(subsample(dataset[i], cfg.max_points, gen), device)
-            losses, renders = net(sample, w)
+            losses, renders = net(sample, w, cfg.kl_at(step))
             (losses["total"] / len(idx)).backward()
             for k, v in losses.items():
                 logs[k] = logs.get(k, 0.0) + float(v.detach()) / len(idx)
         opt.step()
         sched.step()
-        logs.update(step=step, w=w, lr=sched.get_last_lr()[0], seconds=time.perf_counter() - tic)
+        logs.update(step=step, w=w, kl_weight=cfg.kl_at(step), lr=sched.get_last_lr()[0],
+                    seconds=time.perf_counter() - tic)
         result.history.append(logs)
         result.run_history.append(logs)
         if rank == 0:
@@ -543,6 +581,13 @@ def train(cfg: PretrainConfig, dataset, resume: bool = True, stop_at: Optional[i
                 from splatkit.visualize import render_grid
 
                 render_grid(renders, out_dir / "images" / f"step_{step:06d}.png")
+                diag = latent_diagnostics(module, dataset, range(min(len(dataset), DIAGNOSTIC_SAMPLES)),
+                                          cfg.max_points, seed=cfg.seed)
+                for k, v in diag.items():
+                    if isinstance(v, (int, float)):
+                        writer.add_scalar(f"latent/{k}", v, step)
+                if diag:
+                    writer.add_histogram("latent/kl_f_per_dim", torch.tensor(diag["latent_kl_f_per_dim"]), step)
             if (step + 1) % cfg.ckpt_every == 0 or step == end - 1:
                 save_checkpoint(ckpt, module, opt, sched, step + 1, history=result.run_history,
                                 train_seconds=point.train_seconds + time.perf_counter() - t0,
@@ -590,6 +635,71 @@ def evaluate(module: Pretrainer, dataset, indices: Optional[Iterable[int]] = Non
     return {"depth_l1_m": sums["depth"] / nv, "rgb_l1": sums["rgb"] / (3 * nv),
             "rgb_l1_mean_color": sums["base"] / (3 * nv), "rgb_l1_all": sums["rgb_all"] / (3 * na),
             "rgb_l1_mean_color_all": sums["base_all"] / (3 * na), "valid_fraction": n_valid / na}
+
+
+#: samples the periodic latent diagnostics of a run look at (the end of the run looks at all)
+DIAGNOSTIC_SAMPLES = 4
+#: a latent dimension is active when its posterior mean varies across latent points by more than
+#: this (Burda et al. 2016: Var_x E_q[z_d] > 0.01)
+ACTIVE_UNIT_VARIANCE = 0.01
+
+
+@torch.no_grad()
+def latent_diagnostics(module: Pretrainer, dataset, indices: Optional[Iterable[int]] = None, max_points: int = 0,
+                       seed: int = 0) -> dict[str, Any]:
+    """Whether the PL-VAE latent carries the scene, on the held-out target views (eval mode).
+
+    Returns (``{}`` without a PL-VAE):
+        latent_active_units_f / _p: dimensions of mu_f [L] / mu_p [3] whose variance across the
+            latent points of all samples exceeds :data:`ACTIVE_UNIT_VARIANCE`;
+        latent_kl_f / _p: KL(q || N(0, I)) per latent point [nats], summed over dimensions;
+        latent_kl_f_per_dim: [L] the same per dimension;
+        latent_points: mean latent points M per sample;
+        latent_reliance: relative increase of the held-out render loss when z is drawn from the
+            prior instead of taken as the posterior mean ((L_prior - L_mu) / L_mu);
+        render_loss_mu / render_loss_prior: the two render losses.
+    """
+    model = module.model
+    if model.plvae is None:
+        return {}
+    module.eval()
+    device = next(module.parameters()).device
+    gen = torch.Generator().manual_seed(seed)
+    mu_f, mu_p, kl_f, kl_p, counts = [], [], [], [], []
+    loss_mu = loss_prior = 0.0
+    fork_devices = [device] if device.type == "cuda" else []
+    idx = list(range(len(dataset)) if indices is None else indices)
+    for i in idx:
+        sample = to_device(subsample(dataset[i], max_points or module.cfg.max_points, gen), device)
+        losses, r = module(sample, 0.0)
+        z = r["latent"]
+        mu_f.append(z["mu_f"].float().cpu())
+        mu_p.append(z["mu_p"].float().cpu())
+        kl_f.append(kl_per_dim(z["mu_f"], z["logvar_f"]).float().cpu() * z["mu_f"].shape[0])
+        kl_p.append(kl_per_dim(z["mu_p"], z["logvar_p"]).float().cpu() * z["mu_p"].shape[0])
+        counts.append(z["mu_f"].shape[0])
+        loss_mu += float(losses["render"])
+        with torch.random.fork_rng(devices=fork_devices):  # the prior draws leave the caller's RNG as it was
+            torch.manual_seed(seed * 1_000_003 + i)
+            prior_losses, _ = module(sample, 0.0, latent="prior")
+        loss_prior += float(prior_losses["render"])
+    module.train()
+    mf, mp = torch.cat(mu_f), torch.cat(mu_p)
+    n = max(sum(counts), 1)
+    kf, kp = torch.stack(kl_f).sum(0) / n, torch.stack(kl_p).sum(0) / n
+    loss_mu, loss_prior = loss_mu / len(idx), loss_prior / len(idx)
+    return {
+        "latent_active_units_f": int((mf.var(0, unbiased=False) > ACTIVE_UNIT_VARIANCE).sum()),
+        "latent_active_units_p": int((mp.var(0, unbiased=False) > ACTIVE_UNIT_VARIANCE).sum()),
+        "latent_dim": int(mf.shape[1]),
+        "latent_kl_f": float(kf.sum()),
+        "latent_kl_p": float(kp.sum()),
+        "latent_kl_f_per_dim": [round(float(v), 6) for v in kf],
+        "latent_points": sum(counts) / len(idx),
+        "latent_reliance": (loss_prior - loss_mu) / max(loss_mu, 1e-12),
+        "render_loss_mu": loss_mu,
+        "render_loss_prior": loss_prior,
+    }
 
 
 def load_pretrained(path: str | os.PathLike, device: str = "cpu") -> Pretrainer:

@@ -66,3 +66,15 @@ def to(scene: dict, device: str) -> dict:
 @pytest.fixture(params=devices)
 def device(request):
     return request.param
+
+
+@pytest.fixture(scope="session")
+def pretrain_dataset(tmp_path_factory):
+    """A small simulated dataset (one bundled scene, 2 frames, 4 views at 48x36) shared by the
+    pretraining and latent tests."""
+    from splatkit.data import TabletopDataset, build_dataset
+
+    root = tmp_path_factory.mktemp("pretrain_data")
+    build_dataset(root, scenes=["tabletop_a"], frames_per_scene=2, views=4, width=48, height=36, workers=1,
+                  progress=False)
+    return TabletopDataset(root, voxel_size=0.02)

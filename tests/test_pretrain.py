@@ -10,17 +10,13 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
-from splatkit.data import TabletopDataset, build_dataset
 from splatkit.pretrain import (PretrainConfig, Pretrainer, encode, load_pretrained, sample_indices, subsample,
                                train)
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("pretrain_data")
-    build_dataset(root, scenes=["tabletop_a"], frames_per_scene=2, views=4, width=48, height=36, workers=1,
-                  progress=False)
-    return TabletopDataset(root, voxel_size=0.02)
+def dataset(pretrain_dataset):
+    return pretrain_dataset
 
 
 def _cfg(tmp_path, **kw) -> PretrainConfig:
@@ -42,7 +38,7 @@ def test_sample_order_is_a_seeded_permutation_per_epoch():
 
 
 def test_few_steps_lower_the_total_loss(dataset, tmp_path):
-    cfg = _cfg(tmp_path, steps=10, w_kind="constant", w_start=0.5)
+    cfg = _cfg(tmp_path, steps=20, w_kind="constant", w_start=0.5)
     sample = subsample(dataset[0], cfg.max_points, torch.Generator().manual_seed(0))
 
     def eval_loss(module):

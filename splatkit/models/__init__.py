@@ -6,7 +6,7 @@
 """
 
 from .heads import ColorHead, ReconstructionHead, RenderHeads
-from .losses import (AnnealSchedule, kl_loss, kl_standard_normal, recon_loss, render_loss, total_loss,
+from .losses import (AnnealSchedule, kl_loss, kl_per_dim, kl_standard_normal, recon_loss, render_loss, total_loss,
                      vae_loss)
 from .model import ModelConfig, StructuralLatentModel
 from .plvae import PLVAE
@@ -16,14 +16,15 @@ from .reasoning import Gaussians, GeometricReasoning
 from .registry import available_configs, build_model, model_config, register_config
 from .serialization import ORDERS, serialize
 from .sparse_conv import SubMConv3d, neighbor_table, submanifold_conv
-from .teacher import ModuleTeacher, SegmentationEmbeddingTeacher, SemanticTeacher, load_teacher
+from .teacher import (ClassEmbeddingTeacher, ModuleTeacher, PretrainedCNNTeacher, SegmentationEmbeddingTeacher,
+                      SemanticTeacher, load_teacher)
 
 __all__ = [
-    "AnnealSchedule", "ColorHead", "Gaussians", "GeometricReasoning", "ModelConfig", "ModuleTeacher", "ORDERS", "PLVAE", "PTv3Config",
-    "PTv3Decoder", "PTv3Encoder", "Point", "ReconstructionHead", "RenderHeads",
+    "AnnealSchedule", "ClassEmbeddingTeacher", "ColorHead", "Gaussians", "GeometricReasoning", "ModelConfig", "ModuleTeacher", "ORDERS", "PLVAE", "PTv3Config",
+    "PTv3Decoder", "PTv3Encoder", "Point", "PretrainedCNNTeacher", "ReconstructionHead", "RenderHeads",
     "SegmentationEmbeddingTeacher", "SemanticTeacher", "StructuralLatentModel", "SubMConv3d",
     "available_configs", "build_model", "grid_sample", "kl_loss",
-    "kl_standard_normal", "load_teacher", "model_config", "neighbor_table", "normalize_coords",
+    "kl_per_dim", "kl_standard_normal", "load_teacher", "model_config", "neighbor_table", "normalize_coords",
     "recon_loss", "register_config", "render_loss", "serialize", "submanifold_conv", "total_loss",
     "vae_loss",
 ]

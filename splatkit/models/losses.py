@@ -100,9 +100,24 @@ def kl_standard_normal(mu: Tensor, logvar: Tensor) -> Tensor:
     return 0.5 * (mu.square() + logvar.exp() - 1.0 - logvar).sum(dim=-1)
 
 
-def kl_loss(mu_f: Tensor, logvar_f: Tensor, mu_p: Tensor, logvar_p: Tensor) -> Tensor:
-    """L_KL: feature and coordinate posteriors, each averaged over points, summed."""
-    return kl_standard_normal(mu_f, logvar_f).mean() + kl_standard_normal(mu_p, logvar_p).mean()
+def kl_per_dim(mu: Tensor, logvar: Tensor) -> Tensor:
+    """KL(N(mu, exp(logvar)) || N(0, 1)) of each latent dimension, averaged over points: [M, L] -> [L] nats."""
+    _check_pair("logvar", logvar, mu)
+    return (0.5 * (mu.square() + logvar.exp() - 1.0 - logvar)).mean(dim=0)
+
+
+def kl_loss(mu_f: Tensor, logvar_f: Tensor, mu_p: Tensor, logvar_p: Tensor, free_bits: float = 0.0) -> Tensor:
+    """L_KL: feature and coordinate posteriors, each summed over dimensions and averaged over points.
+
+    ``free_bits`` > 0 (nats per dimension): a dimension whose mean KL is below it costs ``free_bits``
+    and passes no gradient, so the prior cannot pull it to zero information (Kingma et al. 2016).
+    """
+    if free_bits < 0:
+        raise ValueError(f"free_bits: expected >= 0 nats, got {free_bits}")
+    if free_bits == 0:
+        return kl_standard_normal(mu_f, logvar_f).mean() + kl_standard_normal(mu_p, logvar_p).mean()
+    return (kl_per_dim(mu_f, logvar_f).clamp_min(free_bits).sum()
+            + kl_per_dim(mu_p, logvar_p).clamp_min(free_bits).sum())
 
 
 @dataclass
@@ -138,7 +153,8 @@ class AnnealSchedule:
 
 def total_loss(outputs: dict[str, Tensor], renders: dict[str, Tensor] | None, targets: dict[str, Tensor],
                w: float, beta: tuple[float, float, float] = RENDER_BETA,
-               omega: tuple[float, float] = VAE_OMEGA, kl_weight: float = 1.0) -> dict[str, Tensor]:
+               omega: tuple[float, float] = VAE_OMEGA, kl_weight: float = 1.0, kl_free_bits: float = 0.0,
+               detach_vae_target: bool = True) -> dict[str, Tensor]:
     """L_total = (1 - w) L_render + w L_recon + L_vae + kl_weight * L_KL (paper: kl_weight = 1).
 
     Args:
@@ -151,6 +167,10 @@ def total_loss(outputs: dict[str, Tensor], renders: dict[str, Tensor] | None, ta
         beta, omega: the paper's weights of L_render and L_vae.
         kl_weight: 1 is the paper's sum; smaller values (beta-VAE style) keep more information in
             z_vae if the posteriors collapse onto the prior.
+        kl_free_bits: nats per latent dimension that the KL leaves free (see ``kl_loss``).
+        detach_vae_target: L_vae reconstructs P_sparse as a fixed target (the paper's reading:
+            the VAE learns P_sparse); False lets L_vae also move the encoder, which can then shrink
+            the target towards a constant instead.
     Returns:
         dict with "total" and every term ("render", "rgb", "depth", "semantic", "recon", "vae", "kl").
     """
@@ -166,9 +186,11 @@ def total_loss(outputs: dict[str, Tensor], renders: dict[str, Tensor] | None, ta
         out.update(render=zero, rgb=zero, depth=zero, semantic=zero)
     out["recon"] = recon_loss(outputs["recon_xyz"], outputs["coord_norm"], outputs["recon_rgb"], outputs["color"])
     if "mu_f" in outputs:  # absent in the no-PL-VAE ablation
-        out["vae"] = vae_loss(outputs["sparse_coord"], outputs["sparse_coord_hat"],
-                              outputs["sparse_feat"], outputs["sparse_feat_hat"], omega)
-        out["kl"] = kl_loss(outputs["mu_f"], outputs["logvar_f"], outputs["mu_p"], outputs["logvar_p"])
+        coord, feat = outputs["sparse_coord"], outputs["sparse_feat"]
+        if detach_vae_target:
+            coord, feat = coord.detach(), feat.detach()
+        out["vae"] = vae_loss(coord, outputs["sparse_coord_hat"], feat, outputs["sparse_feat_hat"], omega)
+        out["kl"] = kl_loss(outputs["mu_f"], outputs["logvar_f"], outputs["mu_p"], outputs["logvar_p"], kl_free_bits)
     else:
         out["vae"], out["kl"] = zero, zero
     out["total"] = (1.0 - w) * out["render"] + w * out["recon"] + out["vae"] + kl_weight * out["kl"]

@@ -103,7 +103,7 @@ class StructuralLatentModel(nn.Module):
         """Channels of `splat_feat` (what the rasterizer renders): D, or D + 3 with colour splatting."""
         return self.render_heads.in_dim
 
-    def _encode(self, points: dict[str, Tensor]) -> tuple[dict[str, Tensor], Point, Tensor]:
+    def _encode(self, points: dict[str, Tensor], latent: str = "posterior") -> tuple[dict[str, Tensor], Point, Tensor]:
         coord, color, batch, feat = _points_from_input(points)
         dtype = self.encoder.embedding.conv.weight.dtype
         coord, color = coord.to(dtype), color.to(dtype)
@@ -119,18 +119,20 @@ class StructuralLatentModel(nn.Module):
                "center": center, "scale": scale, "voxel_inverse": inverse,
                "sparse_coord": sparse.coord, "sparse_feat": sparse.feat, "sparse_batch": sparse.batch}
         if self.plvae is not None:
-            vae = self.plvae(sparse.feat, sparse.coord, sparse.batch)
+            vae = self.plvae(sparse.feat, sparse.coord, sparse.batch, latent)
             out.update({k: vae[k] for k in ("mu_f", "logvar_f", "mu_p", "logvar_p", "z_f", "z_p")})
             out["sparse_coord_hat"], out["sparse_feat_hat"] = vae["coord_hat"], vae["feat_hat"]
         return out, sparse, inverse
 
-    def forward(self, points: dict[str, Tensor]) -> dict[str, Tensor]:
+    def forward(self, points: dict[str, Tensor], latent: str = "posterior") -> dict[str, Tensor]:
         """Run the whole U-Net.
 
         Args:
             points: {"coord": [N, 3] float world xyz, "color": [N, 3] float in [0, 1],
                 "batch": [N] int64 or "offset": [B] int64 (optional, default one cloud),
                 "feat": [N, C_in] (optional input features replacing [coord_norm, 2 color - 1])}.
+            latent: "posterior" (z sampled in training, mu in eval mode) or "prior" (z ~ N(0, I):
+                the decoder then sees nothing of the input through the latent; for diagnostics).
         Returns:
             feat [N, D] (P_dense), splat_feat [N, splat_dim], recon_xyz [N, 3] (normalised),
             recon_rgb [N, 3]; inputs coord, color, batch, coord_norm [N, 3], center [B, 3], scale [B],
@@ -138,7 +140,7 @@ class StructuralLatentModel(nn.Module):
             with the PL-VAE also mu_f, logvar_f, z_f [M, L], mu_p, logvar_p, z_p [M, 3],
             sparse_coord_hat [M, 3], sparse_feat_hat [M, C]; with colour splatting color_splat [N, 3].
         """
-        out, sparse, inverse = self._encode(points)
+        out, sparse, inverse = self._encode(points, latent)
         if self.plvae is not None:
             sparse = sparse.with_feat(out["sparse_feat_hat"])
         dense = self.decoder(sparse).feat.index_select(0, inverse)

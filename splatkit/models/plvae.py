@@ -106,14 +106,22 @@ class PLVAE(nn.Module):
         coord_hat = self.dec_coord(d) + (z_p if self.coord_residual else 0.0)
         return coord_hat, self.dec_feat(d)
 
-    def forward(self, feat: Tensor, coord: Tensor, batch: Tensor) -> dict[str, Tensor]:
+    def forward(self, feat: Tensor, coord: Tensor, batch: Tensor, latent: str = "posterior") -> dict[str, Tensor]:
         """Encode, sample (mu in eval mode) and decode.
+
+        ``latent="prior"`` decodes draws from the prior N(0, I) instead of the posterior (torch's
+        RNG): what the decoder makes of a latent that carries nothing of the input.
 
         Returns mu_f, logvar_f, z_f [M, L]; mu_p, logvar_p, z_p [M, 3]; coord_hat [M, 3]; feat_hat [M, C].
         """
+        if latent not in ("posterior", "prior"):
+            raise ValueError(f"latent: expected 'posterior' or 'prior', got {latent!r}")
         out = self.posterior(feat, coord, batch)
-        out["z_f"] = reparameterize(out["mu_f"], out["logvar_f"], self.training)
-        out["z_p"] = reparameterize(out["mu_p"], out["logvar_p"], self.training)
+        if latent == "prior":
+            out["z_f"], out["z_p"] = torch.randn_like(out["mu_f"]), torch.randn_like(out["mu_p"])
+        else:
+            out["z_f"] = reparameterize(out["mu_f"], out["logvar_f"], self.training)
+            out["z_p"] = reparameterize(out["mu_p"], out["logvar_p"], self.training)
         out["coord_hat"], out["feat_hat"] = self.decode(out["z_f"], out["z_p"])
         return out
 

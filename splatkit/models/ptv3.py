@@ -49,6 +49,11 @@ class PTv3Config:
     stem_kernel: int = 5
     cpe_kernel: int = 3
     grid_size: float = 0.01  # voxel edge in normalised coordinates ([-1, 1]^3 scenes)
+    # Encoder features the decoder reads beside the latent: the skips of the `skip_levels` finest
+    # unpooling levels carry encoder features, the coarser ones only where their points lie
+    # (positions). None (or the number of levels or more): every level, Pointcept's U-Net. 0:
+    # everything the decoder restores beyond the points' positions comes through P^_sparse (the latent).
+    skip_levels: int | None = None
 
     def validate(self) -> None:
         s = len(self.enc_depths)
@@ -64,6 +69,9 @@ class PTv3Config:
                 raise ValueError(f"PTv3Config: channels {c} not divisible by heads {h}")
         if any(st not in (2, 4, 8) for st in self.stride):
             raise ValueError(f"PTv3Config.stride: expected entries in (2, 4, 8), got {self.stride}")
+        if self.skip_levels is not None and (isinstance(self.skip_levels, bool) or not isinstance(self.skip_levels, int)
+                                             or self.skip_levels < 0):
+            raise ValueError(f"PTv3Config.skip_levels: expected None or an int >= 0, got {self.skip_levels!r}")
         bad = [o for o in self.order if o not in ORDERS]
         if not self.order or bad:
             raise ValueError(f"PTv3Config.order: expected a subset of {ORDERS}, got {self.order}")
@@ -232,18 +240,28 @@ class SerializedPooling(nn.Module):
 
 
 class SerializedUnpooling(nn.Module):
-    """Back to the parent points: proj(skip) + proj(coarse)[pooling_inverse]."""
+    """Back to the parent points: proj(skip) + proj(coarse)[pooling_inverse].
 
-    def __init__(self, in_channels: int, skip_channels: int, out_channels: int):
+    The skip is the parent's encoder features, or with ``skip_features=False`` only where the
+    parent points lie: their coordinates and their offsets from the coarse point they pooled into.
+    """
+
+    def __init__(self, in_channels: int, skip_channels: int, out_channels: int, skip_features: bool = True):
         super().__init__()
+        self.skip_features = skip_features
         self.proj = nn.Sequential(nn.Linear(in_channels, out_channels), _bn(out_channels), nn.GELU())
-        self.proj_skip = nn.Sequential(nn.Linear(skip_channels, out_channels), _bn(out_channels), nn.GELU())
+        skip_in = skip_channels if skip_features else 6
+        self.proj_skip = nn.Sequential(nn.Linear(skip_in, out_channels), _bn(out_channels), nn.GELU())
 
     def forward(self, point: Point) -> Point:
         parent, inverse = point.pooling_parent, point.pooling_inverse
         if parent is None or inverse is None:
             raise ValueError("point: expected a pooled Point (pooling_parent and pooling_inverse set)")
-        return parent.with_feat(self.proj_skip(parent.feat) + self.proj(point.feat).index_select(0, inverse))
+        if self.skip_features:
+            skip = parent.feat
+        else:
+            skip = torch.cat([parent.coord, parent.coord - point.coord.index_select(0, inverse)], dim=1)
+        return parent.with_feat(self.proj_skip(skip) + self.proj(point.feat).index_select(0, inverse))
 
 
 class Embedding(nn.Module):
@@ -313,9 +331,11 @@ class PTv3Decoder(nn.Module):
         dp = torch.linspace(0, cfg.drop_path, sum(cfg.dec_depths)).tolist()
         self.up = nn.ModuleList()
         self.stages = nn.ModuleList()
+        levels = len(cfg.dec_depths) if cfg.skip_levels is None else cfg.skip_levels
         for s in reversed(range(len(cfg.dec_depths))):
             start, depth = sum(cfg.dec_depths[:s]), cfg.dec_depths[s]
-            self.up.append(SerializedUnpooling(dec_channels[s + 1], cfg.enc_channels[s], dec_channels[s]))
+            self.up.append(SerializedUnpooling(dec_channels[s + 1], cfg.enc_channels[s], dec_channels[s],
+                                               skip_features=s < levels))
             self.stages.append(_blocks(cfg, dec_channels[s], cfg.dec_num_head[s], cfg.dec_patch_size[s],
                                        depth, dp[start:start + depth][::-1]))
 

@@ -1,0 +1,77 @@
+"""Which decoder and loss design makes the PL-VAE latent carry the scene: trains the default
+pretraining job once per variant (same data, seed and steps) and tabulates the latent diagnostics
+(active units, KL per latent point, latent reliance) beside the held-out depth / RGB metrics.
+
+    python benchmarks/latent_study.py                      # every variant, 800 steps each (CPU)
+    python benchmarks/latent_study.py --steps 300 --variants full_skips detached skip0
+
+Results: runs/latent_study/<variant>/metrics.json and runs/latent_study/table.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: variant -> the flags of examples/pretrain.py that make it (the defaults fill in the rest)
+VARIANTS: dict[str, list[str]] = {
+    "full_skips": ["--skip-levels", "99", "--no-detach-vae-target"],  # the U-Net as before
+    "detached": ["--skip-levels", "99"],  # L_vae target detached, encoder features at every level
+    "skip0": ["--skip-levels", "0"],  # positions only below the latent: the rest through z
+    "skip1": ["--skip-levels", "1"],  # encoder features at the finest level only
+    "skip0_fb0.5": ["--skip-levels", "0", "--kl-free-bits", "0.5"],
+    "skip0_fb1": ["--skip-levels", "0", "--kl-free-bits", "1.0"],
+    "skip0_kl0.01": ["--skip-levels", "0", "--kl-weight", "0.01"],
+    "detached_fb0.5": ["--skip-levels", "99", "--kl-free-bits", "0.5"],
+}
+
+COLUMNS = [("latent_active_units_f", "active mu_f", "{:d}"), ("latent_active_units_p", "active mu_p", "{:d}"),
+           ("latent_kl_f", "KL f [nats/pt]", "{:.3f}"), ("latent_kl_p", "KL p [nats/pt]", "{:.3f}"),
+           ("latent_reliance", "reliance", "{:.1%}"), ("latent_points", "M", "{:.0f}"),
+           ("depth_l1_m", "depth L1 [cm]", "{:.2f}"), ("rgb_l1_all", "RGB L1", "{:.4f}"),
+           ("rgb_l1_mean_color_all", "mean-colour L1", "{:.4f}"), ("train_seconds", "train [s]", "{:.0f}")]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--steps", type=int, default=800)
+    ap.add_argument("--out-dir", default="runs/latent_study")
+    ap.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="flags passed to every run")
+    args = ap.parse_args()
+    out = Path(args.out_dir)
+    rows = {}
+    for name in args.variants:
+        run = out / name
+        cmd = [sys.executable, str(ROOT / "examples" / "pretrain.py"), "--steps", str(args.steps), "--out-dir", str(run),
+               "--fresh", "--no-progress", *VARIANTS[name], *args.extra]
+        print(" ".join(cmd), flush=True)
+        tic = time.perf_counter()
+        subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+        rows[name] = json.loads((run / "metrics.json").read_text())
+        print(f"{name}: {time.perf_counter() - tic:.0f} s", {k: rows[name].get(k) for k, _, _ in COLUMNS}, flush=True)
+    lines = ["| variant | flags | " + " | ".join(c[1] for c in COLUMNS) + " |",
+             "| --- | --- |" + " --- |" * len(COLUMNS)]
+    for name, m in rows.items():
+        cells = []
+        for key, _, fmt in COLUMNS:
+            v = m.get(key)
+            if v is None:
+                cells.append("-")
+            else:
+                v = v * 100 if key == "depth_l1_m" else v
+                cells.append(fmt.format(int(v) if "d}" in fmt else v))
+        lines.append(f"| {name} | `{' '.join(VARIANTS[name])}` | " + " | ".join(cells) + " |")
+    table = "\n".join(lines)
+    (out / "table.md").write_text(table + "\n")
+    print(table)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,127 @@
+"""The PL-VAE latent carries the scene: each design option does what it claims, and a tiny run's
+diagnostics (active units, KL, latent reliance) show a latent in use."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from splatkit.models import build_model, kl_loss, total_loss
+from splatkit.models.losses import kl_per_dim
+from splatkit.pretrain import PretrainConfig, Pretrainer, latent_diagnostics, subsample, train
+
+
+def _cloud(seed: int = 0, n: int = 1500):
+    g = torch.Generator().manual_seed(seed)
+    coord = torch.rand(n, 3, generator=g) * torch.tensor([0.6, 0.5, 0.2])
+    color = torch.rand(n, 3, generator=g)
+    return {"coord": coord, "color": color}
+
+
+@pytest.mark.parametrize("skip_levels", [0, 1, None])
+def test_decoder_reads_encoder_features_only_at_the_levels_asked(skip_levels):
+    # Colours reach the decoder through the latent and through feature skips. With the latent drawn
+    # from the prior (the same draws twice), the dense features change with the input colours
+    # only where skips carry encoder features.
+    torch.manual_seed(0)
+    model = build_model("tiny", skip_levels=skip_levels).eval()
+    a = _cloud()
+    b = {"coord": a["coord"], "color": 1.0 - a["color"]}
+    with torch.no_grad():
+        torch.manual_seed(7)
+        fa = model(a, latent="prior")["feat"]
+        torch.manual_seed(7)
+        fb = model(b, latent="prior")["feat"]
+        fm = model(a)["feat"]
+    if skip_levels == 0:
+        assert torch.equal(fa, fb)
+    else:
+        assert (fa - fb).abs().max() > 1e-3
+    assert (fa - fm).abs().max() > 1e-3  # the latent matters either way
+
+
+def test_skip_levels_is_checked():
+    with pytest.raises(ValueError, match="skip_levels"):
+        build_model("tiny", skip_levels=-1)
+
+
+def test_detached_vae_target_sends_no_gradient_into_the_encoder():
+    # With z drawn from the prior, P^_sparse does not depend on the encoder: L_vae reaches the
+    # encoder only through its target, P_sparse, which the default detaches.
+    cloud = _cloud(1)
+    for detach in (True, False):
+        torch.manual_seed(0)
+        model = build_model("tiny").train()
+        out = model(cloud, latent="prior")
+        losses = total_loss(out, None, {}, w=0.0, kl_weight=0.0, detach_vae_target=detach)
+        losses["vae"].backward()
+        enc = sum(float(p.grad.abs().sum()) for p in model.encoder.parameters() if p.grad is not None)
+        vae = sum(float(p.grad.abs().sum()) for p in model.plvae.parameters() if p.grad is not None)
+        assert vae > 0
+        assert (enc == 0.0) == detach, (detach, enc)
+
+
+def test_free_bits_leave_small_dimensions_without_gradient():
+    torch.manual_seed(0)
+    mu = torch.zeros(50, 4)
+    mu[:, 0] = torch.randn(50) * 2.0  # dimension 0 carries ~2 nats, the others about none
+    mu[:, 1] = torch.randn(50) * 0.05
+    mu.requires_grad_()
+    logvar = torch.zeros(50, 4, requires_grad=True)
+    mp, lp = torch.zeros(50, 3), torch.zeros(50, 3)
+    per_dim = kl_per_dim(mu.detach(), logvar.detach())
+    lam = 0.1
+    loss = kl_loss(mu, logvar, mp, lp, free_bits=lam)
+    expected = float(per_dim.clamp_min(lam).sum()) + 3 * lam  # the coordinate dims carry 0 < lam
+    assert abs(float(loss) - expected) < 1e-5
+    loss.backward()
+    assert mu.grad[:, 0].abs().sum() > 0 and mu.grad[:, 1:].abs().sum() == 0
+    # without free bits every dimension is pulled to the prior
+    mu.grad = None
+    kl_loss(mu, logvar, mp, lp).backward()
+    assert mu.grad[:, 1].abs().sum() > 0
+    with pytest.raises(ValueError, match="free_bits"):
+        kl_loss(mu, logvar, mp, lp, free_bits=-1.0)
+
+
+def test_kl_warmup_ramps_the_weight():
+    cfg = PretrainConfig(kl_weight=0.5, kl_warmup_steps=10)
+    assert cfg.kl_at(0) == 0.0 and cfg.kl_at(5) == pytest.approx(0.25) and cfg.kl_at(50) == 0.5
+    assert PretrainConfig(kl_weight=0.5).kl_at(0) == 0.5
+    with pytest.raises(ValueError, match="kl_weight"):
+        PretrainConfig(kl_weight=-1.0).check()
+
+
+def _tiny_run(tmp_path, dataset, **kw):
+    cfg = PretrainConfig(out_dir=str(tmp_path / "run"), steps=40, lr=3e-3, warmup_steps=4, max_points=800,
+                         semantic_dim=8, log_every=10, image_every=0, ckpt_every=100, progress=False, seed=3, **kw)
+    torch.manual_seed(cfg.seed)
+    train(cfg, dataset, resume=False)
+    from splatkit.pretrain import load_pretrained
+
+    module = load_pretrained(tmp_path / "run" / "checkpoint.safetensors")
+    return latent_diagnostics(module, dataset, seed=0)
+
+
+def test_tiny_run_uses_its_latent(pretrain_dataset, tmp_path):
+    d = _tiny_run(tmp_path, pretrain_dataset)
+    assert d["latent_dim"] == 32 and d["latent_points"] > 20
+    assert d["latent_active_units_f"] >= 4, d
+    assert d["latent_kl_f"] > 1.0, d  # nats per latent point
+    assert d["latent_reliance"] > 0.05, d  # the render loss rises by 5% and more without the latent
+    assert d["render_loss_prior"] > d["render_loss_mu"]
+    assert len(d["latent_kl_f_per_dim"]) == 32
+
+
+def test_diagnostics_without_a_plvae_are_empty(pretrain_dataset):
+    cfg = PretrainConfig(plvae=False, semantic_dim=8, max_points=500)
+    assert latent_diagnostics(Pretrainer(cfg), pretrain_dataset) == {}
+
+
+def test_diagnostics_leave_the_rng_and_mode_alone(pretrain_dataset):
+    cfg = PretrainConfig(semantic_dim=8, max_points=500)
+    module = Pretrainer(cfg).train()
+    torch.manual_seed(11)
+    before = torch.get_rng_state()
+    latent_diagnostics(module, pretrain_dataset, indices=[0])
+    assert torch.equal(torch.get_rng_state(), before) and module.training
