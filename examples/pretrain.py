@@ -29,7 +29,8 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
-from splatkit.data import TabletopDataset, build_dataset
+from splatkit.data import TabletopDataset
+from splatkit.scenes.dataset import build_dataset
 from splatkit.pretrain import (PretrainConfig, latent_diagnostics, config_from_checkpoint, evaluate, load_pretrained, resume_point, train,
                                to_device)
 from splatkit.visualize import render_grid

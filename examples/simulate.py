@@ -20,7 +20,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from splatkit.data import RenderSettings, TabletopDataset, build_dataset, read_frame
+from splatkit.data import TabletopDataset, read_frame
+from splatkit.scenes.dataset import RenderSettings, build_dataset
 from splatkit.scenes.generate import bundled_scene_paths
 from splatkit.scenes.render import contact_sheet
 

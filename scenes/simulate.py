@@ -134,6 +134,9 @@ class TabletopSim:
         seed: int = 0,
         capture: bool = True,
     ):
+        from splatkit._warp import init
+
+        init()  # before Newton's first Warp call: splatkit's quiet init
         import newton
         from pxr import Usd
 

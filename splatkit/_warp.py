@@ -23,10 +23,68 @@ except ImportError:  # pragma: no cover - other Warp layouts
     def is_array(t: Any) -> bool:
         return isinstance(t, wp.array)
 
-wp.config.log_level = wp.LOG_WARNING  # no init banner or per-module load lines
-wp.init()
-
 _EMPTY: dict[tuple, torch.Tensor] = {}  # (dtype, device, ndim) -> placeholder
+
+# Warp starts on first use, not at import, and splatkit leaves Warp's settings as the host
+# application has them: its own init and first module loads run with Warp's INFO lines (the banner,
+# one line per module load) off for their duration only.
+_LOCK = threading.RLock()
+_READY = False
+# what Warp's native init prints on a machine without an NVIDIA driver, where it is only noise
+_NO_DRIVER = b"Warp CUDA warning: Could not find or load the NVIDIA CUDA driver"
+
+
+@contextlib.contextmanager
+def _stderr_without(noise: bytes) -> Iterator[None]:
+    """Runs the block with file descriptor 2 captured, then writes back all but lines holding ``noise``
+    (native code writes to the descriptor, past ``sys.stderr``)."""
+    import sys
+    import tempfile
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            kept = [line for line in tmp.read().splitlines(keepends=True) if noise not in line]
+            if kept:
+                os.write(2, b"".join(kept))
+
+
+def init() -> None:
+    """Initialises Warp once (every splatkit entry point calls it before its first Warp call)."""
+    global _READY
+    if _READY:
+        return
+    with _LOCK:
+        if not _READY:
+            cpu_only = not torch.cuda.is_available()
+            with _stderr_without(_NO_DRIVER) if cpu_only else contextlib.nullcontext(), quiet():
+                wp.init()
+            _READY = True
+
+
+@contextlib.contextmanager
+def quiet() -> Iterator[None]:
+    """Warp's INFO lines (module loads, the init banner) off inside the block, restored after."""
+    with _LOCK:
+        saved = wp.config.log_level
+        wp.config.log_level = max(saved, wp.LOG_WARNING)
+        try:
+            yield
+        finally:
+            wp.config.log_level = saved
+
+
+def load_module(module: Any, device: Any) -> None:
+    """Loads (compiles or reads from the kernel cache) a Warp module on ``device``, quietly."""
+    with quiet():
+        wp.load_module(module, device=device)
 
 
 _DEVICES: dict[torch.device, Any] = {}
@@ -36,6 +94,7 @@ def device_of(t: torch.Tensor) -> wp.context.Device:
     """The Warp device for a torch tensor's device (``cpu`` or ``cuda:i``)."""
     d = _DEVICES.get(t.device)
     if d is None:
+        init()
         d = _DEVICES[t.device] = wp.device_from_torch(t.device)
     return d
 
@@ -364,7 +423,8 @@ def launch(
         # (a reload is seen by the exec's identity; option changes that keep the same exec are not)
         if fn is None or (fn and kernel.module.execs.get((device.context, bd)) is not fn.exec):  # new or reloaded
             try:
-                fn = _CudaLauncher(kernel, device, bd)
+                with quiet():  # it loads the module
+                    fn = _CudaLauncher(kernel, device, bd)
             except Exception:  # noqa: BLE001 - not covered, or an unfamiliar Warp: keep the public path
                 fn = False
             _LAUNCHERS[key] = fn
@@ -377,9 +437,15 @@ def launch(
             fn(dim, args, adj_args)
             return
     n_in = len(inputs)
-    wp.launch(kernel, dim=dim, inputs=_warp_args(kernel, inputs, 0), outputs=_warp_args(kernel, outputs, n_in),
-              adj_inputs=_warp_args(kernel, adj_inputs, 0), adj_outputs=_warp_args(kernel, adj_outputs, n_in),
-              adjoint=adjoint, device=device, block_dim=block_dim)
+    key = (kernel, None if device is None else device.alias, block_dim)
+    with contextlib.nullcontext() if key in _LAUNCHED else quiet():  # the first launch loads the module
+        wp.launch(kernel, dim=dim, inputs=_warp_args(kernel, inputs, 0), outputs=_warp_args(kernel, outputs, n_in),
+                  adj_inputs=_warp_args(kernel, adj_inputs, 0), adj_outputs=_warp_args(kernel, adj_outputs, n_in),
+                  adjoint=adjoint, device=device, block_dim=block_dim)
+    _LAUNCHED.add(key)
+
+
+_LAUNCHED: set = set()  # (kernel, device, block_dim) launched through wp.launch at least once
 
 
 _SORT_NATIVE = {torch.int64: "wp_radix_sort_pairs_int64_device", torch.int32: "wp_radix_sort_pairs_int_device"}

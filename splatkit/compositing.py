@@ -12,7 +12,7 @@ import warp as wp
 from torch import Tensor
 
 from splatkit import _checks, _ops
-from splatkit._warp import dummy, launch, launch_scope, run_pieces, split_range
+from splatkit._warp import dummy, launch, launch_scope, load_module, run_pieces, split_range
 from splatkit.kernels import composite as K
 
 DEPTH_MODES = {None: 0, "D": 1, "ED": 2}
@@ -131,7 +131,7 @@ class _Layout:
         """Launches over all pixels; on CPU split over threads, piece p writing ``outputs_for(p)``."""
         dev, block = self.dev, self.block
         if dev.is_cpu:  # before the threads start (CUDA launches load on first use)
-            wp.load_module(kernel.module, device=dev)
+            load_module(kernel.module, dev)
         pieces = split_range(self.threads, dev)
         outs = [outputs_for(p) for p in range(len(pieces))]  # allocate before the threads start
 

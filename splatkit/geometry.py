@@ -348,7 +348,7 @@ def knn(
     about 1.8e19 units. On the CPU the search runs on ``SPLATKIT_CPU_THREADS`` threads (default:
     the available cores, at most 8).
     """
-    from splatkit.kernels.knn import knn_search
+    from splatkit.knn_search import knn_search
 
     _check_xyz(points, "points")
     k = _check_int(k, "k", 1, MAX_K)

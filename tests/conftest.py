@@ -72,7 +72,8 @@ def device(request):
 def pretrain_dataset(tmp_path_factory):
     """A small simulated dataset (one bundled scene, 2 frames, 4 views at 48x36) shared by the
     pretraining and latent tests."""
-    from splatkit.data import TabletopDataset, build_dataset
+    from splatkit.data import TabletopDataset
+    from splatkit.scenes.dataset import build_dataset
 
     root = tmp_path_factory.mktemp("pretrain_data")
     build_dataset(root, scenes=["tabletop_a"], frames_per_scene=2, views=4, width=48, height=36, workers=1,

@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from splatkit import data
+from splatkit.scenes import dataset
 from splatkit.cameras import backproject, project
 from splatkit.scenes.generate import sample_scene, write_scene_usd
 
@@ -29,7 +30,7 @@ def built(tmp_path_factory):
     wp.config.quiet = True
     base = tmp_path_factory.mktemp("dataset")
     usd = write_scene_usd(SPEC, base / "tiny.usda")
-    root = data.build_dataset(
+    root = dataset.build_dataset(
         base / "ds", scenes=[usd], frames_per_scene=FRAMES, views=V, width=W, height=H, seed=4, workers=1, progress=False
     )
     return dict(root=root, usd=usd, base=base)
@@ -232,9 +233,9 @@ def test_interrupted_write_resumes_without_corrupt_frames(built, monkeypatch):
     from frame 1's saved state and produces the same files as the uninterrupted build."""
     ref = built["root"] / "tiny"
     out = built["base"] / "crash" / "tiny"
-    kw = dict(settings=data.RenderSettings(views=V, width=W, height=H), seed=4)
+    kw = dict(settings=dataset.RenderSettings(views=V, width=W, height=H), seed=4)
 
-    real = data._imwrite
+    real = dataset._imwrite
     calls = {"n": 0}
 
     def flaky(path, img):
@@ -244,10 +245,10 @@ def test_interrupted_write_resumes_without_corrupt_frames(built, monkeypatch):
                 raise RuntimeError("simulated crash")
         real(path, img)
 
-    monkeypatch.setattr(data, "_imwrite", flaky)
+    monkeypatch.setattr(dataset, "_imwrite", flaky)
     with pytest.raises(RuntimeError, match="simulated crash"):
-        data.write_scene(built["usd"], out, FRAMES, **kw)
-    monkeypatch.setattr(data, "_imwrite", real)
+        dataset.write_scene(built["usd"], out, FRAMES, **kw)
+    monkeypatch.setattr(dataset, "_imwrite", real)
 
     assert data.complete_frames(out) == [0, 1]
     partial = [p for p in out.iterdir() if p.name.startswith(".tmp-")]
@@ -258,13 +259,13 @@ def test_interrupted_write_resumes_without_corrupt_frames(built, monkeypatch):
     def no_commit(tmp, final):
         raise RuntimeError("crash before rename")
 
-    monkeypatch.setattr(data, "_commit", no_commit)
+    monkeypatch.setattr(dataset, "_commit", no_commit)
     with pytest.raises(RuntimeError, match="before rename"):
-        data.write_scene(built["usd"], out, FRAMES, **kw)
+        dataset.write_scene(built["usd"], out, FRAMES, **kw)
     monkeypatch.undo()
     assert data.complete_frames(out) == [0, 1]
 
-    written = data.write_scene(built["usd"], out, FRAMES, **kw)
+    written = dataset.write_scene(built["usd"], out, FRAMES, **kw)
     assert written == [2]
     assert not [p for p in out.iterdir() if p.name.startswith(".tmp-")]
     for k in range(FRAMES):
@@ -277,21 +278,21 @@ def test_interrupted_write_resumes_without_corrupt_frames(built, monkeypatch):
                 assert ma == mb, k
             else:
                 assert (a / name).read_bytes() == (b / name).read_bytes(), (k, name)
-    assert data.write_scene(built["usd"], out, FRAMES, **kw) == []  # nothing left to do
+    assert dataset.write_scene(built["usd"], out, FRAMES, **kw) == []  # nothing left to do
 
     # resuming with other settings is refused
     with pytest.raises(ValueError, match="scene_dir"):
-        data.write_scene(built["usd"], out, FRAMES + 1, settings=data.RenderSettings(views=V, width=32, height=24), seed=4)
+        dataset.write_scene(built["usd"], out, FRAMES + 1, settings=dataset.RenderSettings(views=V, width=32, height=24), seed=4)
     shutil.rmtree(out.parent)
 
 
 def test_build_dataset_argument_errors(tmp_path):
     with pytest.raises(ValueError, match="scenes"):
-        data.build_dataset(tmp_path, scenes=["no_such_scene"], progress=False)
+        dataset.build_dataset(tmp_path, scenes=["no_such_scene"], progress=False)
     with pytest.raises(ValueError, match="frames_per_scene"):
-        data.build_dataset(tmp_path, frames_per_scene=0, progress=False)
+        dataset.build_dataset(tmp_path, frames_per_scene=0, progress=False)
     with pytest.raises(ValueError, match="views"):
-        data.build_dataset(tmp_path, views=0, progress=False)
+        dataset.build_dataset(tmp_path, views=0, progress=False)
 
 
 # --------------------------------------------------------------------------------------------
@@ -422,7 +423,7 @@ def test_a_usd_scene_without_a_table_is_refused_by_the_writer(built, tmp_path):
     usd = tmp_path / "tableless.usda"
     stage.GetRootLayer().Export(str(usd))
     with pytest.raises(ValueError, match=r"usd_path: scene 'tableless' .* must hold a table and a floor"):
-        data.write_scene(usd, tmp_path / "out" / "tableless", 1, data.RenderSettings(views=1, width=16, height=12))
+        dataset.write_scene(usd, tmp_path / "out" / "tableless", 1, dataset.RenderSettings(views=1, width=16, height=12))
     assert not (tmp_path / "out" / "tableless" / "scene.json").exists()
 
 
@@ -458,5 +459,5 @@ def test_scenes_given_as_one_string_is_a_type_error(built, tmp_path):
     with pytest.raises(TypeError, match=r"scenes: expected a sequence .*'tiny'.*\['tiny'\]"):
         data.TabletopDataset(built["root"], scenes="tiny")
     with pytest.raises(TypeError, match=r"scenes: expected a sequence .*'tabletop_b'"):
-        data.build_dataset(tmp_path, scenes="tabletop_b", progress=False)
+        dataset.build_dataset(tmp_path, scenes="tabletop_b", progress=False)
     assert len(data.TabletopDataset(built["root"], scenes=["tiny"])) == FRAMES

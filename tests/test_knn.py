@@ -177,7 +177,7 @@ def test_large_cloud_uses_pilot_and_threads(monkeypatch):
     monkeypatch.setenv("SPLATKIT_CPU_THREADS", "3")  # threaded chunks whatever the machine has
     pieces = []
     run = glue.run_pieces
-    monkeypatch.setattr("splatkit.kernels.knn.run_pieces", lambda f, p: (pieces.extend(p), run(f, p)))
+    monkeypatch.setattr("splatkit.knn_search.run_pieces", lambda f, p: (pieces.extend(p), run(f, p)))
     g = _gen(7)
     a = torch.randn(12000, 3, generator=g)
     a = a / a.norm(dim=1, keepdim=True)  # a sphere surface: density unlike the box volume
@@ -218,7 +218,7 @@ def test_bad_input():
 
 def test_cloud_stats_warp_and_torch_paths_agree():
     # CPU uses the Warp pass, CUDA the torch reductions: both must give the same setup numbers
-    from splatkit.kernels.knn import cloud_stats
+    from splatkit.knn_search import cloud_stats
 
     g = _gen(9)
     pts = torch.rand(500, 3, generator=g) * 4.0 - 2.0

@@ -45,7 +45,7 @@ def assert_exact(points, queries, k, sqd, idx, pb=None, qb=None):
 @pytest.fixture
 def merges(monkeypatch):
     """Counts the searches that ran over merged duplicate groups."""
-    import splatkit.kernels.knn as mod
+    import splatkit.knn_search as mod
 
     calls = []
     real = mod._merge_duplicates
