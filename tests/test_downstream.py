@@ -259,3 +259,125 @@ def test_mean_sr_and_rank_by_hand():
     assert agg["c"]["mean_rank"] == pytest.approx(2.0)
     with pytest.raises(ValueError, match="success"):
         ds.rank_methods({"a": {"t1": 1.0}, "b": {"t2": 1.0}})
+
+
+# ------------------------------------------------------------------------------------------ controls
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory) -> dict[str, str]:
+    """Untrained checkpoints of the three pretrained arms (the flags, not the weights, matter here)."""
+    from splatkit.pretrain import PretrainConfig, Pretrainer, make_optimizer, save_checkpoint
+
+    root = tmp_path_factory.mktemp("ckpt")
+    out = {}
+    for arm, kw in {"z_vae": {}, "no_geometry": {"reasoned_geometry": False}, "no_plvae": {"plvae": False}}.items():
+        cfg = PretrainConfig(seed=7, **kw)
+        torch.manual_seed(1)
+        module = Pretrainer(cfg)
+        opt, sched = make_optimizer(module, cfg)
+        save_checkpoint(root / f"{arm}.safetensors", module, opt, sched, step=0)
+        out[arm] = str(root / f"{arm}.safetensors")
+    return out
+
+
+def test_checkpoint_arms_are_checked(checkpoints, demos):
+    d, _ = demos
+    assert ds.checkpoint_flags(checkpoints["no_geometry"]) == {"plvae": True, "reasoned_geometry": False, "seed": 7,
+                                                               "steps": 800, "step": 0}
+    for kind, ck in (("z_vae", "no_geometry"), ("no_geometry", "z_vae"), ("positions_only", "no_geometry")):
+        with pytest.raises(ValueError, match="reasoned geometry"):
+            ds.make_encoder(kind, checkpoints[ck])
+    for kind in ("z_vae", "positions_only", "no_geometry"):
+        with pytest.raises(ValueError, match="PL-VAE"):
+            ds.make_encoder(kind, checkpoints["no_plvae"])
+    with pytest.raises(ValueError, match="PL-VAE"):
+        ds.make_encoder("no_plvae", checkpoints["z_vae"])
+    geo = ds.make_encoder("no_geometry", checkpoints["no_geometry"])
+    assert geo.out_dim == 32 and not geo.trainable
+    # positions_only: z_vae's tokens from the same checkpoint, features zeroed
+    z = ds.make_encoder("z_vae", checkpoints["z_vae"])(d.clouds[:2])
+    p = ds.make_encoder("positions_only", checkpoints["z_vae"])(d.clouds[:2])
+    assert torch.equal(p.pos, z.pos) and torch.equal(p.mask, z.mask)
+    assert not bool(p.feat.any()) and float(z.feat.abs().sum()) > 0
+
+
+def test_random_frozen_is_seeded_and_frozen(demos):
+    d, _ = demos
+    a, b, c = (ds.make_encoder("random_frozen", seed=s) for s in (0, 0, 1))
+    assert not a.trainable and a.out_dim == 32 and a.model.plvae is not None
+    assert all(not p.requires_grad for p in a.parameters())
+    ta, tb, tc = (e(d.clouds[:2]) for e in (a, b, c))
+    assert torch.equal(ta.feat, tb.feat) and not torch.allclose(ta.feat[:, :5], tc.feat[:, :5])
+    a.train()  # stays in eval mode: mu, not posterior samples
+    assert torch.equal(a(d.clouds[:2]).feat, ta.feat)
+
+
+def test_blind_policy_reads_only_proprioception(demos):
+    d, _ = demos
+    enc = ds.make_encoder("blind")
+    tok = enc(d.clouds[:3])
+    assert tok.feat.shape == (3, 0, 1) and tok.pos.shape == (3, 0, 3) and tok.mask.shape == (3, 0)
+    torch.manual_seed(0)
+    policy = ds.ACTPolicy(enc.out_dim).eval()
+    low = d.low[:3]
+    with torch.no_grad():
+        out = policy(tok, low)
+        assert out.shape == (3, 4, 2) and bool(torch.isfinite(out).all())
+        assert torch.equal(policy(enc(d.clouds[20:23]), low), out)  # other clouds, same actions
+        assert not torch.allclose(policy(tok, low + 0.5), out)  # other proprioception, other actions
+        # masked tokens are ignored: two masked dummy tokens act as none
+        dummy = ds.Tokens(torch.randn(3, 2, 1), torch.randn(3, 2, 3), torch.zeros(3, 2, dtype=torch.bool))
+        assert torch.allclose(policy(dummy, low), out, atol=1e-6)
+    # zero-token samples pad and cache; behaviour cloning trains through the proprioception token
+    cache = ds.encode_all(enc, d.clouds)
+    assert ds.pad_tokens(cache[:4]).feat.shape == (4, 0, 1)
+    _, losses = ds.train_policy(enc, d, steps=40, batch_size=16, lr=2e-3, seed=0, cache=cache)
+    assert np.mean(losses[-10:]) < np.mean(losses[:10])
+    with pytest.raises(ValueError, match="at least one token"):
+        ds.AttentionProbe(1)(tok)
+
+
+def test_probe_baselines_by_hand():
+    train = ds.probe_targets([{"position": [0.1, 0.0, 0.03], "yaw": 0.0, "class": 1},
+                              {"position": [0.3, 0.2, 0.03], "yaw": 0.0, "class": 1},
+                              {"position": [0.2, 0.1, 0.03], "yaw": 0.1, "class": 0}])
+    test = ds.probe_targets([{"position": [0.2, 0.1, 0.03], "yaw": 0.1 + math.radians(10.0), "class": 0},
+                             {"position": [0.2, 0.4, 0.03], "yaw": 2.0, "class": 1}])
+    b = ds.probe_baselines(train, test)
+    assert b["majority_class"] == 1 and b["class_acc"] == pytest.approx(0.5)
+    assert b["position_mae_m"] == pytest.approx(0.15, abs=1e-6) and b["xy_mae_m"] == pytest.approx(0.15, abs=1e-6)
+    assert b["yaw_mae_deg"] == pytest.approx(10.0, abs=1e-3)  # the only training box has yaw 0.1
+
+
+def test_balanced_probe_episodes(task):
+    d, res = ds.collect_demos(task, [7, 8, 9, 10], chunk=2, obj_classes=[0, 1, 0, 1])
+    assert [r["obj_class"] for r in res] == [0, 1, 0, 1]
+    assert {s["class"] for s in d.states} == {0, 1}
+    with pytest.raises(ValueError, match="obj_classes"):
+        ds.collect_demos(task, [1, 2], chunk=2, obj_classes=[0])
+
+
+def test_jobs_in_workers_equal_jobs_in_process(task, demos):
+    """The protocol's jobs give the same bits, distances and losses in spawned workers as here, and
+    a job's result does not depend on what the task ran before."""
+    full, _ = demos
+    n = 16  # a short demo set keeps the encoding cheap
+    d = ds.DemoSet(full.clouds[:n], full.low[:n], full.actions[:n], full.action_mask[:n], full.states[:n], full.episode[:n])
+    eps, tasks = [100_000], {"push_box": 0, "push_cylinder": 1}
+    common = dict(episode_seeds=eps, tasks=tasks, bc_steps=6, batch_size=4)
+    jobs = [{"job": "policy", "kind": "random_frozen", "checkpoint": None, "unit": 1, "policy_seed": 0, **common},
+            {"job": "policy", "kind": "blind", "checkpoint": None, "unit": 2, "policy_seed": 3, **common},
+            {"job": "expert", "episode_seeds": eps, "tasks": tasks}]
+    here = dict(ds.run_jobs(jobs, task.cfg.__dict__, d, task=task))
+    run_episode(task, 4242)  # something else in between
+    again = ds.policy_job(task, d, **{k: v for k, v in jobs[0].items() if k != "job"})
+    there = dict(ds.run_jobs(jobs, task.cfg.__dict__, d, workers=2, cpu_threads=1))
+    strip = lambda r: {k: v for k, v in r.items() if k != "timing"}  # noqa: E731
+    for i in range(len(jobs)):
+        assert strip(here[i]) == strip(there[i])
+    assert strip(again) == strip(here[0])
+    assert here[1]["train_seed"] == 3 + 2 * ds.BLIND_UNIT_STRIDE and here[0]["train_seed"] == 0
+    assert here[2]["success"] == {"push_box": [1], "push_cylinder": [1]}
+    assert here[0]["timing"]["episodes"] == 2 and here[0]["timing"]["pid"] != there[0]["timing"]["pid"]
+    assert any(r["final_distance_m"]["push_box"] != here[2]["final_distance_m"]["push_box"] for r in (here[0], here[1]))
