@@ -19,7 +19,7 @@ cmd=${1:-help}
 shift || true
 case "$cmd" in
   main) bootstrap; exec "$VENV/bin/python" examples/pretrain.py "$@" ;;
-  test) bootstrap; exec "$VENV/bin/python" -m pytest tests "$@" ;;
+  test) bootstrap; "$VENV/bin/ruff" check . ; exec "$VENV/bin/python" -m pytest tests "$@" ;;
   bootstrap) bootstrap ;;
   *) echo "usage: ./dev.sh {main|test|bootstrap} [args...]"; exit 2 ;;
 esac

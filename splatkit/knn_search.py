@@ -31,7 +31,7 @@ import torch
 import warp as wp
 
 from splatkit._warp import cpu_threads, launch, launch_scope, load_module, run_pieces, warray
-from splatkit.kernels.knn import (MODE_GRID_ORDER, MODE_IDENTITY, MODE_SELECTED, REL_PAD, cloud_stats_kernel,
+from splatkit.kernels.knn import (MODE_GRID_ORDER, MODE_IDENTITY, MODE_SELECTED, cloud_stats_kernel,
                                   grid_order, knn_kernel)
 
 # Tuning (measured with benchmarks/knn.py on the CPU): cell width and first radius relative to

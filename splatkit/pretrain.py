@@ -64,6 +64,10 @@ class PretrainConfig:
     voxel_size: float = 0.01  # P_raw downsampling (metres)
     max_points: int = 6000  # random subset of P_raw per sample (0: all)
     render_scale: float = 1.0  # render the target views at this fraction of the dataset resolution
+    # appearance augmentation: each step recolours its sample (input cloud and target views alike)
+    # by a random rotation about the grey axis of up to this fraction of a half turn and per-channel
+    # gains in [1 - x / 2, 1 + x / 2]; the semantic target sees the original views. 0: off
+    color_jitter: float = 0.0
     plvae: bool = True  # ablation: False removes the PL-VAE
     # decoder levels whose skips carry encoder features (finest first; see PTv3Config.skip_levels):
     # 0 routes everything but the points' positions through the latent
@@ -95,13 +99,16 @@ class PretrainConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"{name}: expected an int >= {lo}, got {v!r}")
-        for name in ("lr", "weight_decay", "render_scale", "w_start", "w_end", "kl_weight", "kl_free_bits"):
+        for name in ("lr", "weight_decay", "render_scale", "w_start", "w_end", "kl_weight", "kl_free_bits",
+                     "color_jitter"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f"{name}: expected a finite number, got {v!r}")
         for name, ok in (("lr", self.lr > 0), ("render_scale", self.render_scale > 0)):
             if not ok:
                 raise ValueError(f"{name}: expected > 0, got {getattr(self, name)!r}")
+        if not 0.0 <= self.color_jitter <= 1.0:
+            raise ValueError(f"color_jitter: expected a value in [0, 1], got {self.color_jitter!r}")
         for name in ("weight_decay", "kl_weight", "kl_free_bits"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)!r}")
@@ -115,7 +122,7 @@ class PretrainConfig:
 
 #: settings that define the network or the samples it trains on: a resume must use the checkpoint's
 MODEL_DATA_FIELDS = ("model", "semantic_dim", "teacher", "plvae", "reasoned_geometry", "splat_color", "seed", "batch_size",
-                     "voxel_size", "max_points", "render_scale", "skip_levels", "detach_vae_target", "kl_free_bits")
+                     "voxel_size", "max_points", "render_scale", "color_jitter", "skip_levels", "detach_vae_target", "kl_free_bits")
 #: settings of the lr and loss-weight schedules: a resume that changes them follows the new values
 #: from the checkpoint's step on
 SCHEDULE_FIELDS = ("steps", "lr", "weight_decay", "warmup_steps", "w_start", "w_end", "w_steps", "w_kind",
@@ -163,14 +170,17 @@ class Pretrainer(nn.Module):
         """GT rgb / depth / teacher semantics of the target views at ``size`` (H, W); ``Ks`` are
         the intrinsics at that size."""
         rgb = sample["images"][views]
+        teacher_rgb = sample.get("teacher_images", sample["images"])[views]
         depth = sample["depths"][views]
         seg = sample["segmentation"][views]
         if tuple(depth.shape[-2:]) != size:
             # Nearest for depth and ids (no mixing across edges), area for colour.
             rgb = torch.nn.functional.interpolate(rgb.permute(0, 3, 1, 2), size=size, mode="area").permute(0, 2, 3, 1)
+            teacher_rgb = torch.nn.functional.interpolate(teacher_rgb.permute(0, 3, 1, 2), size=size,
+                                                          mode="area").permute(0, 2, 3, 1)
             depth = torch.nn.functional.interpolate(depth[:, None], size=size, mode="nearest")[:, 0]
             seg = torch.nn.functional.interpolate(seg[:, None].float(), size=size, mode="nearest")[:, 0].long()
-        semantic = self.teacher(rgb, seg, instance_classes=sample.get("instance_classes"))
+        semantic = self.teacher(teacher_rgb, seg, instance_classes=sample.get("instance_classes"))
         return {"rgb": rgb, "depth": depth, "semantic": semantic,
                 "depth_valid": in_workspace(depth, Ks, viewmats, sample["workspace"])}
 
@@ -460,6 +470,28 @@ def subsample(sample: dict, max_points: int, generator: torch.Generator) -> dict
     return {**sample, "points": sample["points"][keep], "colors": sample["colors"][keep]}
 
 
+def jitter_colors(sample: dict, strength: float, generator: torch.Generator) -> dict:
+    """The sample recoloured by one random colour transform (``PretrainConfig.color_jitter``):
+    ``colors`` of P_raw and every view's ``images`` alike, the originals kept as ``teacher_images``.
+    The transform rotates colours about the grey axis by an angle in [-strength pi, strength pi]
+    and scales each channel by a gain in [1 - strength / 2, 1 + strength / 2]; results are
+    clamped to [0, 1]."""
+    if strength <= 0:
+        return sample
+    angle = (torch.rand((), generator=generator) * 2 - 1) * strength * math.pi
+    gains = 1 + (torch.rand(3, generator=generator) - 0.5) * strength
+    axis = torch.full((3,), 3 ** -0.5)
+    c, s_ = torch.cos(angle), torch.sin(angle)
+    cross = torch.tensor([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    rot = c * torch.eye(3) + s_ * cross + (1 - c) * torch.outer(axis, axis)  # Rodrigues
+    m = (gains[:, None] * rot).to(sample["colors"])
+    out = dict(sample)
+    out["colors"] = (sample["colors"] @ m.T).clamp(0.0, 1.0)
+    out["images"] = (sample["images"] @ m.T).clamp(0.0, 1.0)
+    out["teacher_images"] = sample["images"]
+    return out
+
+
 def make_optimizer(module: nn.Module, cfg: PretrainConfig):
     opt = torch.optim.AdamW(module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
 
@@ -559,7 +591,7 @@ def train(cfg: PretrainConfig, dataset, resume: bool = True, stop_at: Optional[i
         opt.zero_grad(set_to_none=True)
         logs: dict[str, float] = {}
         for i in idx:
-            sample = to_device(subsample(dataset[i], cfg.max_points, gen), device)
+            sample = to_device(jitter_colors(subsample(dataset[i], cfg.max_points, gen), cfg.color_jitter, gen), device)
             losses, renders = net(sample, w, cfg.kl_at(step))
             (losses["total"] / len(idx)).backward()
             for k, v in losses.items():

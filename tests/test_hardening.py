@@ -5,7 +5,6 @@ Cases that could crash or hang the interpreter run in a subprocess with a timeou
 
 from __future__ import annotations
 
-import math
 import os
 import subprocess
 import sys
@@ -15,7 +14,6 @@ import numpy as np
 import pytest
 import torch
 
-import splatkit
 from splatkit import fully_fused_projection, isect_offset_encode, isect_tiles, rasterization, rasterize_to_pixels
 
 

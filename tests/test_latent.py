@@ -8,7 +8,7 @@ import torch
 
 from splatkit.models import build_model, kl_loss, total_loss
 from splatkit.models.losses import kl_per_dim
-from splatkit.pretrain import PretrainConfig, Pretrainer, latent_diagnostics, subsample, train
+from splatkit.pretrain import PretrainConfig, Pretrainer, latent_diagnostics, train
 
 
 def _cloud(seed: int = 0, n: int = 1500):
@@ -125,3 +125,22 @@ def test_diagnostics_leave_the_rng_and_mode_alone(pretrain_dataset):
     before = torch.get_rng_state()
     latent_diagnostics(module, pretrain_dataset, indices=[0])
     assert torch.equal(torch.get_rng_state(), before) and module.training
+
+
+def test_color_jitter_recolours_cloud_and_views_alike():
+    from splatkit.pretrain import jitter_colors
+
+    g = torch.Generator().manual_seed(0)
+    colors = torch.rand(100, 3, generator=g) * 0.8 + 0.1
+    images = colors[:60].reshape(2, 5, 6, 3).clone()  # the views show the same colours as the cloud
+    sample = {"colors": colors, "images": images, "points": torch.zeros(100, 3)}
+    assert jitter_colors(sample, 0.0, g) is sample
+    a = jitter_colors(sample, 0.5, torch.Generator().manual_seed(1))
+    b = jitter_colors(sample, 0.5, torch.Generator().manual_seed(1))
+    assert torch.equal(a["colors"], b["colors"]) and torch.equal(a["images"], b["images"])  # seeded
+    assert torch.equal(a["images"].reshape(-1, 3), a["colors"][:60])  # one transform for both
+    assert torch.equal(a["teacher_images"], images) and torch.equal(sample["colors"], colors)  # originals kept
+    assert (a["colors"] - colors).abs().max() > 0.05
+    assert a["colors"].min() >= 0 and a["colors"].max() <= 1
+    with pytest.raises(ValueError, match="color_jitter"):
+        PretrainConfig(color_jitter=1.5).check()
