@@ -26,14 +26,14 @@ def main() -> None:
     ap.add_argument("--chunks", type=int, nargs="+", default=[3, 32, 64])
     ap.add_argument("--min-blocks", type=int, nargs=2, default=[0, 0], metavar=("FWD", "BWD"),
                     help="CUDA blocks per SM asked of (forward, backward) by launch bounds")
-    ap.add_argument("--stage", action="store_true", help="the shared-memory staging variant")
+    ap.add_argument("--stage-forward", action="store_true", help="the forward that stages its entries (<= 4 channels)")
     args = ap.parse_args()
     if shutil.which("cuobjdump") is None:
         raise SystemExit("cuobjdump not found on PATH (CUDA toolkit, or triton/backends/nvidia/bin)")
     print("| kernel | CH | registers | stack (spills) | shared | SASS instructions | SHFL | LDS |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for ch in args.chunks:
-        for name, kern in zip(("forward", "backward"), K.composite_kernels(ch, True, tuple(args.min_blocks), (args.stage, args.stage))):
+        for name, kern in zip(("forward", "backward"), K.composite_kernels(ch, True, tuple(args.min_blocks), args.stage_forward)):
             with tempfile.TemporaryDirectory() as out:
                 wp.compile_aot_module(kern.module, arch=args.arch, module_dir=out)
                 cubin = glob.glob(out + "/*.cubin")[0]

@@ -160,8 +160,9 @@ def main() -> None:
             r = bench_one(impl, scene, args.device, args.repeats, not args.no_backward, args.channel_chunk, args.warmup)
             r.update(cfg, channel_chunk=args.channel_chunk)
             if impl == "splatkit":
-                r.update(stage=compositing.STAGE, lean_launch=_warp.LEAN_LAUNCH, cull=compositing.CULL,
-                         block_warps=compositing.BLOCK_WARPS, tile_order=compositing.use_tile_order(args.device.split(":")[0], cfg["channels"]),
+                r.update(lean_launch=_warp.lean_launch_ok() if args.device.startswith("cuda") else False,
+                         block_warps=compositing.BLOCK_WARPS,
+                         tile_order=compositing.use_tile_order(args.device.split(":")[0], cfg["channels"]),
                          min_blocks={str(k): v for k, v in bounds.items()})
             results.append(r)
             print(json.dumps(r), flush=True)

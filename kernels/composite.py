@@ -517,26 +517,25 @@ def add_geometry(
 
 @functools.cache
 def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] = (0, 0),
-                      stage: tuple[bool, bool] = (False, False), warps: int = 8, stage_colors: bool = True,
-                      cull: bool = True):
+                      stage_fwd: bool = False, warps: int = 8, stage_colors: bool = True):
     """Forward and backward compositing kernels for a channel chunk of width ``CH``.
 
     With ``lanes`` (used on CUDA) the 32 lanes of a warp load the next 32 intersections of their
     tile together, one each, and hand them round, so that the per-Gaussian loads are issued in
-    parallel instead of as one dependent chain per step: by shuffles, or where ``stage`` says so
-    (forward, backward) through a per-warp slab of shared memory (blocks of ``warps`` warps;
-    with ``stage_colors`` chunks of <= 3 channels stage their colours there too). With ``cull``
-    (lanes only) a warp votes on each batch which of its entries may touch the warp's pixels
-    (:func:`may_touch` on the box of their centres) and walks only those: most entries of a
-    tile's list miss most of its 8x4-pixel warps. The staged forward takes the entries two at
+    parallel instead of as one dependent chain per step: the backward, and the forward where
+    ``stage_fwd`` says so, through a per-warp slab of shared memory (blocks of ``warps`` warps;
+    with ``stage_colors`` chunks of <= 3 channels stage their colours there too), the other
+    forwards by shuffles. A warp votes on each batch which of its entries may touch the warp's
+    pixels (:func:`may_touch` on the box of their centres) and walks only those: most entries of
+    a tile's list miss most of its 8x4-pixel warps. The staged forward takes the entries two at
     a time: both are fetched and their alphas computed before
     either is blended, so the two chains of loads, exponent and exp overlap instead of running
     one after the other (the blending order, and so the result, is the same). On the CPU a
     "warp" is one thread: the variant is still correct (tests run it) but slower, so the CPU
     uses the plain loop.
     """
-    stage_fwd, stage_bwd = stage[0] and lanes, stage[1] and lanes
-    cull = cull and lanes
+    stage_fwd, stage_bwd = stage_fwd and lanes, lanes
+    cull = lanes
     slab_base = entry_slab(warps) if stage_fwd or stage_bwd else None
     color_staged = stage_colors and CH <= 3  # the caller asks only when a colour is one chunk (chunk 0)
     vec_t = chunk_vector(CH)
@@ -942,9 +941,6 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                                                                color_mode, n_mod, color_rows, flatten_ids, means2d,
                                                                conics, opacities, depths, colors)
                     stage_entry(slab, int(b - lane >= start), gl, xyl, cnl, opl, zl, int(color_staged), cl, rl)
-                else:
-                    if b - lane >= start:
-                        gl, xyl, cnl, opl = load_entry(b - lane, flatten_ids, means2d, conics, opacities)
                 nb = wp.min(W, b - start + 1)
                 if wp.static(cull):
                     mask = warp_ballot(int(b - lane >= start) * may_touch(xyl, cnl, opl, x0, x1, y0, y1))

@@ -19,25 +19,24 @@ INPUTS = ("means", "quats", "scales", "covars", "opacities", "colors", "viewmats
 assert len(INPUTS) == K.N_INPUTS
 GRID = 1 << 18  # CUDA threads at most (about one wave of an H100: 132 SMs x 2048)
 CPU_RUN = 1 << 14  # elements per CPU thread index
-# Tests set this to run the CUDA thread layout (a grid-strided walk) on the CPU.
-FORCE_GRID_LAYOUT = False
 MAX_ELEMENTS = 2**31 - 1  # the kernel's sizes are int32
 
 
-def _layout(longest: int, grid: bool) -> tuple[int, list[int]]:
+def _layout(longest: int, grid: bool, grid_threads: int, cpu_run: int) -> tuple[int, list[int]]:
     """(threads, [per_thread, thread_step, elem_step]) that cover ``longest`` elements: on CUDA
-    (``grid``) at most GRID threads, neighbours reading neighbouring elements; on the CPU runs of
-    CPU_RUN elements, the threads split over the cores."""
+    (``grid``) at most ``grid_threads`` threads, neighbours reading neighbouring elements; on the
+    CPU runs of ``cpu_run`` elements, the threads split over the cores."""
     if grid:
-        threads = min(longest, GRID)
+        threads = min(longest, grid_threads)
         return threads, [-(-longest // threads), 1, threads]
-    return -(-longest // CPU_RUN), [CPU_RUN, CPU_RUN, 1]
+    return -(-longest // cpu_run), [cpu_run, cpu_run, 1]
 
 
 def _host_stats_impl(scan0: Tensor, exact0: Optional[Tensor], scan1: Optional[Tensor], means: Optional[Tensor],
                      quats: Optional[Tensor], scales: Optional[Tensor], covars: Optional[Tensor],
                      opacities: Optional[Tensor], colors: Optional[Tensor], viewmats: Optional[Tensor],
-                     Ks: Optional[Tensor], backgrounds: Optional[Tensor]) -> Tensor:
+                     Ks: Optional[Tensor], backgrounds: Optional[Tensor], grid: Optional[bool] = None,
+                     grid_threads: int = GRID, cpu_run: int = CPU_RUN) -> Tensor:
     out = torch.zeros(2 + K.N_INPUTS, dtype=torch.int64, device=scan0.device)
     arrays = (means, quats, scales, covars, opacities, colors, viewmats, Ks, backgrounds)
     with launch_scope(scan0) as dev:
@@ -51,7 +50,7 @@ def _host_stats_impl(scan0: Tensor, exact0: Optional[Tensor], scan1: Optional[Te
                 scan1 if scan1 is not None and scan1.numel() else dummy(wp.int32, dev),
                 scan1.numel() if scan1 is not None else 0, *flat]
         longest = max(1, *flat[1::2])  # at least thread 0, which writes the totals
-        threads, steps = _layout(longest, dev.is_cuda or FORCE_GRID_LAYOUT)
+        threads, steps = _layout(longest, dev.is_cuda if grid is None else grid, grid_threads, cpu_run)
 
         def piece(p: int, offset: int, count: int) -> None:
             launch(K.host_stats_kernel, dim=count, inputs=[*args, *steps, offset], outputs=[out], device=dev)
@@ -61,7 +60,7 @@ def _host_stats_impl(scan0: Tensor, exact0: Optional[Tensor], scan1: Optional[Te
 
 
 def _host_stats_fake(scan0, exact0, scan1, means, quats, scales, covars, opacities, colors, viewmats, Ks,
-                     backgrounds):
+                     backgrounds, grid=None, grid_threads=GRID, cpu_run=CPU_RUN):
     return scan0.new_empty(2 + K.N_INPUTS, dtype=torch.int64)
 
 
@@ -69,15 +68,18 @@ _host_stats_op = _ops.define_plain("splatkit::host_stats", _host_stats_impl, _ho
 
 
 def host_stats(scan0: Tensor, exact0: Optional[Tensor], scan1: Optional[Tensor],
-               inputs: dict[str, Optional[Tensor]]) -> Tensor:
+               inputs: dict[str, Optional[Tensor]], grid: Optional[bool] = None, grid_threads: int = GRID,
+               cpu_run: int = CPU_RUN) -> Tensor:
     """int64 [2 + len(INPUTS)], to read with one ``.tolist()``: the last value of the int32 scan
     ``scan0`` (or ``exact0`` [1] int64 where given), the last value of ``scan1`` (0 without one),
     then 1 for each of ``inputs`` (float32 tensors named as in :data:`INPUTS`, or None) that holds
-    NaN or infinite values, in :data:`INPUTS` order (see :func:`non_finite`)."""
+    NaN or infinite values, in :data:`INPUTS` order (see :func:`non_finite`). ``grid`` picks the
+    thread layout (None: the device's; True: CUDA's grid-strided walk, on the CPU too), with
+    ``grid_threads`` threads at most, or runs of ``cpu_run`` elements per CPU thread."""
     for k, t in inputs.items():
         if t is not None and t.numel() > MAX_ELEMENTS:
             raise ValueError(f"{k}: {t.numel()} elements; at most {MAX_ELEMENTS} are supported")
-    return _host_stats_op(scan0, exact0, scan1, *(inputs.get(k) for k in INPUTS))
+    return _host_stats_op(scan0, exact0, scan1, *(inputs.get(k) for k in INPUTS), grid, grid_threads, cpu_run)
 
 
 def non_finite(flags: list[int]) -> list[str]:

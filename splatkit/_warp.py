@@ -9,19 +9,25 @@ import math
 import os
 import struct
 import threading
+import warnings
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any, Callable, Iterator, NamedTuple
+from typing import Any, Callable, Iterator, NamedTuple, Optional
 
 import torch
 import warp as wp
 
-try:  # wp.launch takes this ctypes descriptor verbatim; it is not public API, hence the fallback
+try:  # wp.launch takes this ctypes descriptor verbatim; it is not public API (see lean_launch_ok)
     from warp._src.types import array_t, is_array
 except ImportError:  # pragma: no cover - other Warp layouts
     array_t = None
 
     def is_array(t: Any) -> bool:
         return isinstance(t, wp.array)
+
+#: Warp releases (major, minor), inclusive, whose private launch and sort entry points the lean
+#: CUDA path was tested with (pyproject.toml declares the same range). Another Warp runs every
+#: launch through ``wp.launch`` (correct, more host time per call), with a warning.
+TESTED_WARP = ((1, 19), (1, 19))
 
 _EMPTY: dict[tuple, torch.Tensor] = {}  # (dtype, device, ndim) -> placeholder
 
@@ -269,14 +275,14 @@ class _ParamBlock:
         for i, arg in enumerate(kernel.adj.args):
             if specs[i] is None:
                 if isinstance(arg.type, type) and issubclass(arg.type, ctypes.Array | ctypes.Structure):
-                    raise TypeError("composite value argument")  # a vector or struct value (wp.launch packs it)
+                    raise NotCovered("composite value argument")  # a vector or struct value (wp.launch packs it)
                 ctype = getattr(arg.type, "_type_", None)
                 code = getattr(ctype, "_type_", None)
                 if not isinstance(code, str) or struct.calcsize("@" + code) != ctypes.sizeof(ctype):
-                    raise TypeError("composite value argument")  # not used by splatkit's kernels
+                    raise NotCovered("composite value argument")  # not used by splatkit's kernels
                 specs[i] = code
             elif specs[i].dtype is None:
-                raise TypeError("array of an unmapped dtype")
+                raise NotCovered("array of an unmapped dtype")
         self.kernel, self.n_args = kernel, len(specs)
         self.specs = specs * (2 if adjoint else 1)
         fmt, offsets, off = ["@I4xQQ"], [0], 24  # launch_bounds_t<1>: shape[1], size, coord_mult
@@ -291,7 +297,7 @@ class _ParamBlock:
                 off += 56
         self.struct = struct.Struct("".join(fmt))
         if self.struct.size != off or array_t is None or ctypes.sizeof(array_t) != 56:
-            raise TypeError("unexpected parameter layout")
+            raise RuntimeError("Warp's kernel parameter layout is not the one splatkit packs")
         self.offsets = offsets
         self.buf = ctypes.create_string_buffer(off)
         base = ctypes.addressof(self.buf)
@@ -368,11 +374,11 @@ class _CudaLauncher:
         self.n_args = self.blocks[False].n_args
         self.exec = kernel.module.load(device, block_dim)  # first: it sets kernel.adj.kernel_dim
         if kernel.adj.kernel_dim != 1 or kernel.is_generic:
-            raise TypeError("not a plain 1-D kernel")
+            raise NotCovered("not a plain 1-D kernel")
         self.hooks = self.exec.get_kernel_hooks(kernel)
         det = getattr(self.hooks, "det_launch_meta", None)
         if self.hooks.forward is None or (det is not None and det.needs_deterministic):
-            raise TypeError("no plain forward hook")
+            raise NotCovered("no plain forward hook")
         self.grid_stride = int(kernel.grid_stride)
         self.lock = threading.Lock()
 
@@ -392,10 +398,36 @@ class _CudaLauncher:
                 raise RuntimeError(f"CUDA launch of {self.kernel.key} failed")
 
 
+class NotCovered(TypeError):
+    """A kernel the lean launcher does not pack (it goes through ``wp.launch``, by design)."""
+
+
 _LAUNCHERS: dict[tuple, Any] = {}
-# The lean CUDA path (this launcher and the direct sort); SPLATKIT_LEAN_LAUNCH=0 keeps wp.launch.
-# H100 host: a forward's Python time 2.4-2.6 -> 1.8 ms (docs/benchmarks.md).
-LEAN_LAUNCH = os.environ.get("SPLATKIT_LEAN_LAUNCH", "1") == "1"
+_LEAN: Optional[bool] = None
+
+
+def _fall_back(reason: str) -> None:
+    global _LEAN
+    _LEAN = False
+    warnings.warn(f"splatkit: launching through wp.launch (more host time per call): {reason}", RuntimeWarning,
+                  stacklevel=3)
+
+
+def lean_launch_ok() -> bool:
+    """Whether CUDA launches and sorts take the lean path, which calls Warp's private entry points
+    (H100 host: a forward's Python time 2.4-2.6 -> 1.8 ms, docs/benchmarks.md). Checked once: a
+    Warp outside :data:`TESTED_WARP` or without the entry points falls back, with a warning."""
+    global _LEAN
+    if _LEAN is None:
+        version = tuple(int(x) for x in wp.config.version.split(".")[:2])
+        if not TESTED_WARP[0] <= version <= TESTED_WARP[1]:
+            _fall_back(f"Warp {wp.config.version} is outside the tested range "
+                       f"{'.'.join(map(str, TESTED_WARP[0]))}-{'.'.join(map(str, TESTED_WARP[1]))}")
+        elif array_t is None:
+            _fall_back("this Warp has no warp._src.types.array_t")
+        else:
+            _LEAN = True
+    return _LEAN
 
 
 def launch(
@@ -416,7 +448,7 @@ def launch(
     if dim <= 0:
         return
     args = [*inputs, *outputs]
-    if LEAN_LAUNCH and device is not None and device.is_cuda and array_t is not None:
+    if device is not None and device.is_cuda and lean_launch_ok():
         bd = block_dim or 256
         key = (kernel, device.context, bd)
         fn = _LAUNCHERS.get(key)
@@ -425,7 +457,10 @@ def launch(
             try:
                 with quiet():  # it loads the module
                     fn = _CudaLauncher(kernel, device, bd)
-            except Exception:  # noqa: BLE001 - not covered, or an unfamiliar Warp: keep the public path
+            except NotCovered:
+                fn = False
+            except Exception as e:  # noqa: BLE001 - an unfamiliar Warp: the public path, said once
+                _fall_back(f"the lean launcher failed on {kernel.key} ({type(e).__name__}: {e})")
                 fn = False
             _LAUNCHERS[key] = fn
         adj_args = [*adj_inputs, *adj_outputs] if adjoint else None
@@ -457,12 +492,14 @@ def sort_pairs(keys: torch.Tensor, values: torch.Tensor, count: int, end_bit: in
     calls Warp's native sort on the tensors' pointers, skipping two ``wp.array`` views (host time)."""
     if count == 0:
         return
-    if LEAN_LAUNCH and keys.is_cuda and array_t is not None:
+    if keys.is_cuda and lean_launch_ok():
         from warp._src import context as wpc
 
         native = getattr(wpc.runtime.core, _SORT_NATIVE.get(keys.dtype, ""), None)
         capture = getattr(wpc, "_get_apic_capture_for_device", None)
-        if native is not None and capture is not None and capture(device_of(keys)) is None:
+        if native is None or capture is None:
+            _fall_back("this Warp lacks the native radix sort entry points")
+        elif capture(device_of(keys)) is None:
             native(keys.data_ptr(), values.data_ptr(), count, 0, end_bit, 4)
             return
     wp.utils.radix_sort_pairs(warray(keys), warray(values), count, end_bit=end_bit)

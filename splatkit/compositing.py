@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 from typing import Callable, Optional
 
 import torch
@@ -16,50 +15,27 @@ from splatkit._warp import dummy, launch, launch_scope, load_module, run_pieces,
 from splatkit.kernels import composite as K
 
 DEPTH_MODES = {None: 0, "D": 1, "ED": 2}
-# Lane-batched compositing loops (see kernels/composite.py): on CUDA by default; tests set this
-# to run that variant on the CPU too.
-FORCE_LANES: Optional[bool] = None
+# The compositing variants, chosen by measurement (docs/benchmarks.md, "Design choices"). CUDA runs
+# the lane-batched loops (kernels/composite.py), the CPU the plain per-pixel loop.
 # CUDA blocks of 16x16 threads per SM asked of the (forward, backward) kernels of a chunk width
-# (launch bounds, which cap the registers; 0 or widths not listed leave it to the compiler). On
-# the H100 two backward blocks of CH = 32 (128 registers, a few spills) beat one (176 registers):
-# forward+backward at D = 32 10.4 vs 11.1 ms; the other widths were as fast or slower bounded
-# (docs/benchmarks.md).
+# (launch bounds, which cap the registers; widths not listed leave it to the compiler): two
+# backward blocks of CH = 32 beat one on the H100 (forward+backward at D = 32 10.4 vs 11.1 ms).
 MIN_BLOCKS: dict[int, tuple[int, int]] = {32: (0, 2)}
-# Lanes variant: hand each batch of entries round through a per-warp slab of shared memory
-# instead of by shuffles (SPLATKIT_STAGE=0 turns it off; 1 stages the geometry only, 2 also the
-# colours of chunks of <= 3 channels). H100, 100k Gaussians x 8 views, geometry only: the
-# backward composite 2.33 -> 2.26 ms at D = 3 and 4.08 -> 3.90 ms at D = 32; the forward 1.14 ->
-# 0.94 ms at D = 3 but 1.63 -> 1.83 ms at D = 32 (more registers), so the forward stages only
-# chunks of at most STAGE_FWD_MAX_CH channels (docs/benchmarks.md). The staged forward takes the
-# entries two at a time, overlapping their loads and exps (same results; H100, workload at D = 3:
-# forward 1.37 -> 1.34 ms, session 8).
-STAGE: int = int(os.environ.get("SPLATKIT_STAGE", "2"))
+# The forward stages its entries in shared memory (two at a time) only for chunks of at most this
+# many channels: wider ones need more registers than the staging saves (H100, D = 32).
 STAGE_FWD_MAX_CH = 4
-# Lanes variant: each warp walks only the entries of a batch that may touch its 8x4 pixels
-# (SPLATKIT_CULL=0 walks them all). The tabletop benchmark scene keeps 25% of (warp, entry)
-# pairs; the renders and gradients are the same either way (docs/benchmarks.md).
-CULL: bool = os.environ.get("SPLATKIT_CULL", "1") == "1"
-# Composite the tiles busiest first (see splatkit.tiles.offsets_and_order; on the CPU dealt round
-# its threads). CPU, 20k Gaussians, 256x256, D = 32, 2 threads: forward 56.5 -> 50.7 ms,
-# forward+backward 164 -> 143 ms. H100, workload: at D = 3 forward 1.34 -> 1.30 ms, at D = 32 no
-# change, at D = 64 / 128 2.46 -> 2.54 / 3.89 -> 4.10 ms slower (wide colour rows, where
-# image-major order keeps neighbouring tiles, which share Gaussians, in L2 together).
-# So CUDA ranks only colours of at most ORDER_MAX_FEAT_CUDA channels. SPLATKIT_TILE_ORDER=1 ranks
-# on every device and width, 0 nowhere.
-TILE_ORDER: Optional[tuple[str, ...]] = {"0": (), "1": ("cpu", "cuda")}.get(os.environ.get("SPLATKIT_TILE_ORDER", ""))
+# CUDA takes the tiles busiest first only for colours of at most this many channels: wider rows
+# ran 3-7% slower ranked (H100, D = 64 / 128), image-major order keeping neighbouring tiles'
+# colours in L2. The CPU always ranks them, dealt round its threads (forward 56.5 -> 50.7 ms).
 ORDER_MAX_FEAT_CUDA = 4
+# Warps per CUDA compositing block (at most a tile's).
+BLOCK_WARPS = 4
 
 
 def use_tile_order(device_type: str, n_feat: int) -> bool:
     """Whether a compositing launch of ``n_feat`` colour channels on ``device_type`` ("cpu",
-    "cuda") takes its tiles busiest first (:data:`TILE_ORDER`)."""
-    if TILE_ORDER is not None:
-        return device_type in TILE_ORDER
+    "cuda") takes its tiles busiest first."""
     return device_type == "cpu" or n_feat <= ORDER_MAX_FEAT_CUDA
-
-
-# Warps per CUDA compositing block (at most a tile's; SPLATKIT_BLOCK_WARPS).
-BLOCK_WARPS: int = int(os.environ.get("SPLATKIT_BLOCK_WARPS", "4"))
 
 
 def _chunking(n_feat: int, max_chunk: int) -> tuple[int, int]:
@@ -81,7 +57,8 @@ class _Layout:
     """Kernel arguments shared by the forward and backward launches of one compositing call."""
 
     def __init__(self, means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds,
-                 tile_offsets, tile_order, flatten_ids, width, height, tile_size, depth_mode, max_chunk, dev):
+                 tile_offsets, tile_order, flatten_ids, width, height, tile_size, depth_mode, max_chunk, dev,
+                 lanes: Optional[bool] = None):
         I, th, tw = tile_offsets.shape
         if dev.is_cuda and (tile_size * tile_size) % 32:
             # Tiles of whole warps: the warp reductions and ballots need all 32 lanes in one tile.
@@ -90,19 +67,19 @@ class _Layout:
         self.n_feat = colors.shape[-1] if colors is not None else 0
         self.ch, self.n_chunks = _chunking(self.n_feat, max_chunk)
         self.out_stride = self.n_feat + (1 if depth_mode else 0)
-        lanes = dev.is_cuda if FORCE_LANES is None else FORCE_LANES
+        lanes = dev.is_cuda if lanes is None else lanes
         # A CUDA block is a whole tile, or a part of one of BLOCK_WARPS warps: warps share nothing
         # but their SM, so smaller blocks only schedule at a finer grain.
         warps = math.gcd(tile_size * tile_size // 32, BLOCK_WARPS) if dev.is_cuda else 1
         self.block = 32 * warps
         # the slab (warps x 32 entries x 48 B) must fit beside Warp's own static shared memory
-        staged = lanes and STAGE > 0 and warps * K.SLAB_BYTES_PER_WARP <= K.MAX_SLAB_BYTES
-        stage = (staged and self.ch <= STAGE_FWD_MAX_CH, staged)
+        if lanes and warps * K.SLAB_BYTES_PER_WARP > K.MAX_SLAB_BYTES:
+            raise ValueError(f"tile_size: {tile_size} px tiles need more shared memory than a block has")
         blocks = MIN_BLOCKS.get(self.ch, (0, 0)) if dev.is_cuda and tile_size == 16 else (0, 0)
         blocks = tuple(b * 8 // warps for b in blocks)  # MIN_BLOCKS counts blocks of 8 warps
         # colours are staged only when a colour is one chunk (chunk 0 of its row)
-        self.fwd, self.bwd = K.composite_kernels(self.ch, lanes, blocks, stage, max(warps, 1),
-                                                 STAGE >= 2 and self.n_chunks == 1, CULL)
+        self.fwd, self.bwd = K.composite_kernels(self.ch, lanes, blocks, self.ch <= STAGE_FWD_MAX_CH, max(warps, 1),
+                                                 self.n_chunks == 1)
         self.dev = dev
         self.rows = colors.shape[0] if colors is not None else 0
         # Colours and backgrounds as zero-padded [rows, n_chunks * ch] tables. The forward loads a
@@ -160,10 +137,10 @@ def deal(order: Tensor, parts: int) -> Tensor:
 
 
 def _launch_forward(means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds,
-                    tile_offsets, tile_order, flatten_ids, width, height, tile_size, depth_mode, max_chunk):
+                    tile_offsets, tile_order, flatten_ids, width, height, tile_size, depth_mode, max_chunk, lanes):
     with launch_scope(means2d) as dev:
         L = _Layout(means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds,
-                    tile_offsets, tile_order, flatten_ids, width, height, tile_size, depth_mode, max_chunk, dev)
+                    tile_offsets, tile_order, flatten_ids, width, height, tile_size, depth_mode, max_chunk, dev, lanes)
         dev_t = means2d.device
         render = torch.empty((L.I, height, width, L.out_stride), dtype=torch.float32, device=dev_t)
         alphas = torch.empty((L.I, height, width, 1), dtype=torch.float32, device=dev_t)
@@ -178,13 +155,14 @@ def _composite_bwd_impl(
     depths: Optional[Tensor], backgrounds: Optional[Tensor], tile_offsets: Tensor, tile_order: Optional[Tensor],
     flatten_ids: Tensor, render: Tensor, alphas: Tensor, last_ids: Tensor, v_render: Tensor, v_alphas: Tensor,
     color_mod: int, width: int, height: int, tile_size: int, depth_mode: int, max_chunk: int, want_abs: bool,
+    lanes: Optional[bool],
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Gradients of means2d, conics, opacities, colours, depths and |means2d| ([0] where not wanted)."""
     dev_t = means2d.device
     G = means2d.shape[0]
     with launch_scope(means2d) as dev:
         L = _Layout(means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds,
-                    tile_offsets, tile_order, flatten_ids, width, height, tile_size, depth_mode, max_chunk, dev)
+                    tile_offsets, tile_order, flatten_ids, width, height, tile_size, depth_mode, max_chunk, dev, lanes)
         pad = L.n_chunks * L.ch
         fixed = [render, alphas, last_ids, v_render, v_alphas]
         # means2d, conics, opacities, colours, depths, |means2d|: zeroed where wanted, else a
@@ -220,7 +198,7 @@ def _composite_bwd_impl(
 
 def _composite_bwd_fake(means2d, conics, opacities, colors, color_rows, depths, backgrounds, tile_offsets, tile_order,
                         flatten_ids, render, alphas, last_ids, v_render, v_alphas, color_mod, width, height, tile_size, depth_mode,
-                        max_chunk, want_abs):
+                        max_chunk, want_abs, lanes):
     f, G = means2d.new_empty, means2d.shape[0]
     return (f((G, 2)), f((G, 3)), f((G,)), f(colors.shape) if colors is not None else f((0,)),
             f((G,)) if depth_mode else f((0,)), f((G, 2)) if want_abs else f((0,)))
@@ -247,15 +225,16 @@ def _composite_impl(
     depth_mode: int,
     max_chunk: int,
     absgrad_sink: Optional[Tensor],
+    lanes: Optional[bool],
 ) -> tuple[Tensor, Tensor, Tensor]:
     return _launch_forward(
         means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds,
-        tile_offsets, tile_order, flatten_ids, width, height, tile_size, depth_mode, max_chunk,
+        tile_offsets, tile_order, flatten_ids, width, height, tile_size, depth_mode, max_chunk, lanes,
     )
 
 
 def _composite_fake(means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds, tile_offsets,
-                    tile_order, flatten_ids, width, height, tile_size, depth_mode, max_chunk, absgrad_sink):
+                    tile_order, flatten_ids, width, height, tile_size, depth_mode, max_chunk, absgrad_sink, lanes):
     I = tile_offsets.shape[0]
     d = (colors.shape[-1] if colors is not None else 0) + (1 if depth_mode else 0)
     f = means2d.new_empty
@@ -264,9 +243,10 @@ def _composite_fake(means2d, conics, opacities, colors, color_rows, color_mod, d
 
 def _composite_setup(ctx, inputs, output):
     (means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds, tile_offsets, tile_order,
-     flatten_ids, width, height, tile_size, depth_mode, max_chunk, absgrad_sink) = inputs
+     flatten_ids, width, height, tile_size, depth_mode, max_chunk, absgrad_sink, lanes) = inputs
     ctx.scalars = (color_mod, width, height, tile_size, depth_mode, max_chunk)
     ctx.want_abs = absgrad_sink is not None
+    ctx.lanes = lanes
     ctx.set_materialize_grads(False)  # no zero tensor for the int last_ids (or an unused output)
     ctx.save_for_backward(means2d, conics, opacities, colors, color_rows, depths, backgrounds, tile_offsets,
                           tile_order, flatten_ids, *output)
@@ -278,7 +258,7 @@ def _composite_backward(ctx, v_render, v_alphas, v_last_ids):
     v_render = torch.zeros_like(render) if v_render is None else v_render.contiguous()
     v_alphas = torch.zeros_like(alphas) if v_alphas is None else v_alphas.contiguous()
     v_means2d, v_conics, v_opac, v_colors, v_depths, v_abs = _composite_bwd_op(
-        *saved, v_render, v_alphas, *ctx.scalars, ctx.want_abs)
+        *saved, v_render, v_alphas, *ctx.scalars, ctx.want_abs, ctx.lanes)
     backgrounds = saved[6]
     v_bg = None
     if backgrounds is not None and ctx.needs_input_grad[7]:
@@ -286,7 +266,7 @@ def _composite_backward(ctx, v_render, v_alphas, v_last_ids):
         v_bg = (v_render[..., :n_feat] * (1.0 - alphas)).sum(dim=(1, 2))
     return (v_means2d, v_conics, v_opac, v_colors if saved[3] is not None else None, None, None,
             v_depths if saved[5] is not None and ctx.scalars[4] else None, v_bg,
-            None, None, None, None, None, None, None, None, v_abs if ctx.want_abs else None)
+            None, None, None, None, None, None, None, None, v_abs if ctx.want_abs else None, None)
 
 
 _composite_op = _ops.define(
@@ -313,6 +293,7 @@ def composite(
     max_chunk: int = 32,
     absgrad_of: Optional[Tensor] = None,
     tile_order: Optional[Tensor] = None,
+    lanes: Optional[bool] = None,
 ) -> tuple[Tensor, Tensor]:
     """Composites flat projected Gaussians into images; the engine behind ``rasterization``.
 
@@ -323,7 +304,8 @@ def composite(
     (int32 [I * n_tiles], a permutation of the flat tiles, e.g. from :func:`splatkit.tiles.offsets_and_order`)
     is the order in which the launch takes the tiles (on the CPU dealt round the launch's
     threads, see :func:`deal`); it changes the speed only (a list that is not a permutation
-    leaves pixels unwritten).
+    leaves pixels unwritten). ``lanes`` picks the loop variant: None the device's (lane-batched on
+    CUDA, plain on the CPU); True runs CUDA's variant on the CPU as one-lane warps (tests do).
 
     Returns (render [I,H,W,D(+1)], alphas [I,H,W,1]).
     """
@@ -347,7 +329,7 @@ def composite(
         None if depths is None else depths.contiguous(),
         None if backgrounds is None else backgrounds.contiguous(),
         tile_offsets.contiguous(), None if tile_order is None else tile_order.contiguous(), flatten_ids.contiguous(),
-        int(width), int(height), int(tile_size), DEPTH_MODES[depth_mode], int(max_chunk), sink,
+        int(width), int(height), int(tile_size), DEPTH_MODES[depth_mode], int(max_chunk), sink, lanes,
     )
     return render, alphas
 

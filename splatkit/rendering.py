@@ -96,6 +96,8 @@ def rasterization(
     covars: Optional[Tensor] = None,
     with_ut: bool = False,
     with_eval3d: bool = False,
+    *,
+    _lanes: Optional[bool] = None,
     **unsupported: Any,
 ) -> tuple[Tensor, Tensor, dict[str, Any]]:
     """Renders 3D Gaussians into C images of D-channel features, depth and alpha.
@@ -124,6 +126,8 @@ def rasterization(
             With D >= 64 chunks are 64 wide whatever it says: one 64-channel pass beat two
             32-channel passes on both the H100 and the CPU (docs/benchmarks.md).
         covars: [N, 3, 3] covariances used instead of quats and scales.
+        _lanes: not gsplat's: the compositing loop variant (see ``compositing.composite``); tests
+            run CUDA's lane-batched loops on the CPU with it.
 
     Returns:
         render_colors [C, H, W, X] (X = D, 1 or D + 1 by mode), render_alphas [C, H, W, 1],
@@ -241,7 +245,7 @@ def rasterization(
             flat[1], flat[3], opac_e.reshape(-1), feats, isect_offsets, flatten_ids, width, height, tile_size,
             color_rows=color_rows, color_mod=color_mod, depths=flat[2] if depth_mode else None, depth_mode=depth_mode,
             backgrounds=backgrounds if n_feat else None, max_chunk=64 if n_feat >= 64 else min(channel_chunk, 64),
-            absgrad_of=means2d_e if absgrad else None, tile_order=order,
+            absgrad_of=means2d_e if absgrad else None, tile_order=order, lanes=_lanes,
         )
         if packed:  # after the compositing launch: the host time before it is the critical path
             # batch_ids are all zero (unbatched): a broadcast view, not nnz int64 zeros

@@ -74,14 +74,17 @@ def scenes(draw):
     )
 
 
-def _compare(out: torch.Tensor, want: torch.Tensor, scale: float) -> None:
-    """Equal up to float32 rounding, allowing the rare pixel that a threshold (alpha >= 1/255,
-    T > 1e-4, a tile boundary) decides differently in float32 and float64."""
+def _compare(out: torch.Tensor, want: torch.Tensor, scale: float, slack: float = 0.0) -> None:
+    """Equal up to float32 rounding, allowing the rare pixel (1% of them, at least one) that a
+    threshold (alpha >= 1/255, T > 1e-4, a tile boundary) decides differently in float32 and
+    float64, and ``slack`` on every value (Gaussians placed on a threshold on purpose, which
+    either side may keep). ``out`` [..., H, W, X]."""
     diff = (out.detach().double() - want).abs() / scale
     assert torch.isfinite(out).all()
     if diff.numel():
-        assert float((diff > 1e-4).double().mean()) <= 0.01, float(diff.max())
-        assert float(diff.max()) < 0.05
+        off = (diff > 1e-4 + slack).reshape(-1, diff.shape[-1]).any(-1)  # per pixel
+        assert int(off.sum()) <= max(1, 0.01 * off.numel()), float(diff.max())
+        assert float(diff.max()) < 0.05 + slack
 
 
 @FUZZ
@@ -94,15 +97,20 @@ def test_rasterization_is_finite_and_matches_reference(sc):
     r_img, r_alpha, pr = ref.render(**kw)
     assert img.shape == r_img.shape and alpha.shape == r_alpha.shape
     assert not meta["radii"].numel() or int(meta["radii"].min()) >= 0
-    _compare(alpha, r_alpha, 1.0)
+    # a Gaussian of opacity 1/255 sits on the alpha threshold: float32 and float64 may each keep
+    # or drop it, which moves a value by at most its alpha (1/255) times the transmittance
+    slack = float((sc["opacities"] - 1.0 / 255.0).abs().lt(1e-6).sum()) / 255.0
+    if sc["eps2d"] == 0.0:  # no dilation: sub-pixel needles whose exponent float32 resolves to ~1e-3
+        slack += 1e-2
+    _compare(alpha, r_alpha, 1.0, slack)
     n_feat = 0 if sc["render_mode"] in ("D", "ED") else r_img.shape[-1] - (1 if "+" in sc["render_mode"] else 0)
     scale = 1.0 + float(sc["colors"].abs().max()) if sc["colors"].numel() else 1.0
-    _compare(img[..., :n_feat], r_img[..., :n_feat], scale)
+    _compare(img[..., :n_feat], r_img[..., :n_feat], scale, slack)
     if n_feat < r_img.shape[-1]:  # the depth channel, relative to the scene's depth range
         depth_scale = 1.0 + float(pr["depths"].abs().max()) if pr["depths"].numel() else 1.0
         if sc["render_mode"].endswith("ED"):  # D / alpha is ill-conditioned where alpha is tiny
-            keep = (r_alpha > 1e-2).expand_as(r_img[..., n_feat:])
-            _compare(img[..., n_feat:][keep], r_img[..., n_feat:][keep], depth_scale)
+            keep = r_alpha > 1e-2
+            _compare(img[..., n_feat:][keep][:, None], r_img[..., n_feat:][keep][:, None], depth_scale)
         else:
             _compare(img[..., n_feat:], r_img[..., n_feat:], depth_scale)
     (img.square().sum() + alpha.sum()).backward()

@@ -214,27 +214,22 @@ def test_sparse_grad_gives_dense_result(device):
             torch.testing.assert_close(a[k], b[k], atol=1e-5 * float(a[k].abs().max()), rtol=1e-5)
 
 
-@pytest.mark.parametrize("mode,stage,channels,packed", [
-    ("RGB+ED", 0, 5, True), ("RGB+D", 0, 5, True), ("RGB+ED", 2, 5, True), ("RGB+ED", 2, 3, True),
-    ("RGB+D", 2, 3, False), ("D", 2, 3, True), ("RGB+ED", 1, 3, True), ("RGB+ED", 2, 3, "chunk1"),
-    ("RGB", 2, 5, "chunk2"), ("RGB+D", 2, 4, True), ("D", 1, 3, True)])
-def test_lanes_variant_matches_plain_loop(monkeypatch, mode, stage, channels, packed):
-    """The lane-batched compositing loops (CUDA's, with shuffles or a shared-memory slab, which
-    holds the colours too for chunks of <= 3 channels; each warp walking only the entries that
-    may touch its pixels; the staged forward two entries at a time) run on the CPU too, as
-    one-lane warps: same results as the plain loop."""
-    import splatkit.compositing as comp
-
+@pytest.mark.parametrize("mode,channels,packed", [
+    ("RGB+ED", 5, True), ("RGB+D", 5, True), ("RGB+ED", 3, True), ("RGB+D", 3, False), ("D", 3, True),
+    ("RGB+ED", 3, "chunk1"), ("RGB", 5, "chunk2"), ("RGB+D", 4, True)])
+def test_lanes_variant_matches_plain_loop(mode, channels, packed):
+    """The lane-batched compositing loops (CUDA's: the forward by shuffles for chunks of > 4
+    channels, else through a shared-memory slab two entries at a time; the backward through the
+    slab, which holds the colours too for chunks of <= 3 channels; each warp walking only the
+    entries that may touch its pixels) run on the CPU too, as one-lane warps: same results as the
+    plain loop."""
     sc = random_scene(190, n=120, cameras=2, channels=channels)
     d = {"D": 1, "RGB": channels}.get(mode, channels + 1)
     w, wa = _weights((2, 48, 64, d), 3), _weights((2, 48, 64, 1), 4)
     diff = [k for k in DIFF if not (mode == "D" and k == "colors")]
-    monkeypatch.setattr(comp, "STAGE", stage)
-    monkeypatch.setattr(comp, "STAGE_FWD_MAX_CH", 64 if stage else 0)  # both kernels staged
     out = {}
     for lanes in (False, True):
-        monkeypatch.setattr(comp, "FORCE_LANES", lanes)
-        kw = dict(render_mode=mode, packed=packed is not False)
+        kw = dict(render_mode=mode, packed=packed is not False, _lanes=lanes)
         if isinstance(packed, str) and packed.startswith("chunk"):  # colours split into several narrow chunks
             kw["channel_chunk"] = int(packed[-1])
         img, alpha, _ = splatkit.rasterization(**sc, **kw)
@@ -247,7 +242,7 @@ def test_lanes_variant_matches_plain_loop(monkeypatch, mode, stage, channels, pa
 
 
 @pytest.mark.parametrize("lanes", [False, True])
-def test_tile_order_changes_only_the_launch_order(monkeypatch, lanes):
+def test_tile_order_changes_only_the_launch_order(lanes):
     """``offsets_and_order`` gives isect_offset_encode's offsets and ranks the tiles by decreasing
     intersection count (ties by index, as a stable sort); ``deal`` spreads a ranking round a
     launch's pieces; compositing the tiles in that order, or any other, renders the same images
@@ -255,7 +250,6 @@ def test_tile_order_changes_only_the_launch_order(monkeypatch, lanes):
     import splatkit.compositing as comp
     from splatkit.tiles import offsets_and_order, tile_bits
 
-    monkeypatch.setattr(comp, "FORCE_LANES", lanes)
     sc = random_scene(191, n=150, cameras=2, channels=4)
     _, _, meta = splatkit.rasterization(**sc, packed=False)
     ids = meta["isect_ids"]
@@ -281,7 +275,8 @@ def test_tile_order_changes_only_the_launch_order(monkeypatch, lanes):
                   meta["opacities"].reshape(-1).detach().clone().requires_grad_(),
                   sc["colors"].detach().clone().requires_grad_()]
         img, alpha = comp.composite(*leaves[:3], leaves[3], offsets, meta["flatten_ids"], 64, 48, 16,
-                                    color_mod=150, depths=meta["depths"].reshape(-1), depth_mode="ED", tile_order=o)
+                                    color_mod=150, depths=meta["depths"].reshape(-1), depth_mode="ED", tile_order=o,
+                                    lanes=lanes)
         ((img.double() * w).sum() + alpha.double().sum()).backward()
         results.append((img, alpha, [t.grad for t in leaves]))
     assert G == 300
@@ -314,18 +309,18 @@ def test_compositing_and_binning_ops_pass_opcheck():
             meta["opacities"].reshape(-1).contiguous(), sc["colors"].requires_grad_()]
     order = offsets_and_order(meta["isect_ids"], 2, 2, 2)[1]
     args = (*flat, None, 50, meta["depths"].reshape(-1), None, meta["isect_offsets"], order, meta["flatten_ids"],
-            32, 32, 16, 2, 32, None)
+            32, 32, 16, 2, 32, None, None)
     torch.library.opcheck(_composite_op.op, args, test_utils=utils)
     render, alphas, last_ids = _composite_op.op(*args)
     bwd_args = (*[t.detach() for t in flat], None, meta["depths"].reshape(-1), None, meta["isect_offsets"], order,
                 meta["flatten_ids"], render, alphas, last_ids, torch.rand_like(render), torch.rand_like(alphas),
-                50, 32, 32, 16, 2, 32, True)
+                50, 32, 32, 16, 2, 32, True, True)  # (the lane-batched loops, on the CPU)
     torch.library.opcheck(_composite_bwd_op.op, bwd_args, test_utils=utils)
     # without depth and absgrad: several empty outputs, which must not alias each other
-    rgb_args = args[:6] + (None, None, args[8], None) + args[10:14] + (0, 32, None)  # image-major order too
+    rgb_args = args[:6] + (None, None, args[8], None) + args[10:14] + (0, 32, None, None)  # image-major order too
     render, alphas, last_ids = _composite_op.op(*rgb_args)
     bwd_rgb = bwd_args[:5] + (None, None, bwd_args[7], None, bwd_args[9]) + (render, alphas, last_ids, torch.rand_like(render),
-                                                      torch.rand_like(alphas), 50, 32, 32, 16, 0, 32, False)
+                                                      torch.rand_like(alphas), 50, 32, 32, 16, 0, 32, False, None)
     torch.library.opcheck(_composite_bwd_op.op, bwd_rgb, test_utils=utils)
     cum = torch.cumsum(meta["tiles_per_gauss"].reshape(-1), 0, dtype=torch.int32)
     n = int(cum[-1])

@@ -187,24 +187,34 @@ def test_rasterization_matches_reference(device, render_mode, packed):
 
 
 @pytest.mark.skipif(not CUDA, reason="needs CUDA")
-@pytest.mark.parametrize("channels,mode,stage", [(3, "RGB+ED", 2), (4, "RGB+ED", 2), (3, "D", 1)])
-def test_cuda_tile_order_matches_reference(monkeypatch, channels, mode, stage):
+@pytest.mark.parametrize("channels,mode", [(3, "RGB+ED"), (4, "RGB+ED"), (3, "D")])
+def test_cuda_tile_order_matches_reference(channels, mode):
     """On CUDA, tiles in image-major order and busiest first (the default for these widths) both
     render as the reference, the same pixels bit for bit (colours staged, read by index, or none;
     the staged forward takes its entries two at a time), with the same gradients up to the order
     of the atomics."""
-    import splatkit.compositing as comp
+    from splatkit.compositing import composite
+    from splatkit.tiles import isect_offset_encode, offsets_and_order
 
-    monkeypatch.setattr(comp, "STAGE", stage)
     sc = random_scene(80 + channels, n=400, cameras=2, channels=channels)
     d = to(sc, "cuda")
     r_img, r_alpha, _ = ref.render(**sc, render_mode=mode)
     out, grads = [], []
-    names = ("means", "opacities") + (("colors",) if mode != "D" else ())
+    names = ("means2d", "conics", "opacities") + (("colors",) if mode != "D" else ())
+    _, _, meta = splatkit.rasterization(**d, packed=False)
+    C, N = 2, sc["means"].shape[0]
+    depth_mode = {"D": "D", "RGB+ED": "ED"}[mode]
     for ordered in (False, True):
-        monkeypatch.setattr(comp, "TILE_ORDER", ("cpu", "cuda") if ordered else ("cpu",))
-        leaves = {k: (v.detach().clone().requires_grad_(True) if k in names else v) for k, v in d.items()}
-        img, alpha, _ = splatkit.rasterization(**leaves, render_mode=mode)
+        offsets, order = offsets_and_order(meta["isect_ids"], C, meta["tile_width"], meta["tile_height"])
+        if not ordered:
+            offsets, order = isect_offset_encode(meta["isect_ids"], C, meta["tile_width"], meta["tile_height"]), None
+        leaves = {"means2d": meta["means2d"].reshape(-1, 2), "conics": meta["conics"].reshape(-1, 3),
+                  "opacities": meta["opacities"].reshape(-1), "colors": d["colors"]}
+        leaves = {k: v.detach().clone().requires_grad_(k in names) for k, v in leaves.items()}
+        img, alpha = composite(leaves["means2d"], leaves["conics"], leaves["opacities"],
+                               leaves["colors"] if mode != "D" else None, offsets, meta["flatten_ids"],
+                               sc["width"], sc["height"], 16, color_mod=N, depths=meta["depths"].reshape(-1),
+                               depth_mode=depth_mode, tile_order=order)
         assert (img.cpu().double() - r_img).abs().max() < 1e-4
         assert (alpha.cpu().double() - r_alpha).abs().max() < 1e-4
         (img.square().sum() + alpha.sum()).backward()
@@ -485,15 +495,11 @@ def test_host_read_flags_exactly_the_non_finite_inputs(device, name, grid, monke
     GRID and CPU_RUN make threads walk several elements in both layouts (``grid``: CUDA's
     strided walk, on the CPU too; else contiguous runs, split over 3 CPU threads), and the
     longest input (210,700 elements) does not divide into them."""
-    from splatkit import _host_read
     from splatkit._host_read import INPUTS, host_stats, non_finite
 
-    monkeypatch.setattr(_host_read, "GRID", 1000)
-    monkeypatch.setattr(_host_read, "CPU_RUN", 1000)
-    monkeypatch.setattr(_host_read, "FORCE_GRID_LAYOUT", grid)
-
     def host_read(scan0, exact0, scan1, inputs):
-        total, nnz, *flags = host_stats(scan0, exact0, scan1, inputs).tolist()
+        total, nnz, *flags = host_stats(scan0, exact0, scan1, inputs, grid=grid, grid_threads=1000,
+                                        cpu_run=1000).tolist()
         return total, nnz, non_finite(flags)
 
     monkeypatch.setenv("SPLATKIT_CPU_THREADS", "3")

@@ -43,10 +43,9 @@ def _mixed_args(
 
 @pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
     not torch.cuda.is_available(), reason="needs CUDA"))])
-def test_launch_matches_wp_launch(device, monkeypatch):
+def test_launch_matches_wp_launch(device):
     """Tensors (a vec2 table, int64 indices, a placeholder), float, int, uint64 and bool-as-int
     scalars: the lean CUDA launcher packs them as wp.launch does; the CPU path is wp.launch."""
-    monkeypatch.setattr(splatkit._warp, "LEAN_LAUNCH", True)
     g = torch.Generator().manual_seed(0)
     a = torch.rand(50, 2, generator=g).to(device)
     idx = torch.randint(0, 50, (64,), generator=g).to(device)
@@ -72,9 +71,8 @@ def _scaled_sq(a: wp.array(dtype=wp.vec2), s: float, out: wp.array(dtype=float))
 
 @pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
     not torch.cuda.is_available(), reason="needs CUDA"))])
-def test_launch_adjoint_matches_analytic(device, monkeypatch):
+def test_launch_adjoint_matches_analytic(device):
     """Warp's generated adjoint through ``launch(..., adjoint=True)``: d(s |a|^2)/da = 2 s a."""
-    monkeypatch.setattr(splatkit._warp, "LEAN_LAUNCH", True)
     a = torch.rand(40, 2, generator=torch.Generator().manual_seed(1)).to(device)
     out = torch.zeros(40, device=device)
     v_out = torch.linspace(-1.0, 1.0, 40).to(device)
@@ -87,8 +85,7 @@ def test_launch_adjoint_matches_analytic(device, monkeypatch):
 @pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
     not torch.cuda.is_available(), reason="needs CUDA"))])
 @pytest.mark.parametrize("dtype,end_bit", [(torch.int64, 44), (torch.int32, 13)])
-def test_sort_pairs_is_a_stable_sort_by_the_low_bits(device, dtype, end_bit, monkeypatch):
-    monkeypatch.setattr(splatkit._warp, "LEAN_LAUNCH", True)
+def test_sort_pairs_is_a_stable_sort_by_the_low_bits(device, dtype, end_bit):
     g = torch.Generator().manual_seed(2)
     n = 3000
     keys = torch.randint(0, 1 << (end_bit - 4), (2 * n,), generator=g)  # many ties
@@ -240,7 +237,7 @@ def test_param_block_packs_compositing_arguments_as_warp():
     L = comp._Layout(means2d, conics, opac, colors, None, 0, depths, None, offsets, None, flat, 32, 32, 16, 2, 32, dev)
     outs = [torch.empty(1, 32, 32, 4), torch.empty(1, 32, 32, 1), torch.empty(1, 32, 32, dtype=torch.int32)]
     fwd_args = [*L.args[:3], L.colors_fwd, *L.args[4:], 0, *outs]
-    lanes_fwd, _ = K.composite_kernels(3, True, (0, 0), (True, True), 4, True, True)
+    lanes_fwd, _ = K.composite_kernels(3, True, (0, 0), True, 4, True)
     variants = [fwd_args, list(fwd_args), list(fwd_args)]
     variants[1][0] = torch.nn.Parameter(means2d.clone())  # a subclass: the generic path
     variants[2][1] = torch.rand(3, 30, generator=g).t()  # non-contiguous: copied
@@ -260,3 +257,27 @@ def test_param_block_packs_compositing_arguments_as_warp():
                 else:
                     refs.append(v)
             _assert_packed_as_warp(kernel, block, 1024, values, refs, keep)
+
+
+def test_lean_path_outside_the_tested_warp_falls_back_with_a_warning(monkeypatch):
+    import splatkit._warp as W
+
+    assert W.lean_launch_ok()  # the Warp this suite runs on is in the tested range
+    monkeypatch.setattr(W, "_LEAN", None)
+    monkeypatch.setattr(W, "TESTED_WARP", ((9, 0), (9, 1)))
+    with pytest.warns(RuntimeWarning, match="outside the tested range 9.0-9.1"):
+        assert not W.lean_launch_ok()
+    assert not W.lean_launch_ok()  # decided once
+
+
+def test_tested_warp_range_matches_the_declared_dependency():
+    import re
+    from pathlib import Path
+
+    import splatkit._warp as W
+
+    text = (Path(__file__).resolve().parents[1] / "pyproject.toml").read_text()
+    lo, hi = re.search(r'"warp-lang>=(\d+\.\d+),<(\d+\.\d+)"', text).groups()
+    lo_t = tuple(map(int, lo.split(".")))
+    hi_t = tuple(map(int, hi.split(".")))
+    assert W.TESTED_WARP[0] == lo_t and (W.TESTED_WARP[1][0], W.TESTED_WARP[1][1] + 1) == hi_t
