@@ -348,8 +348,9 @@ class TabletopDataset(torch.utils.data.Dataset):
     Each sample is a dict: ``images`` [V, H, W, 3] float32 in [0, 1], ``depths`` [V, H, W] [m]
     (0 = invalid), ``segmentation`` [V, H, W] int64 instance ids (-1 background), ``Ks`` [V, 3, 3],
     ``viewmats`` [V, 4, 4], ``input_views`` [Vi] and ``target_views`` [Vt] int64, ``points`` [N, 3]
-    float32 and ``colors`` [N, 3] float32 (``P_raw``), ``instance_classes`` [I] int64 class id of
-    every instance id, ``workspace`` [2, 3], ``scene_index`` and ``frame_index`` int64 scalars.
+    float32 and ``colors`` [N, 3] float32 (``P_raw``), ``point_instances`` [N] int64 instance id of
+    every point (-1 background), ``instance_classes`` [I] int64 class id of every instance id,
+    ``workspace`` [2, 3], ``scene_index`` and ``frame_index`` int64 scalars.
     """
 
     def __init__(
@@ -432,11 +433,16 @@ class TabletopDataset(torch.utils.data.Dataset):
         classes = torch.full((len(info["instances"]),), -1, dtype=torch.long)
         for inst in info["instances"]:
             classes[inst["id"]] = inst["class_id"]
+        # each point's instance: that of the first pixel that fell in its voxel
+        first = torch.full((cloud.points.shape[0],), cloud.sources.shape[0], dtype=torch.long).scatter_reduce(
+            0, cloud.inverse, torch.arange(cloud.sources.shape[0]), "amin")
+        src = cloud.sources[first]
         sample.update(
             input_views=inp,
             target_views=tgt,
             points=cloud.points,
             colors=cloud.colors,
+            point_instances=sample["segmentation"][src[:, 0], src[:, 1], src[:, 2]],
             instance_classes=classes,
             workspace=ws,
             scene_index=torch.tensor(si),
@@ -446,7 +452,7 @@ class TabletopDataset(torch.utils.data.Dataset):
 
 
 def collate_samples(batch: list[dict[str, Tensor]]) -> dict[str, Tensor]:
-    """Batch samples: per-view tensors are stacked [B, V, ...]; ``points``/``colors`` are
+    """Batch samples: per-view tensors are stacked [B, V, ...]; ``points``/``colors``/``point_instances`` are
     concatenated [sum N, 3] with ``offsets`` [B] int64 cumulative end indices (Pointcept style);
     ``instance_classes`` is padded with -1 to the largest instance count."""
     if not batch:
@@ -454,7 +460,7 @@ def collate_samples(batch: list[dict[str, Tensor]]) -> dict[str, Tensor]:
     out: dict[str, Tensor] = {}
     for key in batch[0]:
         vals = [b[key] for b in batch]
-        if key in ("points", "colors"):
+        if key in ("points", "colors", "point_instances"):
             out[key] = torch.cat(vals, 0)
         elif key == "instance_classes":
             n = max(v.numel() for v in vals)

@@ -64,9 +64,9 @@ class PretrainConfig:
     voxel_size: float = 0.01  # P_raw downsampling (metres)
     max_points: int = 6000  # random subset of P_raw per sample (0: all)
     render_scale: float = 1.0  # render the target views at this fraction of the dataset resolution
-    # appearance augmentation: each step recolours its sample (input cloud and target views alike)
-    # by a random rotation about the grey axis of up to this fraction of a half turn and per-channel
-    # gains in [1 - x / 2, 1 + x / 2]; the semantic target sees the original views. 0: off
+    # appearance augmentation: each step recolours every object of its sample (input cloud and
+    # views alike) by a random rotation about the grey axis of up to this fraction of a half turn
+    # and per-channel gains in [1 - x / 2, 1 + x / 2]; the semantic target sees the original views
     color_jitter: float = 0.0
     plvae: bool = True  # ablation: False removes the PL-VAE
     # decoder levels whose skips carry encoder features (finest first; see PTv3Config.skip_levels):
@@ -467,27 +467,39 @@ def subsample(sample: dict, max_points: int, generator: torch.Generator) -> dict
     if max_points <= 0 or n <= max_points:
         return sample
     keep = torch.randperm(n, generator=generator)[:max_points].sort().values
-    return {**sample, "points": sample["points"][keep], "colors": sample["colors"][keep]}
+    out = {**sample, "points": sample["points"][keep], "colors": sample["colors"][keep]}
+    if "point_instances" in sample:
+        out["point_instances"] = sample["point_instances"][keep]
+    return out
+
+
+def _color_transforms(n: int, strength: float, generator: torch.Generator) -> Tensor:
+    """[n, 3, 3] random colour transforms: a rotation about the grey axis by an angle in
+    [-strength pi, strength pi] times per-channel gains in [1 - strength / 2, 1 + strength / 2]."""
+    angle = (torch.rand(n, generator=generator) * 2 - 1) * strength * math.pi
+    gains = 1 + (torch.rand(n, 3, generator=generator) - 0.5) * strength
+    a = torch.full((3,), 3 ** -0.5)
+    cross = torch.tensor([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    c, s = torch.cos(angle)[:, None, None], torch.sin(angle)[:, None, None]
+    rot = c * torch.eye(3) + s * cross + (1 - c) * torch.outer(a, a)  # Rodrigues
+    return gains[:, :, None] * rot
 
 
 def jitter_colors(sample: dict, strength: float, generator: torch.Generator) -> dict:
-    """The sample recoloured by one random colour transform (``PretrainConfig.color_jitter``):
-    ``colors`` of P_raw and every view's ``images`` alike, the originals kept as ``teacher_images``.
-    The transform rotates colours about the grey axis by an angle in [-strength pi, strength pi]
-    and scales each channel by a gain in [1 - strength / 2, 1 + strength / 2]; results are
-    clamped to [0, 1]."""
+    """The sample recoloured (``PretrainConfig.color_jitter``): every instance, and the background,
+    by its own random colour transform (:func:`_color_transforms`), the same in ``colors`` of P_raw
+    (by ``point_instances``) and in every view's ``images`` (by ``segmentation``); values clamped
+    to [0, 1]. The originals are kept as ``teacher_images``. Colours therefore cannot be recalled
+    from a scene's geometry: they reach the renders only through the latent."""
     if strength <= 0:
         return sample
-    angle = (torch.rand((), generator=generator) * 2 - 1) * strength * math.pi
-    gains = 1 + (torch.rand(3, generator=generator) - 0.5) * strength
-    axis = torch.full((3,), 3 ** -0.5)
-    c, s_ = torch.cos(angle), torch.sin(angle)
-    cross = torch.tensor([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    rot = c * torch.eye(3) + s_ * cross + (1 - c) * torch.outer(axis, axis)  # Rodrigues
-    m = (gains[:, None] * rot).to(sample["colors"])
+    n_inst = sample["instance_classes"].numel()
+    m = _color_transforms(n_inst + 1, strength, generator).to(sample["colors"])  # row 0: background
     out = dict(sample)
-    out["colors"] = (sample["colors"] @ m.T).clamp(0.0, 1.0)
-    out["images"] = (sample["images"] @ m.T).clamp(0.0, 1.0)
+    pm = m[sample["point_instances"].clamp_min(-1) + 1]  # [N, 3, 3]
+    out["colors"] = torch.einsum("nij,nj->ni", pm, sample["colors"]).clamp(0.0, 1.0)
+    vm = m[sample["segmentation"].clamp_min(-1) + 1]  # [V, H, W, 3, 3]
+    out["images"] = torch.einsum("...ij,...j->...i", vm, sample["images"]).clamp(0.0, 1.0)
     out["teacher_images"] = sample["images"]
     return out
 

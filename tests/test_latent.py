@@ -127,20 +127,28 @@ def test_diagnostics_leave_the_rng_and_mode_alone(pretrain_dataset):
     assert torch.equal(torch.get_rng_state(), before) and module.training
 
 
-def test_color_jitter_recolours_cloud_and_views_alike():
+def test_color_jitter_recolours_each_object_in_cloud_and_views_alike():
     from splatkit.pretrain import jitter_colors
 
     g = torch.Generator().manual_seed(0)
-    colors = torch.rand(100, 3, generator=g) * 0.8 + 0.1
-    images = colors[:60].reshape(2, 5, 6, 3).clone()  # the views show the same colours as the cloud
-    sample = {"colors": colors, "images": images, "points": torch.zeros(100, 3)}
+    colors = torch.rand(90, 3, generator=g) * 0.8 + 0.1
+    inst = torch.arange(90) % 3 - 1  # background, instance 0, instance 1
+    images = colors[:60].reshape(2, 5, 6, 3).clone()  # the views show the same points
+    seg = inst[:60].reshape(2, 5, 6).clone()
+    sample = {"colors": colors, "images": images, "segmentation": seg, "point_instances": inst,
+              "instance_classes": torch.tensor([2, 3]), "points": torch.zeros(90, 3)}
     assert jitter_colors(sample, 0.0, g) is sample
     a = jitter_colors(sample, 0.5, torch.Generator().manual_seed(1))
     b = jitter_colors(sample, 0.5, torch.Generator().manual_seed(1))
     assert torch.equal(a["colors"], b["colors"]) and torch.equal(a["images"], b["images"])  # seeded
-    assert torch.equal(a["images"].reshape(-1, 3), a["colors"][:60])  # one transform for both
+    torch.testing.assert_close(a["images"].reshape(-1, 3), a["colors"][:60])  # the same transform per instance
     assert torch.equal(a["teacher_images"], images) and torch.equal(sample["colors"], colors)  # originals kept
-    assert (a["colors"] - colors).abs().max() > 0.05
     assert a["colors"].min() >= 0 and a["colors"].max() <= 1
+    # each instance has its own transform: a colour shared by two instances maps to two colours
+    same = {"colors": torch.full((3, 3), 0.5), "images": torch.full((1, 1, 3, 3), 0.5),
+            "segmentation": torch.tensor([[[-1, 0, 1]]]), "point_instances": torch.tensor([-1, 0, 1]),
+            "instance_classes": torch.tensor([2, 3]), "points": torch.zeros(3, 3)}
+    c = jitter_colors(same, 1.0, torch.Generator().manual_seed(2))["colors"]
+    assert (c[0] - c[1]).abs().max() > 0.01 and (c[1] - c[2]).abs().max() > 0.01
     with pytest.raises(ValueError, match="color_jitter"):
         PretrainConfig(color_jitter=1.5).check()
