@@ -54,10 +54,6 @@ def parse_args() -> tuple[PretrainConfig, argparse.Namespace]:
             typ = {"int": int, "float": float, "str": str}.get(str(f.type), str)
             ap.add_argument(flag, dest=f.name, type=typ, default=argparse.SUPPRESS,
                             help=f"default: {f.default}")
-    ap.add_argument("--frames", type=int, default=4, help="frames per bundled scene when building the dataset")
-    ap.add_argument("--views", type=int, default=6, help="views per frame (first half are inputs)")
-    ap.add_argument("--width", type=int, default=96)
-    ap.add_argument("--height", type=int, default=72)
     ap.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint in --out-dir")
     args = ap.parse_args()
     names = [f.name for f in dataclasses.fields(PretrainConfig)]
@@ -114,8 +110,8 @@ def main() -> None:
 
     data_dir = Path(cfg.data_dir)
     if rank == 0:
-        build_dataset(data_dir, frames_per_scene=args.frames, views=args.views, width=args.width,
-                      height=args.height, seed=cfg.seed, progress=cfg.progress)  # resumes / no-op when complete
+        build_dataset(data_dir, frames_per_scene=cfg.frames, views=cfg.views, width=cfg.width,
+                      height=cfg.height, seed=cfg.seed, progress=cfg.progress)  # resumes / no-op when complete
     if world > 1:
         dist.barrier()
     dataset = TabletopDataset(data_dir, voxel_size=cfg.voxel_size)

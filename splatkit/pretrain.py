@@ -46,6 +46,12 @@ class PretrainConfig:
     """Command-line configurable settings of a pretraining run (see ``examples/pretrain.py``)."""
 
     data_dir: str = "data/pretrain"
+    # the dataset a run builds at data_dir when none is there: frames per bundled scene, views per
+    # frame (the first half are inputs, the rest held-out targets) and their size [px]
+    frames: int = 4
+    views: int = 6
+    width: int = 96
+    height: int = 72
     out_dir: str = "runs/pretrain"
     model: str = "tiny"
     steps: int = 800
@@ -93,7 +99,7 @@ class PretrainConfig:
 
     def check(self) -> None:
         """Raise ``ValueError`` naming the first setting out of its range."""
-        ints = dict(steps=1, batch_size=1, semantic_dim=1, warmup_steps=0, w_steps=0, max_points=0, log_every=1,
+        ints = dict(frames=1, views=2, width=1, height=1, steps=1, batch_size=1, semantic_dim=1, warmup_steps=0, w_steps=0, max_points=0, log_every=1,
                     image_every=0, ckpt_every=1, skip_levels=0, kl_warmup_steps=0)
         for name, lo in ints.items():
             v = getattr(self, name)
@@ -121,7 +127,7 @@ class PretrainConfig:
 
 
 #: settings that define the network or the samples it trains on: a resume must use the checkpoint's
-MODEL_DATA_FIELDS = ("model", "semantic_dim", "teacher", "plvae", "reasoned_geometry", "splat_color", "seed", "batch_size",
+MODEL_DATA_FIELDS = ("frames", "views", "width", "height", "model", "semantic_dim", "teacher", "plvae", "reasoned_geometry", "splat_color", "seed", "batch_size",
                      "voxel_size", "max_points", "render_scale", "color_jitter", "skip_levels", "detach_vae_target", "kl_free_bits")
 #: settings of the lr and loss-weight schedules: a resume that changes them follows the new values
 #: from the checkpoint's step on
