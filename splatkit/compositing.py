@@ -13,6 +13,7 @@ from torch import Tensor
 from splatkit import _checks, _ops
 from splatkit._warp import dummy, launch, launch_scope, load_module, run_pieces, split_range
 from splatkit.kernels import composite as K
+from splatkit.kernels.staging import MAX_SLAB_BYTES, SLAB_BYTES_PER_WARP
 
 DEPTH_MODES = {None: 0, "D": 1, "ED": 2}
 # The compositing variants, chosen by measurement (docs/benchmarks.md, "Design choices"). CUDA runs
@@ -73,7 +74,7 @@ class _Layout:
         warps = math.gcd(tile_size * tile_size // 32, BLOCK_WARPS) if dev.is_cuda else 1
         self.block = 32 * warps
         # the slab (warps x 32 entries x 48 B) must fit beside Warp's own static shared memory
-        if lanes and warps * K.SLAB_BYTES_PER_WARP > K.MAX_SLAB_BYTES:
+        if lanes and warps * SLAB_BYTES_PER_WARP > MAX_SLAB_BYTES:
             raise ValueError(f"tile_size: {tile_size} px tiles need more shared memory than a block has")
         blocks = MIN_BLOCKS.get(self.ch, (0, 0)) if dev.is_cuda and tile_size == 16 else (0, 0)
         blocks = tuple(b * 8 // warps for b in blocks)  # MIN_BLOCKS counts blocks of 8 warps

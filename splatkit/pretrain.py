@@ -590,6 +590,11 @@ def train(cfg: PretrainConfig, dataset, resume: bool = True, stop_at: Optional[i
     schedule = AnnealSchedule(cfg.w_start, cfg.w_end, cfg.w_steps or cfg.steps, cfg.w_kind)
     if rank == 0:
         out_dir.mkdir(parents=True, exist_ok=True)
+        if start == 0:  # a new run: an earlier run's logs and grids in this folder would mix with its own
+            import shutil
+
+            for sub in ("tb", "images"):
+                shutil.rmtree(out_dir / sub, ignore_errors=True)
         record = {**dataclasses.asdict(cfg), "schedule_changes": result.schedule_changes}
         _write_text_atomic(out_dir / "config.json", json.dumps(record, sort_keys=True))
         if writer is None:
