@@ -1,5 +1,6 @@
 """splatkit: Warp-accelerated differentiable Gaussian rasterization for 3D-aware robot pretraining."""
 
+from splatkit.cameras import RollingShutterType
 from splatkit.compositing import rasterize_to_pixels
 from splatkit.geometry import (LocalGeometry, curve_codes, knn, local_covariance, local_geometry,
                                mean_neighbor_distance, pca_normals, principal_frames, voxel_downsample)
@@ -13,6 +14,7 @@ __version__ = "0.1.0"
 __all__ = [
     # rasterizer (gsplat 1.5.3 API)
     "rasterization",
+    "RollingShutterType",
     "quat_scale_to_covar_preci",
     "fully_fused_projection",
     "isect_tiles",

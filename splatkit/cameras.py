@@ -11,6 +11,8 @@ batch dimensions.
 
 from __future__ import annotations
 
+import enum
+
 import math
 from collections.abc import Sequence
 
@@ -235,3 +237,14 @@ def sample_hemisphere_viewmats(
     c = torch.as_tensor(target, dtype=torch.float64)
     eye = c + torch.stack([r * el.cos() * az.cos(), r * el.cos() * az.sin(), r * el.sin()], dim=-1)
     return look_at(eye, c + jit).to(dtype)
+
+
+class RollingShutterType(enum.Enum):
+    """gsplat's rolling-shutter modes (``rasterization(rolling_shutter=...)``). splatkit renders
+    global-shutter images only: ``GLOBAL`` is the one accepted."""
+
+    ROLLING_TOP_TO_BOTTOM = 0
+    ROLLING_LEFT_TO_RIGHT = 1
+    ROLLING_BOTTOM_TO_TOP = 2
+    ROLLING_RIGHT_TO_LEFT = 3
+    GLOBAL = 4

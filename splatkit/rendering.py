@@ -10,6 +10,7 @@ import torch
 from torch import Tensor
 
 from splatkit import _checks
+from splatkit.cameras import RollingShutterType
 from splatkit._host_read import host_stats, non_finite
 from splatkit._warp import launch_scope
 from splatkit import compositing
@@ -96,6 +97,12 @@ def rasterization(
     covars: Optional[Tensor] = None,
     with_ut: bool = False,
     with_eval3d: bool = False,
+    radial_coeffs: Optional[Tensor] = None,
+    tangential_coeffs: Optional[Tensor] = None,
+    thin_prism_coeffs: Optional[Tensor] = None,
+    ftheta_coeffs: Any = None,
+    rolling_shutter: RollingShutterType = RollingShutterType.GLOBAL,
+    viewmats_rs: Optional[Tensor] = None,
     *,
     _lanes: Optional[bool] = None,
     **unsupported: Any,
@@ -126,6 +133,9 @@ def rasterization(
             With D >= 64 chunks are 64 wide whatever it says: one 64-channel pass beat two
             32-channel passes on both the H100 and the CPU (docs/benchmarks.md).
         covars: [N, 3, 3] covariances used instead of quats and scales.
+        radial_coeffs, tangential_coeffs, thin_prism_coeffs, ftheta_coeffs, rolling_shutter,
+            viewmats_rs: gsplat's lens distortion and rolling shutter; only their defaults (None,
+            ``RollingShutterType.GLOBAL``) are accepted.
         _lanes: not gsplat's: the compositing loop variant (see ``compositing.composite``); tests
             run CUDA's lane-batched loops on the CPU with it.
 
@@ -142,6 +152,14 @@ def rasterization(
     for name, flag in (("distributed", distributed), ("with_ut", with_ut), ("with_eval3d", with_eval3d)):
         if flag:
             raise ValueError(f"{name}: not supported by splatkit.rasterization (pass False)")
+    for name, value in (("radial_coeffs", radial_coeffs), ("tangential_coeffs", tangential_coeffs),
+                        ("thin_prism_coeffs", thin_prism_coeffs), ("ftheta_coeffs", ftheta_coeffs),
+                        ("viewmats_rs", viewmats_rs)):
+        if value is not None:
+            raise ValueError(f"{name}: lens distortion and rolling shutter are not supported by splatkit.rasterization "
+                             "(pass None)")
+    if getattr(rolling_shutter, "name", rolling_shutter) != "GLOBAL":
+        raise ValueError(f"rolling_shutter: only RollingShutterType.GLOBAL is supported, got {rolling_shutter!r}")
     if camera_model != "pinhole":
         raise ValueError(f"camera_model: only 'pinhole' is supported, got {camera_model!r}")
     width, height = _checks.image_size(width, height)
