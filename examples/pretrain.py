@@ -30,7 +30,7 @@ import torch
 import torch.distributed as dist
 
 from splatkit.data import TabletopDataset
-from splatkit.scenes.dataset import build_dataset
+from splatkit.scenes.dataset import build_dataset, generated_scenes
 from splatkit.pretrain import (PretrainConfig, latent_diagnostics, config_from_checkpoint, evaluate, load_pretrained, resume_point, train,
                                to_device)
 from splatkit.visualize import render_grid
@@ -110,7 +110,8 @@ def main() -> None:
 
     data_dir = Path(cfg.data_dir)
     if rank == 0:
-        build_dataset(data_dir, frames_per_scene=cfg.frames, views=cfg.views, width=cfg.width,
+        scenes = generated_scenes(data_dir, cfg.scenes, cfg.seed) if cfg.scenes else None
+        build_dataset(data_dir, scenes=scenes, frames_per_scene=cfg.frames, views=cfg.views, width=cfg.width,
                       height=cfg.height, seed=cfg.seed, progress=cfg.progress)  # resumes / no-op when complete
     if world > 1:
         dist.barrier()

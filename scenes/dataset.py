@@ -274,6 +274,25 @@ def _class_names() -> tuple[str, ...]:
     return CLASS_NAMES
 
 
+def generated_scenes(out_dir: str | Path, count: int, seed: int = 0) -> list[Path]:
+    """``count`` random tabletop scenes from :func:`splatkit.scenes.generate.sample_scene`, written
+    as ``out_dir/scenes/gen_XXXX.usda`` (scene ``i`` from seed ``1000 * (seed + 1) + i``; files
+    already there are kept); for ``build_dataset(scenes=...)``."""
+    from splatkit.scenes.generate import generate_scene
+
+    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+        raise ValueError(f"count: expected an int >= 1, got {count!r}")
+    folder = Path(out_dir) / "scenes"
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i in range(count):
+        path = folder / f"gen_{i:04d}.usda"
+        if not path.is_file():
+            generate_scene(path, 1000 * (int(seed) + 1) + i)
+        paths.append(path)
+    return paths
+
+
 def _resolve_scenes(scenes) -> list[tuple[str, Path]]:
     from splatkit.scenes.generate import bundled_scene_paths
 

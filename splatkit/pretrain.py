@@ -48,6 +48,7 @@ class PretrainConfig:
     data_dir: str = "data/pretrain"
     # the dataset a run builds at data_dir when none is there: frames per bundled scene, views per
     # frame (the first half are inputs, the rest held-out targets) and their size [px]
+    scenes: int = 0  # 0: the three bundled scenes; N: N scenes drawn by the scene generator
     frames: int = 4
     views: int = 6
     width: int = 96
@@ -70,9 +71,10 @@ class PretrainConfig:
     voxel_size: float = 0.01  # P_raw downsampling (metres)
     max_points: int = 6000  # random subset of P_raw per sample (0: all)
     render_scale: float = 1.0  # render the target views at this fraction of the dataset resolution
-    # appearance augmentation: each step recolours every object of its sample (input cloud and
-    # views alike) by a random rotation about the grey axis of up to this fraction of a half turn
-    # and per-channel gains in [1 - x / 2, 1 + x / 2]; the semantic target sees the original views
+    # appearance augmentation: each step recolours its sample (input cloud and views alike), its
+    # light and each object's albedo apart, by random rotations about the grey axis of up to this
+    # fraction of a half turn and per-channel gains in [1 - x / 2, 1 + x / 2]; the semantic target
+    # sees the original views
     color_jitter: float = 0.0
     plvae: bool = True  # ablation: False removes the PL-VAE
     # decoder levels whose skips carry encoder features (finest first; see PTv3Config.skip_levels):
@@ -99,7 +101,7 @@ class PretrainConfig:
 
     def check(self) -> None:
         """Raise ``ValueError`` naming the first setting out of its range."""
-        ints = dict(frames=1, views=2, width=1, height=1, steps=1, batch_size=1, semantic_dim=1, warmup_steps=0, w_steps=0, max_points=0, log_every=1,
+        ints = dict(scenes=0, frames=1, views=2, width=1, height=1, steps=1, batch_size=1, semantic_dim=1, warmup_steps=0, w_steps=0, max_points=0, log_every=1,
                     image_every=0, ckpt_every=1, skip_levels=0, kl_warmup_steps=0)
         for name, lo in ints.items():
             v = getattr(self, name)
@@ -127,7 +129,7 @@ class PretrainConfig:
 
 
 #: settings that define the network or the samples it trains on: a resume must use the checkpoint's
-MODEL_DATA_FIELDS = ("frames", "views", "width", "height", "model", "semantic_dim", "teacher", "plvae", "reasoned_geometry", "splat_color", "seed", "batch_size",
+MODEL_DATA_FIELDS = ("scenes", "frames", "views", "width", "height", "model", "semantic_dim", "teacher", "plvae", "reasoned_geometry", "splat_color", "seed", "batch_size",
                      "voxel_size", "max_points", "render_scale", "color_jitter", "skip_levels", "detach_vae_target", "kl_free_bits")
 #: settings of the lr and loss-weight schedules: a resume that changes them follows the new values
 #: from the checkpoint's step on
@@ -492,15 +494,17 @@ def _color_transforms(n: int, strength: float, generator: torch.Generator) -> Te
 
 
 def jitter_colors(sample: dict, strength: float, generator: torch.Generator) -> dict:
-    """The sample recoloured (``PretrainConfig.color_jitter``): every instance, and the background,
-    by its own random colour transform (:func:`_color_transforms`), the same in ``colors`` of P_raw
-    (by ``point_instances``) and in every view's ``images`` (by ``segmentation``); values clamped
-    to [0, 1]. The originals are kept as ``teacher_images``. Colours therefore cannot be recalled
-    from a scene's geometry: they reach the renders only through the latent."""
+    """The sample recoloured (``PretrainConfig.color_jitter``): one random colour transform for the
+    whole sample (the light) composed with one per instance and one for the background (their
+    albedo), each from :func:`_color_transforms`; the same in ``colors`` of P_raw (by
+    ``point_instances``) and in every view's ``images`` (by ``segmentation``); values clamped to
+    [0, 1]. The originals are kept as ``teacher_images``. Colours therefore cannot be recalled from
+    a scene's geometry: they reach the renders only through the latent."""
     if strength <= 0:
         return sample
     n_inst = sample["instance_classes"].numel()
-    m = _color_transforms(n_inst + 1, strength, generator).to(sample["colors"])  # row 0: background
+    light = _color_transforms(1, strength, generator)[0]
+    m = (light @ _color_transforms(n_inst + 1, strength, generator)).to(sample["colors"])  # row 0: background
     out = dict(sample)
     pm = m[sample["point_instances"].clamp_min(-1) + 1]  # [N, 3, 3]
     out["colors"] = torch.einsum("nij,nj->ni", pm, sample["colors"]).clamp(0.0, 1.0)

@@ -357,3 +357,18 @@ def test_contact_sheet_layout(sim_run):
     assert sheet.shape == (3 * H, V * W, 3) and sheet.dtype == np.uint8
     assert np.array_equal(sheet[:H, :W], views.rgb[0])
     assert np.all(sheet[H : 2 * H][np.concatenate(list(views.depth == 0), axis=1)] == 0)
+
+
+def test_generated_scenes_are_seeded_and_kept(tmp_path):
+    from splatkit.scenes.dataset import generated_scenes
+
+    a = generated_scenes(tmp_path / "a", 2, seed=5)
+    b = generated_scenes(tmp_path / "b", 2, seed=5)
+    assert [p.name for p in a] == ["gen_0000.usda", "gen_0001.usda"]
+    assert [p.read_text() for p in a] == [p.read_text() for p in b]
+    assert a[0].read_text() != a[1].read_text()
+    assert generated_scenes(tmp_path / "c", 1, seed=6)[0].read_text() != a[0].read_text()
+    mtime = a[0].stat().st_mtime_ns
+    assert generated_scenes(tmp_path / "a", 2, seed=5) == a and a[0].stat().st_mtime_ns == mtime  # kept
+    with pytest.raises(ValueError, match="count"):
+        generated_scenes(tmp_path, 0)
