@@ -2,9 +2,9 @@
 
 The CPU path allocates the same buffers as the CUDA path, and glibc returns large blocks to the
 system, so the rise of the process's peak RSS over one call tracks the live-buffer peak that
-``torch.cuda.max_memory_allocated`` measures on a GPU (session 3: 158 / 206 MiB here against 155 /
-198 MiB on an H100 for the same code, D = 3 forward / forward+backward). Run each case in a fresh
-process (the peak is per process):
+``torch.cuda.max_memory_allocated`` measures on a GPU (once measured: 158 / 206 MiB here against
+155 / 198 MiB on an H100 for the same code, D = 3 forward / forward+backward). Run each case in a
+fresh process (the peak is per process):
 
     python benchmarks/memory_cpu.py --channels 3 --backward
 """
