@@ -23,14 +23,14 @@ ROOT = Path(__file__).resolve().parents[1]
 VARIANTS: dict[str, list[str]] = {
     "full_skips": ["--skip-levels", "99", "--no-detach-vae-target"],  # the U-Net as before
     "detached": ["--skip-levels", "99"],  # L_vae target detached, encoder features at every level
-    "skip0": ["--skip-levels", "0"],  # positions only below the latent: the rest through z
+    "skip0": ["--skip-levels", "0"],  # offsets only below the latent: the rest through z
     "skip0_fb0.5": ["--skip-levels", "0", "--kl-free-bits", "0.5"],
-    # with colour jitter: colours cannot be memorised from the scenes' geometry
-    "full_skips_jitter": ["--skip-levels", "99", "--no-detach-vae-target", "--color-jitter", "1.0"],
-    "detached_jitter": ["--skip-levels", "99", "--color-jitter", "1.0"],
-    "skip0_jitter": ["--skip-levels", "0", "--color-jitter", "1.0"],
-    "skip0_fb0.5_jitter": ["--skip-levels", "0", "--kl-free-bits", "0.5", "--color-jitter", "1.0"],
-    "skip1_fb0.5_jitter": ["--skip-levels", "1", "--kl-free-bits", "0.5", "--color-jitter", "1.0"],
+    # appearance jitter: colours cannot be recalled from the scenes' geometry
+    "skip0_fb0.5_light": ["--skip-levels", "0", "--kl-free-bits", "0.5", "--light-jitter", "1.0"],
+    "skip0_fb0.5_light0.5": ["--skip-levels", "0", "--kl-free-bits", "0.5", "--light-jitter", "0.5"],
+    "skip0_fb0.5_albedo": ["--skip-levels", "0", "--kl-free-bits", "0.5", "--color-jitter", "1.0"],
+    "full_skips_light": ["--skip-levels", "99", "--no-detach-vae-target", "--light-jitter", "1.0"],
+    "skip0_light": ["--skip-levels", "0", "--light-jitter", "1.0"],
 }
 
 COLUMNS = [("latent_active_units_f", "active mu_f", "{:d}"), ("latent_active_units_p", "active mu_p", "{:d}"),

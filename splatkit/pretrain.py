@@ -71,10 +71,11 @@ class PretrainConfig:
     voxel_size: float = 0.01  # P_raw downsampling (metres)
     max_points: int = 6000  # random subset of P_raw per sample (0: all)
     render_scale: float = 1.0  # render the target views at this fraction of the dataset resolution
-    # appearance augmentation: each step recolours its sample (input cloud and views alike), its
-    # light and each object's albedo apart, by random rotations about the grey axis of up to this
-    # fraction of a half turn and per-channel gains in [1 - x / 2, 1 + x / 2]; the semantic target
-    # sees the original views
+    # appearance augmentation: each step recolours its sample (input cloud and views alike) by
+    # random rotations about the grey axis of up to this fraction of a half turn and per-channel
+    # gains in [1 - x / 2, 1 + x / 2]: one for the whole sample (light_jitter) and one per object
+    # (color_jitter); the semantic target sees the original views. 0: off
+    light_jitter: float = 0.0
     color_jitter: float = 0.0
     plvae: bool = True  # ablation: False removes the PL-VAE
     # decoder levels whose skips carry encoder features (finest first; see PTv3Config.skip_levels):
@@ -108,15 +109,16 @@ class PretrainConfig:
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"{name}: expected an int >= {lo}, got {v!r}")
         for name in ("lr", "weight_decay", "render_scale", "w_start", "w_end", "kl_weight", "kl_free_bits",
-                     "color_jitter"):
+                     "light_jitter", "color_jitter"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f"{name}: expected a finite number, got {v!r}")
         for name, ok in (("lr", self.lr > 0), ("render_scale", self.render_scale > 0)):
             if not ok:
                 raise ValueError(f"{name}: expected > 0, got {getattr(self, name)!r}")
-        if not 0.0 <= self.color_jitter <= 1.0:
-            raise ValueError(f"color_jitter: expected a value in [0, 1], got {self.color_jitter!r}")
+        for name in ("light_jitter", "color_jitter"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name}: expected a value in [0, 1], got {getattr(self, name)!r}")
         for name in ("weight_decay", "kl_weight", "kl_free_bits"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)!r}")
@@ -130,7 +132,7 @@ class PretrainConfig:
 
 #: settings that define the network or the samples it trains on: a resume must use the checkpoint's
 MODEL_DATA_FIELDS = ("scenes", "frames", "views", "width", "height", "model", "semantic_dim", "teacher", "plvae", "reasoned_geometry", "splat_color", "seed", "batch_size",
-                     "voxel_size", "max_points", "render_scale", "color_jitter", "skip_levels", "detach_vae_target", "kl_free_bits")
+                     "voxel_size", "max_points", "render_scale", "light_jitter", "color_jitter", "skip_levels", "detach_vae_target", "kl_free_bits")
 #: settings of the lr and loss-weight schedules: a resume that changes them follows the new values
 #: from the checkpoint's step on
 SCHEDULE_FIELDS = ("steps", "lr", "weight_decay", "warmup_steps", "w_start", "w_end", "w_steps", "w_kind",
@@ -493,18 +495,20 @@ def _color_transforms(n: int, strength: float, generator: torch.Generator) -> Te
     return gains[:, :, None] * rot
 
 
-def jitter_colors(sample: dict, strength: float, generator: torch.Generator) -> dict:
-    """The sample recoloured (``PretrainConfig.color_jitter``): one random colour transform for the
-    whole sample (the light) composed with one per instance and one for the background (their
-    albedo), each from :func:`_color_transforms`; the same in ``colors`` of P_raw (by
-    ``point_instances``) and in every view's ``images`` (by ``segmentation``); values clamped to
-    [0, 1]. The originals are kept as ``teacher_images``. Colours therefore cannot be recalled from
-    a scene's geometry: they reach the renders only through the latent."""
-    if strength <= 0:
+def jitter_colors(sample: dict, light: float, albedo: float, generator: torch.Generator) -> dict:
+    """The sample recoloured (``PretrainConfig.light_jitter`` and ``color_jitter``): one random
+    colour transform of strength ``light`` for the whole sample composed with one of strength
+    ``albedo`` per instance and one for the background, each from :func:`_color_transforms`; the
+    same in ``colors`` of P_raw (by ``point_instances``) and in every view's ``images`` (by
+    ``segmentation``); values clamped to [0, 1]. The originals are kept as ``teacher_images``.
+    Colours therefore cannot be recalled from a scene's geometry: they reach the renders only
+    through the latent."""
+    if light <= 0 and albedo <= 0:
         return sample
     n_inst = sample["instance_classes"].numel()
-    light = _color_transforms(1, strength, generator)[0]
-    m = (light @ _color_transforms(n_inst + 1, strength, generator)).to(sample["colors"])  # row 0: background
+    m = _color_transforms(1, light, generator)[0]
+    m = m @ _color_transforms(n_inst + 1, albedo, generator) if albedo > 0 else m.expand(n_inst + 1, 3, 3)
+    m = m.to(sample["colors"])  # [instances + 1, 3, 3], row 0: background
     out = dict(sample)
     pm = m[sample["point_instances"].clamp_min(-1) + 1]  # [N, 3, 3]
     out["colors"] = torch.einsum("nij,nj->ni", pm, sample["colors"]).clamp(0.0, 1.0)
@@ -618,7 +622,8 @@ def train(cfg: PretrainConfig, dataset, resume: bool = True, stop_at: Optional[i
         opt.zero_grad(set_to_none=True)
         logs: dict[str, float] = {}
         for i in idx:
-            sample = to_device(jitter_colors(subsample(dataset[i], cfg.max_points, gen), cfg.color_jitter, gen), device)
+            sample = subsample(dataset[i], cfg.max_points, gen)
+            sample = to_device(jitter_colors(sample, cfg.light_jitter, cfg.color_jitter, gen), device)
             losses, renders = net(sample, w, cfg.kl_at(step))
             (losses["total"] / len(idx)).backward()
             for k, v in losses.items():

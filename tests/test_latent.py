@@ -137,9 +137,9 @@ def test_color_jitter_recolours_each_object_in_cloud_and_views_alike():
     seg = inst[:60].reshape(2, 5, 6).clone()
     sample = {"colors": colors, "images": images, "segmentation": seg, "point_instances": inst,
               "instance_classes": torch.tensor([2, 3]), "points": torch.zeros(90, 3)}
-    assert jitter_colors(sample, 0.0, g) is sample
-    a = jitter_colors(sample, 0.5, torch.Generator().manual_seed(1))
-    b = jitter_colors(sample, 0.5, torch.Generator().manual_seed(1))
+    assert jitter_colors(sample, 0.0, 0.0, g) is sample
+    a = jitter_colors(sample, 0.5, 0.5, torch.Generator().manual_seed(1))
+    b = jitter_colors(sample, 0.5, 0.5, torch.Generator().manual_seed(1))
     assert torch.equal(a["colors"], b["colors"]) and torch.equal(a["images"], b["images"])  # seeded
     torch.testing.assert_close(a["images"].reshape(-1, 3), a["colors"][:60])  # the same transform per instance
     assert torch.equal(a["teacher_images"], images) and torch.equal(sample["colors"], colors)  # originals kept
@@ -148,7 +148,9 @@ def test_color_jitter_recolours_each_object_in_cloud_and_views_alike():
     same = {"colors": torch.full((3, 3), 0.5), "images": torch.full((1, 1, 3, 3), 0.5),
             "segmentation": torch.tensor([[[-1, 0, 1]]]), "point_instances": torch.tensor([-1, 0, 1]),
             "instance_classes": torch.tensor([2, 3]), "points": torch.zeros(3, 3)}
-    c = jitter_colors(same, 1.0, torch.Generator().manual_seed(2))["colors"]
+    c = jitter_colors(same, 0.0, 1.0, torch.Generator().manual_seed(2))["colors"]
     assert (c[0] - c[1]).abs().max() > 0.01 and (c[1] - c[2]).abs().max() > 0.01
+    c = jitter_colors(same, 1.0, 0.0, torch.Generator().manual_seed(2))["colors"]  # one light for all
+    assert torch.equal(c[0], c[1]) and torch.equal(c[1], c[2]) and (c[0] - 0.5).abs().max() > 0.01
     with pytest.raises(ValueError, match="color_jitter"):
         PretrainConfig(color_jitter=1.5).check()
