@@ -242,32 +242,43 @@ def _composite_fake(means2d, conics, opacities, colors, color_rows, color_mod, d
     return f((I, height, width, d)), f((I, height, width, 1)), f((I, height, width), dtype=torch.int32)
 
 
+#: the composite op's inputs, in order (its backward returns one gradient per name)
+_INPUTS = ("means2d", "conics", "opacities", "colors", "color_rows", "color_mod", "depths", "backgrounds",
+           "tile_offsets", "tile_order", "flatten_ids", "width", "height", "tile_size", "depth_mode", "max_chunk",
+           "absgrad_sink", "lanes")
+#: what the forward saves for the backward: the tensor inputs the backward kernel reads, then the outputs
+_SAVED = ("means2d", "conics", "opacities", "colors", "color_rows", "depths", "backgrounds", "tile_offsets",
+          "tile_order", "flatten_ids", "render", "alphas", "last_ids")
+
+
 def _composite_setup(ctx, inputs, output):
-    (means2d, conics, opacities, colors, color_rows, color_mod, depths, backgrounds, tile_offsets, tile_order,
-     flatten_ids, width, height, tile_size, depth_mode, max_chunk, absgrad_sink, lanes) = inputs
-    ctx.scalars = (color_mod, width, height, tile_size, depth_mode, max_chunk)
-    ctx.want_abs = absgrad_sink is not None
-    ctx.lanes = lanes
+    x = dict(zip(_INPUTS, inputs))
+    ctx.scalars = tuple(x[k] for k in ("color_mod", "width", "height", "tile_size", "depth_mode", "max_chunk"))
+    ctx.depth_mode = x["depth_mode"]
+    ctx.want_abs = x["absgrad_sink"] is not None
+    ctx.lanes = x["lanes"]
     ctx.set_materialize_grads(False)  # no zero tensor for the int last_ids (or an unused output)
-    ctx.save_for_backward(means2d, conics, opacities, colors, color_rows, depths, backgrounds, tile_offsets,
-                          tile_order, flatten_ids, *output)
+    ctx.save_for_backward(*(x[k] for k in _SAVED[:10]), *output)
 
 
 def _composite_backward(ctx, v_render, v_alphas, v_last_ids):
     saved = ctx.saved_tensors
-    render, alphas = saved[10], saved[11]
-    v_render = torch.zeros_like(render) if v_render is None else v_render.contiguous()
-    v_alphas = torch.zeros_like(alphas) if v_alphas is None else v_alphas.contiguous()
+    s = dict(zip(_SAVED, saved))
+    v_render = torch.zeros_like(s["render"]) if v_render is None else v_render.contiguous()
+    v_alphas = torch.zeros_like(s["alphas"]) if v_alphas is None else v_alphas.contiguous()
     v_means2d, v_conics, v_opac, v_colors, v_depths, v_abs = _composite_bwd_op(
         *saved, v_render, v_alphas, *ctx.scalars, ctx.want_abs, ctx.lanes)
-    backgrounds = saved[6]
-    v_bg = None
-    if backgrounds is not None and ctx.needs_input_grad[7]:
-        n_feat = backgrounds.shape[-1]
-        v_bg = (v_render[..., :n_feat] * (1.0 - alphas)).sum(dim=(1, 2))
-    return (v_means2d, v_conics, v_opac, v_colors if saved[3] is not None else None, None, None,
-            v_depths if saved[5] is not None and ctx.scalars[4] else None, v_bg,
-            None, None, None, None, None, None, None, None, v_abs if ctx.want_abs else None, None)
+    grads = {"means2d": v_means2d, "conics": v_conics, "opacities": v_opac}
+    if s["colors"] is not None:
+        grads["colors"] = v_colors
+    if s["depths"] is not None and ctx.depth_mode:
+        grads["depths"] = v_depths
+    bg = s["backgrounds"]
+    if bg is not None and ctx.needs_input_grad[_INPUTS.index("backgrounds")]:
+        grads["backgrounds"] = (v_render[..., :bg.shape[-1]] * (1.0 - s["alphas"])).sum(dim=(1, 2))
+    if ctx.want_abs:  # |d loss / d means2d|, reported as the gradient of the sink (see composite)
+        grads["absgrad_sink"] = v_abs
+    return tuple(grads.get(k) for k in _INPUTS)
 
 
 _composite_op = _ops.define(

@@ -185,6 +185,12 @@ def _projection_fake(means, covars, quats, scales, opacities, viewmats, Ks, widt
     return _projection_buffers(viewmats.shape[0], means.shape[0], calc_compensations, tile_size, means)
 
 
+#: the projection op's inputs, in order (its backward returns one gradient per name)
+_PROJECTION_INPUTS = ("means", "covars", "quats", "scales", "opacities", "viewmats", "Ks", "width", "height", "eps2d",
+                      "near_plane", "far_plane", "radius_clip", "calc_compensations", "tile_size", "tile_width",
+                      "tile_height")
+
+
 def _projection_setup(ctx, inputs, output):
     (means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d,
      near_plane, far_plane, radius_clip, calc_compensations, *_tiles) = inputs
@@ -210,13 +216,18 @@ def _projection_backward(ctx, v_radii, v_means2d, v_depths, v_conics, v_comps, v
     v_depths = grad_or_zeros(v_depths, (C, N))
     v_conics = grad_or_zeros(v_conics, (C, N, 3))
     v_comps = grad_or_zeros(v_comps, (C, N) if calc_comp else (0,))
-    need_vm = ctx.needs_input_grad[5]
+    need_vm = ctx.needs_input_grad[_PROJECTION_INPUTS.index("viewmats")]
     g_means, g_covars, g_quats, g_scales, g_viewmats = _projection_bwd_op(
         means, covars, quats, scales, opacities, viewmats, Ks, v_means2d, v_depths, v_conics, v_comps,
         *ctx.scalars, need_vm)
-    return (g_means, g_covars if covars is not None else None, g_quats if covars is None else None,
-            g_scales if covars is None else None, None, g_viewmats if need_vm else None, None,
-            None, None, None, None, None, None, None, None, None, None)
+    grads = {"means": g_means}
+    if covars is not None:
+        grads["covars"] = g_covars
+    else:
+        grads.update(quats=g_quats, scales=g_scales)
+    if need_vm:
+        grads["viewmats"] = g_viewmats
+    return tuple(grads.get(k) for k in _PROJECTION_INPUTS)
 
 
 def _projection_bwd_impl(
