@@ -2,7 +2,7 @@
 
     python benchmarks/pretrain.py --model tiny --device cpu --steps 60 --out cpu.json
     python benchmarks/pretrain.py --model small --device cuda --steps 200 --out cuda.json
-    python benchmarks/pretrain.py --save-samples samples.pt      # decode the dataset once, here
+    python benchmarks/pretrain.py --save-samples samples.pt      # decode the dataset once, here (compact)
     python benchmarks/pretrain.py --samples samples.pt --device cuda ...   # on a machine without cv2
 
 Runs ``splatkit.pretrain.train`` on an existing dataset (default: the one ``examples/pretrain.py`` builds)
@@ -22,6 +22,38 @@ import torch
 
 from splatkit.data import TabletopDataset
 from splatkit.pretrain import PretrainConfig, train
+
+
+_COMPACT = {"images": torch.uint8, "depths": torch.float16, "segmentation": torch.int16,
+            "point_instances": torch.int16, "colors": torch.uint8}
+
+
+def compact(sample: dict) -> dict:
+    """A sample in small dtypes (colours as 8-bit, depth as half, ids as int16) for carrying."""
+    out = {}
+    for k, v in sample.items():
+        if k in ("images", "colors"):
+            out[k] = (v * 255).round().to(torch.uint8)
+        elif k in _COMPACT:
+            out[k] = v.to(_COMPACT[k])
+        else:
+            out[k] = v
+    return out
+
+
+def expand(sample: dict) -> dict:
+    """The inverse of :func:`compact` (colours and depth to float32, ids to int64)."""
+    out = {}
+    for k, v in sample.items():
+        if k in ("images", "colors"):
+            out[k] = v.float() / 255
+        elif k == "depths":
+            out[k] = v.float()
+        elif k in _COMPACT:
+            out[k] = v.long()
+        else:
+            out[k] = v
+    return out
 
 
 class _NullWriter:
@@ -46,30 +78,41 @@ def main() -> None:
     ap.add_argument("--render-scale", type=float, default=1.0)
     ap.add_argument("--samples", default=None, help="pre-decoded samples (.pt) to use instead of --data-dir")
     ap.add_argument("--save-samples", default=None, help="decode --data-dir into this .pt file and exit")
+    ap.add_argument("--batch-size", type=int, default=1)
+    ap.add_argument("--lr", type=float, default=PretrainConfig.lr)
+    ap.add_argument("--metrics", action="store_true", help="also evaluate the held-out views and the latent")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     if args.steps <= args.warmup:
         ap.error("--steps must exceed --warmup")
     if args.samples:
-        dataset = torch.load(args.samples)  # a list of sample dicts: len() and [] are all train() needs
+        # a list of sample dicts: len() and [] are all train() needs
+        dataset = [expand(s) for s in torch.load(args.samples)]
     else:
         ds = TabletopDataset(args.data_dir, voxel_size=PretrainConfig.voxel_size)  # as a training run loads it
         dataset = [ds[i] for i in range(len(ds))]
     if args.save_samples:
-        torch.save(dataset, args.save_samples)
+        torch.save([compact(s) for s in dataset], args.save_samples)
         print(f"saved {len(dataset)} samples to {args.save_samples}")
         return
     with tempfile.TemporaryDirectory() as tmp:
         cfg = PretrainConfig(data_dir=args.data_dir, out_dir=tmp, model=args.model, steps=args.steps,
                              device=args.device, max_points=args.max_points, render_scale=args.render_scale,
-                             image_every=0, ckpt_every=10**9, progress=False)
+                             batch_size=args.batch_size, lr=args.lr, image_every=0, ckpt_every=10**9, progress=False)
         result = train(cfg, dataset, resume=False, writer=_NullWriter())
+        metrics = {}
+        if args.metrics:
+            from splatkit.pretrain import evaluate, latent_diagnostics, load_pretrained
+
+            module = load_pretrained(f"{tmp}/checkpoint.safetensors", args.device)
+            metrics = {**evaluate(module, dataset), **latent_diagnostics(module, dataset, seed=cfg.seed)}
     secs = [h["seconds"] for h in result.history[args.warmup:]]
     med = statistics.median(secs)
-    row = dict(model=args.model, device=args.device, steps=args.steps, warmup=args.warmup,
-               max_points=args.max_points, median_step_s=med, steps_per_s=1.0 / med,
-               total_s=result.seconds, first_render_loss=result.history[0]["render"],
-               last_render_loss=result.history[-1]["render"])
+    row = dict(model=args.model, device=args.device, steps=args.steps, warmup=args.warmup, samples=len(dataset),
+               batch_size=args.batch_size, max_points=args.max_points, median_step_s=med, steps_per_s=1.0 / med,
+               samples_per_s=args.batch_size / med, total_s=result.seconds,
+               first_render_loss=result.history[0]["render"], last_render_loss=result.history[-1]["render"],
+               **metrics)
     row["machine"] = torch.cuda.get_device_name() if args.device.startswith("cuda") else platform.processor()
     row["torch"] = torch.__version__
     print(json.dumps(row, indent=1))

@@ -320,13 +320,12 @@ def _resolve_scenes(scenes) -> list[tuple[str, Path]]:
 def _worker(args) -> list[int]:
     usd, scene_dir, frames, settings, seed, device, sim_config, queue = args
     torch.set_num_threads(1)
-    import warp as wp
+    from splatkit._warp import init, quiet
 
-    wp.config.quiet = True
-    if hasattr(wp, "LOG_WARNING"):  # Warp >= 1.19 logs every module load at INFO
-        wp.config.log_level = wp.LOG_WARNING
+    init()
     cb = (lambda name, k: queue.put((name, k))) if queue is not None else None
-    return write_scene(usd, scene_dir, frames, settings, seed, device, sim_config, on_frame=cb)
+    with quiet():
+        return write_scene(usd, scene_dir, frames, settings, seed, device, sim_config, on_frame=cb)
 
 
 def build_dataset(
@@ -383,8 +382,12 @@ def build_dataset(
     jobs = [(usd, out / name, int(frames_per_scene), settings, int(seed), device, sim_config) for name, usd in resolved]
     try:
         if workers == 1 or len(jobs) == 1:
-            for job in jobs:
-                write_scene(*job, on_frame=lambda n, k: bar.update(1))
+            from splatkit._warp import init, quiet
+
+            init()
+            with quiet():  # Warp's one line per module load, for this block only
+                for job in jobs:
+                    write_scene(*job, on_frame=lambda n, k: bar.update(1))
         else:
             import multiprocessing as mp
             import queue as queue_mod

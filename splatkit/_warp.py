@@ -75,16 +75,25 @@ def init() -> None:
             _READY = True
 
 
+_QUIET = [0, 0]  # [blocks inside quiet() now, the log level to restore when the last one ends]
+
+
 @contextlib.contextmanager
 def quiet() -> Iterator[None]:
-    """Warp's INFO lines (module loads, the init banner) off inside the block, restored after."""
+    """Warp's INFO lines (module loads, the init banner) off inside the block, restored after the
+    last block that is open (in any thread) ends. No lock is held inside the block."""
     with _LOCK:
-        saved = wp.config.log_level
-        wp.config.log_level = max(saved, wp.LOG_WARNING)
-        try:
-            yield
-        finally:
-            wp.config.log_level = saved
+        if _QUIET[0] == 0:
+            _QUIET[1] = wp.config.log_level
+            wp.config.log_level = max(_QUIET[1], wp.LOG_WARNING)
+        _QUIET[0] += 1
+    try:
+        yield
+    finally:
+        with _LOCK:
+            _QUIET[0] -= 1
+            if _QUIET[0] == 0:
+                wp.config.log_level = _QUIET[1]
 
 
 def load_module(module: Any, device: Any) -> None:
