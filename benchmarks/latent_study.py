@@ -3,7 +3,7 @@ pretraining job once per variant (same data, seed and steps) and tabulates the l
 (active units, KL per latent point, latent reliance) beside the held-out depth / RGB metrics.
 
     python benchmarks/latent_study.py                      # every variant, 800 steps each (CPU)
-    python benchmarks/latent_study.py --steps 300 --variants full_skips detached skip0
+    python benchmarks/latent_study.py --steps 300 --variants full_skips detached default
 
 Results: runs/latent_study/<variant>/metrics.json and runs/latent_study/table.md.
 """
@@ -21,16 +21,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 #: variant -> the flags of examples/pretrain.py that make it (the defaults fill in the rest)
 VARIANTS: dict[str, list[str]] = {
-    "full_skips": ["--skip-levels", "99", "--no-detach-vae-target"],  # the U-Net as before
-    "detached": ["--skip-levels", "99"],  # L_vae target detached, encoder features at every level
-    "skip0": ["--skip-levels", "0"],  # offsets only below the latent: the rest through z
-    "skip0_fb0.5": ["--skip-levels", "0", "--kl-free-bits", "0.5"],
-    # appearance jitter: colours cannot be recalled from the scenes' geometry
-    "skip0_fb0.5_light": ["--skip-levels", "0", "--kl-free-bits", "0.5", "--light-jitter", "1.0"],
-    "skip0_fb0.5_light0.5": ["--skip-levels", "0", "--kl-free-bits", "0.5", "--light-jitter", "0.5"],
-    "skip0_fb0.5_albedo": ["--skip-levels", "0", "--kl-free-bits", "0.5", "--color-jitter", "1.0"],
-    "full_skips_light": ["--skip-levels", "99", "--no-detach-vae-target", "--light-jitter", "1.0"],
-    "skip0_light": ["--skip-levels", "0", "--light-jitter", "1.0"],
+    # the U-Net as it was: encoder features at every decoder level, L_vae moving the encoder, KL in full
+    "full_skips": ["--skip-levels", "99", "--no-detach-vae-target", "--kl-free-bits", "0"],
+    "detached": ["--skip-levels", "99", "--kl-free-bits", "0"],  # L_vae target detached
+    "skip0": ["--skip-levels", "0", "--kl-free-bits", "0"],  # positions only below the latent
+    "default": [],  # skip0 with 0.5 free nats per latent dimension
+    "skip1": ["--skip-levels", "1"],  # encoder features at the finest level only
+    "default_light": ["--light-jitter", "1.0"],  # recoloured light: colours must come through z
+    "default_albedo": ["--color-jitter", "1.0"],  # recoloured objects
 }
 
 COLUMNS = [("latent_active_units_f", "active mu_f", "{:d}"), ("latent_active_units_p", "active mu_p", "{:d}"),

@@ -84,7 +84,7 @@ class PretrainConfig:
     detach_vae_target: bool = True  # L_vae reconstructs P_sparse as a fixed target
     kl_weight: float = 1.0  # the paper's L_KL weight
     kl_warmup_steps: int = 0  # the KL weight ramps linearly from 0 over these steps
-    kl_free_bits: float = 0.0  # nats per latent dimension the KL leaves free
+    kl_free_bits: float = 0.5  # nats per latent dimension the KL leaves free (0: none)
     reasoned_geometry: bool = True  # ablation: False uses opacity 1, scale 0.001, identity rotation
     splat_color: bool = False  # ablation: splat colour beside the features
     seed: int = 0

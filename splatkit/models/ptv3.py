@@ -243,15 +243,16 @@ class SerializedUnpooling(nn.Module):
     """Back to the parent points: proj(skip) + proj(coarse)[pooling_inverse].
 
     The skip is the parent's encoder features, or with ``skip_features=False`` only where the
-    parent points lie relative to the coarse point they pooled into (their offsets): no absolute
-    position, so that what a point is comes through the coarse features.
+    parent points lie: their coordinates and their offsets from the coarse point they pooled into
+    (with offsets alone the decoder learned colours worse and leaned on the latent no more:
+    docs/pretraining.md).
     """
 
     def __init__(self, in_channels: int, skip_channels: int, out_channels: int, skip_features: bool = True):
         super().__init__()
         self.skip_features = skip_features
         self.proj = nn.Sequential(nn.Linear(in_channels, out_channels), _bn(out_channels), nn.GELU())
-        skip_in = skip_channels if skip_features else 3
+        skip_in = skip_channels if skip_features else 6
         self.proj_skip = nn.Sequential(nn.Linear(skip_in, out_channels), _bn(out_channels), nn.GELU())
 
     def forward(self, point: Point) -> Point:
@@ -261,7 +262,7 @@ class SerializedUnpooling(nn.Module):
         if self.skip_features:
             skip = parent.feat
         else:
-            skip = parent.coord - point.coord.index_select(0, inverse)
+            skip = torch.cat([parent.coord, parent.coord - point.coord.index_select(0, inverse)], dim=1)
         return parent.with_feat(self.proj_skip(skip) + self.proj(point.feat).index_select(0, inverse))
 
 
