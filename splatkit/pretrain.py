@@ -721,6 +721,8 @@ def latent_diagnostics(module: Pretrainer, dataset, indices: Optional[Iterable[i
         latent_points: mean latent points M per sample;
         latent_reliance: relative increase of the held-out render loss when z is drawn from the
             prior instead of taken as the posterior mean ((L_prior - L_mu) / L_mu);
+        latent_dense_change: how much P_dense moves then (mean |P_dense(prior) - P_dense(mu)| over
+            mean |P_dense(mu)|);
         render_loss_mu / render_loss_prior: the two render losses.
     """
     model = module.model
@@ -730,7 +732,7 @@ def latent_diagnostics(module: Pretrainer, dataset, indices: Optional[Iterable[i
     device = next(module.parameters()).device
     gen = torch.Generator().manual_seed(seed)
     mu_f, mu_p, kl_f, kl_p, counts = [], [], [], [], []
-    loss_mu = loss_prior = 0.0
+    loss_mu = loss_prior = dense_diff = dense_norm = 0.0
     fork_devices = [device] if device.type == "cuda" else []
     idx = list(range(len(dataset)) if indices is None else indices)
     for i in idx:
@@ -745,8 +747,10 @@ def latent_diagnostics(module: Pretrainer, dataset, indices: Optional[Iterable[i
         loss_mu += float(losses["render"])
         with torch.random.fork_rng(devices=fork_devices):  # the prior draws leave the caller's RNG as it was
             torch.manual_seed(seed * 1_000_003 + i)
-            prior_losses, _ = module(sample, 0.0, latent="prior")
+            prior_losses, pr = module(sample, 0.0, latent="prior")
         loss_prior += float(prior_losses["render"])
+        dense_diff += float((pr["latent"]["feat"] - z["feat"]).abs().mean())
+        dense_norm += float(z["feat"].abs().mean())
     module.train()
     mf, mp = torch.cat(mu_f), torch.cat(mu_p)
     n = max(sum(counts), 1)
@@ -761,6 +765,7 @@ def latent_diagnostics(module: Pretrainer, dataset, indices: Optional[Iterable[i
         "latent_kl_f_per_dim": [round(float(v), 6) for v in kf],
         "latent_points": sum(counts) / len(idx),
         "latent_reliance": (loss_prior - loss_mu) / max(loss_mu, 1e-12),
+        "latent_dense_change": dense_diff / max(dense_norm, 1e-12),
         "render_loss_mu": loss_mu,
         "render_loss_prior": loss_prior,
     }
