@@ -49,9 +49,24 @@ def _rgb8(x: Tensor) -> np.ndarray:
     return (x.detach().float().cpu().clamp(0, 1).numpy() * 255).astype(np.uint8)
 
 
+GRID_COLUMNS = ("GT RGB", "RGB", "GT depth", "depth", "features", "GT semantic", "semantic")
+
+
+def _header(width: int, labels: tuple[str, ...]) -> np.ndarray:
+    """A white strip with one label centred over each column of ``width`` pixels."""
+    h = 14
+    strip = np.full((h, width * len(labels), 3), 255, dtype=np.uint8)
+    scale = min(0.4, 0.4 * width / 96)
+    for i, text in enumerate(labels):
+        (tw, _), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+        x = i * width + max(0, (width - tw) // 2)
+        cv2.putText(strip, text, (x, h - 4), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 1, cv2.LINE_AA)
+    return strip
+
+
 def render_grid(r: dict[str, Tensor], path: str | os.PathLike, max_views: int = 4) -> np.ndarray:
-    """A PNG with one row per view: GT RGB | rendered RGB | GT depth | rendered depth | feature PCA
-    | semantic target PCA | rendered semantic PCA. Returns the RGB grid."""
+    """A PNG with a labelled header and one row per view: GT RGB | rendered RGB | GT depth |
+    rendered depth | feature PCA | semantic target PCA | rendered semantic PCA. Returns the RGB grid."""
     V = min(r["rgb"].shape[0], max_views)
     gt_valid = r["gt_depth"] > 0
     lo = float(r["gt_depth"][gt_valid].min()) if gt_valid.any() else 0.0
@@ -66,7 +81,7 @@ def render_grid(r: dict[str, Tensor], path: str | os.PathLike, max_views: int = 
                depth_colormap(r["depth"][v], r["alpha"][v] > 0.5, lo=lo, hi=hi),
                feat[v], sem_pca[v], sem_pca[V + v]]
         rows.append(np.concatenate(row, axis=1))
-    grid = np.concatenate(rows, axis=0)
+    grid = np.concatenate([_header(rows[0].shape[1] // len(GRID_COLUMNS), GRID_COLUMNS), *rows], axis=0)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(path), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR))
