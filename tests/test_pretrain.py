@@ -38,7 +38,8 @@ def test_sample_order_is_a_seeded_permutation_per_epoch():
 
 
 def test_few_steps_lower_the_total_loss(dataset, tmp_path):
-    cfg = _cfg(tmp_path, steps=20, w_kind="constant", w_start=0.5)
+    # (without free bits: they put a constant floor under the KL term of the total)
+    cfg = _cfg(tmp_path, steps=20, w_kind="constant", w_start=0.5, kl_free_bits=0.0)
     sample = subsample(dataset[0], cfg.max_points, torch.Generator().manual_seed(0))
 
     def eval_loss(module):
