@@ -1,13 +1,7 @@
 """Exact k-nearest-neighbour search on a Warp ``HashGrid`` (kernels in ``splatkit.kernels.knn``).
 
-One thread per query. Each thread enumerates the grid cells overlapping a cube of half-width
-``r`` (plus a float-rounding pad) around its query and keeps, in its output row, the k best
-candidates with distance <= r (insertion sort; ties broken by lower point index, so results do
-not depend on traversal order). Once at least k candidates lie within r the row is exact: every
-point that was not enumerated is farther than r. Otherwise r grows (by the factor the count
-predicts, clamped to [growth, 4]) and the traversal repeats, adding only the new shell. A query
-stops growing once r covers its whole cloud (the farthest corner of the cloud's bounding box);
-rows that still hold fewer than k neighbours are padded with (inf, -1).
+The traversal (growing radius, exact rows, (inf, -1) padding) is described in
+``splatkit.kernels.knn``; this module is the host side.
 
 The launcher picks the cell width and first radius from the exact k-th distances of a small
 pilot sample, and reorders the points by grid cell for memory locality. Batched clouds use a

@@ -59,6 +59,16 @@ def random_scene(seed: int, n: int = 160, cameras: int = 2, channels: int = 3, w
                 viewmats=viewmats.float(), Ks=torch.stack(Ks).float(), width=width, height=height)
 
 
+def front_scene(n: int) -> dict:
+    """``n`` seeded Gaussians 3 m in front of one identity camera, 32x32: a minimal valid call."""
+    g = torch.Generator().manual_seed(0)
+    return dict(means=torch.randn(n, 3, generator=g) * 0.3 + torch.tensor([0.0, 0.0, 3.0]),
+                quats=torch.randn(n, 4, generator=g), scales=torch.rand(n, 3, generator=g) * 0.1,
+                opacities=torch.rand(n, generator=g), colors=torch.rand(n, 3, generator=g),
+                viewmats=torch.eye(4)[None], Ks=torch.tensor([[[30.0, 0, 16], [0, 30.0, 16], [0, 0, 1]]]),
+                width=32, height=32)
+
+
 def to(scene: dict, device: str) -> dict:
     return {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in scene.items()}
 

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 import splatkit
+from conftest import front_scene
 from splatkit import RollingShutterType
 
 # gsplat 1.5.3, gsplat/rendering.py: rasterization's parameters and defaults, in order
@@ -41,13 +42,7 @@ def test_signature_is_gsplats_keyword_for_keyword():
 
 
 def _scene():
-    g = torch.Generator().manual_seed(0)
-    n = 40
-    return dict(means=torch.randn(n, 3, generator=g) * 0.3 + torch.tensor([0.0, 0.0, 3.0]),
-                quats=torch.randn(n, 4, generator=g), scales=torch.rand(n, 3, generator=g) * 0.1,
-                opacities=torch.rand(n, generator=g), colors=torch.rand(n, 3, generator=g),
-                viewmats=torch.eye(4)[None], Ks=torch.tensor([[[30.0, 0, 16], [0, 30.0, 16], [0, 0, 1]]]),
-                width=32, height=32)
+    return front_scene(40)
 
 
 def test_gsplats_defaults_passed_explicitly_change_nothing():

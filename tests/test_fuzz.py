@@ -19,6 +19,7 @@ from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 import reference as ref  # noqa: E402
+from conftest import front_scene  # noqa: E402
 import splatkit  # noqa: E402
 
 FUZZ = settings(max_examples=150, deadline=None, derandomize=True, database=None,
@@ -126,13 +127,7 @@ _ARGS = ("means", "quats", "scales", "opacities", "colors", "viewmats", "Ks")
 
 
 def _valid_call():
-    g = torch.Generator().manual_seed(0)
-    n = 12
-    return dict(means=torch.randn(n, 3, generator=g) * 0.3 + torch.tensor([0.0, 0.0, 3.0]),
-                quats=torch.randn(n, 4, generator=g), scales=torch.rand(n, 3, generator=g) * 0.1,
-                opacities=torch.rand(n, generator=g), colors=torch.rand(n, 3, generator=g),
-                viewmats=torch.eye(4)[None], Ks=torch.tensor([[[30.0, 0, 16], [0, 30.0, 16], [0, 0, 1]]]),
-                width=32, height=32)
+    return front_scene(12)
 
 
 @st.composite

@@ -96,14 +96,15 @@ def test_no_import_cycle():
     g = {m: {d for d in deps if d != "splatkit"} for m, deps in g.items()}
     state: dict[str, int] = {}
     stack: list[str] = []
+    cycles: list[str] = []
 
     def visit(m: str) -> None:
         state[m] = 1
         stack.append(m)
         for d in sorted(g.get(m, ())):
             if state.get(d) == 1:
-                raise AssertionError("import cycle: " + " -> ".join(stack[stack.index(d):] + [d]))
-            if d not in state:
+                cycles.append(" -> ".join(stack[stack.index(d):] + [d]))
+            elif d not in state:
                 visit(d)
         stack.pop()
         state[m] = 2
@@ -111,6 +112,7 @@ def test_no_import_cycle():
     for m in sorted(g):
         if m not in state:
             visit(m)
+    assert not cycles, "import cycles:\n" + "\n".join(cycles)
 
 
 def test_import_has_no_side_effects():
