@@ -187,14 +187,15 @@ def project_entry(
 
 @wp.kernel
 def fully_fused_projection_kernel(
-    means: wp.array(dtype=wp.vec3),  # [N]
-    covars: wp.array2d(dtype=float),  # [N, 6] upper triangle, used when use_covars
-    quats: wp.array(dtype=wp.vec4),  # [N]
-    scales: wp.array(dtype=wp.vec3),  # [N]
-    opacities: wp.array(dtype=float),  # [N], used when use_opacities
-    viewmats: wp.array(dtype=wp.mat44),  # [C]
-    Ks: wp.array(dtype=wp.mat33),  # [C]
+    means: wp.array(dtype=wp.vec3),  # [B*N]
+    covars: wp.array2d(dtype=float),  # [B*N, 6] upper triangle, used when use_covars
+    quats: wp.array(dtype=wp.vec4),  # [B*N]
+    scales: wp.array(dtype=wp.vec3),  # [B*N]
+    opacities: wp.array(dtype=float),  # [B*N], used when use_opacities
+    viewmats: wp.array(dtype=wp.mat44),  # [B*C]
+    Ks: wp.array(dtype=wp.mat33),  # [B*C]
     n_gauss: int,
+    n_cams: int,  # cameras per batch: image i sees the Gaussians of batch i // n_cams
     width: int,
     height: int,
     eps2d: float,
@@ -207,7 +208,7 @@ def fully_fused_projection_kernel(
     tile_size: int,  # > 0: also count the tiles each entry touches (saves the binning a launch)
     tile_width: int,
     tile_height: int,
-    # outputs, flat over C*N
+    # outputs, flat over [B, C, N] (B batches of C cameras and N Gaussians)
     radii: wp.array(dtype=wp.vec2i),
     means2d: wp.array(dtype=wp.vec2),
     depths: wp.array(dtype=float),
@@ -218,7 +219,7 @@ def fully_fused_projection_kernel(
 ):
     idx = wp.tid()
     cam = idx // n_gauss
-    gid = idx - cam * n_gauss
+    gid = (cam // n_cams) * n_gauss + idx - cam * n_gauss  # the Gaussian's row in its batch's block
 
     opac = float(0.0)
     if use_opacities == 1:
@@ -291,7 +292,7 @@ def fully_fused_projection_bwd_kernel(
     use_opacities: int,
     calc_compensations: int,
     need_viewmats: int,
-    # incoming gradients, flat over C*N
+    # incoming gradients, flat over [B, C, N]
     v_means2d: wp.array(dtype=wp.vec2),
     v_depths: wp.array(dtype=float),
     v_conics: wp.array(dtype=wp.vec3),
@@ -301,12 +302,14 @@ def fully_fused_projection_bwd_kernel(
     g_covars: wp.array2d(dtype=float),  # written when use_covars
     g_quats: wp.array(dtype=wp.vec4),  # written unless use_covars
     g_scales: wp.array(dtype=wp.vec3),
-    g_viewmats: wp.array(dtype=wp.mat44),  # [C], zeroed by the caller; when need_viewmats
+    g_viewmats: wp.array(dtype=wp.mat44),  # [B * C], zeroed by the caller; when need_viewmats
 ):
     """Backward of :func:`fully_fused_projection_kernel`, by hand: one thread per Gaussian sums
     its cameras' contributions in a fixed order (no atomics, deterministic), recomputing each
     entry's forward with the same functions, so that it sees the same culling."""
-    gid = wp.tid()
+    gid = wp.tid()  # over [B, N]
+    batch = gid // n_gauss
+    first = (batch * n_cams) * n_gauss + gid - batch * n_gauss  # entry of the batch's first camera
     mean = means[gid]
     sigma = gauss_covar(covars, quats, scales, use_covars, gid)
     opac = float(0.0)
@@ -315,8 +318,9 @@ def fully_fused_projection_bwd_kernel(
     v_mean = wp.vec3()
     v_sigma = wp.mat33()
     seen = int(0)  # whether any camera kept this Gaussian
-    for cam in range(n_cams):
-        idx = cam * n_gauss + gid
+    for c in range(n_cams):
+        cam = batch * n_cams + c
+        idx = first + c * n_gauss
         K = Ks[cam]
         valid, rot, p, cov_c, lim, J, abc, uv, det, comp, rxy = project_entry(
             mean, sigma, viewmats[cam], K, opac, float(width), float(height), eps2d, near_plane, far_plane,
@@ -420,7 +424,7 @@ def packed_slot(slot: wp.array(dtype=wp.int32), idx: int) -> int:
 
 @wp.kernel
 def compact_kernel(
-    slot: wp.array(dtype=wp.int32),  # [C*N] inclusive scan of the visibility mask
+    slot: wp.array(dtype=wp.int32),  # [B*C*N] inclusive scan of the visibility mask
     n_gauss: int,
     camera_ids: wp.array(dtype=wp.int64),
     gaussian_ids: wp.array(dtype=wp.int64),
@@ -438,14 +442,15 @@ def compact_kernel(
 
 @wp.kernel
 def pack_gather_kernel(
-    slot: wp.array(dtype=wp.int32),  # [C*N] inclusive scan of the visibility mask
+    slot: wp.array(dtype=wp.int32),  # [B*C*N] inclusive scan of the visibility mask
     n_gauss: int,
-    radii: wp.array(dtype=wp.vec2i),  # dense [C*N] inputs
+    n_cams: int,  # cameras per batch
+    radii: wp.array(dtype=wp.vec2i),  # dense [B*C*N] inputs
     means2d: wp.array(dtype=wp.vec2),
     depths: wp.array(dtype=float),
     conics: wp.array(dtype=wp.vec3),
-    opacities: wp.array(dtype=float),  # [N]
-    comps: wp.array(dtype=float),  # [C*N], read when use_comps
+    opacities: wp.array(dtype=float),  # [B*N]
+    comps: wp.array(dtype=float),  # [B*C*N], read when use_comps
     use_comps: int,
     counts: wp.array(dtype=wp.int32),
     cum: wp.array(dtype=wp.int32),
@@ -460,7 +465,8 @@ def pack_gather_kernel(
     out_counts: wp.array(dtype=wp.int32),
     out_cum: wp.array(dtype=wp.int32),
 ):
-    """Packed mode in one pass over the dense entries: the visible pairs (camera-major) and every
+    """Packed mode in one pass over the dense entries: the visible pairs (image-major; camera_ids
+    hold the flat image b * n_cams + c, gaussian_ids the index within the batch) and every
     per-entry quantity of them."""
     idx = wp.tid()
     k = packed_slot(slot, idx)
@@ -471,7 +477,7 @@ def pack_gather_kernel(
     camera_ids[k] = wp.int64(cam)
     gaussian_ids[k] = wp.int64(g)
     src_index[k] = wp.int32(idx)
-    op = opacities[g]
+    op = opacities[(cam // n_cams) * n_gauss + g]
     if use_comps == 1:
         op = op * comps[idx]
     out_radii[k] = radii[idx]
@@ -485,7 +491,7 @@ def pack_gather_kernel(
 
 @wp.kernel
 def scatter_packed_grad_kernel(
-    slot: wp.array(dtype=wp.int32),  # [C*N] inclusive scan of the visibility mask
+    slot: wp.array(dtype=wp.int32),  # [B*C*N] inclusive scan of the visibility mask
     n_gauss: int,
     n_cams: int,
     opacities: wp.array(dtype=float),
@@ -495,18 +501,20 @@ def scatter_packed_grad_kernel(
     v_depths_e: wp.array(dtype=float),
     v_conics_e: wp.array(dtype=wp.vec3),
     v_opacities_e: wp.array(dtype=float),
-    v_means2d: wp.array(dtype=wp.vec2),  # dense [C*N] outgoing, every entry written
+    v_means2d: wp.array(dtype=wp.vec2),  # dense [B*C*N] outgoing, every entry written
     v_depths: wp.array(dtype=float),
     v_conics: wp.array(dtype=wp.vec3),
-    v_opacities: wp.array(dtype=float),  # [N], summed over cameras
-    v_comps: wp.array(dtype=float),  # [C*N], written when use_comps
+    v_opacities: wp.array(dtype=float),  # [B*N], summed over the batch's cameras
+    v_comps: wp.array(dtype=float),  # [B*C*N], written when use_comps
 ):
     """Adjoint of :func:`pack_gather_kernel` (the index outputs have none): one thread per
     Gaussian over its cameras, so that every output is written once (no zero fills, no atomics)."""
-    g = wp.tid()
+    g = wp.tid()  # over [B, N]
+    b = g // n_gauss
+    first = (b * n_cams) * n_gauss + g - b * n_gauss
     vo_sum = float(0.0)
     for cam in range(n_cams):
-        i = cam * n_gauss + g
+        i = first + cam * n_gauss
         k = packed_slot(slot, i)
         if k >= 0:
             v_means2d[i] = v_means2d_e[k]

@@ -99,18 +99,23 @@ def planes(near_plane: Any, far_plane: Any, radius_clip: Any, eps2d: Any) -> tup
     return near, far, number("radius_clip", radius_clip, lo=0.0), number("eps2d", eps2d, lo=0.0)
 
 
-def projection_inputs(means, covars, quats, scales, opacities, viewmats, Ks) -> None:
-    tensor("means", means, (None, 3))
-    n = means.shape[0]
+def projection_inputs(means, covars, quats, scales, opacities, viewmats, Ks, covar_shape=(6,),
+                      finite: bool = True) -> tuple:
+    """gsplat's batched projection inputs: means [..., N, 3], the rest with the same leading dims
+    (covars [..., N, *covar_shape], viewmats [..., C, 4, 4]). Returns (batch dims, C, N)."""
+    tensor("means", means, (..., None, 3), finite=finite)
+    lead, n = tuple(means.shape[:-2]), means.shape[-2]
     if covars is not None:
-        tensor("covars", covars, (n, 6))
+        tensor("covars", covars, lead + (n, *covar_shape), finite=finite)
     else:
         if quats is None or scales is None:
             raise ValueError("quats, scales: both are required when covars is None")
-        tensor("quats", quats, (n, 4))
-        tensor("scales", scales, (n, 3))
+        tensor("quats", quats, lead + (n, 4), finite=finite)
+        tensor("scales", scales, lead + (n, 3), finite=finite)
     if opacities is not None:
-        tensor("opacities", opacities, (n,))
-    tensor("viewmats", viewmats, (None, 4, 4))
-    tensor("Ks", Ks, (viewmats.shape[0], 3, 3))
+        tensor("opacities", opacities, lead + (n,), finite=finite)
+    tensor("viewmats", viewmats, lead + (None, 4, 4), finite=finite)
+    c = viewmats.shape[-3]
+    tensor("Ks", Ks, lead + (c, 3, 3), finite=finite)
     same_device(means=means, covars=covars, quats=quats, scales=scales, opacities=opacities, viewmats=viewmats, Ks=Ks)
+    return lead, c, n

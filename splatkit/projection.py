@@ -153,16 +153,18 @@ def _projection_impl(
     tile_width: int = 0,
     tile_height: int = 0,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """The projection's outputs, and with ``tile_size`` > 0 the tiles each entry touches and its
-    visibility (radii > 0) ([C, N] int32, as ``tiles_per_gauss_kernel``; else empty tensors)."""
-    C, N = viewmats.shape[0], means.shape[0]
-    radii, means2d, depths, conics, comps, tiles, vis = _projection_buffers(C, N, calc_compensations, tile_size, means)
-    if C * N:
+    """The projection's outputs ([..., C, N, *] for means [..., N, 3] and viewmats [..., C, 4, 4]),
+    and with ``tile_size`` > 0 the tiles each entry touches and its visibility (radii > 0)
+    ([..., C, N] int32, as ``tiles_per_gauss_kernel``; else empty tensors)."""
+    lead, C, N = means.shape[:-2], viewmats.shape[-3], means.shape[-2]
+    radii, means2d, depths, conics, comps, tiles, vis = _projection_buffers(lead, C, N, calc_compensations, tile_size,
+                                                                           means)
+    if radii.numel():
         with launch_scope(means) as dev:
             launch(
-                K.fully_fused_projection_kernel, dim=C * N,
+                K.fully_fused_projection_kernel, dim=radii.numel() // 2,
                 inputs=_projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
-                + [N, width, height, eps2d, near_plane, far_plane, radius_clip, int(covars is not None),
+                + [N, C, width, height, eps2d, near_plane, far_plane, radius_clip, int(covars is not None),
                    int(opacities is not None), int(calc_compensations), max(tile_size, 0), tile_width, tile_height],
                 outputs=[radii, means2d, depths, conics, comps if comps.numel() else dummy(float, dev),
                          tiles if tiles.numel() else dummy(wp.int32, dev), vis if vis.numel() else dummy(wp.int32, dev)],
@@ -171,18 +173,20 @@ def _projection_impl(
     return radii, means2d, depths, conics, comps, tiles, vis
 
 
-def _projection_buffers(C: int, N: int, calc_comp: bool, tile_size: int, like: Tensor) -> tuple[Tensor, ...]:
-    """Uninitialised outputs (the kernel writes every entry): radii, means2d, depths, conics,
-    compensations ([0] unless asked), tile counts and visibility ([0] unless tile_size > 0)."""
-    f, i32 = like.new_empty, torch.int32
-    return (f((C, N, 2), dtype=i32), f((C, N, 2), dtype=torch.float32), f((C, N), dtype=torch.float32),
-            f((C, N, 3), dtype=torch.float32), f((C, N) if calc_comp else (0,), dtype=torch.float32),
-            f((C, N) if tile_size > 0 else (0,), dtype=i32), f((C, N) if tile_size > 0 else (0,), dtype=i32))
+def _projection_buffers(lead: tuple, C: int, N: int, calc_comp: bool, tile_size: int, like: Tensor) -> tuple[Tensor, ...]:
+    """Uninitialised [*lead, C, N, *] outputs (the kernel writes every entry): radii, means2d,
+    depths, conics, compensations ([0] unless asked), tile counts and visibility ([0] unless
+    tile_size > 0)."""
+    f, i32, e = like.new_empty, torch.int32, (*lead, C, N)
+    return (f((*e, 2), dtype=i32), f((*e, 2), dtype=torch.float32), f(e, dtype=torch.float32),
+            f((*e, 3), dtype=torch.float32), f(e if calc_comp else (0,), dtype=torch.float32),
+            f(e if tile_size > 0 else (0,), dtype=i32), f(e if tile_size > 0 else (0,), dtype=i32))
 
 
 def _projection_fake(means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d, near_plane, far_plane, radius_clip,
       calc_compensations, tile_size=0, tile_width=0, tile_height=0):
-    return _projection_buffers(viewmats.shape[0], means.shape[0], calc_compensations, tile_size, means)
+    return _projection_buffers(means.shape[:-2], viewmats.shape[-3], means.shape[-2], calc_compensations, tile_size,
+                               means)
 
 
 #: the projection op's inputs, in order (its backward returns one gradient per name)
@@ -207,15 +211,15 @@ def _projection_setup(ctx, inputs, output):
 def _projection_backward(ctx, v_radii, v_means2d, v_depths, v_conics, v_comps, v_tiles, v_vis):
     means, covars, quats, scales, opacities, viewmats, Ks = ctx.saved_tensors
     calc_comp = ctx.scalars[-1]
-    C, N = viewmats.shape[0], means.shape[0]
+    e = (*means.shape[:-2], viewmats.shape[-3], means.shape[-2])
 
     def grad_or_zeros(v, shape):
         return means.new_zeros(shape) if v is None else v.contiguous()
 
-    v_means2d = grad_or_zeros(v_means2d, (C, N, 2))
-    v_depths = grad_or_zeros(v_depths, (C, N))
-    v_conics = grad_or_zeros(v_conics, (C, N, 3))
-    v_comps = grad_or_zeros(v_comps, (C, N) if calc_comp else (0,))
+    v_means2d = grad_or_zeros(v_means2d, (*e, 2))
+    v_depths = grad_or_zeros(v_depths, e)
+    v_conics = grad_or_zeros(v_conics, (*e, 3))
+    v_comps = grad_or_zeros(v_comps, e if calc_comp else (0,))
     need_vm = ctx.needs_input_grad[_PROJECTION_INPUTS.index("viewmats")]
     g_means, g_covars, g_quats, g_scales, g_viewmats = _projection_bwd_op(
         means, covars, quats, scales, opacities, viewmats, Ks, v_means2d, v_depths, v_conics, v_comps,
@@ -237,17 +241,17 @@ def _projection_bwd_impl(
     calc_comp: bool, need_viewmats: bool,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Gradients of means, covars, quats, scales and viewmats ([0] where not an input or not asked)."""
-    C, N = viewmats.shape[0], means.shape[0]
+    C, N = viewmats.shape[-3], means.shape[-2]
     g_means, g_covars, g_quats, g_scales, g_viewmats = _projection_bwd_fake(
         means, covars, quats, scales, opacities, viewmats, Ks, v_means2d, v_depths, v_conics, v_comps,
         width, height, eps2d, near_plane, far_plane, radius_clip, calc_comp, need_viewmats)
     if need_viewmats:
         g_viewmats.zero_()  # accumulated over Gaussians; every other gradient is written whole
-    if N:
+    if means.numel():
         with launch_scope(means) as dev:
             use_covars = covars is not None
             launch(
-                K.fully_fused_projection_bwd_kernel, dim=N,
+                K.fully_fused_projection_bwd_kernel, dim=means.numel() // 3,
                 inputs=_projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
                 + [N, C, width, height, eps2d, near_plane, far_plane, radius_clip, int(use_covars),
                    int(opacities is not None), int(calc_comp), int(need_viewmats),
@@ -303,24 +307,27 @@ def fully_fused_projection(
     """Projects 3D Gaussians to 2D conics in each camera (gsplat 1.5.3 semantics).
 
     Args:
-        means: [N, 3] world positions. covars: [N, 6] upper-triangle covariances, or None to use
-        quats [N, 4] (wxyz, unnormalised) and scales [N, 3]. viewmats: [C, 4, 4] world-to-camera
-        (OpenCV axes). Ks: [C, 3, 3] pinhole intrinsics (pixels). width, height: image size.
-        eps2d: screen-space dilation (pixels^2). near_plane, far_plane: z range kept (world units).
-        radius_clip: drop Gaussians whose radii are both <= this (pixels). packed: return only the
-        visible (camera, Gaussian) pairs. sparse_grad: accepted for compatibility; gradients are
-        dense. calc_compensations: antialiasing factor sqrt(det(cov2d) / det(cov2d + eps2d I)).
-        opacities: [N], if given, tighten radii by opacity and cull alpha-invisible Gaussians.
+        means: [..., N, 3] world positions. covars: [..., N, 6] upper-triangle covariances, or None
+        to use quats [..., N, 4] (wxyz, unnormalised) and scales [..., N, 3]. viewmats:
+        [..., C, 4, 4] world-to-camera (OpenCV axes). Ks: [..., C, 3, 3] pinhole intrinsics
+        (pixels). The leading dims ``...`` are batches: each sees only its own Gaussians.
+        width, height: image size. eps2d: screen-space dilation (pixels^2). near_plane,
+        far_plane: z range kept (world units). radius_clip: drop Gaussians whose radii are both
+        <= this (pixels). packed: return only the visible (camera, Gaussian) pairs.
+        sparse_grad: accepted for compatibility; gradients are dense. calc_compensations:
+        antialiasing factor sqrt(det(cov2d) / det(cov2d + eps2d I)). opacities: [..., N], if
+        given, tighten radii by opacity and cull alpha-invisible Gaussians.
 
     Returns:
-        Unpacked: (radii [C,N,2] int32, means2d [C,N,2], depths [C,N], conics [C,N,3],
-        compensations [C,N] or None). Culled entries have radii 0 and zeros elsewhere.
-        Packed: (batch_ids [nnz], camera_ids [nnz], gaussian_ids [nnz] int64, radii [nnz,2],
-        means2d [nnz,2], depths [nnz], conics [nnz,3], compensations [nnz] or None).
+        Unpacked: (radii [..., C, N, 2] int32, means2d [..., C, N, 2], depths [..., C, N], conics
+        [..., C, N, 3], compensations [..., C, N] or None). Culled entries have radii 0 and zeros
+        elsewhere. Packed: (batch_ids [nnz] (flat over the leading dims), camera_ids [nnz],
+        gaussian_ids [nnz] (within the batch) int64, radii [nnz, 2], means2d [nnz, 2], depths [nnz],
+        conics [nnz, 3], compensations [nnz] or None), ordered by batch, camera, Gaussian.
     """
     if camera_model != "pinhole":
         raise ValueError(f"camera_model: only 'pinhole' is supported, got {camera_model!r}")
-    _checks.projection_inputs(means, covars, quats, scales, opacities, viewmats, Ks)
+    _, C, _ = _checks.projection_inputs(means, covars, quats, scales, opacities, viewmats, Ks)
     width, height = _checks.image_size(width, height)
     near_plane, far_plane, radius_clip, eps2d = _checks.planes(near_plane, far_plane, radius_clip, eps2d)
     radii, means2d, depths, conics, comps, _, _ = _projection_op(
@@ -333,20 +340,19 @@ def fully_fused_projection(
     comps = comps if calc_compensations else None
     if not packed:
         return radii, means2d, depths, conics, comps
-    camera_ids, gaussian_ids, src = pack_visible((radii > 0).all(dim=-1))
+    image_ids, gaussian_ids, src = pack_visible((radii > 0).all(dim=-1))
     nnz_out = (
         radii.reshape(-1, 2)[src], means2d.reshape(-1, 2)[src], depths.reshape(-1)[src], conics.reshape(-1, 3)[src],
         None if comps is None else comps.reshape(-1)[src],
     )
-    batch_ids = torch.zeros_like(camera_ids)
-    return (batch_ids, camera_ids, gaussian_ids) + nnz_out
+    return (image_ids // C, image_ids % C, gaussian_ids) + nnz_out
 
 
 def pack_visible(visible: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """(camera_ids, gaussian_ids, int32 flat source index) of the True entries of ``visible``
-    [C, N] (both radii > 0), camera-major. (``rasterization`` packs with :func:`pack_gather`.)
-    """
-    C, N = visible.shape
+    """(image ids, gaussian_ids, int32 flat source index) of the True entries of ``visible``
+    [..., N] (both radii > 0), image-major; an image id is the flat index over the leading dims.
+    (``rasterization`` packs with :func:`pack_gather`.)"""
+    N = visible.shape[-1]
     dev_t = visible.device
     slot = torch.cumsum(visible.reshape(-1), dim=0, dtype=torch.int32)
     nnz = int(slot[-1]) if slot.numel() else 0
@@ -356,7 +362,7 @@ def pack_visible(visible: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     if nnz:
         with launch_scope(slot) as dev:
             launch(
-                K.compact_kernel, dim=C * N, inputs=[slot, N],
+                K.compact_kernel, dim=visible.numel(), inputs=[slot, N],
                 outputs=[camera_ids, gaussian_ids, src], device=dev,
             )
     return camera_ids, gaussian_ids, src
@@ -376,13 +382,13 @@ def _pack_gather_impl(
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     if slot.dtype != torch.int32 or cum.dtype != torch.int32 or counts.dtype != torch.int32:
         raise TypeError("pack_gather: slot, counts and cum must be int32")
-    M, N = slot.shape[0], opacities.shape[0]
+    M, N = slot.shape[0], opacities.shape[-1]
     out = _pack_gather_buffers(nnz, means2d)
     if nnz:
         with launch_scope(slot) as dev:
             launch(
                 K.pack_gather_kernel, dim=M,
-                inputs=[slot, max(N, 1), radii, means2d, depths, conics, opacities,
+                inputs=[slot, N, M // opacities.numel(), radii, means2d, depths, conics, opacities,
                         comps if comps is not None else dummy(float, dev), int(comps is not None), counts, cum],
                 outputs=list(out),
                 device=dev,
@@ -428,12 +434,12 @@ def _pack_gather_bwd_impl(slot: Tensor, opacities: Tensor, comps: Optional[Tenso
     opacities' over cameras (and the compensations')."""
     out = _pack_gather_bwd_fake(slot, opacities, comps, v_means2d, v_depths, v_conics, v_opac)
     g_means2d, g_depths, g_conics, g_opac, g_comps = out
-    N = opacities.shape[0]
-    if N:
+    N = opacities.shape[-1]
+    if opacities.numel():
         with launch_scope(slot) as dev:
             launch(
-                K.scatter_packed_grad_kernel, dim=N,
-                inputs=[slot, N, slot.shape[0] // N, opacities, comps if comps is not None else dummy(float, dev),
+                K.scatter_packed_grad_kernel, dim=opacities.numel(),
+                inputs=[slot, N, slot.shape[0] // opacities.numel(), opacities, comps if comps is not None else dummy(float, dev),
                         int(comps is not None), v_means2d, v_depths, v_conics, v_opac],
                 outputs=[g_means2d, g_depths, g_conics, g_opac, g_comps if comps is not None else dummy(float, dev)],
                 device=dev,
@@ -459,10 +465,11 @@ _pack_gather_op = _ops.define(
 
 def pack_gather(slot: Tensor, nnz: int, radii: Tensor, means2d: Tensor, depths: Tensor, conics: Tensor,
                 opacities: Tensor, comps: Optional[Tensor], counts: Tensor, cum: Tensor) -> tuple[Tensor, ...]:
-    """Packs the visible entries of the dense [C, N] projection in one launch (differentiable).
+    """Packs the visible entries of the dense [B, C, N] projection in one launch (differentiable).
 
-    ``slot`` is the int32 inclusive scan of the flat visibility mask and ``nnz`` its last value.
-    Returns camera_ids, gaussian_ids (int64 [nnz]), the flat source index (int32), then per entry
+    ``slot`` is the int32 inclusive scan of the flat visibility mask and ``nnz`` its last value;
+    ``opacities`` are [B, N] (or [N]). Returns image ids (b * C + c) and gaussian_ids (within the
+    batch; int64 [nnz]), the flat source index (int32), then per entry
     radii [nnz, 2], means2d [nnz, 2], depths, conics [nnz, 3], opacities (times the compensation
     when ``comps`` is given), tiles per entry and the inclusive tile-count scan (int32).
     """

@@ -24,44 +24,39 @@ RENDER_MODES = ("RGB", "D", "ED", "RGB+D", "RGB+ED")
 
 def _validate(means, quats, scales, opacities, colors, viewmats, Ks, sh_degree, covars,
               backgrounds, render_mode, rasterize_mode, tile_size, channel_chunk):
-    # Finiteness is checked later on the device, read back with the intersection count.
-    _checks.tensor("means", means, (None, 3), finite=False)
-    n = means.shape[0]
-    if covars is None:
-        _checks.tensor("quats", quats, (n, 4), finite=False)
-        _checks.tensor("scales", scales, (n, 3), finite=False)
-    else:
-        _checks.tensor("covars", covars, (n, 3, 3), finite=False)
-    _checks.tensor("opacities", opacities, (n,), finite=False)
-    _checks.tensor("viewmats", viewmats, (None, 4, 4), finite=False)
-    c = viewmats.shape[0]
-    if c < 1:
-        raise ValueError("viewmats: expected at least one camera, got shape [0, 4, 4]")
-    _checks.tensor("Ks", Ks, (c, 3, 3), finite=False)
+    """Returns (batch dims, C, N, feature channels); finiteness is checked later on the device,
+    read back with the intersection count."""
+    if isinstance(viewmats, torch.Tensor) and viewmats.dim() >= 3 and viewmats.shape[-3] == 0:
+        raise ValueError(f"viewmats: expected at least one camera, got shape {list(viewmats.shape)}")
+    lead, c, n = _checks.projection_inputs(means, covars, quats, scales, opacities, viewmats, Ks,
+                                           covar_shape=(3, 3), finite=False)
     if render_mode not in RENDER_MODES:
         raise ValueError(f"render_mode: expected one of {RENDER_MODES}, got {render_mode!r}")
     if rasterize_mode not in ("classic", "antialiased"):
         raise ValueError(f"rasterize_mode: expected 'classic' or 'antialiased', got {rasterize_mode!r}")
+    nb = len(lead)
     if sh_degree is None:
-        if not isinstance(colors, torch.Tensor) or colors.dim() not in (2, 3):
-            raise ValueError(f"colors: expected [N, D] or [C, N, D], got {_shape(colors)}")
-        _checks.tensor("colors", colors, ((n, None) if colors.dim() == 2 else (c, n, None)), finite=False)
+        if not isinstance(colors, torch.Tensor) or colors.dim() not in (nb + 2, nb + 3):
+            raise ValueError(f"colors: expected [..., N, D] or [..., C, N, D], got {_shape(colors)}")
+        _checks.tensor("colors", colors, lead + ((n, None) if colors.dim() == nb + 2 else (c, n, None)), finite=False)
         if colors.shape[-1] < 1:
             raise ValueError("colors: expected at least one channel")
     else:
         if isinstance(sh_degree, bool) or not isinstance(sh_degree, int) or not 0 <= sh_degree <= 3:
             raise ValueError(f"sh_degree: expected None or an integer in 0..3, got {sh_degree!r}")
-        if not isinstance(colors, torch.Tensor) or colors.dim() not in (3, 4):
-            raise ValueError(f"colors: with sh_degree expected [N, K, 3] or [C, N, K, 3], got {_shape(colors)}")
-        _checks.tensor("colors", colors, ((n, None, 3) if colors.dim() == 3 else (c, n, None, 3)), finite=False)
+        if not isinstance(colors, torch.Tensor) or colors.dim() not in (nb + 3, nb + 4):
+            raise ValueError(f"colors: with sh_degree expected [..., N, K, 3] or [..., C, N, K, 3], got {_shape(colors)}")
+        _checks.tensor("colors", colors, lead + ((n, None, 3) if colors.dim() == nb + 3 else (c, n, None, 3)),
+                       finite=False)
         if colors.shape[-2] < (sh_degree + 1) ** 2:
             raise ValueError(f"colors: sh_degree {sh_degree} needs K >= {(sh_degree + 1) ** 2} coefficients, got {colors.shape[-2]}")
     n_feat = 0 if render_mode in ("D", "ED") else (3 if sh_degree is not None else colors.shape[-1])
     if backgrounds is not None:
-        _checks.tensor("backgrounds", backgrounds, (c, 3 if sh_degree is not None else colors.shape[-1]), finite=False)
+        _checks.tensor("backgrounds", backgrounds, lead + (c, 3 if sh_degree is not None else colors.shape[-1]),
+                       finite=False)
     _checks.same_device(means=means, quats=quats, scales=scales, covars=covars, opacities=opacities, colors=colors,
                         viewmats=viewmats, Ks=Ks, backgrounds=backgrounds)
-    return n_feat
+    return lead, c, n, n_feat
 
 
 def _shape(x: Any) -> str:
@@ -109,21 +104,24 @@ def rasterization(
 ) -> tuple[Tensor, Tensor, dict[str, Any]]:
     """Renders 3D Gaussians into C images of D-channel features, depth and alpha.
 
-    Same arguments, defaults, returns and conventions as ``gsplat.rasterization`` (1.5.3), for
-    unbatched inputs. Runs on the device of the inputs: Warp's CPU device for CPU tensors, the
-    same CUDA device and torch's current stream for CUDA tensors.
+    Same arguments, defaults, returns and conventions as ``gsplat.rasterization`` (1.5.3). Runs
+    on the device of the inputs: Warp's CPU device for CPU tensors, the same CUDA device and
+    torch's current stream for CUDA tensors. Every tensor may carry the same leading batch dims
+    ``...`` (gsplat's batched scenes): batch b's cameras see only batch b's Gaussians, and all
+    batches go through each stage in one launch.
 
     Args:
-        means: [N, 3] centres (world units). quats: [N, 4] wxyz rotations (normalised inside).
-        scales: [N, 3] standard deviations (world units). opacities: [N] in [0, 1].
-        colors: [N, D] or per camera [C, N, D] features, any D >= 1; with ``sh_degree``,
-            SH coefficients [N, K, 3] or [C, N, K, 3].
-        viewmats: [C, 4, 4] world-to-camera (OpenCV: x right, y down, z forward).
-        Ks: [C, 3, 3] pinhole intrinsics in pixels. width, height: image size in pixels.
+        means: [..., N, 3] centres (world units). quats: [..., N, 4] wxyz rotations (normalised
+            inside). scales: [..., N, 3] standard deviations (world units). opacities: [..., N]
+            in [0, 1].
+        colors: [..., N, D] or per camera [..., C, N, D] features, any D >= 1; with
+            ``sh_degree``, SH coefficients [..., N, K, 3] or [..., C, N, K, 3].
+        viewmats: [..., C, 4, 4] world-to-camera (OpenCV: x right, y down, z forward).
+        Ks: [..., C, 3, 3] pinhole intrinsics in pixels. width, height: image size in pixels.
         near_plane, far_plane: camera-z range kept. radius_clip: drop Gaussians whose pixel radii
             are both <= this. eps2d: screen-space dilation (pixels^2).
         packed: project into a compact list of visible (camera, Gaussian) pairs (same images).
-        tile_size: tile edge in pixels. backgrounds: [C, D] colour behind the Gaussians.
+        tile_size: tile edge in pixels. backgrounds: [..., C, D] colour behind the Gaussians.
         render_mode: "RGB" (features), "D" (accumulated depth), "ED" (expected depth =
             D / alpha), "RGB+D", "RGB+ED" (features then one depth channel).
         sparse_grad: accepted; gradients are dense. absgrad: also accumulate
@@ -132,7 +130,7 @@ def rasterization(
         channel_chunk: widest channel chunk composited per thread, up to 64 (performance only).
             With D >= 64 chunks are 64 wide whatever it says: one 64-channel pass beat two
             32-channel passes on both the H100 and the CPU (docs/benchmarks.md).
-        covars: [N, 3, 3] covariances used instead of quats and scales.
+        covars: [..., N, 3, 3] covariances used instead of quats and scales.
         radial_coeffs, tangential_coeffs, thin_prism_coeffs, ftheta_coeffs, rolling_shutter,
             viewmats_rs: gsplat's lens distortion and rolling shutter; only their defaults (None,
             ``RollingShutterType.GLOBAL``) are accepted.
@@ -140,12 +138,14 @@ def rasterization(
             run CUDA's lane-batched loops on the CPU with it.
 
     Returns:
-        render_colors [C, H, W, X] (X = D, 1 or D + 1 by mode), render_alphas [C, H, W, 1],
-        and meta (radii, means2d, depths, conics, opacities, camera_ids, gaussian_ids,
-        tiles_per_gauss, isect_ids, flatten_ids, isect_offsets, tile_width, tile_height,
-        width, height, tile_size, n_cameras, n_batches). In packed mode ``batch_ids`` (all zero,
-        as inputs are unbatched) is a broadcast view of one zero, not nnz stored zeros: read it
-        freely, ``.clone()`` it before writing to it.
+        render_colors [..., C, H, W, X] (X = D, 1 or D + 1 by mode), render_alphas
+        [..., C, H, W, 1], and meta (radii, means2d, depths, conics, opacities ([..., C, N, *]
+        unpacked, [nnz, *] packed), batch_ids, camera_ids, gaussian_ids (packed: the pairs in
+        (batch, camera, Gaussian) order, ids within their batch), tiles_per_gauss, isect_ids,
+        flatten_ids, isect_offsets [..., C, th, tw], tile_width, tile_height, width, height,
+        tile_size, n_cameras, n_batches). With no batch dims, packed ``batch_ids`` (all zero) is
+        a broadcast view of one zero, not nnz stored zeros: read it freely, ``.clone()`` it before
+        writing to it.
     """
     if unsupported:
         raise ValueError(f"{next(iter(unsupported))}: not supported by splatkit.rasterization")
@@ -166,14 +166,14 @@ def rasterization(
     near_plane, far_plane, radius_clip, eps2d = _checks.planes(near_plane, far_plane, radius_clip, eps2d)
     tile_size = _checks.integer("tile_size", tile_size, 1, 32)
     channel_chunk = _checks.integer("channel_chunk", channel_chunk)
-    n_feat = _validate(means, quats, scales, opacities, colors, viewmats, Ks, sh_degree, covars,
-                       backgrounds, render_mode, rasterize_mode, tile_size, channel_chunk)
+    lead, C, N, n_feat = _validate(means, quats, scales, opacities, colors, viewmats, Ks, sh_degree, covars,
+                                   backgrounds, render_mode, rasterize_mode, tile_size, channel_chunk)
+    B = math.prod(lead)
     # One stream scope for all the ops below (each op's own scope then costs nothing). Not under
     # torch.compile: dynamo cannot break a graph inside it (the ops open their own scopes anyway).
     with contextlib.nullcontext() if torch.compiler.is_compiling() else launch_scope(means):
-        C, N = viewmats.shape[0], means.shape[0]
         dev = means.device
-        covars6 = covars[:, _TRIU[0], _TRIU[1]].contiguous() if covars is not None else None
+        covars6 = covars[..., _TRIU[0], _TRIU[1]].contiguous() if covars is not None else None
 
         tile_width = math.ceil(width / tile_size)
         tile_height = math.ceil(height / tile_size)
@@ -187,7 +187,7 @@ def rasterization(
         )
         counts = counts.reshape(-1)
         cum, exact = tile_scan(counts, tile_width * tile_height)
-        # the scan that packing needs anyway gives the packed size (int32 [C, N]: no conversion)
+        # the scan that packing needs anyway gives the packed size (int32 [..., C, N]: no conversion)
         slot = torch.cumsum(visible.reshape(-1), dim=0, dtype=torch.int32) if packed else None
 
         # The one host read per call: intersection count, packed size and the finiteness flags.
@@ -208,64 +208,83 @@ def rasterization(
             (camera_ids, gaussian_ids, src, radii_e, means2d_e, depths_e, conics_e, opac_e, tiles_per_gauss,
              cum_e) = pack_gather(slot, nnz, radii, means2d, depths, conics, opacities, comps if comps.numel() else None,
                                   counts, cum)
-            image_ids = camera_ids
+            image_ids = camera_ids  # b * C + c
+            if B > 1:
+                batch_ids, camera_ids = image_ids // C, image_ids % C
+                rows = batch_ids * N + gaussian_ids  # the Gaussians' rows in the flattened inputs
+            else:
+                batch_ids, rows = None, gaussian_ids
             meta.update(camera_ids=camera_ids, gaussian_ids=gaussian_ids)
-            # the dense [C, N] projection is not needed past the gather (nor kept for the backward):
+            # the dense [..., C, N] projection is not needed past the gather (nor kept for the backward):
             # free it before the intersection buffers are allocated
             del radii, means2d, depths, conics, counts, cum, slot, visible
         else:
-            opac_e = opacities.expand(C, N)
+            opac_e = opacities[..., None, :].expand(*lead, C, N)
             if comps.numel():
                 opac_e = opac_e * comps
             radii_e, means2d_e, depths_e, conics_e = radii, means2d, depths, conics
             cum_e, image_ids = cum, None
             meta.update(batch_ids=None, camera_ids=None, gaussian_ids=None)
-            tiles_per_gauss = counts.reshape(C, N)
+            tiles_per_gauss = counts.reshape(*lead, C, N)
         meta.update(radii=radii_e, means2d=means2d_e, depths=depths_e, conics=conics_e, opacities=opac_e)
         flat = (radii_e.reshape(-1, 2), means2d_e.reshape(-1, 2), depths_e.reshape(-1), conics_e.reshape(-1, 3))
 
         # Colours per flat entry: shared rows (no copy), per-camera rows, or SH evaluated per entry.
         color_rows, color_mod, feats = None, 0, None
         if n_feat:
+            shared = colors.dim() == len(lead) + (2 if sh_degree is None else 3)  # not per camera
             if sh_degree is None:
-                if colors.dim() == 2:
-                    feats = colors
-                    color_rows, color_mod = (gaussian_ids, 0) if packed else (None, N)
+                if shared:
+                    feats = colors.reshape(B * N, colors.shape[-1])
+                    if packed:
+                        color_rows = rows
+                    elif B == 1:
+                        color_mod = N
+                    else:  # dense entry (b, c, n) -> row b * N + n
+                        color_rows = torch.arange(B * N, device=dev).view(B, 1, N).expand(B, C, N).reshape(-1)
                 else:
-                    feats = colors.reshape(C * N, colors.shape[-1])
+                    feats = colors.reshape(B * C * N, colors.shape[-1])
                     color_rows = src.long() if packed else None
             else:
-                campos = torch.inverse(viewmats)[:, :3, 3]
+                campos = torch.inverse(viewmats.reshape(B * C, 4, 4))[:, :3, 3]
                 if packed:
-                    dirs = means[gaussian_ids] - campos[camera_ids]
-                    shs = colors[gaussian_ids] if colors.dim() == 3 else colors[camera_ids, gaussian_ids]
+                    dirs = means.reshape(B * N, 3)[rows] - campos[image_ids]
+                    shs = colors.reshape(B * N, *colors.shape[-2:])[rows] if shared else \
+                        colors.reshape(B * C * N, *colors.shape[-2:])[src.long()]
                     feats = spherical_harmonics(sh_degree, dirs, shs)
                 else:
-                    dirs = means[None, :, :] - campos[:, None, :]
-                    shs = colors.expand(C, *colors.shape) if colors.dim() == 3 else colors
-                    feats = spherical_harmonics(sh_degree, dirs, shs, masks=visible.bool()).reshape(C * N, 3)
+                    dirs = means.reshape(B, 1, N, 3) - campos.view(B, C, 1, 3)
+                    shs = colors.reshape(B, 1, N, *colors.shape[-2:]).expand(B, C, N, *colors.shape[-2:]) if shared \
+                        else colors.reshape(B, C, N, *colors.shape[-2:])
+                    feats = spherical_harmonics(sh_degree, dirs, shs,
+                                                masks=visible.reshape(B, C, N).bool()).reshape(B * C * N, 3)
                 feats = torch.clamp_min(feats + 0.5, 0.0)
 
+        n_images = B * C
         isect_ids, flatten_ids = fill_and_sort(
-            flat[1], flat[0], flat[2], cum_e, n_isects, C, N, image_ids, tile_size, tile_width, tile_height,
+            flat[1], flat[0], flat[2], cum_e, n_isects, n_images, N, image_ids, tile_size, tile_width, tile_height,
         )
         order = None  # the tiles' launch order: busiest first
         if compositing.use_tile_order(dev.type, n_feat):
-            isect_offsets, order = offsets_and_order(isect_ids, C, tile_width, tile_height)
+            isect_offsets, order = offsets_and_order(isect_ids, n_images, tile_width, tile_height)
         else:
-            isect_offsets = isect_offset_encode(isect_ids, C, tile_width, tile_height)
+            isect_offsets = isect_offset_encode(isect_ids, n_images, tile_width, tile_height)
         meta.update(tile_width=tile_width, tile_height=tile_height, tiles_per_gauss=tiles_per_gauss,
-                    isect_ids=isect_ids, flatten_ids=flatten_ids, isect_offsets=isect_offsets,
-                    width=width, height=height, tile_size=tile_size, n_batches=1, n_cameras=C)
+                    isect_ids=isect_ids, flatten_ids=flatten_ids,
+                    isect_offsets=isect_offsets.reshape(*lead, C, tile_height, tile_width),
+                    width=width, height=height, tile_size=tile_size, n_batches=B, n_cameras=C)
 
         depth_mode = {"D": "D", "ED": "ED", "RGB+D": "D", "RGB+ED": "ED"}.get(render_mode)
         render, alphas = composite(
             flat[1], flat[3], opac_e.reshape(-1), feats, isect_offsets, flatten_ids, width, height, tile_size,
             color_rows=color_rows, color_mod=color_mod, depths=flat[2] if depth_mode else None, depth_mode=depth_mode,
-            backgrounds=backgrounds if n_feat else None, max_chunk=64 if n_feat >= 64 else min(channel_chunk, 64),
+            backgrounds=backgrounds.reshape(n_images, backgrounds.shape[-1]) if n_feat and backgrounds is not None else None,
+            max_chunk=64 if n_feat >= 64 else min(channel_chunk, 64),
             absgrad_of=means2d_e if absgrad else None, tile_order=order, lanes=_lanes,
         )
         if packed:  # after the compositing launch: the host time before it is the critical path
-            # batch_ids are all zero (unbatched): a broadcast view, not nnz int64 zeros
-            meta["batch_ids"] = camera_ids.new_zeros(1).expand(camera_ids.shape[0])
+            # one batch: batch_ids are all zero, a broadcast view rather than nnz int64 zeros
+            meta["batch_ids"] = camera_ids.new_zeros(1).expand(camera_ids.shape[0]) if batch_ids is None else batch_ids
+        if lead:
+            render, alphas = render.reshape(*lead, C, *render.shape[-3:]), alphas.reshape(*lead, C, *alphas.shape[-3:])
         return render, alphas, meta

@@ -218,3 +218,18 @@ def render(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
         outs.append(torch.cat(chans, -1))
         alphas.append(a[..., None])
     return torch.stack(outs), torch.stack(alphas), pr
+
+
+def render_batched(**kw):
+    """:func:`render` over gsplat's leading batch dims (means [..., N, 3], viewmats
+    [..., C, 4, 4], every other tensor with the same leading dims), one batch at a time:
+    (render [..., C, H, W, X], alphas [..., C, H, W, 1])."""
+    lead = kw["means"].shape[:-2]
+    B = math.prod(lead)
+
+    def part(x, b):
+        return x.reshape(B, *x.shape[len(lead):])[b] if isinstance(x, Tensor) else x
+
+    outs = [render(**{k: part(v, b) for k, v in kw.items()})[:2] for b in range(B)]
+    img, alpha = (torch.stack([o[i] for o in outs]) for i in (0, 1))
+    return img.reshape(*lead, *img.shape[1:]), alpha.reshape(*lead, *alpha.shape[1:])

@@ -442,11 +442,11 @@ def _with(t, index, value):
 
 
 @pytest.mark.parametrize("case, match", [
-    (lambda sc: _bad(sc, means=sc["means"][:, :2]), r"means: expected shape \[\*, 3\]"),
+    (lambda sc: _bad(sc, means=sc["means"][:, :2]), r"means: expected shape \[\.\.\., \*, 3\]"),
     (lambda sc: _bad(sc, quats=sc["quats"][:-1]), r"quats: expected shape \[20, 4\]"),
     (lambda sc: _bad(sc, scales=sc["scales"].double()), r"scales: expected dtype torch.float32"),
     (lambda sc: _bad(sc, opacities=sc["opacities"][:, None]), r"opacities: expected shape \[20\]"),
-    (lambda sc: _bad(sc, colors=sc["colors"][0]), r"colors: expected \[N, D\] or \[C, N, D\]"),
+    (lambda sc: _bad(sc, colors=sc["colors"][0]), r"colors: expected \[\.\.\., N, D\] or \[\.\.\., C, N, D\]"),
     (lambda sc: _bad(sc, colors=sc["colors"][:, :0]), r"colors: expected at least one channel"),
     (lambda sc: _bad(sc, viewmats=sc["viewmats"][:0]), r"viewmats: expected at least one camera"),
     (lambda sc: _bad(sc, Ks=sc["Ks"][:, :2]), r"Ks: expected shape \[1, 3, 3\]"),
