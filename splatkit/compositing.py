@@ -366,6 +366,17 @@ def _check_ranges(isect_offsets: Tensor, flatten_ids: Tensor, n_entries: int) ->
         raise ValueError(f"flatten_ids: expected indices in [0, {n_entries}) (the flattened entries of means2d)")
 
 
+def _masked(isect_offsets: Tensor, flatten_ids: Tensor, masks: Tensor) -> tuple[Tensor, Tensor]:
+    """The intersections of the tiles ``masks`` keeps, with their offsets: masked tiles get empty
+    ranges (the kernels then render the background there)."""
+    offs = isect_offsets.reshape(-1).long()
+    n = flatten_ids.numel()
+    counts = torch.diff(offs, append=offs.new_full((1,), n))
+    keep = torch.repeat_interleave(masks.reshape(-1), counts, output_size=n)
+    kept = torch.cat([offs.new_zeros(1), torch.cumsum(keep, 0)])  # kept entries before each position
+    return kept[offs].to(torch.int32).reshape(isect_offsets.shape), flatten_ids[keep].contiguous()
+
+
 def rasterize_to_pixels(
     means2d: Tensor,
     conics: Tensor,
@@ -388,14 +399,14 @@ def rasterize_to_pixels(
         inverse 2D covariances (upper triangle). colors: [I, N, D] or [nnz, D] features, any D >= 1.
         opacities: [I, N] or [nnz]. image_width, image_height, tile_size: pixels.
         isect_offsets: int32 [I, th, tw] from ``isect_offset_encode``. flatten_ids: int32 [n_isects].
-        backgrounds: [I, D] or None. masks: not supported (must be None). packed: inputs packed.
+        backgrounds: [I, D] or None. masks: bool [I, th, tw] or None: tiles where it is False
+        render the background with alpha 0 and pass no gradient to the Gaussians (gsplat leaves
+        their alphas undefined). packed: inputs packed.
         absgrad: also accumulate |d loss / d means2d| into ``means2d.absgrad`` on backward.
 
     Returns:
         (render_colors [I, H, W, D], render_alphas [I, H, W, 1]).
     """
-    if masks is not None:
-        raise ValueError("masks: tile masks are not supported; pass None")
     image_width, image_height = _checks.image_size(image_width, image_height)
     tile_size = _checks.integer("tile_size", tile_size)
     _checks.tensor("isect_offsets", isect_offsets, (..., None, None), dtype=torch.int32, finite=False)
@@ -422,6 +433,10 @@ def rasterize_to_pixels(
     if d < 1:
         raise ValueError("colors: expected at least one channel, got D = 0")
     _check_ranges(isect_offsets, flatten_ids, math.prod(lead))
+    if masks is not None:
+        _checks.tensor("masks", masks, tuple(isect_offsets.shape), dtype=torch.bool)
+        _checks.same_device(masks=masks, isect_offsets=isect_offsets)
+        isect_offsets, flatten_ids = _masked(isect_offsets, flatten_ids, masks)
     render, alphas = composite(
         means2d.reshape(-1, 2), conics.reshape(-1, 3), opacities.reshape(-1), colors.reshape(-1, d),
         isect_offsets.reshape(I, th, tw), flatten_ids, image_width, image_height, tile_size,

@@ -571,8 +571,11 @@ def test_low_level_functions_bad_input_raise_value_error():
     _, isect_ids, flatten_ids = splatkit.isect_tiles(means2d, radii, depths, 16, 1, 1)
     offsets = splatkit.isect_offset_encode(isect_ids, 1, 1, 1)
     colors = sc["colors"][None].expand(1, 20, 3)
-    with pytest.raises(ValueError, match="masks: tile masks are not supported"):
+    with pytest.raises(ValueError, match=r"masks: expected shape \[1, 1, 1\]"):
         splatkit.rasterize_to_pixels(means2d, conics, colors, sc["opacities"][None], 16, 16, 16, offsets, flatten_ids,
-                                     masks=torch.ones(1, 1, 1, dtype=torch.bool))
+                                     masks=torch.ones(1, 2, 1, dtype=torch.bool))
+    with pytest.raises(ValueError, match="masks: expected dtype torch.bool"):
+        splatkit.rasterize_to_pixels(means2d, conics, colors, sc["opacities"][None], 16, 16, 16, offsets, flatten_ids,
+                                     masks=torch.ones(1, 1, 1))
     with pytest.raises(ValueError, match="does not cover 32x16"):
         splatkit.rasterize_to_pixels(means2d, conics, colors, sc["opacities"][None], 32, 16, 16, offsets, flatten_ids)
