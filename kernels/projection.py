@@ -164,20 +164,24 @@ def gauss_covar(covars: wp.array2d(dtype=float), quats: wp.array(dtype=wp.vec4),
 @wp.func
 def project_entry(
     mean: wp.vec3, sigma: wp.mat33, vm: wp.mat44, K: wp.mat33, opacity: float, wf: float, hf: float, eps2d: float,
-    near_plane: float, far_plane: float, radius_clip: float, use_opacities: int, calc_compensations: int,
+    near_plane: float, far_plane: float, radius_clip: float, use_opacities: int, calc_compensations: int, ortho: int,
 ):
     """One (camera, Gaussian) entry of the projection, shared by the forward and the backward so
     that both see the same culling: (valid, rotation, camera point, camera covariance, Jacobian
     limits, Jacobian, cov2d (a, b, c) before dilation, pixel mean, dilated det, compensation,
-    radii). Outside the near / far range the other values are meaningless (valid is 0)."""
+    radii). Outside the near / far range the other values are meaningless (valid is 0). With
+    ``ortho`` the camera is orthographic, as gsplat's: u = fx x + cx, v = fy y + cy."""
     rot, t = view_transform(vm)
     p = rot * mean + t
     cov_c = rot * sigma * wp.transpose(rot)
     lim = jacobian_limits(K, wf, hf)
-    J = ewa_jacobian(p, K, lim)
+    J = wp.mat33(K[0, 0], 0.0, 0.0, 0.0, K[1, 1], 0.0, 0.0, 0.0, 0.0)
+    uv = wp.vec2(K[0, 0] * p[0] + K[0, 2], K[1, 1] * p[1] + K[1, 2])
+    if ortho == 0:
+        J = ewa_jacobian(p, K, lim)
+        rz = 1.0 / p[2]
+        uv = wp.vec2(K[0, 0] * p[0] * rz + K[0, 2], K[1, 1] * p[1] * rz + K[1, 2])
     abc = ewa_cov2d(J, cov_c)
-    rz = 1.0 / p[2]
-    uv = wp.vec2(K[0, 0] * p[0] * rz + K[0, 2], K[1, 1] * p[1] * rz + K[1, 2])
     valid, det, comp, rxy = footprint(abc, uv[0], uv[1], eps2d, opacity, use_opacities, calc_compensations,
                                       radius_clip, wf, hf)
     if p[2] < near_plane or p[2] > far_plane:
@@ -205,6 +209,7 @@ def fully_fused_projection_kernel(
     use_covars: int,
     use_opacities: int,
     calc_compensations: int,
+    ortho: int,  # 1: orthographic camera
     tile_size: int,  # > 0: also count the tiles each entry touches (saves the binning a launch)
     tile_width: int,
     tile_height: int,
@@ -226,7 +231,7 @@ def fully_fused_projection_kernel(
         opac = opacities[gid]
     valid, rot, p, cov_c, lim, J, abc, uv, det, comp, rxy = project_entry(
         means[gid], gauss_covar(covars, quats, scales, use_covars, gid), viewmats[cam], Ks[cam], opac, float(width),
-        float(height), eps2d, near_plane, far_plane, radius_clip, use_opacities, calc_compensations)
+        float(height), eps2d, near_plane, far_plane, radius_clip, use_opacities, calc_compensations, ortho)
     if valid == 1:
         inv_det = 1.0 / det
         r = wp.vec2i(int(rxy[0]), int(rxy[1]))
@@ -291,6 +296,7 @@ def fully_fused_projection_bwd_kernel(
     use_covars: int,
     use_opacities: int,
     calc_compensations: int,
+    ortho: int,
     need_viewmats: int,
     # incoming gradients, flat over [B, C, N]
     v_means2d: wp.array(dtype=wp.vec2),
@@ -324,7 +330,7 @@ def fully_fused_projection_bwd_kernel(
         K = Ks[cam]
         valid, rot, p, cov_c, lim, J, abc, uv, det, comp, rxy = project_entry(
             mean, sigma, viewmats[cam], K, opac, float(width), float(height), eps2d, near_plane, far_plane,
-            radius_clip, use_opacities, calc_compensations)
+            radius_clip, use_opacities, calc_compensations, ortho)
         if valid == 0:
             continue
         seen = 1
@@ -349,29 +355,31 @@ def fully_fused_projection_bwd_kernel(
         # cov2d = J cov_c J^T with G its (symmetric) gradient
         G = wp.mat33(v_a, 0.5 * v_b, 0.0, 0.5 * v_b, v_c, 0.0, 0.0, 0.0, 0.0)
         v_cov_c = wp.transpose(J) * G * J
-        v_J = 2.0 * G * J * cov_c
-        # J entries from p (the clamped coordinates move with z only)
+        g_uv = v_means2d[idx]
         fx = K[0, 0]
         fy = K[1, 1]
-        txy = clamped_xy(p, lim)
-        tx = txy[0]
-        ty = txy[1]
-        g_uv = v_means2d[idx]
-        v_rz = (v_J[0, 0] * fx + v_J[1, 1] * fy - 2.0 * rz * (v_J[0, 2] * fx * tx + v_J[1, 2] * fy * ty)
-                + g_uv[0] * fx * p[0] + g_uv[1] * fy * p[1])
-        v_tx = -v_J[0, 2] * fx * rz * rz
-        v_ty = -v_J[1, 2] * fy * rz * rz
-        v_p = wp.vec3(g_uv[0] * fx * rz, g_uv[1] * fy * rz, v_depths[idx] - v_rz * rz * rz)
-        xs = p[0] * rz
-        if xs < -lim[1] or xs > lim[0]:
-            v_p[2] = v_p[2] + v_tx * tx * rz
-        else:
-            v_p[0] = v_p[0] + v_tx
-        ys = p[1] * rz
-        if ys < -lim[3] or ys > lim[2]:
-            v_p[2] = v_p[2] + v_ty * ty * rz
-        else:
-            v_p[1] = v_p[1] + v_ty
+        v_p = wp.vec3(g_uv[0] * fx, g_uv[1] * fy, v_depths[idx])  # orthographic: J is constant
+        if ortho == 0:
+            v_J = 2.0 * G * J * cov_c
+            # J entries from p (the clamped coordinates move with z only)
+            txy = clamped_xy(p, lim)
+            tx = txy[0]
+            ty = txy[1]
+            v_rz = (v_J[0, 0] * fx + v_J[1, 1] * fy - 2.0 * rz * (v_J[0, 2] * fx * tx + v_J[1, 2] * fy * ty)
+                    + g_uv[0] * fx * p[0] + g_uv[1] * fy * p[1])
+            v_tx = -v_J[0, 2] * fx * rz * rz
+            v_ty = -v_J[1, 2] * fy * rz * rz
+            v_p = wp.vec3(g_uv[0] * fx * rz, g_uv[1] * fy * rz, v_depths[idx] - v_rz * rz * rz)
+            xs = p[0] * rz
+            if xs < -lim[1] or xs > lim[0]:
+                v_p[2] = v_p[2] + v_tx * tx * rz
+            else:
+                v_p[0] = v_p[0] + v_tx
+            ys = p[1] * rz
+            if ys < -lim[3] or ys > lim[2]:
+                v_p[2] = v_p[2] + v_ty * ty * rz
+            else:
+                v_p[1] = v_p[1] + v_ty
         # cov_c = R sigma R^T, p = R mean + t
         v_sigma = v_sigma + wp.transpose(rot) * v_cov_c * rot
         v_mean = v_mean + wp.transpose(rot) * v_p

@@ -99,6 +99,16 @@ def planes(near_plane: Any, far_plane: Any, radius_clip: Any, eps2d: Any) -> tup
     return near, far, number("radius_clip", radius_clip, lo=0.0), number("eps2d", eps2d, lo=0.0)
 
 
+CAMERA_MODELS = ("pinhole", "ortho")
+
+
+def camera_model(value: Any) -> bool:
+    """Whether ``camera_model`` (one of :data:`CAMERA_MODELS`) is orthographic."""
+    if value not in CAMERA_MODELS:
+        raise ValueError(f"camera_model: expected one of {CAMERA_MODELS}, got {value!r}")
+    return value == "ortho"
+
+
 def projection_inputs(means, covars, quats, scales, opacities, viewmats, Ks, covar_shape=(6,),
                       finite: bool = True) -> tuple:
     """gsplat's batched projection inputs: means [..., N, 3], the rest with the same leading dims

@@ -152,6 +152,7 @@ def _projection_impl(
     tile_size: int = 0,
     tile_width: int = 0,
     tile_height: int = 0,
+    ortho: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """The projection's outputs ([..., C, N, *] for means [..., N, 3] and viewmats [..., C, 4, 4]),
     and with ``tile_size`` > 0 the tiles each entry touches and its visibility (radii > 0)
@@ -165,7 +166,8 @@ def _projection_impl(
                 K.fully_fused_projection_kernel, dim=radii.numel() // 2,
                 inputs=_projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
                 + [N, C, width, height, eps2d, near_plane, far_plane, radius_clip, int(covars is not None),
-                   int(opacities is not None), int(calc_compensations), max(tile_size, 0), tile_width, tile_height],
+                   int(opacities is not None), int(calc_compensations), int(ortho), max(tile_size, 0), tile_width,
+                   tile_height],
                 outputs=[radii, means2d, depths, conics, comps if comps.numel() else dummy(float, dev),
                          tiles if tiles.numel() else dummy(wp.int32, dev), vis if vis.numel() else dummy(wp.int32, dev)],
                 device=dev,
@@ -184,7 +186,7 @@ def _projection_buffers(lead: tuple, C: int, N: int, calc_comp: bool, tile_size:
 
 
 def _projection_fake(means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d, near_plane, far_plane, radius_clip,
-      calc_compensations, tile_size=0, tile_width=0, tile_height=0):
+      calc_compensations, tile_size=0, tile_width=0, tile_height=0, ortho=False):
     return _projection_buffers(means.shape[:-2], viewmats.shape[-3], means.shape[-2], calc_compensations, tile_size,
                                means)
 
@@ -192,13 +194,13 @@ def _projection_fake(means, covars, quats, scales, opacities, viewmats, Ks, widt
 #: the projection op's inputs, in order (its backward returns one gradient per name)
 _PROJECTION_INPUTS = ("means", "covars", "quats", "scales", "opacities", "viewmats", "Ks", "width", "height", "eps2d",
                       "near_plane", "far_plane", "radius_clip", "calc_compensations", "tile_size", "tile_width",
-                      "tile_height")
+                      "tile_height", "ortho")
 
 
 def _projection_setup(ctx, inputs, output):
     (means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d,
-     near_plane, far_plane, radius_clip, calc_compensations, *_tiles) = inputs
-    ctx.scalars = (width, height, eps2d, near_plane, far_plane, radius_clip, calc_compensations)
+     near_plane, far_plane, radius_clip, calc_compensations, _tile_size, _tile_width, _tile_height, ortho) = inputs
+    ctx.scalars = (width, height, eps2d, near_plane, far_plane, radius_clip, calc_compensations, ortho)
     # Unused or integer outputs get None, not zero tensors autograd would allocate and fill (for
     # the int radii alone 8 B per camera and Gaussian); every backward here handles None.
     ctx.set_materialize_grads(False)
@@ -210,7 +212,7 @@ def _projection_setup(ctx, inputs, output):
 
 def _projection_backward(ctx, v_radii, v_means2d, v_depths, v_conics, v_comps, v_tiles, v_vis):
     means, covars, quats, scales, opacities, viewmats, Ks = ctx.saved_tensors
-    calc_comp = ctx.scalars[-1]
+    calc_comp = ctx.scalars[-2]
     e = (*means.shape[:-2], viewmats.shape[-3], means.shape[-2])
 
     def grad_or_zeros(v, shape):
@@ -238,13 +240,13 @@ def _projection_bwd_impl(
     means: Tensor, covars: Optional[Tensor], quats: Optional[Tensor], scales: Optional[Tensor],
     opacities: Optional[Tensor], viewmats: Tensor, Ks: Tensor, v_means2d: Tensor, v_depths: Tensor, v_conics: Tensor,
     v_comps: Tensor, width: int, height: int, eps2d: float, near_plane: float, far_plane: float, radius_clip: float,
-    calc_comp: bool, need_viewmats: bool,
+    calc_comp: bool, ortho: bool, need_viewmats: bool,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Gradients of means, covars, quats, scales and viewmats ([0] where not an input or not asked)."""
     C, N = viewmats.shape[-3], means.shape[-2]
     g_means, g_covars, g_quats, g_scales, g_viewmats = _projection_bwd_fake(
         means, covars, quats, scales, opacities, viewmats, Ks, v_means2d, v_depths, v_conics, v_comps,
-        width, height, eps2d, near_plane, far_plane, radius_clip, calc_comp, need_viewmats)
+        width, height, eps2d, near_plane, far_plane, radius_clip, calc_comp, ortho, need_viewmats)
     if need_viewmats:
         g_viewmats.zero_()  # accumulated over Gaussians; every other gradient is written whole
     if means.numel():
@@ -254,7 +256,7 @@ def _projection_bwd_impl(
                 K.fully_fused_projection_bwd_kernel, dim=means.numel() // 3,
                 inputs=_projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
                 + [N, C, width, height, eps2d, near_plane, far_plane, radius_clip, int(use_covars),
-                   int(opacities is not None), int(calc_comp), int(need_viewmats),
+                   int(opacities is not None), int(calc_comp), int(ortho), int(need_viewmats),
                    v_means2d, v_depths, v_conics, v_comps if calc_comp else dummy(float, dev)],
                 outputs=[g_means, g_covars if use_covars else dummy(float, dev, 2),
                          dummy(wp.vec4, dev) if use_covars else g_quats, dummy(wp.vec3, dev) if use_covars else g_scales,
@@ -268,7 +270,7 @@ def _projection_bwd_impl(
 
 
 def _projection_bwd_fake(means, covars, quats, scales, opacities, viewmats, Ks, v_means2d, v_depths, v_conics, v_comps,
-                         width, height, eps2d, near_plane, far_plane, radius_clip, calc_comp, need_viewmats):
+                         width, height, eps2d, near_plane, far_plane, radius_clip, calc_comp, ortho, need_viewmats):
     def like(t, want=True):
         return torch.empty_like(t) if t is not None and want else means.new_empty((0,))
 
@@ -316,7 +318,8 @@ def fully_fused_projection(
         <= this (pixels). packed: return only the visible (camera, Gaussian) pairs.
         sparse_grad: accepted for compatibility; gradients are dense. calc_compensations:
         antialiasing factor sqrt(det(cov2d) / det(cov2d + eps2d I)). opacities: [..., N], if
-        given, tighten radii by opacity and cull alpha-invisible Gaussians.
+        given, tighten radii by opacity and cull alpha-invisible Gaussians. camera_model:
+        "pinhole" or "ortho".
 
     Returns:
         Unpacked: (radii [..., C, N, 2] int32, means2d [..., C, N, 2], depths [..., C, N], conics
@@ -325,8 +328,7 @@ def fully_fused_projection(
         gaussian_ids [nnz] (within the batch) int64, radii [nnz, 2], means2d [nnz, 2], depths [nnz],
         conics [nnz, 3], compensations [nnz] or None), ordered by batch, camera, Gaussian.
     """
-    if camera_model != "pinhole":
-        raise ValueError(f"camera_model: only 'pinhole' is supported, got {camera_model!r}")
+    ortho = _checks.camera_model(camera_model)
     _, C, _ = _checks.projection_inputs(means, covars, quats, scales, opacities, viewmats, Ks)
     width, height = _checks.image_size(width, height)
     near_plane, far_plane, radius_clip, eps2d = _checks.planes(near_plane, far_plane, radius_clip, eps2d)
@@ -335,7 +337,7 @@ def fully_fused_projection(
         None if covars is not None else quats.contiguous(), None if covars is not None else scales.contiguous(),
         None if opacities is None else opacities.contiguous(), viewmats.contiguous(), Ks.contiguous(),
         int(width), int(height), float(eps2d), float(near_plane), float(far_plane), float(radius_clip),
-        bool(calc_compensations),
+        bool(calc_compensations), 0, 0, 0, ortho,
     )
     comps = comps if calc_compensations else None
     if not packed:

@@ -117,7 +117,7 @@ def rasterization(
         colors: [..., N, D] or per camera [..., C, N, D] features, any D >= 1; with
             ``sh_degree``, SH coefficients [..., N, K, 3] or [..., C, N, K, 3].
         viewmats: [..., C, 4, 4] world-to-camera (OpenCV: x right, y down, z forward).
-        Ks: [..., C, 3, 3] pinhole intrinsics in pixels. width, height: image size in pixels.
+        Ks: [..., C, 3, 3] intrinsics in pixels. width, height: image size in pixels.
         near_plane, far_plane: camera-z range kept. radius_clip: drop Gaussians whose pixel radii
             are both <= this. eps2d: screen-space dilation (pixels^2).
         packed: project into a compact list of visible (camera, Gaussian) pairs (same images).
@@ -130,6 +130,7 @@ def rasterization(
         channel_chunk: widest channel chunk composited per thread, up to 64 (performance only).
             With D >= 64 chunks are 64 wide whatever it says: one 64-channel pass beat two
             32-channel passes on both the H100 and the CPU (docs/benchmarks.md).
+        camera_model: "pinhole" or "ortho" (u = fx x + cx, v = fy y + cy in camera coordinates).
         covars: [..., N, 3, 3] covariances used instead of quats and scales.
         radial_coeffs, tangential_coeffs, thin_prism_coeffs, ftheta_coeffs, rolling_shutter,
             viewmats_rs: gsplat's lens distortion and rolling shutter; only their defaults (None,
@@ -160,8 +161,7 @@ def rasterization(
                              "(pass None)")
     if getattr(rolling_shutter, "name", rolling_shutter) != "GLOBAL":
         raise ValueError(f"rolling_shutter: only RollingShutterType.GLOBAL is supported, got {rolling_shutter!r}")
-    if camera_model != "pinhole":
-        raise ValueError(f"camera_model: only 'pinhole' is supported, got {camera_model!r}")
+    ortho = _checks.camera_model(camera_model)
     width, height = _checks.image_size(width, height)
     near_plane, far_plane, radius_clip, eps2d = _checks.planes(near_plane, far_plane, radius_clip, eps2d)
     tile_size = _checks.integer("tile_size", tile_size, 1, 32)
@@ -183,7 +183,7 @@ def rasterization(
             None if covars is not None else quats.contiguous(), None if covars is not None else scales.contiguous(),
             opacities.contiguous(), viewmats.contiguous(), Ks.contiguous(), int(width), int(height), float(eps2d),
             float(near_plane), float(far_plane), float(radius_clip), rasterize_mode == "antialiased",
-            int(tile_size), tile_width, tile_height,
+            int(tile_size), tile_width, tile_height, ortho,
         )
         counts = counts.reshape(-1)
         cum, exact = tile_scan(counts, tile_width * tile_height)

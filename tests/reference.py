@@ -34,8 +34,9 @@ def covar_preci(quats: Tensor, scales: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def project(means, quats, scales, opacities, viewmats, Ks, width, height, eps2d=0.3, near_plane=0.01,
-            far_plane=1e10, radius_clip=0.0, calc_compensations=False, covars=None):
-    """Unpacked projection: dict of radii [C,N,2] (int64), means2d, depths, conics, comps, valid."""
+            far_plane=1e10, radius_clip=0.0, calc_compensations=False, covars=None, camera_model="pinhole"):
+    """Unpacked projection: dict of radii [C,N,2] (int64), means2d, depths, conics, comps, valid.
+    ``camera_model`` "ortho": u = fx x + cx, v = fy y + cy, J = [[fx, 0, 0], [0, fy, 0]]."""
     if covars is None:
         covars, _ = covar_preci(quats, scales)
     R = viewmats[:, None, :3, :3]
@@ -51,9 +52,14 @@ def project(means, quats, scales, opacities, viewmats, Ks, width, height, eps2d=
     tx = z * torch.minimum(lim_xp, torch.maximum(-lim_xn, x / z))
     ty = z * torch.minimum(lim_yp, torch.maximum(-lim_yn, y / z))
     zero = torch.zeros_like(z)
-    J = torch.stack([fx / z, zero, -fx * tx / z**2, zero, fy / z, -fy * ty / z**2], -1).reshape(z.shape + (2, 3))
+    if camera_model == "ortho":
+        fxe, fye = fx.expand_as(z), fy.expand_as(z)
+        J = torch.stack([fxe, zero, zero, zero, fye, zero], -1).reshape(z.shape + (2, 3))
+        means2d = torch.stack([fx * x + cx, fy * y + cy], -1)
+    else:
+        J = torch.stack([fx / z, zero, -fx * tx / z**2, zero, fy / z, -fy * ty / z**2], -1).reshape(z.shape + (2, 3))
+        means2d = torch.stack([fx * x / z + cx, fy * y / z + cy], -1)
     cov2d = J @ cov_c @ J.transpose(-1, -2)
-    means2d = torch.stack([fx * x / z + cx, fy * y / z + cy], -1)
     det0 = cov2d[..., 0, 0] * cov2d[..., 1, 1] - cov2d[..., 0, 1] ** 2
     cov2d = cov2d + eps2d * torch.eye(2, dtype=cov2d.dtype)
     det = cov2d[..., 0, 0] * cov2d[..., 1, 1] - cov2d[..., 0, 1] ** 2
@@ -181,14 +187,14 @@ def sh_colors(degree: int, dirs: Tensor, coeffs: Tensor) -> Tensor:
 
 def render(means, quats, scales, opacities, colors, viewmats, Ks, width, height, near_plane=0.01, far_plane=1e10,
            radius_clip=0.0, eps2d=0.3, sh_degree=None, tile_size=16, backgrounds=None, render_mode="RGB",
-           rasterize_mode="classic", covars=None):
+           rasterize_mode="classic", covars=None, camera_model="pinhole"):
     """The whole of ``rasterization`` in float64: (render [C,H,W,X], alphas [C,H,W,1], projection dict)."""
     dt = torch.float64
     args = [x.to(dt) if x is not None else None for x in (means, quats, scales, opacities, viewmats, Ks, covars)]
     means, quats, scales, opacities, viewmats, Ks, covars = args
     C, N = viewmats.shape[0], means.shape[0]
     pr = project(means, quats, scales, opacities, viewmats, Ks, width, height, eps2d, near_plane, far_plane,
-                 radius_clip, rasterize_mode == "antialiased", covars=covars)
+                 radius_clip, rasterize_mode == "antialiased", covars=covars, camera_model=camera_model)
     opac = opacities[None].expand(C, N)
     if rasterize_mode == "antialiased":
         opac = opac * pr["comps"]

@@ -1,0 +1,62 @@
+"""Camera models other than pinhole (gsplat's ``camera_model``), against the float64 reference."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import splatkit
+from conftest import random_scene, to
+import reference as ref
+from test_rasterize_backward import _assert_grads_match, _grads, _weights
+
+DIFF = ("means", "quats", "scales", "opacities", "colors", "viewmats")
+
+
+def ortho_scene(seed: int, n: int = 100):
+    """A random scene seen by two orthographic cameras (focal lengths in pixels per world unit)."""
+    sc = random_scene(seed, n=n, cameras=2, width=48, height=40)
+    sc["Ks"] = torch.tensor([[[20.0, 0, 24], [0, 20.0, 20], [0, 0, 1]], [[25.0, 0, 22], [0, 22.0, 21], [0, 0, 1]]])
+    return sc
+
+
+@pytest.mark.parametrize("packed", [True, False])
+@pytest.mark.parametrize("mode", ["RGB+ED", "D"])
+def test_ortho_matches_reference(device, packed, mode):
+    sc = ortho_scene(1)
+    img, alpha, meta = splatkit.rasterization(**to(sc, device), camera_model="ortho", packed=packed, render_mode=mode)
+    r_img, r_alpha, _ = ref.render(**sc, camera_model="ortho", render_mode=mode)
+    assert (alpha.cpu().double() - r_alpha).abs().max() < 1e-4 and r_alpha.mean() > 0.2
+    assert (img.cpu().double() - r_img).abs().max() < 1e-4
+    # not the pinhole image
+    pin, _, _ = ref.render(**sc, render_mode=mode)
+    assert (pin - r_img).abs().max() > 0.1
+
+
+def test_ortho_projection_matches_reference(device):
+    sc = ortho_scene(2)
+    radii, means2d, depths, conics, comps = splatkit.fully_fused_projection(
+        *(to(sc, device)[k] for k in ("means",)), None, *(to(sc, device)[k] for k in ("quats", "scales", "viewmats", "Ks")),
+        48, 40, calc_compensations=True, camera_model="ortho", opacities=sc["opacities"].to(device))
+    want = ref.project(*(sc[k].double() for k in ("means", "quats", "scales", "opacities", "viewmats", "Ks")), 48, 40,
+                       calc_compensations=True, camera_model="ortho")
+    v = want["valid"]
+    assert torch.equal(radii.cpu().long(), want["radii"]) and v.sum() > 50
+    for ours, key in ((means2d, "means2d"), (depths, "depths"), (conics, "conics"), (comps, "comps")):
+        assert (ours.cpu().double()[v] - want[key][v]).abs().max() < 1e-4 * (1 + want[key][v].abs().max())
+
+
+@pytest.mark.parametrize("packed", [True, False])
+def test_ortho_gradients_match_reference(device, packed):
+    sc = ortho_scene(3, n=80)
+    kw = dict(camera_model="ortho", render_mode="RGB+ED", rasterize_mode="antialiased")
+    w_img, w_alpha = _weights((2, 40, 48, 4), 1), _weights((2, 40, 48, 1), 2)
+    ours = _grads(lambda d: splatkit.rasterization(**d, packed=packed, **kw), to(sc, device), DIFF, w_img, w_alpha)
+    want = _grads(lambda d: ref.render(**d, **kw), {k: (v.double() if isinstance(v, torch.Tensor) else v)
+                                                    for k, v in sc.items()}, DIFF, w_img, w_alpha)
+    _assert_grads_match(ours, want)
+
+
+def test_unknown_camera_model_is_named():
+    with pytest.raises(ValueError, match=r"^camera_model: expected one of \('pinhole', 'ortho'\), got 'fisheye'"):
+        splatkit.rasterization(**ortho_scene(4), camera_model="fisheye")
