@@ -16,7 +16,7 @@ from splatkit._warp import launch_scope
 from splatkit import compositing
 from splatkit.compositing import composite
 from splatkit.projection import _TRIU, _projection_op, pack_gather
-from splatkit.sh import spherical_harmonics
+from splatkit.sh import MAX_DEGREE, spherical_harmonics
 from splatkit.tiles import check_total, fill_and_sort, isect_offset_encode, offsets_and_order, tile_scan
 
 RENDER_MODES = ("RGB", "D", "ED", "RGB+D", "RGB+ED")
@@ -42,8 +42,8 @@ def _validate(means, quats, scales, opacities, colors, viewmats, Ks, sh_degree, 
         if colors.shape[-1] < 1:
             raise ValueError("colors: expected at least one channel")
     else:
-        if isinstance(sh_degree, bool) or not isinstance(sh_degree, int) or not 0 <= sh_degree <= 3:
-            raise ValueError(f"sh_degree: expected None or an integer in 0..3, got {sh_degree!r}")
+        if isinstance(sh_degree, bool) or not isinstance(sh_degree, int) or not 0 <= sh_degree <= MAX_DEGREE:
+            raise ValueError(f"sh_degree: expected None or an integer in 0..{MAX_DEGREE}, got {sh_degree!r}")
         if not isinstance(colors, torch.Tensor) or colors.dim() not in (nb + 3, nb + 4):
             raise ValueError(f"colors: with sh_degree expected [..., N, K, 3] or [..., C, N, K, 3], got {_shape(colors)}")
         _checks.tensor("colors", colors, lead + ((n, None, 3) if colors.dim() == nb + 3 else (c, n, None, 3)),

@@ -160,7 +160,7 @@ def composite_image(means2d, conics, opacities, colors, depths, rect, width, hei
 
 
 def sh_colors(degree: int, dirs: Tensor, coeffs: Tensor) -> Tensor:
-    """Real SH up to degree 3 in the 3DGS basis, written out independently."""
+    """Real SH up to degree 4 in the 3DGS basis (Condon-Shortley phase), written out independently."""
     d = F.normalize(dirs, dim=-1)
     x, y, z = d.unbind(-1)
     basis = [torch.full_like(x, 0.5 / math.sqrt(math.pi))]
@@ -180,6 +180,16 @@ def sh_colors(degree: int, dirs: Tensor, coeffs: Tensor) -> Tensor:
             -k30 * y * (3 * x * x - y * y), k31 * x * y * z, -k32 * y * (5 * z * z - 1),
             k33 * z * (5 * z * z - 3), -k32 * x * (5 * z * z - 1), 0.5 * k31 * z * (x * x - y * y),
             -k30 * x * (x * x - 3 * y * y),
+        ]
+    if degree >= 4:
+        x2, y2, z2 = x * x, y * y, z * z
+        a, b = math.sqrt(35 / math.pi), math.sqrt(5 / math.pi)
+        basis += [
+            0.75 * a * x * y * (x2 - y2), -0.75 * a / math.sqrt(2) * y * z * (3 * x2 - y2),
+            0.75 * b * x * y * (7 * z2 - 1), -0.75 * b / math.sqrt(2) * y * z * (7 * z2 - 3),
+            3 / 16 / math.sqrt(math.pi) * (35 * z2 * z2 - 30 * z2 + 3), -0.75 * b / math.sqrt(2) * x * z * (7 * z2 - 3),
+            3 / 8 * b * (x2 - y2) * (7 * z2 - 1), -0.75 * a / math.sqrt(2) * x * z * (x2 - 3 * y2),
+            3 / 16 * a * (x2 * (x2 - 3 * y2) - y2 * (3 * x2 - y2)),
         ]
     B = torch.stack(basis, -1)
     return (B[..., None] * coeffs[..., : B.shape[-1], :]).sum(-2)

@@ -84,10 +84,11 @@ def test_gradients_antialiased_with_backgrounds(device, packed):
     _check(sc, device, names=DIFF + ("backgrounds",), rasterize_mode="antialiased", packed=packed)
 
 
-def test_gradients_sh_colors(device):
+@pytest.mark.parametrize("degree", [3, 4])
+def test_gradients_sh_colors(device, degree):
     sc = random_scene(130, n=100, cameras=2)
-    sc["colors"] = torch.randn(100, 16, 3, generator=torch.Generator().manual_seed(4)) * 0.3
-    _check(sc, device, sh_degree=3)
+    sc["colors"] = torch.randn(100, (degree + 1) ** 2, 3, generator=torch.Generator().manual_seed(4)) * 0.3
+    _check(sc, device, sh_degree=degree)
 
 
 def test_gradients_covars_input(device):

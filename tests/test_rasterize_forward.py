@@ -237,10 +237,10 @@ def test_rasterization_feature_widths(device, channels):
     assert (alpha.cpu().double() - r_alpha).abs().max() < 1e-4
 
 
-@pytest.mark.parametrize("sh_degree", [0, 1, 2, 3])
+@pytest.mark.parametrize("sh_degree", [0, 1, 2, 3, 4])
 def test_rasterization_sh_colors(device, sh_degree):
     sc = random_scene(50 + sh_degree, n=120, cameras=2)
-    sc["colors"] = torch.randn(120, 16, 3, generator=torch.Generator().manual_seed(sh_degree)) * 0.3
+    sc["colors"] = torch.randn(120, 25, 3, generator=torch.Generator().manual_seed(sh_degree)) * 0.3
     d = to(sc, device)
     for packed in (True, False):
         img, _, _ = splatkit.rasterization(**d, sh_degree=sh_degree, packed=packed)
@@ -455,7 +455,7 @@ def _with(t, index, value):
     (lambda sc: _bad(sc, render_mode="RGBD"), r"render_mode: expected one of"),
     (lambda sc: _bad(sc, rasterize_mode="fancy"), r"rasterize_mode: expected 'classic' or 'antialiased'"),
     (lambda sc: _bad(sc, tile_size=0), r"tile_size: expected an integer in 1..32"),
-    (lambda sc: _bad(sc, sh_degree=4), r"sh_degree: expected None or an integer in 0..3"),
+    (lambda sc: _bad(sc, sh_degree=5), r"sh_degree: expected None or an integer in 0..4"),
     (lambda sc: _bad(sc, backgrounds=torch.zeros(1, 2)), r"backgrounds: expected shape \[1, 3\]"),
     (lambda sc: _bad(sc, camera_model="fisheye"), r"camera_model: expected one of"),
     (lambda sc: _bad(sc, with_ut=True), r"with_ut: not supported"),
