@@ -2,6 +2,7 @@
 
 from splatkit.cameras import RollingShutterType
 from splatkit.compositing import rasterize_to_pixels
+from splatkit.indices import accumulate, rasterize_to_indices_in_range
 from splatkit.geometry import (LocalGeometry, curve_codes, knn, local_covariance, local_geometry,
                                mean_neighbor_distance, pca_normals, principal_frames, voxel_downsample)
 from splatkit.projection import fully_fused_projection, quat_scale_to_covar_preci
@@ -21,6 +22,8 @@ __all__ = [
     "isect_offset_encode",
     "rasterize_to_pixels",
     "spherical_harmonics",
+    "rasterize_to_indices_in_range",
+    "accumulate",
     # geometry
     "knn",
     "curve_codes",
