@@ -19,7 +19,7 @@ import splatkit.rendering as R
 from _timing import sync
 from rasterize import make_calls, tabletop_scene
 
-SECTIONS = ("_validate", "_projection_op", "tile_scan", "host_stats", "pack_gather", "fill_and_sort",
+SECTIONS = ("_validate", "_projection_op", "visibility", "tile_scan", "host_stats", "packed_pairs", "fill_and_sort",
             "offsets_and_order", "isect_offset_encode", "composite")
 # timed inside the sections above (reported with a leading "in "; not subtracted from "other")
 NESTED = ("launch", "_Layout", "torch.zeros", "torch.empty", "torch.cumsum", "torch._foreach_norm", "torch.stack",

@@ -189,6 +189,50 @@ def project_entry(
     return valid, rot, p, cov_c, lim, J, abc, uv, det, comp, rxy
 
 
+@wp.func
+def packed_slot(slot: wp.array(dtype=wp.int32), idx: int) -> int:
+    """Packed position of dense entry idx, or -1 where it is not visible (the inclusive scan
+    ``slot`` of the visibility mask steps up exactly at the visible entries)."""
+    prev = wp.int32(0)
+    if idx > 0:
+        prev = slot[idx - 1]
+    if slot[idx] > prev:
+        return int(prev)
+    return -1
+
+
+@wp.func
+def entry_outputs(
+    means: wp.array(dtype=wp.vec3), covars: wp.array2d(dtype=float), quats: wp.array(dtype=wp.vec4),
+    scales: wp.array(dtype=wp.vec3), opacities: wp.array(dtype=float), viewmats: wp.array(dtype=wp.mat44),
+    Ks: wp.array(dtype=wp.mat33), idx: int, n_gauss: int, n_cams: int, width: int, height: int, eps2d: float,
+    near_plane: float, far_plane: float, radius_clip: float, use_covars: int, use_opacities: int,
+    calc_compensations: int, ortho: int,
+):
+    """Dense entry idx of the [B, C, N] projection: (valid, image, Gaussian row, opacity, pixel
+    mean, depth, conic, compensation, radii); zeros where culled."""
+    cam = idx // n_gauss
+    gid = (cam // n_cams) * n_gauss + idx - cam * n_gauss  # the Gaussian's row in its batch's block
+    opac = float(0.0)
+    if use_opacities == 1:
+        opac = opacities[gid]
+    valid, rot, p, cov_c, lim, J, abc, uv, det, comp, rxy = project_entry(
+        means[gid], gauss_covar(covars, quats, scales, use_covars, gid), viewmats[cam], Ks[cam], opac, float(width),
+        float(height), eps2d, near_plane, far_plane, radius_clip, use_opacities, calc_compensations, ortho)
+    conic = wp.vec3(0.0, 0.0, 0.0)
+    r = wp.vec2i(0, 0)
+    depth = float(0.0)
+    if valid == 1:
+        inv_det = 1.0 / det
+        conic = wp.vec3((abc[2] + eps2d) * inv_det, -abc[1] * inv_det, (abc[0] + eps2d) * inv_det)
+        r = wp.vec2i(int(rxy[0]), int(rxy[1]))
+        depth = p[2]
+    else:
+        uv = wp.vec2(0.0, 0.0)
+        comp = 0.0
+    return valid, cam, gid, opac, uv, depth, conic, comp, r
+
+
 @wp.kernel
 def fully_fused_projection_kernel(
     means: wp.array(dtype=wp.vec3),  # [B*N]
@@ -213,6 +257,7 @@ def fully_fused_projection_kernel(
     tile_size: int,  # > 0: also count the tiles each entry touches (saves the binning a launch)
     tile_width: int,
     tile_height: int,
+    counts_only: int,  # 1: write only the tile counts and the visibility (the packed path's first pass)
     # outputs, flat over [B, C, N] (B batches of C cameras and N Gaussians)
     radii: wp.array(dtype=wp.vec2i),
     means2d: wp.array(dtype=wp.vec2),
@@ -220,40 +265,90 @@ def fully_fused_projection_kernel(
     conics: wp.array(dtype=wp.vec3),
     compensations: wp.array(dtype=float),
     tiles: wp.array(dtype=wp.int32),  # written when tile_size > 0
-    visible: wp.array(dtype=wp.int32),  # written when tile_size > 0: 1 where the radii are > 0
+    visible: wp.array(dtype=wp.int32),  # written when tile_size > 0 or counts_only: 1 where the radii are > 0
 ):
     idx = wp.tid()
-    cam = idx // n_gauss
-    gid = (cam // n_cams) * n_gauss + idx - cam * n_gauss  # the Gaussian's row in its batch's block
-
-    opac = float(0.0)
-    if use_opacities == 1:
-        opac = opacities[gid]
-    valid, rot, p, cov_c, lim, J, abc, uv, det, comp, rxy = project_entry(
-        means[gid], gauss_covar(covars, quats, scales, use_covars, gid), viewmats[cam], Ks[cam], opac, float(width),
-        float(height), eps2d, near_plane, far_plane, radius_clip, use_opacities, calc_compensations, ortho)
-    if valid == 1:
-        inv_det = 1.0 / det
-        r = wp.vec2i(int(rxy[0]), int(rxy[1]))
+    valid, cam, gid, opac, uv, depth, conic, comp, r = entry_outputs(
+        means, covars, quats, scales, opacities, viewmats, Ks, idx, n_gauss, n_cams, width, height, eps2d, near_plane,
+        far_plane, radius_clip, use_covars, use_opacities, calc_compensations, ortho)
+    # every output is written, so the caller need not zero-fill them
+    if counts_only == 0:
         radii[idx] = r
         means2d[idx] = uv
-        depths[idx] = p[2]
-        conics[idx] = wp.vec3((abc[2] + eps2d) * inv_det, -abc[1] * inv_det, (abc[0] + eps2d) * inv_det)
+        depths[idx] = depth
+        conics[idx] = conic
         if calc_compensations == 1:
             compensations[idx] = comp
-        if tile_size > 0:  # as tiles_per_gauss_kernel
-            tiles[idx] = tile_count(uv, r, tile_size, tile_width, tile_height)
-            visible[idx] = 1
-    else:  # every output is written, so the caller need not zero-fill them
-        radii[idx] = wp.vec2i(0, 0)
-        means2d[idx] = wp.vec2(0.0, 0.0)
-        depths[idx] = 0.0
-        conics[idx] = wp.vec3(0.0, 0.0, 0.0)
+    if tile_size > 0:  # as tiles_per_gauss_kernel
+        tiles[idx] = tile_count(uv, r, tile_size, tile_width, tile_height)
+    if tile_size > 0 or counts_only == 1:
+        visible[idx] = valid
+
+
+@wp.kernel
+def packed_projection_kernel(
+    means: wp.array(dtype=wp.vec3),
+    covars: wp.array2d(dtype=float),
+    quats: wp.array(dtype=wp.vec4),
+    scales: wp.array(dtype=wp.vec3),
+    opacities: wp.array(dtype=float),
+    viewmats: wp.array(dtype=wp.mat44),
+    Ks: wp.array(dtype=wp.mat33),
+    n_gauss: int,
+    n_cams: int,
+    width: int,
+    height: int,
+    eps2d: float,
+    near_plane: float,
+    far_plane: float,
+    radius_clip: float,
+    use_covars: int,
+    use_opacities: int,
+    calc_compensations: int,
+    ortho: int,
+    slot: wp.array(dtype=wp.int32),  # [B*C*N] inclusive scan of the first pass's visibility
+    tiles: wp.array(dtype=wp.int32),  # [B*C*N] the first pass's tile counts and their inclusive
+    cum: wp.array(dtype=wp.int32),  # scan, read when use_tiles
+    use_tiles: int,
+    # outputs: [nnz] in (batch, camera, Gaussian) order
+    image_ids: wp.array(dtype=wp.int64),
+    gaussian_ids: wp.array(dtype=wp.int64),  # within the batch
+    src_index: wp.array(dtype=wp.int32),  # the dense entry
+    radii: wp.array(dtype=wp.vec2i),
+    means2d: wp.array(dtype=wp.vec2),
+    depths: wp.array(dtype=float),
+    conics: wp.array(dtype=wp.vec3),
+    compensations: wp.array(dtype=float),  # when calc_compensations
+    opac_e: wp.array(dtype=float),  # opacity (times the compensation), when use_opacities
+    counts_e: wp.array(dtype=wp.int32),  # when use_tiles
+    cum_e: wp.array(dtype=wp.int32),
+):
+    """The packed path's second pass: each visible entry recomputed (the same function as the
+    first pass, so the same entries are valid) and written to its packed slot. Memory per
+    (camera, Gaussian) pair is the first pass's counts and scans only."""
+    idx = wp.tid()
+    k = packed_slot(slot, idx)
+    if k < 0:
+        return
+    valid, cam, gid, opac, uv, depth, conic, comp, r = entry_outputs(
+        means, covars, quats, scales, opacities, viewmats, Ks, idx, n_gauss, n_cams, width, height, eps2d, near_plane,
+        far_plane, radius_clip, use_covars, use_opacities, calc_compensations, ortho)
+    image_ids[k] = wp.int64(cam)
+    gaussian_ids[k] = wp.int64(idx - cam * n_gauss)
+    src_index[k] = wp.int32(idx)
+    radii[k] = r
+    means2d[k] = uv
+    depths[k] = depth
+    conics[k] = conic
+    if calc_compensations == 1:
+        compensations[k] = comp
+    if use_opacities == 1:
         if calc_compensations == 1:
-            compensations[idx] = 0.0
-        if tile_size > 0:
-            tiles[idx] = 0
-            visible[idx] = 0
+            opac = opac * comp
+        opac_e[k] = opac
+    if use_tiles == 1:
+        counts_e[k] = tiles[idx]
+        cum_e[k] = cum[idx]
 
 
 @wp.func
@@ -418,105 +513,29 @@ def fully_fused_projection_bwd_kernel(
         g_quats[gid] = quat_rotmat_vjp(q, v_m * wp.diag(s))
 
 
-@wp.func
-def packed_slot(slot: wp.array(dtype=wp.int32), idx: int) -> int:
-    """Packed position of dense entry idx, or -1 where it is not visible (the inclusive scan
-    ``slot`` of the visibility mask steps up exactly at the visible entries)."""
-    prev = wp.int32(0)
-    if idx > 0:
-        prev = slot[idx - 1]
-    if slot[idx] > prev:
-        return int(prev)
-    return -1
-
-
-@wp.kernel
-def compact_kernel(
-    slot: wp.array(dtype=wp.int32),  # [B*C*N] inclusive scan of the visibility mask
-    n_gauss: int,
-    camera_ids: wp.array(dtype=wp.int64),
-    gaussian_ids: wp.array(dtype=wp.int64),
-    src_index: wp.array(dtype=wp.int32),
-):
-    """Packed mode: the visible (camera, Gaussian) pairs in camera-major order."""
-    idx = wp.tid()
-    k = packed_slot(slot, idx)
-    if k >= 0:
-        cam = idx // n_gauss
-        camera_ids[k] = wp.int64(cam)
-        gaussian_ids[k] = wp.int64(idx - cam * n_gauss)
-        src_index[k] = wp.int32(idx)
-
-
-@wp.kernel
-def pack_gather_kernel(
-    slot: wp.array(dtype=wp.int32),  # [B*C*N] inclusive scan of the visibility mask
-    n_gauss: int,
-    n_cams: int,  # cameras per batch
-    radii: wp.array(dtype=wp.vec2i),  # dense [B*C*N] inputs
-    means2d: wp.array(dtype=wp.vec2),
-    depths: wp.array(dtype=float),
-    conics: wp.array(dtype=wp.vec3),
-    opacities: wp.array(dtype=float),  # [B*N]
-    comps: wp.array(dtype=float),  # [B*C*N], read when use_comps
-    use_comps: int,
-    counts: wp.array(dtype=wp.int32),
-    cum: wp.array(dtype=wp.int32),
-    camera_ids: wp.array(dtype=wp.int64),  # [nnz] outputs
-    gaussian_ids: wp.array(dtype=wp.int64),
-    src_index: wp.array(dtype=wp.int32),
-    out_radii: wp.array(dtype=wp.vec2i),
-    out_means2d: wp.array(dtype=wp.vec2),
-    out_depths: wp.array(dtype=float),
-    out_conics: wp.array(dtype=wp.vec3),
-    out_opacities: wp.array(dtype=float),
-    out_counts: wp.array(dtype=wp.int32),
-    out_cum: wp.array(dtype=wp.int32),
-):
-    """Packed mode in one pass over the dense entries: the visible pairs (image-major; camera_ids
-    hold the flat image b * n_cams + c, gaussian_ids the index within the batch) and every
-    per-entry quantity of them."""
-    idx = wp.tid()
-    k = packed_slot(slot, idx)
-    if k < 0:
-        return
-    cam = idx // n_gauss
-    g = idx - cam * n_gauss
-    camera_ids[k] = wp.int64(cam)
-    gaussian_ids[k] = wp.int64(g)
-    src_index[k] = wp.int32(idx)
-    op = opacities[(cam // n_cams) * n_gauss + g]
-    if use_comps == 1:
-        op = op * comps[idx]
-    out_radii[k] = radii[idx]
-    out_means2d[k] = means2d[idx]
-    out_depths[k] = depths[idx]
-    out_conics[k] = conics[idx]
-    out_opacities[k] = op
-    out_counts[k] = counts[idx]
-    out_cum[k] = cum[idx]
-
-
 @wp.kernel
 def scatter_packed_grad_kernel(
     slot: wp.array(dtype=wp.int32),  # [B*C*N] inclusive scan of the visibility mask
     n_gauss: int,
     n_cams: int,
-    opacities: wp.array(dtype=float),
-    comps: wp.array(dtype=float),
+    opacities: wp.array(dtype=float),  # [B*N], read when use_opacities
+    comps: wp.array(dtype=float),  # [nnz] packed compensations, read when use_comps
+    use_opacities: int,
     use_comps: int,
     v_means2d_e: wp.array(dtype=wp.vec2),  # [nnz] incoming
     v_depths_e: wp.array(dtype=float),
     v_conics_e: wp.array(dtype=wp.vec3),
-    v_opacities_e: wp.array(dtype=float),
+    v_opacities_e: wp.array(dtype=float),  # of opacity times compensation, read when use_opacities
+    v_comps_e: wp.array(dtype=float),  # of the compensations themselves, read when use_comps
     v_means2d: wp.array(dtype=wp.vec2),  # dense [B*C*N] outgoing, every entry written
     v_depths: wp.array(dtype=float),
     v_conics: wp.array(dtype=wp.vec3),
-    v_opacities: wp.array(dtype=float),  # [B*N], summed over the batch's cameras
+    v_opacities: wp.array(dtype=float),  # [B*N], summed over the batch's cameras, when use_opacities
     v_comps: wp.array(dtype=float),  # [B*C*N], written when use_comps
 ):
-    """Adjoint of :func:`pack_gather_kernel` (the index outputs have none): one thread per
-    Gaussian over its cameras, so that every output is written once (no zero fills, no atomics)."""
+    """Adjoint of :func:`packed_projection_kernel`'s float outputs, scattered to the dense entries
+    the projection's backward reads: one thread per Gaussian over its cameras, so that every
+    output is written once (no zero fills, no atomics)."""
     g = wp.tid()  # over [B, N]
     b = g // n_gauss
     first = (b * n_cams) * n_gauss + g - b * n_gauss
@@ -528,10 +547,12 @@ def scatter_packed_grad_kernel(
             v_means2d[i] = v_means2d_e[k]
             v_depths[i] = v_depths_e[k]
             v_conics[i] = v_conics_e[k]
-            vo = v_opacities_e[k]
+            vo = float(0.0)
+            if use_opacities == 1:
+                vo = v_opacities_e[k]
             if use_comps == 1:
-                vo_sum += vo * comps[i]
-                v_comps[i] = vo * opacities[g]
+                vo_sum += vo * comps[k]
+                v_comps[i] = v_comps_e[k] + vo * opacities[g]
             else:
                 vo_sum += vo
         else:
@@ -540,4 +561,5 @@ def scatter_packed_grad_kernel(
             v_conics[i] = wp.vec3(0.0, 0.0, 0.0)
             if use_comps == 1:
                 v_comps[i] = 0.0
-    v_opacities[g] = vo_sum
+    if use_opacities == 1:
+        v_opacities[g] = vo_sum

@@ -1,7 +1,9 @@
 """Covariances and the fused EWA projection, as differentiable torch ops over Warp kernels.
 
 Public functions mirror gsplat 1.5.3's ``quat_scale_to_covar_preci`` and ``fully_fused_projection``
-(without gsplat's optional leading batch dimensions).
+(with its leading batch dimensions). The packed path runs in two passes, as gsplat's does: tile
+counts and visibility first, then each visible entry recomputed into its packed slot, so that
+nothing of size [B, C, N] but those counts is allocated.
 """
 
 from __future__ import annotations
@@ -167,7 +169,7 @@ def _projection_impl(
                 inputs=_projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
                 + [N, C, width, height, eps2d, near_plane, far_plane, radius_clip, int(covars is not None),
                    int(opacities is not None), int(calc_compensations), int(ortho), max(tile_size, 0), tile_width,
-                   tile_height],
+                   tile_height, 0],
                 outputs=[radii, means2d, depths, conics, comps if comps.numel() else dummy(float, dev),
                          tiles if tiles.numel() else dummy(wp.int32, dev), vis if vis.numel() else dummy(wp.int32, dev)],
                 device=dev,
@@ -332,149 +334,201 @@ def fully_fused_projection(
     _, C, _ = _checks.projection_inputs(means, covars, quats, scales, opacities, viewmats, Ks)
     width, height = _checks.image_size(width, height)
     near_plane, far_plane, radius_clip, eps2d = _checks.planes(near_plane, far_plane, radius_clip, eps2d)
-    radii, means2d, depths, conics, comps, _, _ = _projection_op(
-        means.contiguous(), None if covars is None else covars.contiguous(),
-        None if covars is not None else quats.contiguous(), None if covars is not None else scales.contiguous(),
-        None if opacities is None else opacities.contiguous(), viewmats.contiguous(), Ks.contiguous(),
-        int(width), int(height), float(eps2d), float(near_plane), float(far_plane), float(radius_clip),
-        bool(calc_compensations), 0, 0, 0, ortho,
-    )
-    comps = comps if calc_compensations else None
-    if not packed:
-        return radii, means2d, depths, conics, comps
-    image_ids, gaussian_ids, src = pack_visible((radii > 0).all(dim=-1))
-    nnz_out = (
-        radii.reshape(-1, 2)[src], means2d.reshape(-1, 2)[src], depths.reshape(-1)[src], conics.reshape(-1, 3)[src],
-        None if comps is None else comps.reshape(-1)[src],
-    )
-    return (image_ids // C, image_ids % C, gaussian_ids) + nnz_out
+    args = (means.contiguous(), None if covars is None else covars.contiguous(),
+            None if covars is not None else quats.contiguous(), None if covars is not None else scales.contiguous(),
+            None if opacities is None else opacities.contiguous(), viewmats.contiguous(), Ks.contiguous(),
+            int(width), int(height), float(eps2d), float(near_plane), float(far_plane), float(radius_clip),
+            bool(calc_compensations))
+    if packed:
+        _, slot = visibility(*args, ortho)
+        nnz = int(slot[-1]) if slot.numel() else 0
+        image_ids, gaussian_ids, _, radii, means2d, depths, conics, comps, *_ = packed_pairs(*args, ortho, slot, nnz)
+        return (image_ids // C, image_ids % C, gaussian_ids, radii, means2d, depths, conics,
+                comps if calc_compensations else None)
+    radii, means2d, depths, conics, comps, _, _ = _projection_op(*args, 0, 0, 0, ortho)
+    return radii, means2d, depths, conics, comps if calc_compensations else None
 
 
-def pack_visible(visible: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """(image ids, gaussian_ids, int32 flat source index) of the True entries of ``visible``
-    [..., N] (both radii > 0), image-major; an image id is the flat index over the leading dims.
-    (``rasterization`` packs with :func:`pack_gather`.)"""
-    N = visible.shape[-1]
-    dev_t = visible.device
-    slot = torch.cumsum(visible.reshape(-1), dim=0, dtype=torch.int32)
-    nnz = int(slot[-1]) if slot.numel() else 0
-    camera_ids = torch.empty(nnz, dtype=torch.int64, device=dev_t)
-    gaussian_ids = torch.empty(nnz, dtype=torch.int64, device=dev_t)
-    src = torch.empty(nnz, dtype=torch.int32, device=dev_t)
-    if nnz:
-        with launch_scope(slot) as dev:
+# --------------------------------------------------------------------------------------------
+# packed projection: two passes
+# --------------------------------------------------------------------------------------------
+
+
+def _visibility_impl(
+    means: Tensor, covars: Optional[Tensor], quats: Optional[Tensor], scales: Optional[Tensor],
+    opacities: Optional[Tensor], viewmats: Tensor, Ks: Tensor, width: int, height: int, eps2d: float,
+    near_plane: float, far_plane: float, radius_clip: float, calc_compensations: bool, tile_size: int,
+    tile_width: int, tile_height: int, ortho: bool,
+) -> tuple[Tensor, Tensor]:
+    """The first pass: int32 [..., C, N] tiles per entry ([0] without ``tile_size``) and visibility."""
+    tiles, vis = _visibility_fake(means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d,
+                                  near_plane, far_plane, radius_clip, calc_compensations, tile_size, tile_width,
+                                  tile_height, ortho)
+    if vis.numel():
+        with launch_scope(means) as dev:
+            d = [dummy(wp.vec2i, dev), dummy(wp.vec2, dev), dummy(float, dev), dummy(wp.vec3, dev), dummy(float, dev)]
             launch(
-                K.compact_kernel, dim=visible.numel(), inputs=[slot, N],
-                outputs=[camera_ids, gaussian_ids, src], device=dev,
+                K.fully_fused_projection_kernel, dim=vis.numel(),
+                inputs=_projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
+                + [means.shape[-2], viewmats.shape[-3], width, height, eps2d, near_plane, far_plane, radius_clip,
+                   int(covars is not None), int(opacities is not None), int(calc_compensations), int(ortho),
+                   max(tile_size, 0), tile_width, tile_height, 1],
+                outputs=d + [tiles if tiles.numel() else dummy(wp.int32, dev), vis], device=dev,
             )
-    return camera_ids, gaussian_ids, src
+    return tiles, vis
 
 
-def _pack_gather_impl(
-    slot: Tensor,
-    nnz: int,
-    radii: Tensor,
-    means2d: Tensor,
-    depths: Tensor,
-    conics: Tensor,
-    opacities: Tensor,
-    comps: Optional[Tensor],
-    counts: Tensor,
-    cum: Tensor,
-) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
-    if slot.dtype != torch.int32 or cum.dtype != torch.int32 or counts.dtype != torch.int32:
-        raise TypeError("pack_gather: slot, counts and cum must be int32")
-    M, N = slot.shape[0], opacities.shape[-1]
-    out = _pack_gather_buffers(nnz, means2d)
+def _visibility_fake(means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d, near_plane,
+                     far_plane, radius_clip, calc_compensations, tile_size, tile_width, tile_height, ortho):
+    e = (*means.shape[:-2], viewmats.shape[-3], means.shape[-2])
+    return means.new_empty(e if tile_size > 0 else (0,), dtype=torch.int32), means.new_empty(e, dtype=torch.int32)
+
+
+_visibility_op = _ops.define_plain("splatkit::projection_visibility", _visibility_impl, _visibility_fake)
+
+
+def _packed_impl(
+    means: Tensor, covars: Optional[Tensor], quats: Optional[Tensor], scales: Optional[Tensor],
+    opacities: Optional[Tensor], viewmats: Tensor, Ks: Tensor, slot: Tensor, tiles: Tensor, cum: Tensor, nnz: int,
+    width: int, height: int, eps2d: float, near_plane: float, far_plane: float, radius_clip: float,
+    calc_compensations: bool, ortho: bool,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    out = _packed_fake(means, covars, quats, scales, opacities, viewmats, Ks, slot, tiles, cum, nnz, width, height,
+                       eps2d, near_plane, far_plane, radius_clip, calc_compensations, ortho)
     if nnz:
-        with launch_scope(slot) as dev:
+        with launch_scope(means) as dev:
             launch(
-                K.pack_gather_kernel, dim=M,
-                inputs=[slot, N, M // opacities.numel(), radii, means2d, depths, conics, opacities,
-                        comps if comps is not None else dummy(float, dev), int(comps is not None), counts, cum],
-                outputs=list(out),
-                device=dev,
+                K.packed_projection_kernel, dim=slot.shape[0],
+                inputs=_projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
+                + [means.shape[-2], viewmats.shape[-3], width, height, eps2d, near_plane, far_plane, radius_clip,
+                   int(covars is not None), int(opacities is not None), int(calc_compensations), int(ortho), slot,
+                   tiles if tiles.numel() else dummy(wp.int32, dev), cum if cum.numel() else dummy(wp.int32, dev),
+                   int(tiles.numel() > 0)],
+                outputs=[o if o.numel() else dummy(d, dev) for o, d in zip(out, _PACKED_DTYPES)], device=dev,
             )
     return out
 
 
-def _pack_gather_fake(slot, nnz, radii, means2d, depths, conics, opacities, comps, counts, cum):
-    return _pack_gather_buffers(nnz, means2d)
+#: Warp dtypes of the packed outputs (for placeholders of the ones not asked for)
+_PACKED_DTYPES = (wp.int64, wp.int64, wp.int32, wp.vec2i, wp.vec2, float, wp.vec3, float, float, wp.int32, wp.int32)
 
 
-def _pack_gather_buffers(nnz: int, like: Tensor) -> tuple[Tensor, ...]:
-    """camera_ids, gaussian_ids (int64), src (int32), radii, means2d, depths, conics, opacities,
-    tile counts and tile scan (int32) of nnz packed entries, uninitialised."""
-    f, i32, i64, f32 = like.new_empty, torch.int32, torch.int64, torch.float32
+def _packed_fake(means, covars, quats, scales, opacities, viewmats, Ks, slot, tiles, cum, nnz, width, height, eps2d,
+                 near_plane, far_plane, radius_clip, calc_compensations, ortho):
+    """image_ids, gaussian_ids (int64), src (int32), radii, means2d, depths, conics, compensations
+    ([0] unless asked), opacities times compensations ([0] without opacities), tile counts and
+    their inclusive scan (int32, [0] without tiles), each [nnz], uninitialised."""
+    f, i32, i64, f32 = means.new_empty, torch.int32, torch.int64, torch.float32
+    tiled = nnz if tiles.numel() else 0
     return (f(nnz, dtype=i64), f(nnz, dtype=i64), f(nnz, dtype=i32), f((nnz, 2), dtype=i32), f((nnz, 2), dtype=f32),
-            f(nnz, dtype=f32), f((nnz, 3), dtype=f32), f(nnz, dtype=f32), f(nnz, dtype=i32), f(nnz, dtype=i32))
+            f(nnz, dtype=f32), f((nnz, 3), dtype=f32), f(nnz if calc_compensations else 0, dtype=f32),
+            f(nnz if opacities is not None else 0, dtype=f32), f(tiled, dtype=i32), f(tiled, dtype=i32))
 
 
-def _pack_gather_setup(ctx, inputs, output):
-    slot, nnz, radii, means2d, depths, conics, opacities, comps, counts, cum = inputs
-    ctx.set_materialize_grads(False)  # six integer outputs: 36 B per entry of zeros otherwise
+_PACKED_INPUTS = ("means", "covars", "quats", "scales", "opacities", "viewmats", "Ks", "slot", "tiles", "cum", "nnz",
+                  "width", "height", "eps2d", "near_plane", "far_plane", "radius_clip", "calc_compensations", "ortho")
+
+
+def _packed_setup(ctx, inputs, output):
+    (means, covars, quats, scales, opacities, viewmats, Ks, slot, _tiles, _cum, nnz, width, height, eps2d, near_plane,
+     far_plane, radius_clip, calc_compensations, ortho) = inputs
+    ctx.set_materialize_grads(False)  # integer outputs and unused ones get None, not zeros
+    ctx.scalars = (width, height, eps2d, near_plane, far_plane, radius_clip, calc_compensations, ortho)
     ctx.nnz = nnz
-    ctx.save_for_backward(slot, opacities, comps)
+    # the inputs, the visibility scan and the packed compensations: nothing else of size [B, C, N]
+    ctx.save_for_backward(means, covars, quats, scales, opacities, viewmats, Ks, slot, output[7])
 
 
-def _pack_gather_backward(ctx, v_cam, v_gid, v_src, v_radii, v_means2d, v_depths, v_conics, v_opac, v_counts, v_cum):
-    slot, opacities, comps = ctx.saved_tensors
-    nnz = ctx.nnz
+def _packed_backward(ctx, v_ids, v_gids, v_src, v_radii, v_means2d, v_depths, v_conics, v_comps, v_opac, v_counts,
+                     v_cum):
+    means, covars, quats, scales, opacities, viewmats, Ks, slot, comps = ctx.saved_tensors
+    calc_comp, nnz = ctx.scalars[6], ctx.nnz
 
     def grad(v, shape):
-        return opacities.new_zeros(shape) if v is None else v.contiguous()
+        return means.new_zeros(shape) if v is None else v.contiguous()
 
-    g_means2d, g_depths, g_conics, g_opac, g_comps = _pack_gather_bwd_op(
-        slot, opacities, comps, grad(v_means2d, (nnz, 2)), grad(v_depths, (nnz,)), grad(v_conics, (nnz, 3)),
-        grad(v_opac, (nnz,)))
-    return None, None, None, g_means2d, g_depths, g_conics, g_opac, (g_comps if comps is not None else None), None, None
-
-
-def _pack_gather_bwd_impl(slot: Tensor, opacities: Tensor, comps: Optional[Tensor], v_means2d: Tensor,
-                          v_depths: Tensor, v_conics: Tensor, v_opac: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """Scatters packed gradients back to the dense entries (zero where not visible) and sums the
-    opacities' over cameras (and the compensations')."""
-    out = _pack_gather_bwd_fake(slot, opacities, comps, v_means2d, v_depths, v_conics, v_opac)
-    g_means2d, g_depths, g_conics, g_opac, g_comps = out
-    N = opacities.shape[-1]
-    if opacities.numel():
-        with launch_scope(slot) as dev:
-            launch(
-                K.scatter_packed_grad_kernel, dim=opacities.numel(),
-                inputs=[slot, N, slot.shape[0] // opacities.numel(), opacities, comps if comps is not None else dummy(float, dev),
-                        int(comps is not None), v_means2d, v_depths, v_conics, v_opac],
-                outputs=[g_means2d, g_depths, g_conics, g_opac, g_comps if comps is not None else dummy(float, dev)],
-                device=dev,
-            )
+    use_opac = opacities is not None and v_opac is not None
+    g_means2d, g_depths, g_conics, g_opac, g_comps = _scatter_op(
+        slot, means.shape[-2], viewmats.shape[-3], opacities, comps if calc_comp else None, grad(v_means2d, (nnz, 2)),
+        grad(v_depths, (nnz,)), grad(v_conics, (nnz, 3)), v_opac.contiguous() if use_opac else None,
+        grad(v_comps, (nnz,)) if calc_comp else None)
+    e = (*means.shape[:-2], viewmats.shape[-3], means.shape[-2])
+    need_vm = ctx.needs_input_grad[_PACKED_INPUTS.index("viewmats")]
+    g_means, g_covars, g_quats, g_scales, g_viewmats = _projection_bwd_op(
+        means, covars, quats, scales, opacities, viewmats, Ks, g_means2d.reshape(*e, 2), g_depths.reshape(e),
+        g_conics.reshape(*e, 3), g_comps.reshape(e) if calc_comp else g_comps, *ctx.scalars, need_vm)
+    grads = {"means": g_means}
+    if covars is not None:
+        grads["covars"] = g_covars
     else:
-        for g in out:
-            g.zero_()
+        grads.update(quats=g_quats, scales=g_scales)
+    if use_opac:
+        grads["opacities"] = g_opac.reshape(opacities.shape)
+    if need_vm:
+        grads["viewmats"] = g_viewmats
+    return tuple(grads.get(k) for k in _PACKED_INPUTS)
+
+
+def _scatter_impl(slot: Tensor, n_gauss: int, n_cams: int, opacities: Optional[Tensor], comps: Optional[Tensor],
+                  v_means2d: Tensor, v_depths: Tensor, v_conics: Tensor, v_opac: Optional[Tensor],
+                  v_comps: Optional[Tensor]) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Packed gradients back at the dense entries (zero where not visible), the opacities' summed
+    over cameras ([0] without ``v_opac``) and the compensations' ([0] without ``comps``)."""
+    out = _scatter_fake(slot, n_gauss, n_cams, opacities, comps, v_means2d, v_depths, v_conics, v_opac, v_comps)
+    n_rows = slot.shape[0] // max(n_cams, 1)
+    if n_rows:
+        with launch_scope(slot) as dev:
+            f = dummy(float, dev)
+            launch(
+                K.scatter_packed_grad_kernel, dim=n_rows,
+                inputs=[slot, n_gauss, n_cams, opacities if opacities is not None else f,
+                        comps if comps is not None else f, int(v_opac is not None), int(comps is not None),
+                        v_means2d, v_depths, v_conics, v_opac if v_opac is not None else f,
+                        v_comps if v_comps is not None else f],
+                outputs=[o if o.numel() else f for o in out], device=dev,
+            )
     return out
 
 
-def _pack_gather_bwd_fake(slot, opacities, comps, v_means2d, v_depths, v_conics, v_opac):
-    f, M = opacities.new_empty, slot.shape[0]
-    return (f((M, 2)), f((M,)), f((M, 3)), torch.empty_like(opacities), f((M,) if comps is not None else (0,)))
+def _scatter_fake(slot, n_gauss, n_cams, opacities, comps, v_means2d, v_depths, v_conics, v_opac, v_comps):
+    f, M = v_means2d.new_empty, slot.shape[0]
+    return (f((M, 2)), f((M,)), f((M, 3)), f(M // max(n_cams, 1) if v_opac is not None else 0),
+            f(M if comps is not None else 0))
 
 
-_pack_gather_bwd_op = _ops.define_plain("splatkit::pack_gather_backward", _pack_gather_bwd_impl, _pack_gather_bwd_fake)
+_scatter_op = _ops.define_plain("splatkit::packed_projection_scatter", _scatter_impl, _scatter_fake)
+_packed_op = _ops.define("splatkit::packed_projection", _packed_impl, _packed_fake, _packed_setup, _packed_backward)
 
 
-_pack_gather_op = _ops.define(
-    "splatkit::pack_gather", _pack_gather_impl, _pack_gather_fake, _pack_gather_setup, _pack_gather_backward,
-)
+def visibility(
+    means: Tensor, covars: Optional[Tensor], quats: Optional[Tensor], scales: Optional[Tensor],
+    opacities: Optional[Tensor], viewmats: Tensor, Ks: Tensor, width: int, height: int, eps2d: float,
+    near_plane: float, far_plane: float, radius_clip: float, calc_compensations: bool, ortho: bool,
+    tile_size: int = 0, tile_width: int = 0, tile_height: int = 0,
+) -> tuple[Tensor, Tensor]:
+    """The packed path's first pass over the [..., C, N] projection (inputs validated and
+    contiguous, covars as upper triangles [..., N, 6]): flat int32 tiles per entry ([0] without
+    ``tile_size``) and the inclusive int32 scan of the visibility (its last value is nnz)."""
+    tiles, vis = _visibility_op(means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d,
+                                near_plane, far_plane, radius_clip, calc_compensations, tile_size, tile_width,
+                                tile_height, ortho)
+    return tiles.reshape(-1), torch.cumsum(vis.reshape(-1), dim=0, dtype=torch.int32)
 
 
-def pack_gather(slot: Tensor, nnz: int, radii: Tensor, means2d: Tensor, depths: Tensor, conics: Tensor,
-                opacities: Tensor, comps: Optional[Tensor], counts: Tensor, cum: Tensor) -> tuple[Tensor, ...]:
-    """Packs the visible entries of the dense [B, C, N] projection in one launch (differentiable).
+def packed_pairs(
+    means: Tensor, covars: Optional[Tensor], quats: Optional[Tensor], scales: Optional[Tensor],
+    opacities: Optional[Tensor], viewmats: Tensor, Ks: Tensor, width: int, height: int, eps2d: float,
+    near_plane: float, far_plane: float, radius_clip: float, calc_compensations: bool, ortho: bool,
+    slot: Tensor, nnz: int, tiles: Optional[Tensor] = None, cum: Optional[Tensor] = None,
+) -> tuple[Tensor, ...]:
+    """The second pass (differentiable): the nnz visible pairs of :func:`visibility`'s ``slot``.
 
-    ``slot`` is the int32 inclusive scan of the flat visibility mask and ``nnz`` its last value;
-    ``opacities`` are [B, N] (or [N]). Returns image ids (b * C + c) and gaussian_ids (within the
-    batch; int64 [nnz]), the flat source index (int32), then per entry
-    radii [nnz, 2], means2d [nnz, 2], depths, conics [nnz, 3], opacities (times the compensation
-    when ``comps`` is given), tiles per entry and the inclusive tile-count scan (int32).
+    ``tiles`` and their inclusive scan ``cum`` (flat int32) are carried over per pair when given.
+    Returns image ids (b * C + c) and gaussian_ids (within the batch; int64), the int32 dense
+    source index, radii, means2d, depths, conics, compensations ([0] unless asked), opacities
+    times compensations ([0] without opacities), tile counts and their scan ([0] without tiles).
     """
-    return _pack_gather_op(slot, nnz, radii.reshape(-1, 2), means2d.reshape(-1, 2), depths.reshape(-1),
-                           conics.reshape(-1, 3), opacities.contiguous(),
-                           None if comps is None else comps.reshape(-1), counts.reshape(-1), cum.reshape(-1))
+    empty = slot.new_empty(0)
+    return _packed_op(means, covars, quats, scales, opacities, viewmats, Ks, slot,
+                      empty if tiles is None else tiles, empty if cum is None else cum, nnz, width, height, eps2d,
+                      near_plane, far_plane, radius_clip, calc_compensations, ortho)

@@ -15,7 +15,7 @@ from splatkit._host_read import host_stats, non_finite
 from splatkit._warp import launch_scope
 from splatkit import compositing
 from splatkit.compositing import composite
-from splatkit.projection import _TRIU, _projection_op, pack_gather
+from splatkit.projection import _TRIU, _projection_op, packed_pairs, visibility
 from splatkit.sh import MAX_DEGREE, spherical_harmonics
 from splatkit.tiles import check_total, fill_and_sort, isect_offset_encode, offsets_and_order, tile_scan
 
@@ -177,18 +177,18 @@ def rasterization(
 
         tile_width = math.ceil(width / tile_size)
         tile_height = math.ceil(height / tile_size)
+        args = (means.contiguous(), covars6,
+                None if covars is not None else quats.contiguous(), None if covars is not None else scales.contiguous(),
+                opacities.contiguous(), viewmats.contiguous(), Ks.contiguous(), int(width), int(height), float(eps2d),
+                float(near_plane), float(far_plane), float(radius_clip), rasterize_mode == "antialiased")
         # the projection also counts the tiles each entry touches (one launch fewer than binning apart)
-        radii, means2d, depths, conics, comps, counts, visible = _projection_op(
-            means.contiguous(), covars6,
-            None if covars is not None else quats.contiguous(), None if covars is not None else scales.contiguous(),
-            opacities.contiguous(), viewmats.contiguous(), Ks.contiguous(), int(width), int(height), float(eps2d),
-            float(near_plane), float(far_plane), float(radius_clip), rasterize_mode == "antialiased",
-            int(tile_size), tile_width, tile_height, ortho,
-        )
-        counts = counts.reshape(-1)
+        if packed:  # two passes: only counts and scans are [..., C, N]
+            counts, slot = visibility(*args, ortho, int(tile_size), tile_width, tile_height)
+        else:
+            radii, means2d, depths, conics, comps, counts, visible = _projection_op(
+                *args, int(tile_size), tile_width, tile_height, ortho)
+            counts, slot = counts.reshape(-1), None
         cum, exact = tile_scan(counts, tile_width * tile_height)
-        # the scan that packing needs anyway gives the packed size (int32 [..., C, N]: no conversion)
-        slot = torch.cumsum(visible.reshape(-1), dim=0, dtype=torch.int32) if packed else None
 
         # The one host read per call: intersection count, packed size and the finiteness flags.
         # (quats and scales are ignored where covars are given, as gsplat does)
@@ -205,9 +205,8 @@ def rasterization(
 
         meta: dict[str, Any] = {}
         if packed:
-            (camera_ids, gaussian_ids, src, radii_e, means2d_e, depths_e, conics_e, opac_e, tiles_per_gauss,
-             cum_e) = pack_gather(slot, nnz, radii, means2d, depths, conics, opacities, comps if comps.numel() else None,
-                                  counts, cum)
+            (camera_ids, gaussian_ids, src, radii_e, means2d_e, depths_e, conics_e, _, opac_e, tiles_per_gauss,
+             cum_e) = packed_pairs(*args, ortho, slot, nnz, counts, cum)
             image_ids = camera_ids  # b * C + c
             if B > 1:
                 batch_ids, camera_ids = image_ids // C, image_ids % C
@@ -215,9 +214,7 @@ def rasterization(
             else:
                 batch_ids, rows = None, gaussian_ids
             meta.update(camera_ids=camera_ids, gaussian_ids=gaussian_ids)
-            # the dense [..., C, N] projection is not needed past the gather (nor kept for the backward):
-            # free it before the intersection buffers are allocated
-            del radii, means2d, depths, conics, counts, cum, slot, visible
+            del counts, cum  # (the backward keeps only slot of what is [..., C, N])
         else:
             opac_e = opacities[..., None, :].expand(*lead, C, N)
             if comps.numel():

@@ -336,40 +336,48 @@ def test_compositing_and_binning_ops_pass_opcheck():
     torch.library.opcheck(_host_stats_op.op, stats_args, test_utils=utils)
 
 
-def test_pack_gather_op_gradients_and_opcheck():
-    """The fused packing + gather against torch.nonzero and plain indexing: index outputs,
-    values and float64-checked adjoints."""
-    from splatkit.projection import _pack_gather_op, pack_gather
+@pytest.mark.parametrize("antialiased", [False, True])
+def test_two_pass_packing_equals_the_dense_projection_gathered(antialiased):
+    """The packed path's two passes against the dense projection indexed at its visible entries:
+    index outputs, values (bitwise) and adjoints; and the three ops pass opcheck."""
+    from splatkit.projection import _packed_op, _projection_op, _scatter_op, _visibility_op, packed_pairs, visibility
 
-    g = torch.Generator().manual_seed(31)
-    C, N = 3, 50
-    visible = torch.rand(C, N, generator=g) > 0.4
-    camera_ids, gids = visible.nonzero(as_tuple=True)  # camera-major, like packing
-    src = (camera_ids * N + gids).to(torch.int32)
-    slot = torch.cumsum(visible.reshape(-1), 0, dtype=torch.int32)
-    nnz = int(slot[-1])
-    radii = torch.randint(0, 9, (C, N, 2), generator=g, dtype=torch.int32)
-    dense = {k: torch.randn(shape, generator=g, requires_grad=True)
-             for k, shape in [("means2d", (C, N, 2)), ("depths", (C, N)), ("conics", (C, N, 3)), ("comps", (C, N))]}
-    opac = torch.rand(N, generator=g, requires_grad=True)
-    counts = torch.randint(0, 5, (C * N,), generator=g, dtype=torch.int32)
+    sc = random_scene(33, n=60, cameras=3)
+    C, N = 3, 60
+    names = ("means", "quats", "scales", "opacities", "viewmats")
+    leaves = {k: sc[k].clone().requires_grad_(True) for k in names}
+    args = (leaves["means"], None, leaves["quats"], leaves["scales"], leaves["opacities"], leaves["viewmats"],
+            sc["Ks"], 64, 48, 0.3, 0.01, 1e10, 0.0, antialiased)
+    radii, means2d, depths, conics, comps, tiles, vis = _projection_op(*args, 16, 4, 3, False)
+    counts, slot = visibility(*args, False, 16, 4, 3)
+    assert torch.equal(counts, tiles.reshape(-1)) and torch.equal(slot, torch.cumsum(vis.reshape(-1), 0, dtype=torch.int32))
     cum = torch.cumsum(counts, 0, dtype=torch.int32)
-    out = pack_gather(slot, nnz, radii, dense["means2d"], dense["depths"], dense["conics"], opac, dense["comps"],
-                      counts, cum)
-    want = (camera_ids, gids, src, radii.reshape(-1, 2)[src], dense["means2d"].reshape(-1, 2)[src],
-            dense["depths"].reshape(-1)[src], dense["conics"].reshape(-1, 3)[src],
-            opac[gids] * dense["comps"].reshape(-1)[src], counts[src], cum[src])
-    for a, b in zip(out, want):
-        assert a.dtype == b.dtype and torch.equal(a, b)
-    ws = [torch.randn(o.shape, generator=g) for o in out[4:8]]
-    leaves = list(dense.values()) + [opac]
-    ga = torch.autograd.grad(sum((o * w).sum() for o, w in zip(out[4:8], ws)), leaves)
-    gb = torch.autograd.grad(sum((o * w).sum() for o, w in zip(want[4:8], ws)), leaves)
-    for a, b in zip(ga, gb):
-        torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-6)
-    args = (slot, nnz, radii.reshape(-1, 2), dense["means2d"].reshape(-1, 2), dense["depths"].reshape(-1),
-            dense["conics"].reshape(-1, 3), opac, dense["comps"].reshape(-1), counts, cum)
-    torch.library.opcheck(_pack_gather_op.op, args, test_utils=("test_schema", "test_autograd_registration", "test_faketensor"))
+    nnz = int(slot[-1])
+    out = packed_pairs(*args, False, slot, nnz, counts, cum)
+    cam, gid = (radii > 0).all(-1).nonzero(as_tuple=True)
+    src = cam * N + gid
+    opac = leaves["opacities"][gid] * (comps.reshape(-1)[src] if antialiased else 1.0)
+    want = (cam, gid, src.to(torch.int32), radii.reshape(-1, 2)[src], means2d.reshape(-1, 2)[src],
+            depths.reshape(-1)[src], conics.reshape(-1, 3)[src], comps.reshape(-1)[src] if antialiased else None,
+            opac, counts[src], cum[src])
+    assert 0 < nnz < C * N
+    for i, (a, b) in enumerate(zip(out, want)):
+        if b is not None:
+            assert a.dtype == b.dtype and torch.equal(a, b), i
+    g = torch.Generator().manual_seed(32)
+    float_outs = [4, 5, 6, 8] + ([7] if antialiased else [])
+    ws = {i: torch.randn(want[i].shape, generator=g) for i in float_outs}
+    ga = torch.autograd.grad(sum((out[i] * w).sum() for i, w in ws.items()), list(leaves.values()))
+    gb = torch.autograd.grad(sum((want[i] * w).sum() for i, w in ws.items()), list(leaves.values()))
+    for k, a, b in zip(names, ga, gb):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5, msg=k)
+    utils = ("test_schema", "test_autograd_registration", "test_faketensor")
+    plain = tuple(x.detach() if isinstance(x, torch.Tensor) else x for x in args)
+    torch.library.opcheck(_visibility_op.op, plain + (16, 4, 3, False), test_utils=("test_schema", "test_faketensor"))
+    torch.library.opcheck(_packed_op.op, args[:7] + (slot, counts, cum, nnz) + args[7:] + (False,), test_utils=utils)
+    v = [torch.randn(s, generator=g) for s in ((nnz, 2), (nnz,), (nnz, 3), (nnz,), (nnz,))]
+    torch.library.opcheck(_scatter_op.op, (slot, N, C, plain[4], out[7].detach() if antialiased else None, *v),
+                          test_utils=("test_schema", "test_faketensor"))
 
 
 @pytest.mark.parametrize("mode", ["RGB", "D", "RGB+ED"])
