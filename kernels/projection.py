@@ -393,12 +393,17 @@ def fully_fused_projection_bwd_kernel(
     calc_compensations: int,
     ortho: int,
     need_viewmats: int,
-    # incoming gradients, flat over [B, C, N]
+    packed: int,  # 1: the incoming gradients are of the packed pairs, found through slot
+    slot: wp.array(dtype=wp.int32),  # [B*C*N] inclusive scan of the visibility, read when packed
+    use_opac_grad: int,  # packed: v_opacs holds gradients of opacity (times compensation) per pair
+    # incoming gradients, flat over [B, C, N] (or [nnz] when packed)
     v_means2d: wp.array(dtype=wp.vec2),
     v_depths: wp.array(dtype=float),
     v_conics: wp.array(dtype=wp.vec3),
     v_comps: wp.array(dtype=float),  # read when calc_compensations
+    v_opacs: wp.array(dtype=float),  # read when use_opac_grad
     # outgoing gradients: written (one thread per Gaussian, cameras in order), viewmats accumulated
+    g_opacities: wp.array(dtype=float),  # written when use_opac_grad
     g_means: wp.array(dtype=wp.vec3),
     g_covars: wp.array2d(dtype=float),  # written when use_covars
     g_quats: wp.array(dtype=wp.vec4),  # written unless use_covars
@@ -418,6 +423,7 @@ def fully_fused_projection_bwd_kernel(
         opac = opacities[gid]
     v_mean = wp.vec3()
     v_sigma = wp.mat33()
+    v_opac_sum = float(0.0)
     seen = int(0)  # whether any camera kept this Gaussian
     for c in range(n_cams):
         cam = batch * n_cams + c
@@ -428,6 +434,9 @@ def fully_fused_projection_bwd_kernel(
             radius_clip, use_opacities, calc_compensations, ortho)
         if valid == 0:
             continue
+        e = idx  # where this entry's incoming gradients are
+        if packed == 1:
+            e = packed_slot(slot, idx)
         seen = 1
         rz = 1.0 / p[2]
         a2 = abc[0] + eps2d
@@ -435,25 +444,35 @@ def fully_fused_projection_bwd_kernel(
         c2 = abc[2] + eps2d
         inv = 1.0 / det
         # conic = (c2, -b, a2) / det, det = a2 c2 - b^2
-        g_con = v_conics[idx]
+        g_con = v_conics[e]
         v_det = -(g_con[0] * c2 - g_con[1] * b + g_con[2] * a2) * inv * inv
         v_a = g_con[2] * inv + v_det * c2
         v_b = -g_con[1] * inv - 2.0 * b * v_det
         v_c = g_con[0] * inv + v_det * a2
+        v_comp = float(0.0)
+        if calc_compensations == 1:
+            v_comp = v_comps[e]
+        if use_opac_grad == 1:  # the pair's opacity is opac (times comp)
+            vo = v_opacs[e]
+            if calc_compensations == 1:
+                v_opac_sum += vo * comp
+                v_comp += vo * opac
+            else:
+                v_opac_sum += vo
         if calc_compensations == 1:  # comp = sqrt(ratio), ratio = (a c - b^2) / det
             if comp > 0.0:
                 ratio = (abc[0] * abc[2] - b * b) * inv
-                v_ratio = v_comps[idx] * 0.5 / comp
+                v_ratio = v_comp * 0.5 / comp
                 v_a = v_a + v_ratio * (abc[2] - ratio * c2) * inv
                 v_b = v_b - v_ratio * 2.0 * b * (1.0 - ratio) * inv
                 v_c = v_c + v_ratio * (abc[0] - ratio * a2) * inv
         # cov2d = J cov_c J^T with G its (symmetric) gradient
         G = wp.mat33(v_a, 0.5 * v_b, 0.0, 0.5 * v_b, v_c, 0.0, 0.0, 0.0, 0.0)
         v_cov_c = wp.transpose(J) * G * J
-        g_uv = v_means2d[idx]
+        g_uv = v_means2d[e]
         fx = K[0, 0]
         fy = K[1, 1]
-        v_p = wp.vec3(g_uv[0] * fx, g_uv[1] * fy, v_depths[idx])  # orthographic: J is constant
+        v_p = wp.vec3(g_uv[0] * fx, g_uv[1] * fy, v_depths[e])  # orthographic: J is constant
         if ortho == 0:
             v_J = 2.0 * G * J * cov_c
             # J entries from p (the clamped coordinates move with z only)
@@ -464,7 +483,7 @@ def fully_fused_projection_bwd_kernel(
                     + g_uv[0] * fx * p[0] + g_uv[1] * fy * p[1])
             v_tx = -v_J[0, 2] * fx * rz * rz
             v_ty = -v_J[1, 2] * fy * rz * rz
-            v_p = wp.vec3(g_uv[0] * fx * rz, g_uv[1] * fy * rz, v_depths[idx] - v_rz * rz * rz)
+            v_p = wp.vec3(g_uv[0] * fx * rz, g_uv[1] * fy * rz, v_depths[e] - v_rz * rz * rz)
             xs = p[0] * rz
             if xs < -lim[1] or xs > lim[0]:
                 v_p[2] = v_p[2] + v_tx * tx * rz
@@ -486,6 +505,8 @@ def fully_fused_projection_bwd_kernel(
                 v_rot[2, 0], v_rot[2, 1], v_rot[2, 2], v_p[2],
                 0.0, 0.0, 0.0, 0.0))
     g_means[gid] = v_mean
+    if use_opac_grad == 1:
+        g_opacities[gid] = v_opac_sum
     if seen == 0:  # culled everywhere: zero gradients (a zero quaternion would give 0 / 0 below)
         if use_covars == 1:
             for j in range(6):
@@ -511,55 +532,3 @@ def fully_fused_projection_bwd_kernel(
                                 r[0, 1] * v_m[0, 1] + r[1, 1] * v_m[1, 1] + r[2, 1] * v_m[2, 1],
                                 r[0, 2] * v_m[0, 2] + r[1, 2] * v_m[1, 2] + r[2, 2] * v_m[2, 2])
         g_quats[gid] = quat_rotmat_vjp(q, v_m * wp.diag(s))
-
-
-@wp.kernel
-def scatter_packed_grad_kernel(
-    slot: wp.array(dtype=wp.int32),  # [B*C*N] inclusive scan of the visibility mask
-    n_gauss: int,
-    n_cams: int,
-    opacities: wp.array(dtype=float),  # [B*N], read when use_opacities
-    comps: wp.array(dtype=float),  # [nnz] packed compensations, read when use_comps
-    use_opacities: int,
-    use_comps: int,
-    v_means2d_e: wp.array(dtype=wp.vec2),  # [nnz] incoming
-    v_depths_e: wp.array(dtype=float),
-    v_conics_e: wp.array(dtype=wp.vec3),
-    v_opacities_e: wp.array(dtype=float),  # of opacity times compensation, read when use_opacities
-    v_comps_e: wp.array(dtype=float),  # of the compensations themselves, read when use_comps
-    v_means2d: wp.array(dtype=wp.vec2),  # dense [B*C*N] outgoing, every entry written
-    v_depths: wp.array(dtype=float),
-    v_conics: wp.array(dtype=wp.vec3),
-    v_opacities: wp.array(dtype=float),  # [B*N], summed over the batch's cameras, when use_opacities
-    v_comps: wp.array(dtype=float),  # [B*C*N], written when use_comps
-):
-    """Adjoint of :func:`packed_projection_kernel`'s float outputs, scattered to the dense entries
-    the projection's backward reads: one thread per Gaussian over its cameras, so that every
-    output is written once (no zero fills, no atomics)."""
-    g = wp.tid()  # over [B, N]
-    b = g // n_gauss
-    first = (b * n_cams) * n_gauss + g - b * n_gauss
-    vo_sum = float(0.0)
-    for cam in range(n_cams):
-        i = first + cam * n_gauss
-        k = packed_slot(slot, i)
-        if k >= 0:
-            v_means2d[i] = v_means2d_e[k]
-            v_depths[i] = v_depths_e[k]
-            v_conics[i] = v_conics_e[k]
-            vo = float(0.0)
-            if use_opacities == 1:
-                vo = v_opacities_e[k]
-            if use_comps == 1:
-                vo_sum += vo * comps[k]
-                v_comps[i] = v_comps_e[k] + vo * opacities[g]
-            else:
-                vo_sum += vo
-        else:
-            v_means2d[i] = wp.vec2(0.0, 0.0)
-            v_depths[i] = 0.0
-            v_conics[i] = wp.vec3(0.0, 0.0, 0.0)
-            if use_comps == 1:
-                v_comps[i] = 0.0
-    if use_opacities == 1:
-        v_opacities[g] = vo_sum

@@ -225,9 +225,9 @@ def _projection_backward(ctx, v_radii, v_means2d, v_depths, v_conics, v_comps, v
     v_conics = grad_or_zeros(v_conics, (*e, 3))
     v_comps = grad_or_zeros(v_comps, e if calc_comp else (0,))
     need_vm = ctx.needs_input_grad[_PROJECTION_INPUTS.index("viewmats")]
-    g_means, g_covars, g_quats, g_scales, g_viewmats = _projection_bwd_op(
+    _, g_means, g_covars, g_quats, g_scales, g_viewmats = _projection_bwd_op(
         means, covars, quats, scales, opacities, viewmats, Ks, v_means2d, v_depths, v_conics, v_comps,
-        *ctx.scalars, need_vm)
+        *ctx.scalars, need_vm, None, None)
     grads = {"means": g_means}
     if covars is not None:
         grads["covars"] = g_covars
@@ -242,13 +242,15 @@ def _projection_bwd_impl(
     means: Tensor, covars: Optional[Tensor], quats: Optional[Tensor], scales: Optional[Tensor],
     opacities: Optional[Tensor], viewmats: Tensor, Ks: Tensor, v_means2d: Tensor, v_depths: Tensor, v_conics: Tensor,
     v_comps: Tensor, width: int, height: int, eps2d: float, near_plane: float, far_plane: float, radius_clip: float,
-    calc_comp: bool, ortho: bool, need_viewmats: bool,
-) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """Gradients of means, covars, quats, scales and viewmats ([0] where not an input or not asked)."""
+    calc_comp: bool, ortho: bool, need_viewmats: bool, slot: Optional[Tensor], v_opacs: Optional[Tensor],
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Gradients of opacities (of the packed pairs' opacities ``v_opacs``), means, covars, quats,
+    scales and viewmats ([0] where not an input or not asked). With ``slot`` the incoming
+    gradients are of the packed pairs ([nnz]), else of the dense entries ([..., C, N])."""
     C, N = viewmats.shape[-3], means.shape[-2]
-    g_means, g_covars, g_quats, g_scales, g_viewmats = _projection_bwd_fake(
+    g_opac, g_means, g_covars, g_quats, g_scales, g_viewmats = _projection_bwd_fake(
         means, covars, quats, scales, opacities, viewmats, Ks, v_means2d, v_depths, v_conics, v_comps,
-        width, height, eps2d, near_plane, far_plane, radius_clip, calc_comp, ortho, need_viewmats)
+        width, height, eps2d, near_plane, far_plane, radius_clip, calc_comp, ortho, need_viewmats, slot, v_opacs)
     if need_viewmats:
         g_viewmats.zero_()  # accumulated over Gaussians; every other gradient is written whole
     if means.numel():
@@ -258,25 +260,29 @@ def _projection_bwd_impl(
                 K.fully_fused_projection_bwd_kernel, dim=means.numel() // 3,
                 inputs=_projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
                 + [N, C, width, height, eps2d, near_plane, far_plane, radius_clip, int(use_covars),
-                   int(opacities is not None), int(calc_comp), int(ortho), int(need_viewmats),
-                   v_means2d, v_depths, v_conics, v_comps if calc_comp else dummy(float, dev)],
-                outputs=[g_means, g_covars if use_covars else dummy(float, dev, 2),
+                   int(opacities is not None), int(calc_comp), int(ortho), int(need_viewmats), int(slot is not None),
+                   slot if slot is not None else dummy(wp.int32, dev), int(v_opacs is not None),
+                   v_means2d, v_depths, v_conics, v_comps if calc_comp else dummy(float, dev),
+                   v_opacs if v_opacs is not None else dummy(float, dev)],
+                outputs=[g_opac if g_opac.numel() else dummy(float, dev), g_means, g_covars if use_covars else dummy(float, dev, 2),
                          dummy(wp.vec4, dev) if use_covars else g_quats, dummy(wp.vec3, dev) if use_covars else g_scales,
                          g_viewmats if need_viewmats else dummy(wp.mat44, dev)],
                 device=dev,
             )
     else:
-        for g in (g_means, g_covars, g_quats, g_scales, g_viewmats):
+        for g in (g_opac, g_means, g_covars, g_quats, g_scales, g_viewmats):
             g.zero_()
-    return g_means, g_covars, g_quats, g_scales, g_viewmats
+    return g_opac, g_means, g_covars, g_quats, g_scales, g_viewmats
 
 
 def _projection_bwd_fake(means, covars, quats, scales, opacities, viewmats, Ks, v_means2d, v_depths, v_conics, v_comps,
-                         width, height, eps2d, near_plane, far_plane, radius_clip, calc_comp, ortho, need_viewmats):
+                         width, height, eps2d, near_plane, far_plane, radius_clip, calc_comp, ortho, need_viewmats, slot,
+                         v_opacs):
     def like(t, want=True):
         return torch.empty_like(t) if t is not None and want else means.new_empty((0,))
 
-    return like(means), like(covars), like(quats, covars is None), like(scales, covars is None), like(viewmats, need_viewmats)
+    return (like(opacities, v_opacs is not None), like(means), like(covars), like(quats, covars is None),
+            like(scales, covars is None), like(viewmats, need_viewmats))
 
 
 _projection_bwd_op = _ops.define_plain(
@@ -435,68 +441,37 @@ def _packed_setup(ctx, inputs, output):
     ctx.set_materialize_grads(False)  # integer outputs and unused ones get None, not zeros
     ctx.scalars = (width, height, eps2d, near_plane, far_plane, radius_clip, calc_compensations, ortho)
     ctx.nnz = nnz
-    # the inputs, the visibility scan and the packed compensations: nothing else of size [B, C, N]
-    ctx.save_for_backward(means, covars, quats, scales, opacities, viewmats, Ks, slot, output[7])
+    # the inputs and the visibility scan: nothing else of size [B, C, N]
+    ctx.save_for_backward(means, covars, quats, scales, opacities, viewmats, Ks, slot)
 
 
 def _packed_backward(ctx, v_ids, v_gids, v_src, v_radii, v_means2d, v_depths, v_conics, v_comps, v_opac, v_counts,
                      v_cum):
-    means, covars, quats, scales, opacities, viewmats, Ks, slot, comps = ctx.saved_tensors
+    means, covars, quats, scales, opacities, viewmats, Ks, slot = ctx.saved_tensors
     calc_comp, nnz = ctx.scalars[6], ctx.nnz
 
     def grad(v, shape):
         return means.new_zeros(shape) if v is None else v.contiguous()
 
     use_opac = opacities is not None and v_opac is not None
-    g_means2d, g_depths, g_conics, g_opac, g_comps = _scatter_op(
-        slot, means.shape[-2], viewmats.shape[-3], opacities, comps if calc_comp else None, grad(v_means2d, (nnz, 2)),
-        grad(v_depths, (nnz,)), grad(v_conics, (nnz, 3)), v_opac.contiguous() if use_opac else None,
-        grad(v_comps, (nnz,)) if calc_comp else None)
-    e = (*means.shape[:-2], viewmats.shape[-3], means.shape[-2])
     need_vm = ctx.needs_input_grad[_PACKED_INPUTS.index("viewmats")]
-    g_means, g_covars, g_quats, g_scales, g_viewmats = _projection_bwd_op(
-        means, covars, quats, scales, opacities, viewmats, Ks, g_means2d.reshape(*e, 2), g_depths.reshape(e),
-        g_conics.reshape(*e, 3), g_comps.reshape(e) if calc_comp else g_comps, *ctx.scalars, need_vm)
+    # straight from the packed gradients (through slot): nothing of size [..., C, N] is allocated
+    g_opac, g_means, g_covars, g_quats, g_scales, g_viewmats = _projection_bwd_op(
+        means, covars, quats, scales, opacities, viewmats, Ks, grad(v_means2d, (nnz, 2)), grad(v_depths, (nnz,)),
+        grad(v_conics, (nnz, 3)), grad(v_comps, (nnz,)) if calc_comp else means.new_empty(0), *ctx.scalars, need_vm,
+        slot, v_opac.contiguous() if use_opac else None)
     grads = {"means": g_means}
     if covars is not None:
         grads["covars"] = g_covars
     else:
         grads.update(quats=g_quats, scales=g_scales)
     if use_opac:
-        grads["opacities"] = g_opac.reshape(opacities.shape)
+        grads["opacities"] = g_opac
     if need_vm:
         grads["viewmats"] = g_viewmats
     return tuple(grads.get(k) for k in _PACKED_INPUTS)
 
 
-def _scatter_impl(slot: Tensor, n_gauss: int, n_cams: int, opacities: Optional[Tensor], comps: Optional[Tensor],
-                  v_means2d: Tensor, v_depths: Tensor, v_conics: Tensor, v_opac: Optional[Tensor],
-                  v_comps: Optional[Tensor]) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """Packed gradients back at the dense entries (zero where not visible), the opacities' summed
-    over cameras ([0] without ``v_opac``) and the compensations' ([0] without ``comps``)."""
-    out = _scatter_fake(slot, n_gauss, n_cams, opacities, comps, v_means2d, v_depths, v_conics, v_opac, v_comps)
-    n_rows = slot.shape[0] // max(n_cams, 1)
-    if n_rows:
-        with launch_scope(slot) as dev:
-            f = dummy(float, dev)
-            launch(
-                K.scatter_packed_grad_kernel, dim=n_rows,
-                inputs=[slot, n_gauss, n_cams, opacities if opacities is not None else f,
-                        comps if comps is not None else f, int(v_opac is not None), int(comps is not None),
-                        v_means2d, v_depths, v_conics, v_opac if v_opac is not None else f,
-                        v_comps if v_comps is not None else f],
-                outputs=[o if o.numel() else f for o in out], device=dev,
-            )
-    return out
-
-
-def _scatter_fake(slot, n_gauss, n_cams, opacities, comps, v_means2d, v_depths, v_conics, v_opac, v_comps):
-    f, M = v_means2d.new_empty, slot.shape[0]
-    return (f((M, 2)), f((M,)), f((M, 3)), f(M // max(n_cams, 1) if v_opac is not None else 0),
-            f(M if comps is not None else 0))
-
-
-_scatter_op = _ops.define_plain("splatkit::packed_projection_scatter", _scatter_impl, _scatter_fake)
 _packed_op = _ops.define("splatkit::packed_projection", _packed_impl, _packed_fake, _packed_setup, _packed_backward)
 
 

@@ -339,8 +339,9 @@ def test_compositing_and_binning_ops_pass_opcheck():
 @pytest.mark.parametrize("antialiased", [False, True])
 def test_two_pass_packing_equals_the_dense_projection_gathered(antialiased):
     """The packed path's two passes against the dense projection indexed at its visible entries:
-    index outputs, values (bitwise) and adjoints; and the three ops pass opcheck."""
-    from splatkit.projection import _packed_op, _projection_op, _scatter_op, _visibility_op, packed_pairs, visibility
+    index outputs, values (bitwise) and adjoints (the packed backward reads the pairs' gradients
+    through the visibility scan); and the ops pass opcheck."""
+    from splatkit.projection import _packed_op, _projection_op, _visibility_op, packed_pairs, visibility
 
     sc = random_scene(33, n=60, cameras=3)
     C, N = 3, 60
@@ -375,9 +376,6 @@ def test_two_pass_packing_equals_the_dense_projection_gathered(antialiased):
     plain = tuple(x.detach() if isinstance(x, torch.Tensor) else x for x in args)
     torch.library.opcheck(_visibility_op.op, plain + (16, 4, 3, False), test_utils=("test_schema", "test_faketensor"))
     torch.library.opcheck(_packed_op.op, args[:7] + (slot, counts, cum, nnz) + args[7:] + (False,), test_utils=utils)
-    v = [torch.randn(s, generator=g) for s in ((nnz, 2), (nnz,), (nnz, 3), (nnz,), (nnz,))]
-    torch.library.opcheck(_scatter_op.op, (slot, N, C, plain[4], out[7].detach() if antialiased else None, *v),
-                          test_utils=("test_schema", "test_faketensor"))
 
 
 @pytest.mark.parametrize("mode", ["RGB", "D", "RGB+ED"])
