@@ -7,6 +7,7 @@ Suites:
     cpu       20k Gaussians, one 256x256 view, D=32, RGB+ED (the CPU target), vs gsplat's pure-PyTorch path
     workload  100k Gaussians, 8 views at 256x256, D in {3, 32, 64, 128}, RGB+ED (the CUDA target)
     sweep     N, cameras, resolution and D varied one at a time around the workload
+    packed    1M Gaussians x 8 views at 256x256, D in {3, 32}: packed mode's peak memory and time
 """
 
 from __future__ import annotations
@@ -120,6 +121,9 @@ def configs(suite: str):
             yield {**base, "size": s}
         for d in (1, 256):
             yield {**base, "channels": d}
+    elif suite == "packed":
+        for d in (3, 32):
+            yield dict(n=1_000_000, cameras=8, size=256, channels=d)
     else:
         raise ValueError(suite)
 
@@ -127,7 +131,7 @@ def configs(suite: str):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--suite", default="cpu", choices=["cpu", "workload", "sweep"])
+    ap.add_argument("--suite", default="cpu", choices=["cpu", "workload", "sweep", "packed"])
     ap.add_argument("--gsplat", action="store_true", help="also time gsplat.rasterization (needs CUDA: its PyTorch path still calls CUDA kernels)")
     ap.add_argument("--impls", default=None, help="comma-separated subset of splatkit,gsplat (overrides --gsplat)")
     ap.add_argument("--no-backward", action="store_true")
