@@ -164,7 +164,7 @@ def main() -> None:
             r = bench_one(impl, scene, args.device, args.repeats, not args.no_backward, args.channel_chunk, args.warmup)
             r.update(cfg, channel_chunk=args.channel_chunk)
             if impl == "splatkit":
-                r.update(lean_launch=_warp.lean_launch_ok() if args.device.startswith("cuda") else False,
+                r.update(lean_launch=getattr(_warp, "lean_launch_ok", bool)() if args.device.startswith("cuda") else False,
                          block_warps=compositing.BLOCK_WARPS,
                          tile_order=compositing.use_tile_order(args.device.split(":")[0], cfg["channels"]),
                          min_blocks={str(k): v for k, v in bounds.items()})
