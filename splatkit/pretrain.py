@@ -8,8 +8,10 @@ views, plus the reconstruction, VAE and KL terms (``splatkit.models.total_loss``
 
 Determinism and exact resume: the sample order is a pure function of (seed, step), every random
 draw comes from torch's global generator, and checkpoints hold the model, optimiser, scheduler and
-RNG states and the loss history. Under ``torchrun`` each rank takes its own samples and DDP
-averages the gradients.
+RNG states and the loss history. Under ``torchrun`` each rank takes its own samples and draws
+from its own random streams (``rank_seed``; rank 0's are a single process's), DDP averages the
+gradients with one all-reduce per step, and checkpoints hold every rank's RNG states, so that a
+resumed run with the same world size continues exactly.
 
 Resuming (``train(cfg, resume=True)`` with a checkpoint in ``cfg.out_dir``): the settings in
 ``MODEL_DATA_FIELDS`` must equal the checkpoint's (else ``ValueError`` listing them); the schedule
@@ -19,6 +21,7 @@ in ``config.json`` under ``schedule_changes``); ``steps`` below the checkpoint's
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -89,6 +92,8 @@ class PretrainConfig:
     splat_color: bool = False  # ablation: splat colour beside the features
     seed: int = 0
     device: str = "cpu"
+    # "bfloat16": the networks run under bf16 autocast; the rasterizer and the losses stay float32
+    precision: str = "float32"
     # torch intra-op threads on CPU. Warp's kernels already use the cores (SPLATKIT_CPU_THREADS);
     # a second OpenMP pool spinning beside them made steps several times slower on 2 cores.
     torch_threads: int = 1
@@ -122,6 +127,8 @@ class PretrainConfig:
         for name in ("weight_decay", "kl_weight", "kl_free_bits"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision: expected one of {PRECISIONS}, got {self.precision!r}")
 
     def kl_at(self, step: int) -> float:
         """The KL weight at ``step`` (the warm-up ramp, then ``kl_weight``)."""
@@ -130,6 +137,8 @@ class PretrainConfig:
         return self.kl_weight * min(1.0, step / self.kl_warmup_steps)
 
 
+PRECISIONS = ("float32", "bfloat16")
+
 #: settings that define the network or the samples it trains on: a resume must use the checkpoint's
 MODEL_DATA_FIELDS = ("scenes", "frames", "views", "width", "height", "model", "semantic_dim", "teacher", "plvae", "reasoned_geometry", "splat_color", "seed", "batch_size",
                      "voxel_size", "max_points", "render_scale", "light_jitter", "color_jitter", "skip_levels", "detach_vae_target", "kl_free_bits")
@@ -137,6 +146,11 @@ MODEL_DATA_FIELDS = ("scenes", "frames", "views", "width", "height", "model", "s
 #: from the checkpoint's step on
 SCHEDULE_FIELDS = ("steps", "lr", "weight_decay", "warmup_steps", "w_start", "w_end", "w_steps", "w_kind",
                    "kl_weight", "kl_warmup_steps")
+
+
+def _float(d: dict) -> dict:
+    """The floating tensors of ``d`` in float32 (what bf16 autocast made bf16), the rest as is."""
+    return {k: (v.float() if isinstance(v, Tensor) and v.is_floating_point() else v) for k, v in d.items()}
 
 
 class Pretrainer(nn.Module):
@@ -158,18 +172,22 @@ class Pretrainer(nn.Module):
         ``kl_weight`` defaults to the config's; ``latent="prior"`` decodes z ~ N(0, I) instead of
         the posterior (see ``StructuralLatentModel.forward``)."""
         points, colors = sample["points"], sample["colors"]
-        out = self.model({"coord": points, "color": colors}, latent=latent)
-        g = self.reasoning(points, out["feat"])
+        dev = points.device.type
+        with torch.autocast(dev, dtype=torch.bfloat16, enabled=self.cfg.precision == "bfloat16"):
+            out = self.model({"coord": points, "color": colors}, latent=latent)
+            g = self.reasoning(points, out["feat"].float())
+        out = _float(out)
         views = sample["target_views"]
         Ks, viewmats = sample["Ks"][views], sample["viewmats"][views]
         H, W = sample["depths"].shape[-2:]
         h, w_px = max(1, round(H * self.cfg.render_scale)), max(1, round(W * self.cfg.render_scale))
         Ks = Ks_at(Ks, (H, W), (h, w_px))
-        feats, alphas, _ = rasterization(g.means, g.quats, g.scales, g.opacities, out["splat_feat"], viewmats, Ks,
-                                         w_px, h, render_mode="RGB+ED", packed=False)
-        heads = self.model.render_heads(feats[..., :-1])
-        renders = {"rgb": heads["rgb"], "semantic": heads["semantic"], "depth": feats[..., -1],
-                   "feat": feats[..., :-1], "alpha": alphas[..., 0]}
+        feats, alphas, _ = rasterization(g.means.float(), g.quats.float(), g.scales.float(), g.opacities.float(),
+                                         out["splat_feat"], viewmats, Ks, w_px, h, render_mode="RGB+ED", packed=False)
+        with torch.autocast(dev, dtype=torch.bfloat16, enabled=self.cfg.precision == "bfloat16"):
+            heads = self.model.render_heads(feats[..., :-1])
+        renders = _float({"rgb": heads["rgb"], "semantic": heads["semantic"], "depth": feats[..., -1],
+                          "feat": feats[..., :-1], "alpha": alphas[..., 0]})
         targets = self.targets(sample, views, (h, w_px), Ks, viewmats)
         losses = total_loss(out, renders, targets, w, kl_weight=self.cfg.kl_weight if kl_weight is None else kl_weight,
                             kl_free_bits=self.cfg.kl_free_bits, detach_vae_target=self.cfg.detach_vae_target)
@@ -253,6 +271,29 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def rank_seed(seed: int, rank: int) -> int:
+    """The seed of rank ``rank``'s random streams (VAE noise, shuffles): rank 0 keeps ``seed``
+    itself, so a single process draws what it always drew; other ranks get independent streams."""
+    if rank == 0:
+        return seed
+    return int(np.random.SeedSequence([seed, rank]).generate_state(1, dtype=np.uint64)[0] % 2**63)
+
+
+def _rng_keys(rank: int) -> tuple[str, str, str, str]:
+    """Checkpoint keys of one rank's RNG states (torch, CUDA prefix, python, numpy); rank 0's are
+    the single-process keys."""
+    suffix = "" if rank == 0 else f".rank{rank}"
+    return f"rng.torch{suffix}", f"rng.cuda{suffix}", f"rng.python{suffix}", f"rng.numpy{suffix}"
+
+
+def _rng_state() -> dict[str, Any]:
+    """This process's RNG states: torch, CUDA (every initialised device), python, numpy."""
+    st: dict[str, Any] = {"torch": torch.get_rng_state(), "python": random.getstate(), "numpy": np.random.get_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():  # device draws (VAE noise, shuffles)
+        st["cuda"] = torch.cuda.get_rng_state_all()
+    return st
+
+
 def _flatten_optimizer(state: dict) -> tuple[dict[str, Tensor], dict]:
     tensors, meta = {}, {"param_groups": state["param_groups"], "state": {}}
     for pid, st in state["state"].items():
@@ -283,30 +324,35 @@ def _history_tensor(history: list[dict[str, float]]) -> tuple[Tensor, list[str]]
 def save_checkpoint(path: str | os.PathLike, module: Pretrainer, optimizer: torch.optim.Optimizer,
                     scheduler: torch.optim.lr_scheduler.LRScheduler, step: int,
                     history: Optional[list[dict[str, float]]] = None, train_seconds: float = 0.0,
-                    schedule_changes: Optional[list[dict]] = None) -> None:
+                    schedule_changes: Optional[list[dict]] = None, rng_states: Optional[list[dict]] = None) -> None:
     """safetensors file: weights, optimiser tensors, RNG states, the per-step log ``history`` of
     steps 0..step-1; JSON metadata for the rest.
 
+    ``rng_states`` are every rank's (``_rng_state()``, in rank order; default: this process's
+    alone), so that each rank of a resumed run continues its own streams.
     Written to a temporary file and renamed, so a crash never leaves a half-written checkpoint.
     """
     tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in module.state_dict().items()}
     opt_tensors, opt_meta = _flatten_optimizer(optimizer.state_dict())
     tensors.update(opt_tensors)
-    tensors["rng.torch"] = torch.get_rng_state()
-    if torch.cuda.is_available() and torch.cuda.is_initialized():  # device draws (VAE noise, shuffles)
-        for i, st in enumerate(torch.cuda.get_rng_state_all()):
-            tensors[f"rng.cuda.{i}"] = st
-    np_state = np.random.get_state()
     meta = {
         "step": str(step),
         "config": module.cfg.to_json(),
         "optimizer": json.dumps(opt_meta),
         "scheduler": json.dumps(scheduler.state_dict()),
-        "rng.python": json.dumps(random.getstate()),
-        "rng.numpy": json.dumps([np_state[0], np_state[1].tolist(), *np_state[2:]]),
         "train_seconds": repr(float(train_seconds)),
         "schedule_changes": json.dumps(schedule_changes or []),
     }
+    states = rng_states if rng_states is not None else [_rng_state()]
+    meta["world_size"] = str(len(states))
+    for rank, st in enumerate(states):
+        k_torch, k_cuda, k_py, k_np = _rng_keys(rank)
+        tensors[k_torch] = st["torch"]
+        for i, c in enumerate(st.get("cuda", [])):
+            tensors[f"{k_cuda}.{i}"] = c
+        np_state = st["numpy"]
+        meta[k_py] = json.dumps(st["python"])
+        meta[k_np] = json.dumps([np_state[0], np_state[1].tolist(), *np_state[2:]])
     if history is not None:
         # a tensor, not metadata: the header of a long run's JSON history would outgrow safetensors' limit
         tensors["history"], keys = _history_tensor(history)
@@ -356,8 +402,11 @@ _FRESH_HINT = "; pass --fresh (train(..., resume=False)) to start over, which re
 
 
 def load_checkpoint(path: str | os.PathLike, module: Pretrainer, optimizer: Optional[torch.optim.Optimizer] = None,
-                    scheduler: Optional[torch.optim.lr_scheduler.LRScheduler] = None, restore_rng: bool = True) -> int:
-    """Restores what ``save_checkpoint`` wrote; returns the step to continue from.
+                    scheduler: Optional[torch.optim.lr_scheduler.LRScheduler] = None, restore_rng: bool = True,
+                    rank: int = 0) -> int:
+    """Restores what ``save_checkpoint`` wrote; returns the step to continue from. With
+    ``restore_rng`` the RNG states are rank ``rank``'s (a checkpoint of a run with fewer ranks
+    has none for it: that rank's streams are then seeded from (seed, rank, step)).
 
     Raises:
         FileNotFoundError, ValueError: naming ``path``, for a missing, truncated or foreign file, or
@@ -375,16 +424,21 @@ def load_checkpoint(path: str | os.PathLike, module: Pretrainer, optimizer: Opti
         optimizer.load_state_dict(_unflatten_optimizer(tensors, json.loads(meta["optimizer"])))
     if scheduler is not None:
         scheduler.load_state_dict(json.loads(meta["scheduler"]))
+    step = int(meta["step"])
     if restore_rng:
-        torch.set_rng_state(tensors["rng.torch"])
-        cuda = [tensors[f"rng.cuda.{i}"] for i in range(torch.cuda.device_count()) if f"rng.cuda.{i}" in tensors]
+        k_torch, k_cuda, k_py, k_np = _rng_keys(rank)
+        if k_torch not in tensors:
+            seed_everything(rank_seed(module.cfg.seed * 1_000_003 + step, rank))
+            return step
+        torch.set_rng_state(tensors[k_torch])
+        cuda = [tensors[f"{k_cuda}.{i}"] for i in range(torch.cuda.device_count()) if f"{k_cuda}.{i}" in tensors]
         if cuda and len(cuda) == torch.cuda.device_count():
             torch.cuda.set_rng_state_all(cuda)
-        py = json.loads(meta["rng.python"])
+        py = json.loads(meta[k_py])
         random.setstate((py[0], tuple(py[1]), py[2]))
-        npst = json.loads(meta["rng.numpy"])
+        npst = json.loads(meta[k_np])
         np.random.set_state((npst[0], np.array(npst[1], dtype=np.uint32), *npst[2:]))
-    return int(meta["step"])
+    return step
 
 
 def config_from_checkpoint(path: str | os.PathLike) -> PretrainConfig:
@@ -571,16 +625,20 @@ def train(cfg: PretrainConfig, dataset, resume: bool = True, stop_at: Optional[i
     distributed = dist.is_available() and dist.is_initialized()
     rank, world = (dist.get_rank(), dist.get_world_size()) if distributed else (0, 1)
     device = torch.device(cfg.device)
+    if distributed and device.type == "cuda":
+        torch.cuda.set_device(device)  # (NCCL's object collectives use the current device)
     if device.type == "cpu" and cfg.torch_threads > 0:
         torch.set_num_threads(cfg.torch_threads)
     seed_everything(cfg.seed)
-    module = Pretrainer(cfg).to(device)
+    module = Pretrainer(cfg).to(device)  # the same initial weights on every rank (DDP checks them)
+    if rank > 0:
+        seed_everything(rank_seed(cfg.seed, rank))  # the rank's own VAE noise and shuffles
     opt, sched = make_optimizer(module, cfg)
     out_dir = Path(cfg.out_dir)
     ckpt = out_dir / "checkpoint.safetensors"
     start = 0
     if point.config is not None:
-        start = load_checkpoint(ckpt, module, opt, sched)
+        start = load_checkpoint(ckpt, module, opt, sched, rank=rank)
     end = cfg.steps if stop_at is None else min(cfg.steps, stop_at)
     result = TrainResult(start_step=start, run_history=list(point.history[:start]), run_seconds=point.train_seconds,
                          schedule_changes=list(point.schedule_changes))
@@ -621,11 +679,13 @@ def train(cfg: PretrainConfig, dataset, resume: bool = True, stop_at: Optional[i
         gen = torch.Generator().manual_seed(cfg.seed * 7919 + step * 131 + rank)
         opt.zero_grad(set_to_none=True)
         logs: dict[str, float] = {}
-        for i in idx:
+        for j, i in enumerate(idx):
             sample = subsample(dataset[i], cfg.max_points, gen)
             sample = to_device(jitter_colors(sample, cfg.light_jitter, cfg.color_jitter, gen), device)
-            losses, renders = net(sample, w, cfg.kl_at(step))
-            (losses["total"] / len(idx)).backward()
+            # DDP all-reduces the gradients once per step, in the backward of the rank's last sample
+            with net.no_sync() if distributed and j < len(idx) - 1 else contextlib.nullcontext():
+                losses, renders = net(sample, w, cfg.kl_at(step))
+                (losses["total"] / len(idx)).backward()
             for k, v in losses.items():
                 logs[k] = logs.get(k, 0.0) + float(v.detach()) / len(idx)
         opt.step()
@@ -652,11 +712,18 @@ def train(cfg: PretrainConfig, dataset, resume: bool = True, stop_at: Optional[i
                         writer.add_scalar(f"latent/{k}", v, step)
                 if diag:
                     writer.add_histogram("latent/kl_f_per_dim", torch.tensor(diag["latent_kl_f_per_dim"]), step)
-            if (step + 1) % cfg.ckpt_every == 0 or step == end - 1:
+        if (step + 1) % cfg.ckpt_every == 0 or step == end - 1:
+            states = [_rng_state()]
+            if distributed:  # every rank's streams go into rank 0's checkpoint
+                states = [None] * world
+                dist.all_gather_object(states, _rng_state())
+            if rank == 0:
                 save_checkpoint(ckpt, module, opt, sched, step + 1, history=result.run_history,
                                 train_seconds=point.train_seconds + time.perf_counter() - t0,
-                                schedule_changes=result.schedule_changes)
+                                schedule_changes=result.schedule_changes, rng_states=states)
                 result.checkpoint = str(ckpt)
+            if distributed:  # no rank goes on (or resumes) before the checkpoint is on disk
+                dist.barrier()
     if rank == 0 and writer is not None:
         writer.flush()
     result.seconds = time.perf_counter() - t0

@@ -1,14 +1,11 @@
-"""End-to-end pretraining: loss falls, exact resume, DDP gradients, the z_vae API."""
+"""End-to-end pretraining: loss falls, exact resume, the z_vae API (DDP: test_ddp.py)."""
 
 from __future__ import annotations
 
 import os
-import socket
 
 import pytest
 import torch
-import torch.distributed as dist
-import torch.multiprocessing as mp
 
 from splatkit.pretrain import (PretrainConfig, Pretrainer, encode, load_pretrained, sample_indices, subsample,
                                train)
@@ -64,43 +61,6 @@ def test_resume_reproduces_the_uninterrupted_run_exactly(dataset, tmp_path):
     assert len(first) == 3 and len(rest) == 3
     keys = ("total", "render", "recon", "vae", "kl", "lr", "w")
     assert [[h[k] for k in keys] for h in first + rest] == [[h[k] for k in keys] for h in full]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _ddp_worker(rank: int, world: int, port: int, cfg: PretrainConfig, samples: list, out: str) -> None:
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
-    torch.set_num_threads(1)
-    dist.init_process_group("gloo", rank=rank, world_size=world)
-    torch.manual_seed(cfg.seed)
-    module = Pretrainer(cfg).eval()  # eval: no sampling noise, so ranks and the reference agree
-    net = torch.nn.parallel.DistributedDataParallel(module)
-    loss, _ = net(samples[rank], 0.5)
-    loss["total"].backward()
-    if rank == 0:
-        torch.save({k: p.grad.clone() for k, p in module.named_parameters() if p.grad is not None}, out)
-    dist.destroy_process_group()
-
-
-def test_two_process_ddp_matches_single_process_gradients(dataset, tmp_path):
-    cfg = _cfg(tmp_path)
-    gen = torch.Generator().manual_seed(1)
-    samples = [subsample(dataset[i], 800, gen) for i in range(2)]
-    out = str(tmp_path / "ddp_grads.pt")
-    mp.spawn(_ddp_worker, args=(2, _free_port(), cfg, samples, out), nprocs=2, join=True)
-    ddp = torch.load(out)
-    torch.manual_seed(cfg.seed)
-    module = Pretrainer(cfg).eval()
-    total = sum(module(s, 0.5)[0]["total"] for s in samples) / 2
-    total.backward()
-    ref = {k: p.grad for k, p in module.named_parameters() if p.grad is not None}
-    assert ddp.keys() == ref.keys() and len(ref) > 10
-    for k in ref:
-        torch.testing.assert_close(ddp[k], ref[k], atol=1e-5, rtol=1e-4, msg=k)
 
 
 def test_encode_returns_z_vae_from_a_checkpoint(dataset, tmp_path):
