@@ -214,7 +214,7 @@ def rasterization(
             else:
                 batch_ids, rows = None, gaussian_ids
             meta.update(camera_ids=camera_ids, gaussian_ids=gaussian_ids)
-            del counts, cum  # (the backward keeps only slot of what is [..., C, N])
+            del counts, cum, slot  # (the backward keeps slot, the one thing of size [..., C, N])
         else:
             opac_e = opacities[..., None, :].expand(*lead, C, N)
             if comps.numel():
