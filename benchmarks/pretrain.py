@@ -4,21 +4,26 @@
     python benchmarks/pretrain.py --model small --device cuda --steps 200 --out cuda.json
     python benchmarks/pretrain.py --save-samples samples.pt      # decode the dataset once, here (compact)
     python benchmarks/pretrain.py --samples samples.pt --device cuda ...   # on a machine without cv2
+    torchrun --nproc_per_node 4 benchmarks/pretrain.py --device cuda ...   # DDP over 4 GPUs (NCCL)
 
 Runs ``splatkit.pretrain.train`` on an existing dataset (default: the one ``examples/pretrain.py`` builds)
 with images and checkpoints off, and reports the median per-step wall time after ``--warmup`` steps
-(kernel compilation and allocator warm-up fall in those).
+(kernel compilation and allocator warm-up fall in those). Under ``torchrun`` every rank trains
+``--batch-size`` samples per step on its own GPU; samples/s counts all ranks, and the scaling
+efficiency is samples/s over (world size x ``--single-samples-per-s``) when that is given.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import tempfile
 
 import torch
+import torch.distributed as dist
 
 from splatkit.data import TabletopDataset
 from splatkit.pretrain import PretrainConfig, train
@@ -81,10 +86,21 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=1)
     ap.add_argument("--lr", type=float, default=PretrainConfig.lr)
     ap.add_argument("--metrics", action="store_true", help="also evaluate the held-out views and the latent")
+    ap.add_argument("--precision", default="float32", choices=["float32", "bfloat16"])
+    ap.add_argument("--single-samples-per-s", type=float, default=None,
+                    help="one GPU's samples/s with the same config: gives the scaling efficiency")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     if args.steps <= args.warmup:
         ap.error("--steps must exceed --warmup")
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = 0
+    if world > 1:  # started by torchrun
+        cuda = args.device.startswith("cuda")
+        dist.init_process_group("nccl" if cuda else "gloo")
+        rank = dist.get_rank()
+        if cuda:
+            args.device = f"cuda:{int(os.environ.get('LOCAL_RANK', rank))}"
     if args.samples:
         # a list of sample dicts: len() and [] are all train() needs
         dataset = [expand(s) for s in torch.load(args.samples)]
@@ -96,12 +112,23 @@ def main() -> None:
         print(f"saved {len(dataset)} samples to {args.save_samples}")
         return
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = PretrainConfig(data_dir=args.data_dir, out_dir=tmp, model=args.model, steps=args.steps,
+        out_dir = tmp
+        if world > 1:  # one folder for all ranks: rank 0's
+            shared = [tmp]
+            dist.broadcast_object_list(shared, src=0)
+            out_dir = shared[0]
+        cfg = PretrainConfig(data_dir=args.data_dir, out_dir=out_dir, model=args.model, steps=args.steps,
                              device=args.device, max_points=args.max_points, render_scale=args.render_scale,
-                             batch_size=args.batch_size, lr=args.lr, image_every=0, ckpt_every=10**9, progress=False)
+                             batch_size=args.batch_size, lr=args.lr, image_every=0, ckpt_every=10**9, progress=False,
+                             precision=args.precision)
         result = train(cfg, dataset, resume=False, writer=_NullWriter())
         metrics = {}
-        if args.metrics:
+        if world > 1:
+            secs = torch.tensor([h["seconds"] for h in result.history])
+            dist.all_reduce(secs, op=dist.ReduceOp.MAX)  # a step ends when its slowest rank does
+            for h, t in zip(result.history, secs.tolist()):
+                h["seconds"] = t
+        if args.metrics and rank == 0:
             from splatkit.pretrain import evaluate, latent_diagnostics, load_pretrained
 
             module = load_pretrained(f"{tmp}/checkpoint.safetensors", args.device)
@@ -109,12 +136,19 @@ def main() -> None:
     secs = [h["seconds"] for h in result.history[args.warmup:]]
     med = statistics.median(secs)
     row = dict(model=args.model, device=args.device, steps=args.steps, warmup=args.warmup, samples=len(dataset),
-               batch_size=args.batch_size, max_points=args.max_points, median_step_s=med, steps_per_s=1.0 / med,
-               samples_per_s=args.batch_size / med, total_s=result.seconds,
+               batch_size=args.batch_size, world_size=world, precision=args.precision, max_points=args.max_points,
+               median_step_s=med, steps_per_s=1.0 / med, samples_per_s=world * args.batch_size / med,
+               total_s=result.seconds,
                first_render_loss=result.history[0]["render"], last_render_loss=result.history[-1]["render"],
                **metrics)
+    if args.single_samples_per_s:
+        row["scaling_efficiency"] = row["samples_per_s"] / (world * args.single_samples_per_s)
     row["machine"] = torch.cuda.get_device_name() if args.device.startswith("cuda") else platform.processor()
     row["torch"] = torch.__version__
+    if world > 1:
+        dist.destroy_process_group()
+        if rank > 0:
+            return
     print(json.dumps(row, indent=1))
     if args.out:
         with open(args.out, "w") as f:

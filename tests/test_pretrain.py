@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 
 import pytest
@@ -249,3 +250,15 @@ def test_encode_cli_names_the_bad_argument(dataset, tmp_path, monkeypatch, capsy
         assert exc.value.code == 2, argv
         assert message in capsys.readouterr().err, argv
     assert not (tmp_path / "z.safetensors").exists()
+
+
+def test_bf16_autocast_trains_the_networks_close_to_float32(dataset, tmp_path):
+    """bf16 autocast covers the networks only (the rasterizer and the losses stay float32): the
+    first steps' losses agree with float32's to bf16 precision."""
+    runs = {p: train(_cfg(tmp_path / p, steps=2, precision=p), dataset, resume=False).history
+            for p in ("float32", "bfloat16")}
+    for a, b in zip(runs["float32"], runs["bfloat16"]):
+        for k in ("render", "recon", "total"):
+            assert math.isfinite(b[k]) and abs(a[k] - b[k]) <= 0.03 * abs(a[k]) + 1e-4, (k, a[k], b[k])
+    with pytest.raises(ValueError, match="^precision: expected one of"):
+        _cfg(tmp_path, precision="fp16").check()
