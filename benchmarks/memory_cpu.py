@@ -7,6 +7,10 @@ system, so the rise of the process's peak RSS over one call tracks the live-buff
 fresh process (the peak is per process):
 
     python benchmarks/memory_cpu.py --channels 3 --backward
+    python benchmarks/memory_cpu.py --spread 3.0 --n 1000000 --size 128 --backward   # packed mode, few pairs visible
+
+``--spread S`` renders a Gaussian blob of standard deviation S m around the ring's centre instead
+of the tabletop (at S = 3 about a quarter of the (camera, Gaussian) pairs are visible).
 """
 
 from __future__ import annotations
@@ -25,8 +29,15 @@ def main() -> None:
     ap.add_argument("--cameras", type=int, default=8)
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--backward", action="store_true")
+    ap.add_argument("--spread", type=float, default=None, help="a blob of this standard deviation (m) instead")
     args = ap.parse_args()
     scene = tabletop_scene(args.n, args.cameras, args.size, args.channels, "cpu")
+    if args.spread is not None:
+        import torch
+
+        g = torch.Generator().manual_seed(0)
+        scene.update(means=torch.randn(args.n, 3, generator=g) * args.spread,
+                     scales=torch.rand(args.n, 3, generator=g) * 0.02 + 0.005)
     fwd, fwd_bwd = make_calls("splatkit", scene)
     small_f, small_fb = make_calls("splatkit", tabletop_scene(2000, 1, 64, args.channels, "cpu"))
     (small_fb if args.backward else small_f)()  # load the kernels outside the measured call
