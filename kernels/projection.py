@@ -162,26 +162,81 @@ def gauss_covar(covars: wp.array2d(dtype=float), quats: wp.array(dtype=wp.vec4),
 
 
 @wp.func
+def fisheye_terms(p: wp.vec3):
+    """(g, q, w, rho2) of the equidistant fisheye u = fx x g + cx, v = fy y g + cy, g = theta / r
+    (theta = atan2(r, z), r = |(x, y)|): g, q = (dg/dr) / r, w = (d2g/dr2 - q) / r^2 and
+    rho2 = r^2 + z^2, which give g's gradient (q x, q y, -1 / rho2) and Hessian (q + w x^2, w x y,
+    q + w y^2; 2 x / rho2^2, 2 y / rho2^2, 2 z / rho2^2) without dividing by r. Near the axis
+    (r^2 < 0.1 z^2, z > 0) from their series in s = r^2 / z^2, where the closed forms cancel."""
+    r2 = p[0] * p[0] + p[1] * p[1]
+    z = p[2]
+    rho2 = r2 + z * z
+    g = float(0.0)
+    q = float(0.0)
+    w = float(0.0)
+    if z > 0.0 and r2 < 0.1 * z * z:
+        s = r2 / (z * z)
+        pw = float(1.0)  # s^n
+        sign = float(1.0)  # (-1)^n
+        for n in range(10):  # the terms fall as s^n <= 0.1^n
+            fn = float(n)
+            g += sign * pw / (2.0 * fn + 1.0)
+            q -= sign * 2.0 * (fn + 1.0) * pw / (2.0 * fn + 3.0)
+            w += sign * 4.0 * (fn + 2.0) * (fn + 1.0) * pw / (2.0 * fn + 5.0)
+            pw = pw * s
+            sign = -sign
+        iz = 1.0 / z
+        g = g * iz
+        q = q * iz * iz * iz
+        w = w * iz * iz * iz * iz * iz
+    else:
+        r = wp.sqrt(r2)
+        theta = wp.atan2(r, z)
+        g = theta / r
+        q = z / (r2 * rho2) - theta / (r2 * r)
+        w = (3.0 * theta / (r2 * r) - 3.0 * z / (r2 * rho2) - 2.0 * z / (rho2 * rho2)) / r2
+    return g, q, w, rho2
+
+
+@wp.func
+def fisheye_jacobian(p: wp.vec3, K: wp.mat33, g: float, q: float, rho2: float) -> wp.mat33:
+    """d(u, v) / d(x, y, z) of the fisheye (2 x 3, as the top rows of a 3 x 3)."""
+    x = p[0]
+    y = p[1]
+    fx = K[0, 0]
+    fy = K[1, 1]
+    return wp.mat33(fx * (g + q * x * x), fx * q * x * y, -fx * x / rho2,
+                    fy * q * x * y, fy * (g + q * y * y), -fy * y / rho2, 0.0, 0.0, 0.0)
+
+
+@wp.func
 def project_entry(
     mean: wp.vec3, sigma: wp.mat33, vm: wp.mat44, K: wp.mat33, opacity: float, wf: float, hf: float, eps2d: float,
-    near_plane: float, far_plane: float, radius_clip: float, use_opacities: int, calc_compensations: int, ortho: int,
+    near_plane: float, far_plane: float, radius_clip: float, use_opacities: int, calc_compensations: int, camera: int,
 ):
     """One (camera, Gaussian) entry of the projection, shared by the forward and the backward so
     that both see the same culling: (valid, rotation, camera point, camera covariance, Jacobian
     limits, Jacobian, cov2d (a, b, c) before dilation, pixel mean, dilated det, compensation,
-    radii). Outside the near / far range the other values are meaningless (valid is 0). With
-    ``ortho`` the camera is orthographic, as gsplat's: u = fx x + cx, v = fy y + cy."""
+    radii). Outside the near / far range the other values are meaningless (valid is 0). ``camera``
+    is gsplat's model: 0 pinhole, 1 orthographic (u = fx x + cx, v = fy y + cy), 2 equidistant
+    fisheye (u = fx x theta / r + cx, theta = atan2(r, z)); only the pinhole clamps its Jacobian."""
     rot, t = view_transform(vm)
     p = rot * mean + t
     cov_c = rot * sigma * wp.transpose(rot)
     lim = jacobian_limits(K, wf, hf)
     J = wp.mat33(K[0, 0], 0.0, 0.0, 0.0, K[1, 1], 0.0, 0.0, 0.0, 0.0)
     uv = wp.vec2(K[0, 0] * p[0] + K[0, 2], K[1, 1] * p[1] + K[1, 2])
-    if ortho == 0:
+    if camera == 0:
         J = ewa_jacobian(p, K, lim)
         rz = 1.0 / p[2]
         uv = wp.vec2(K[0, 0] * p[0] * rz + K[0, 2], K[1, 1] * p[1] * rz + K[1, 2])
     abc = ewa_cov2d(J, cov_c)
+    if camera == 2:
+        g, q, w, rho2 = fisheye_terms(p)
+        J = fisheye_jacobian(p, K, g, q, rho2)
+        uv = wp.vec2(K[0, 0] * p[0] * g + K[0, 2], K[1, 1] * p[1] * g + K[1, 2])
+        m = J * cov_c * wp.transpose(J)  # (J is full here: no zero pattern to exploit)
+        abc = wp.vec3(m[0, 0], m[0, 1], m[1, 1])
     valid, det, comp, rxy = footprint(abc, uv[0], uv[1], eps2d, opacity, use_opacities, calc_compensations,
                                       radius_clip, wf, hf)
     if p[2] < near_plane or p[2] > far_plane:
@@ -207,7 +262,7 @@ def entry_outputs(
     scales: wp.array(dtype=wp.vec3), opacities: wp.array(dtype=float), viewmats: wp.array(dtype=wp.mat44),
     Ks: wp.array(dtype=wp.mat33), idx: int, n_gauss: int, n_cams: int, width: int, height: int, eps2d: float,
     near_plane: float, far_plane: float, radius_clip: float, use_covars: int, use_opacities: int,
-    calc_compensations: int, ortho: int,
+    calc_compensations: int, camera: int,
 ):
     """Dense entry idx of the [B, C, N] projection: (valid, image, Gaussian row, opacity, pixel
     mean, depth, conic, compensation, radii); zeros where culled."""
@@ -218,7 +273,7 @@ def entry_outputs(
         opac = opacities[gid]
     valid, rot, p, cov_c, lim, J, abc, uv, det, comp, rxy = project_entry(
         means[gid], gauss_covar(covars, quats, scales, use_covars, gid), viewmats[cam], Ks[cam], opac, float(width),
-        float(height), eps2d, near_plane, far_plane, radius_clip, use_opacities, calc_compensations, ortho)
+        float(height), eps2d, near_plane, far_plane, radius_clip, use_opacities, calc_compensations, camera)
     conic = wp.vec3(0.0, 0.0, 0.0)
     r = wp.vec2i(0, 0)
     depth = float(0.0)
@@ -253,7 +308,7 @@ def fully_fused_projection_kernel(
     use_covars: int,
     use_opacities: int,
     calc_compensations: int,
-    ortho: int,  # 1: orthographic camera
+    camera: int,  # 0 pinhole, 1 orthographic, 2 fisheye
     tile_size: int,  # > 0: also count the tiles each entry touches (saves the binning a launch)
     tile_width: int,
     tile_height: int,
@@ -270,7 +325,7 @@ def fully_fused_projection_kernel(
     idx = wp.tid()
     valid, cam, gid, opac, uv, depth, conic, comp, r = entry_outputs(
         means, covars, quats, scales, opacities, viewmats, Ks, idx, n_gauss, n_cams, width, height, eps2d, near_plane,
-        far_plane, radius_clip, use_covars, use_opacities, calc_compensations, ortho)
+        far_plane, radius_clip, use_covars, use_opacities, calc_compensations, camera)
     # every output is written, so the caller need not zero-fill them
     if counts_only == 0:
         radii[idx] = r
@@ -305,7 +360,7 @@ def packed_projection_kernel(
     use_covars: int,
     use_opacities: int,
     calc_compensations: int,
-    ortho: int,
+    camera: int,
     slot: wp.array(dtype=wp.int32),  # [B*C*N] inclusive scan of the first pass's visibility
     tiles: wp.array(dtype=wp.int32),  # [B*C*N] the first pass's tile counts and their inclusive
     cum: wp.array(dtype=wp.int32),  # scan, read when use_tiles
@@ -332,7 +387,7 @@ def packed_projection_kernel(
         return
     valid, cam, gid, opac, uv, depth, conic, comp, r = entry_outputs(
         means, covars, quats, scales, opacities, viewmats, Ks, idx, n_gauss, n_cams, width, height, eps2d, near_plane,
-        far_plane, radius_clip, use_covars, use_opacities, calc_compensations, ortho)
+        far_plane, radius_clip, use_covars, use_opacities, calc_compensations, camera)
     image_ids[k] = wp.int64(cam)
     gaussian_ids[k] = wp.int64(idx - cam * n_gauss)
     src_index[k] = wp.int32(idx)
@@ -391,7 +446,7 @@ def fully_fused_projection_bwd_kernel(
     use_covars: int,
     use_opacities: int,
     calc_compensations: int,
-    ortho: int,
+    camera: int,
     need_viewmats: int,
     packed: int,  # 1: the incoming gradients are of the packed pairs, found through slot
     slot: wp.array(dtype=wp.int32),  # [B*C*N] inclusive scan of the visibility, read when packed
@@ -431,7 +486,7 @@ def fully_fused_projection_bwd_kernel(
         K = Ks[cam]
         valid, rot, p, cov_c, lim, J, abc, uv, det, comp, rxy = project_entry(
             mean, sigma, viewmats[cam], K, opac, float(width), float(height), eps2d, near_plane, far_plane,
-            radius_clip, use_opacities, calc_compensations, ortho)
+            radius_clip, use_opacities, calc_compensations, camera)
         if valid == 0:
             continue
         e = idx  # where this entry's incoming gradients are
@@ -473,7 +528,34 @@ def fully_fused_projection_bwd_kernel(
         fx = K[0, 0]
         fy = K[1, 1]
         v_p = wp.vec3(g_uv[0] * fx, g_uv[1] * fy, v_depths[e])  # orthographic: J is constant
-        if ortho == 0:
+        if camera == 2:
+            v_J = 2.0 * G * J * cov_c
+            fg, fq, fw, rho2 = fisheye_terms(p)
+            x = p[0]
+            y = p[1]
+            z = p[2]
+            i4 = 1.0 / (rho2 * rho2)
+            gx = fq * x
+            gy = fq * y
+            gz = -1.0 / rho2
+            gxx = fq + fw * x * x
+            gxy = fw * x * y
+            gyy = fq + fw * y * y
+            gxz = 2.0 * x * i4
+            gyz = 2.0 * y * i4
+            gzz = 2.0 * z * i4
+            # Hessians of x g and y g: d J[0, j] / d p_k and d J[1, j] / d p_k
+            hu = wp.mat33(2.0 * gx + x * gxx, gy + x * gxy, gz + x * gxz,
+                          gy + x * gxy, x * gyy, x * gyz,
+                          gz + x * gxz, x * gyz, x * gzz)
+            hv = wp.mat33(y * gxx, gx + y * gxy, y * gxz,
+                          gx + y * gxy, 2.0 * gy + y * gyy, gz + y * gyz,
+                          y * gxz, gz + y * gyz, y * gzz)
+            v_p = wp.transpose(J) * wp.vec3(g_uv[0], g_uv[1], 0.0)
+            v_p = v_p + fx * (hu * wp.vec3(v_J[0, 0], v_J[0, 1], v_J[0, 2]))
+            v_p = v_p + fy * (hv * wp.vec3(v_J[1, 0], v_J[1, 1], v_J[1, 2]))
+            v_p[2] = v_p[2] + v_depths[e]
+        if camera == 0:
             v_J = 2.0 * G * J * cov_c
             # J entries from p (the clamped coordinates move with z only)
             txy = clamped_xy(p, lim)

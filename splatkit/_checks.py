@@ -99,14 +99,15 @@ def planes(near_plane: Any, far_plane: Any, radius_clip: Any, eps2d: Any) -> tup
     return near, far, number("radius_clip", radius_clip, lo=0.0), number("eps2d", eps2d, lo=0.0)
 
 
-CAMERA_MODELS = ("pinhole", "ortho")
+#: the camera models the projection kernels take, by their code there
+CAMERA_MODELS = ("pinhole", "ortho", "fisheye")
 
 
-def camera_model(value: Any) -> bool:
-    """Whether ``camera_model`` (one of :data:`CAMERA_MODELS`) is orthographic."""
+def camera_model(value: Any) -> int:
+    """The kernels' code of ``camera_model`` (its index in :data:`CAMERA_MODELS`)."""
     if value not in CAMERA_MODELS:
         raise ValueError(f"camera_model: expected one of {CAMERA_MODELS}, got {value!r}")
-    return value == "ortho"
+    return CAMERA_MODELS.index(value)
 
 
 def projection_inputs(means, covars, quats, scales, opacities, viewmats, Ks, covar_shape=(6,),

@@ -154,7 +154,7 @@ def _projection_impl(
     tile_size: int = 0,
     tile_width: int = 0,
     tile_height: int = 0,
-    ortho: bool = False,
+    camera: int = 0,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """The projection's outputs ([..., C, N, *] for means [..., N, 3] and viewmats [..., C, 4, 4]),
     and with ``tile_size`` > 0 the tiles each entry touches and its visibility (radii > 0)
@@ -168,7 +168,7 @@ def _projection_impl(
                 K.fully_fused_projection_kernel, dim=radii.numel() // 2,
                 inputs=_projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
                 + [N, C, width, height, eps2d, near_plane, far_plane, radius_clip, int(covars is not None),
-                   int(opacities is not None), int(calc_compensations), int(ortho), max(tile_size, 0), tile_width,
+                   int(opacities is not None), int(calc_compensations), int(camera), max(tile_size, 0), tile_width,
                    tile_height, 0],
                 outputs=[radii, means2d, depths, conics, comps if comps.numel() else dummy(float, dev),
                          tiles if tiles.numel() else dummy(wp.int32, dev), vis if vis.numel() else dummy(wp.int32, dev)],
@@ -188,7 +188,7 @@ def _projection_buffers(lead: tuple, C: int, N: int, calc_comp: bool, tile_size:
 
 
 def _projection_fake(means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d, near_plane, far_plane, radius_clip,
-      calc_compensations, tile_size=0, tile_width=0, tile_height=0, ortho=False):
+      calc_compensations, tile_size=0, tile_width=0, tile_height=0, camera=0):
     return _projection_buffers(means.shape[:-2], viewmats.shape[-3], means.shape[-2], calc_compensations, tile_size,
                                means)
 
@@ -196,13 +196,13 @@ def _projection_fake(means, covars, quats, scales, opacities, viewmats, Ks, widt
 #: the projection op's inputs, in order (its backward returns one gradient per name)
 _PROJECTION_INPUTS = ("means", "covars", "quats", "scales", "opacities", "viewmats", "Ks", "width", "height", "eps2d",
                       "near_plane", "far_plane", "radius_clip", "calc_compensations", "tile_size", "tile_width",
-                      "tile_height", "ortho")
+                      "tile_height", "camera")
 
 
 def _projection_setup(ctx, inputs, output):
     (means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d,
-     near_plane, far_plane, radius_clip, calc_compensations, _tile_size, _tile_width, _tile_height, ortho) = inputs
-    ctx.scalars = (width, height, eps2d, near_plane, far_plane, radius_clip, calc_compensations, ortho)
+     near_plane, far_plane, radius_clip, calc_compensations, _tile_size, _tile_width, _tile_height, camera) = inputs
+    ctx.scalars = (width, height, eps2d, near_plane, far_plane, radius_clip, calc_compensations, camera)
     # Unused or integer outputs get None, not zero tensors autograd would allocate and fill (for
     # the int radii alone 8 B per camera and Gaussian); every backward here handles None.
     ctx.set_materialize_grads(False)
@@ -242,7 +242,7 @@ def _projection_bwd_impl(
     means: Tensor, covars: Optional[Tensor], quats: Optional[Tensor], scales: Optional[Tensor],
     opacities: Optional[Tensor], viewmats: Tensor, Ks: Tensor, v_means2d: Tensor, v_depths: Tensor, v_conics: Tensor,
     v_comps: Tensor, width: int, height: int, eps2d: float, near_plane: float, far_plane: float, radius_clip: float,
-    calc_comp: bool, ortho: bool, need_viewmats: bool, slot: Optional[Tensor], v_opacs: Optional[Tensor],
+    calc_comp: bool, camera: int, need_viewmats: bool, slot: Optional[Tensor], v_opacs: Optional[Tensor],
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Gradients of opacities (of the packed pairs' opacities ``v_opacs``), means, covars, quats,
     scales and viewmats ([0] where not an input or not asked). With ``slot`` the incoming
@@ -250,7 +250,7 @@ def _projection_bwd_impl(
     C, N = viewmats.shape[-3], means.shape[-2]
     g_opac, g_means, g_covars, g_quats, g_scales, g_viewmats = _projection_bwd_fake(
         means, covars, quats, scales, opacities, viewmats, Ks, v_means2d, v_depths, v_conics, v_comps,
-        width, height, eps2d, near_plane, far_plane, radius_clip, calc_comp, ortho, need_viewmats, slot, v_opacs)
+        width, height, eps2d, near_plane, far_plane, radius_clip, calc_comp, camera, need_viewmats, slot, v_opacs)
     if need_viewmats:
         g_viewmats.zero_()  # accumulated over Gaussians; every other gradient is written whole
     if means.numel():
@@ -260,7 +260,7 @@ def _projection_bwd_impl(
                 K.fully_fused_projection_bwd_kernel, dim=means.numel() // 3,
                 inputs=_projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
                 + [N, C, width, height, eps2d, near_plane, far_plane, radius_clip, int(use_covars),
-                   int(opacities is not None), int(calc_comp), int(ortho), int(need_viewmats), int(slot is not None),
+                   int(opacities is not None), int(calc_comp), int(camera), int(need_viewmats), int(slot is not None),
                    slot if slot is not None else dummy(wp.int32, dev), int(v_opacs is not None),
                    v_means2d, v_depths, v_conics, v_comps if calc_comp else dummy(float, dev),
                    v_opacs if v_opacs is not None else dummy(float, dev)],
@@ -276,7 +276,7 @@ def _projection_bwd_impl(
 
 
 def _projection_bwd_fake(means, covars, quats, scales, opacities, viewmats, Ks, v_means2d, v_depths, v_conics, v_comps,
-                         width, height, eps2d, near_plane, far_plane, radius_clip, calc_comp, ortho, need_viewmats, slot,
+                         width, height, eps2d, near_plane, far_plane, radius_clip, calc_comp, camera, need_viewmats, slot,
                          v_opacs):
     def like(t, want=True):
         return torch.empty_like(t) if t is not None and want else means.new_empty((0,))
@@ -327,7 +327,7 @@ def fully_fused_projection(
         sparse_grad: accepted for compatibility; gradients are dense. calc_compensations:
         antialiasing factor sqrt(det(cov2d) / det(cov2d + eps2d I)). opacities: [..., N], if
         given, tighten radii by opacity and cull alpha-invisible Gaussians. camera_model:
-        "pinhole" or "ortho".
+        "pinhole", "ortho" or "fisheye" (equidistant), as gsplat's.
 
     Returns:
         Unpacked: (radii [..., C, N, 2] int32, means2d [..., C, N, 2], depths [..., C, N], conics
@@ -336,7 +336,7 @@ def fully_fused_projection(
         gaussian_ids [nnz] (within the batch) int64, radii [nnz, 2], means2d [nnz, 2], depths [nnz],
         conics [nnz, 3], compensations [nnz] or None), ordered by batch, camera, Gaussian.
     """
-    ortho = _checks.camera_model(camera_model)
+    camera = _checks.camera_model(camera_model)
     _, C, _ = _checks.projection_inputs(means, covars, quats, scales, opacities, viewmats, Ks)
     width, height = _checks.image_size(width, height)
     near_plane, far_plane, radius_clip, eps2d = _checks.planes(near_plane, far_plane, radius_clip, eps2d)
@@ -346,12 +346,12 @@ def fully_fused_projection(
             int(width), int(height), float(eps2d), float(near_plane), float(far_plane), float(radius_clip),
             bool(calc_compensations))
     if packed:
-        _, slot = visibility(*args, ortho)
+        _, slot = visibility(*args, camera)
         nnz = int(slot[-1]) if slot.numel() else 0
-        image_ids, gaussian_ids, _, radii, means2d, depths, conics, comps, *_ = packed_pairs(*args, ortho, slot, nnz)
+        image_ids, gaussian_ids, _, radii, means2d, depths, conics, comps, *_ = packed_pairs(*args, camera, slot, nnz)
         return (image_ids // C, image_ids % C, gaussian_ids, radii, means2d, depths, conics,
                 comps if calc_compensations else None)
-    radii, means2d, depths, conics, comps, _, _ = _projection_op(*args, 0, 0, 0, ortho)
+    radii, means2d, depths, conics, comps, _, _ = _projection_op(*args, 0, 0, 0, camera)
     return radii, means2d, depths, conics, comps if calc_compensations else None
 
 
@@ -364,12 +364,12 @@ def _visibility_impl(
     means: Tensor, covars: Optional[Tensor], quats: Optional[Tensor], scales: Optional[Tensor],
     opacities: Optional[Tensor], viewmats: Tensor, Ks: Tensor, width: int, height: int, eps2d: float,
     near_plane: float, far_plane: float, radius_clip: float, calc_compensations: bool, tile_size: int,
-    tile_width: int, tile_height: int, ortho: bool,
+    tile_width: int, tile_height: int, camera: int,
 ) -> tuple[Tensor, Tensor]:
     """The first pass: int32 [..., C, N] tiles per entry ([0] without ``tile_size``) and visibility."""
     tiles, vis = _visibility_fake(means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d,
                                   near_plane, far_plane, radius_clip, calc_compensations, tile_size, tile_width,
-                                  tile_height, ortho)
+                                  tile_height, camera)
     if vis.numel():
         with launch_scope(means) as dev:
             d = [dummy(wp.vec2i, dev), dummy(wp.vec2, dev), dummy(float, dev), dummy(wp.vec3, dev), dummy(float, dev)]
@@ -377,7 +377,7 @@ def _visibility_impl(
                 K.fully_fused_projection_kernel, dim=vis.numel(),
                 inputs=_projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
                 + [means.shape[-2], viewmats.shape[-3], width, height, eps2d, near_plane, far_plane, radius_clip,
-                   int(covars is not None), int(opacities is not None), int(calc_compensations), int(ortho),
+                   int(covars is not None), int(opacities is not None), int(calc_compensations), int(camera),
                    max(tile_size, 0), tile_width, tile_height, 1],
                 outputs=d + [tiles if tiles.numel() else dummy(wp.int32, dev), vis], device=dev,
             )
@@ -385,7 +385,7 @@ def _visibility_impl(
 
 
 def _visibility_fake(means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d, near_plane,
-                     far_plane, radius_clip, calc_compensations, tile_size, tile_width, tile_height, ortho):
+                     far_plane, radius_clip, calc_compensations, tile_size, tile_width, tile_height, camera):
     e = (*means.shape[:-2], viewmats.shape[-3], means.shape[-2])
     return means.new_empty(e if tile_size > 0 else (0,), dtype=torch.int32), means.new_empty(e, dtype=torch.int32)
 
@@ -397,17 +397,17 @@ def _packed_impl(
     means: Tensor, covars: Optional[Tensor], quats: Optional[Tensor], scales: Optional[Tensor],
     opacities: Optional[Tensor], viewmats: Tensor, Ks: Tensor, slot: Tensor, tiles: Tensor, cum: Tensor, nnz: int,
     width: int, height: int, eps2d: float, near_plane: float, far_plane: float, radius_clip: float,
-    calc_compensations: bool, ortho: bool,
+    calc_compensations: bool, camera: int,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     out = _packed_fake(means, covars, quats, scales, opacities, viewmats, Ks, slot, tiles, cum, nnz, width, height,
-                       eps2d, near_plane, far_plane, radius_clip, calc_compensations, ortho)
+                       eps2d, near_plane, far_plane, radius_clip, calc_compensations, camera)
     if nnz:
         with launch_scope(means) as dev:
             launch(
                 K.packed_projection_kernel, dim=slot.shape[0],
                 inputs=_projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
                 + [means.shape[-2], viewmats.shape[-3], width, height, eps2d, near_plane, far_plane, radius_clip,
-                   int(covars is not None), int(opacities is not None), int(calc_compensations), int(ortho), slot,
+                   int(covars is not None), int(opacities is not None), int(calc_compensations), int(camera), slot,
                    tiles if tiles.numel() else dummy(wp.int32, dev), cum if cum.numel() else dummy(wp.int32, dev),
                    int(tiles.numel() > 0)],
                 outputs=[o if o.numel() else dummy(d, dev) for o, d in zip(out, _PACKED_DTYPES)], device=dev,
@@ -420,7 +420,7 @@ _PACKED_DTYPES = (wp.int64, wp.int64, wp.int32, wp.vec2i, wp.vec2, float, wp.vec
 
 
 def _packed_fake(means, covars, quats, scales, opacities, viewmats, Ks, slot, tiles, cum, nnz, width, height, eps2d,
-                 near_plane, far_plane, radius_clip, calc_compensations, ortho):
+                 near_plane, far_plane, radius_clip, calc_compensations, camera):
     """image_ids, gaussian_ids (int64), src (int32), radii, means2d, depths, conics, compensations
     ([0] unless asked), opacities times compensations ([0] without opacities), tile counts and
     their inclusive scan (int32, [0] without tiles), each [nnz], uninitialised."""
@@ -432,14 +432,14 @@ def _packed_fake(means, covars, quats, scales, opacities, viewmats, Ks, slot, ti
 
 
 _PACKED_INPUTS = ("means", "covars", "quats", "scales", "opacities", "viewmats", "Ks", "slot", "tiles", "cum", "nnz",
-                  "width", "height", "eps2d", "near_plane", "far_plane", "radius_clip", "calc_compensations", "ortho")
+                  "width", "height", "eps2d", "near_plane", "far_plane", "radius_clip", "calc_compensations", "camera")
 
 
 def _packed_setup(ctx, inputs, output):
     (means, covars, quats, scales, opacities, viewmats, Ks, slot, _tiles, _cum, nnz, width, height, eps2d, near_plane,
-     far_plane, radius_clip, calc_compensations, ortho) = inputs
+     far_plane, radius_clip, calc_compensations, camera) = inputs
     ctx.set_materialize_grads(False)  # integer outputs and unused ones get None, not zeros
-    ctx.scalars = (width, height, eps2d, near_plane, far_plane, radius_clip, calc_compensations, ortho)
+    ctx.scalars = (width, height, eps2d, near_plane, far_plane, radius_clip, calc_compensations, camera)
     ctx.nnz = nnz
     # the inputs and the visibility scan: nothing else of size [B, C, N]
     ctx.save_for_backward(means, covars, quats, scales, opacities, viewmats, Ks, slot)
@@ -478,7 +478,7 @@ _packed_op = _ops.define("splatkit::packed_projection", _packed_impl, _packed_fa
 def visibility(
     means: Tensor, covars: Optional[Tensor], quats: Optional[Tensor], scales: Optional[Tensor],
     opacities: Optional[Tensor], viewmats: Tensor, Ks: Tensor, width: int, height: int, eps2d: float,
-    near_plane: float, far_plane: float, radius_clip: float, calc_compensations: bool, ortho: bool,
+    near_plane: float, far_plane: float, radius_clip: float, calc_compensations: bool, camera: int,
     tile_size: int = 0, tile_width: int = 0, tile_height: int = 0,
 ) -> tuple[Tensor, Tensor]:
     """The packed path's first pass over the [..., C, N] projection (inputs validated and
@@ -486,14 +486,14 @@ def visibility(
     ``tile_size``) and the inclusive int32 scan of the visibility (its last value is nnz)."""
     tiles, vis = _visibility_op(means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d,
                                 near_plane, far_plane, radius_clip, calc_compensations, tile_size, tile_width,
-                                tile_height, ortho)
+                                tile_height, camera)
     return tiles.reshape(-1), torch.cumsum(vis.reshape(-1), dim=0, dtype=torch.int32)
 
 
 def packed_pairs(
     means: Tensor, covars: Optional[Tensor], quats: Optional[Tensor], scales: Optional[Tensor],
     opacities: Optional[Tensor], viewmats: Tensor, Ks: Tensor, width: int, height: int, eps2d: float,
-    near_plane: float, far_plane: float, radius_clip: float, calc_compensations: bool, ortho: bool,
+    near_plane: float, far_plane: float, radius_clip: float, calc_compensations: bool, camera: int,
     slot: Tensor, nnz: int, tiles: Optional[Tensor] = None, cum: Optional[Tensor] = None,
 ) -> tuple[Tensor, ...]:
     """The second pass (differentiable): the nnz visible pairs of :func:`visibility`'s ``slot``.
@@ -506,4 +506,4 @@ def packed_pairs(
     empty = slot.new_empty(0)
     return _packed_op(means, covars, quats, scales, opacities, viewmats, Ks, slot,
                       empty if tiles is None else tiles, empty if cum is None else cum, nnz, width, height, eps2d,
-                      near_plane, far_plane, radius_clip, calc_compensations, ortho)
+                      near_plane, far_plane, radius_clip, calc_compensations, camera)

@@ -130,7 +130,8 @@ def rasterization(
         channel_chunk: widest channel chunk composited per thread, up to 64 (performance only).
             With D >= 64 chunks are 64 wide whatever it says: one 64-channel pass beat two
             32-channel passes on both the H100 and the CPU (docs/benchmarks.md).
-        camera_model: "pinhole" or "ortho" (u = fx x + cx, v = fy y + cy in camera coordinates).
+        camera_model: "pinhole", "ortho" (u = fx x + cx, v = fy y + cy in camera coordinates) or
+            "fisheye" (equidistant: u = fx x theta / r + cx, theta the angle off the axis).
         covars: [..., N, 3, 3] covariances used instead of quats and scales.
         radial_coeffs, tangential_coeffs, thin_prism_coeffs, ftheta_coeffs, rolling_shutter,
             viewmats_rs: gsplat's lens distortion and rolling shutter; only their defaults (None,
@@ -161,7 +162,7 @@ def rasterization(
                              "(pass None)")
     if getattr(rolling_shutter, "name", rolling_shutter) != "GLOBAL":
         raise ValueError(f"rolling_shutter: only RollingShutterType.GLOBAL is supported, got {rolling_shutter!r}")
-    ortho = _checks.camera_model(camera_model)
+    camera = _checks.camera_model(camera_model)
     width, height = _checks.image_size(width, height)
     near_plane, far_plane, radius_clip, eps2d = _checks.planes(near_plane, far_plane, radius_clip, eps2d)
     tile_size = _checks.integer("tile_size", tile_size, 1, 32)
@@ -183,10 +184,10 @@ def rasterization(
                 float(near_plane), float(far_plane), float(radius_clip), rasterize_mode == "antialiased")
         # the projection also counts the tiles each entry touches (one launch fewer than binning apart)
         if packed:  # two passes: only counts and scans are [..., C, N]
-            counts, slot = visibility(*args, ortho, int(tile_size), tile_width, tile_height)
+            counts, slot = visibility(*args, camera, int(tile_size), tile_width, tile_height)
         else:
             radii, means2d, depths, conics, comps, counts, visible = _projection_op(
-                *args, int(tile_size), tile_width, tile_height, ortho)
+                *args, int(tile_size), tile_width, tile_height, camera)
             counts, slot = counts.reshape(-1), None
         cum, exact = tile_scan(counts, tile_width * tile_height)
 
@@ -206,7 +207,7 @@ def rasterization(
         meta: dict[str, Any] = {}
         if packed:
             (camera_ids, gaussian_ids, src, radii_e, means2d_e, depths_e, conics_e, _, opac_e, tiles_per_gauss,
-             cum_e) = packed_pairs(*args, ortho, slot, nnz, counts, cum)
+             cum_e) = packed_pairs(*args, camera, slot, nnz, counts, cum)
             image_ids = camera_ids  # b * C + c
             if B > 1:
                 batch_ids, camera_ids = image_ids // C, image_ids % C

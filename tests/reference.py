@@ -36,7 +36,8 @@ def covar_preci(quats: Tensor, scales: Tensor) -> tuple[Tensor, Tensor]:
 def project(means, quats, scales, opacities, viewmats, Ks, width, height, eps2d=0.3, near_plane=0.01,
             far_plane=1e10, radius_clip=0.0, calc_compensations=False, covars=None, camera_model="pinhole"):
     """Unpacked projection: dict of radii [C,N,2] (int64), means2d, depths, conics, comps, valid.
-    ``camera_model`` "ortho": u = fx x + cx, v = fy y + cy, J = [[fx, 0, 0], [0, fy, 0]]."""
+    ``camera_model`` "ortho": u = fx x + cx, v = fy y + cy, J = [[fx, 0, 0], [0, fy, 0]];
+    "fisheye": u = fx x theta / r + cx with theta = atan2(r, z), J written out (gsplat's form)."""
     if covars is None:
         covars, _ = covar_preci(quats, scales)
     R = viewmats[:, None, :3, :3]
@@ -56,6 +57,15 @@ def project(means, quats, scales, opacities, viewmats, Ks, width, height, eps2d=
         fxe, fye = fx.expand_as(z), fy.expand_as(z)
         J = torch.stack([fxe, zero, zero, zero, fye, zero], -1).reshape(z.shape + (2, 3))
         means2d = torch.stack([fx * x + cx, fy * y + cy], -1)
+    elif camera_model == "fisheye":  # equidistant: radius f theta, theta the angle off the axis (gsplat's form)
+        r2 = x * x + y * y
+        r = torch.sqrt(r2)
+        theta = torch.atan2(r, z)
+        inv = 1 / (r2 + z * z)
+        b, a = theta / (r * r2), z * inv / r2
+        J = torch.stack([fx * (x * x * a + y * y * b), fx * x * y * (a - b), -fx * x * inv,
+                         fy * x * y * (a - b), fy * (y * y * a + x * x * b), -fy * y * inv], -1).reshape(z.shape + (2, 3))
+        means2d = torch.stack([fx * x * theta / r + cx, fy * y * theta / r + cy], -1)
     else:
         J = torch.stack([fx / z, zero, -fx * tx / z**2, zero, fy / z, -fy * ty / z**2], -1).reshape(z.shape + (2, 3))
         means2d = torch.stack([fx * x / z + cx, fy * y / z + cy], -1)

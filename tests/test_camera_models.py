@@ -58,5 +58,53 @@ def test_ortho_gradients_match_reference(device, packed):
 
 
 def test_unknown_camera_model_is_named():
-    with pytest.raises(ValueError, match=r"^camera_model: expected one of \('pinhole', 'ortho'\), got 'fisheye'"):
-        splatkit.rasterization(**ortho_scene(4), camera_model="fisheye")
+    with pytest.raises(ValueError, match=r"^camera_model: expected one of \('pinhole', 'ortho', 'fisheye'\), got 'ftheta'"):
+        splatkit.rasterization(**ortho_scene(4), camera_model="ftheta")
+
+
+def fisheye_scene(seed: int, n: int = 100):
+    """A random scene seen by two equidistant fisheye cameras."""
+    sc = random_scene(seed, n=n, cameras=2, width=48, height=40)
+    sc["Ks"] = torch.tensor([[[60.0, 0, 24], [0, 60.0, 20], [0, 0, 1]], [[55.0, 0, 23], [0, 58.0, 21], [0, 0, 1]]])
+    return sc
+
+
+@pytest.mark.parametrize("packed", [True, False])
+def test_fisheye_matches_reference(device, packed):
+    sc = fisheye_scene(5)
+    img, alpha, _ = splatkit.rasterization(**to(sc, device), camera_model="fisheye", packed=packed,
+                                           render_mode="RGB+ED")
+    r_img, r_alpha, _ = ref.render(**sc, camera_model="fisheye", render_mode="RGB+ED")
+    assert (alpha.cpu().double() - r_alpha).abs().max() < 1e-4 and r_alpha.mean() > 0.2
+    assert (img.cpu().double() - r_img).abs().max() < 1e-4
+    pin, _, _ = ref.render(**sc, render_mode="RGB+ED")
+    assert (pin - r_img).abs().max() > 0.1
+
+
+def test_fisheye_projection_matches_reference_near_the_axis_too(device):
+    """Means on and near the optical axis take the kernel's series branch (r^2 < 0.1 z^2)."""
+    sc = fisheye_scene(6)
+    cam = torch.linalg.inv(sc["viewmats"][0].double())
+    for i, off in enumerate((0.0, 1e-4, 0.02, 0.25, 0.35)):  # x / z
+        sc["means"][10 + i] = (cam @ torch.tensor([off * 2.0, 0.5 * off * 2.0, 2.0, 1.0], dtype=torch.float64))[:3].float()
+    d = to(sc, device)
+    radii, means2d, depths, conics, _ = splatkit.fully_fused_projection(
+        d["means"], None, d["quats"], d["scales"], d["viewmats"], d["Ks"], 48, 40, camera_model="fisheye",
+        opacities=d["opacities"])
+    want = ref.project(*(sc[k].double() for k in ("means", "quats", "scales", "opacities", "viewmats", "Ks")), 48, 40,
+                       camera_model="fisheye")
+    v = want["valid"]
+    assert v[0, 10:15].all() and v.sum() > 50
+    assert (means2d.cpu().double()[v] - want["means2d"][v]).abs().max() < 1e-3
+    assert ((conics.cpu().double()[v] - want["conics"][v]).abs() / (want["conics"][v].abs() + 1e-3)).max() < 1e-3
+
+
+@pytest.mark.parametrize("packed", [True, False])
+def test_fisheye_gradients_match_reference(device, packed):
+    sc = fisheye_scene(7, n=80)
+    kw = dict(camera_model="fisheye", render_mode="RGB+ED", rasterize_mode="antialiased")
+    w_img, w_alpha = _weights((2, 40, 48, 4), 3), _weights((2, 40, 48, 1), 4)
+    ours = _grads(lambda d: splatkit.rasterization(**d, packed=packed, **kw), to(sc, device), DIFF, w_img, w_alpha)
+    want = _grads(lambda d: ref.render(**d, **kw), {k: (v.double() if isinstance(v, torch.Tensor) else v)
+                                                    for k, v in sc.items()}, DIFF, w_img, w_alpha)
+    _assert_grads_match(ours, want)
