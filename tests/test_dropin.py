@@ -57,7 +57,7 @@ def test_gsplats_defaults_passed_explicitly_change_nothing():
     ("radial_coeffs", torch.zeros(1, 6)), ("tangential_coeffs", torch.zeros(1, 2)),
     ("thin_prism_coeffs", torch.zeros(1, 4)), ("ftheta_coeffs", object()), ("viewmats_rs", torch.eye(4)[None]),
     ("rolling_shutter", RollingShutterType.ROLLING_TOP_TO_BOTTOM), ("with_ut", True), ("distributed", True),
-    ("camera_model", "fisheye")])
+    ("camera_model", "ftheta")])
 def test_what_splatkit_cannot_honour_is_named(name, value):
     with pytest.raises(ValueError, match=f"^{name}"):
         splatkit.rasterization(**_scene(), **{name: value})
