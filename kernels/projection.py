@@ -224,19 +224,21 @@ def project_entry(
     p = rot * mean + t
     cov_c = rot * sigma * wp.transpose(rot)
     lim = jacobian_limits(K, wf, hf)
-    J = wp.mat33(K[0, 0], 0.0, 0.0, 0.0, K[1, 1], 0.0, 0.0, 0.0, 0.0)
+    J = wp.mat33(K[0, 0], 0.0, 0.0, 0.0, K[1, 1], 0.0, 0.0, 0.0, 0.0)  # orthographic
     uv = wp.vec2(K[0, 0] * p[0] + K[0, 2], K[1, 1] * p[1] + K[1, 2])
-    if camera == 0:
-        J = ewa_jacobian(p, K, lim)
-        rz = 1.0 / p[2]
-        uv = wp.vec2(K[0, 0] * p[0] * rz + K[0, 2], K[1, 1] * p[1] * rz + K[1, 2])
-    abc = ewa_cov2d(J, cov_c)
+    abc = wp.vec3()
     if camera == 2:
         g, q, w, rho2 = fisheye_terms(p)
         J = fisheye_jacobian(p, K, g, q, rho2)
         uv = wp.vec2(K[0, 0] * p[0] * g + K[0, 2], K[1, 1] * p[1] * g + K[1, 2])
         m = J * cov_c * wp.transpose(J)  # (J is full here: no zero pattern to exploit)
         abc = wp.vec3(m[0, 0], m[0, 1], m[1, 1])
+    else:
+        if camera == 0:
+            J = ewa_jacobian(p, K, lim)
+            rz = 1.0 / p[2]
+            uv = wp.vec2(K[0, 0] * p[0] * rz + K[0, 2], K[1, 1] * p[1] * rz + K[1, 2])
+        abc = ewa_cov2d(J, cov_c)
     valid, det, comp, rxy = footprint(abc, uv[0], uv[1], eps2d, opacity, use_opacities, calc_compensations,
                                       radius_clip, wf, hf)
     if p[2] < near_plane or p[2] > far_plane:
@@ -530,7 +532,7 @@ def fully_fused_projection_bwd_kernel(
         v_p = wp.vec3(g_uv[0] * fx, g_uv[1] * fy, v_depths[e])  # orthographic: J is constant
         if camera == 2:
             v_J = 2.0 * G * J * cov_c
-            fg, fq, fw, rho2 = fisheye_terms(p)
+            _, fq, fw, rho2 = fisheye_terms(p)
             x = p[0]
             y = p[1]
             z = p[2]

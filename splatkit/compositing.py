@@ -366,6 +366,21 @@ def _check_ranges(isect_offsets: Tensor, flatten_ids: Tensor, n_entries: int) ->
         raise ValueError(f"flatten_ids: expected indices in [0, {n_entries}) (the flattened entries of means2d)")
 
 
+def check_tile_grid(isect_offsets: Tensor, flatten_ids: Tensor, image_dims: Optional[tuple], tile_size: int,
+                    image_width: int, image_height: int) -> tuple[int, int]:
+    """``isect_offsets`` (int32 [*image_dims, th, tw]; any leading dims when None) and
+    ``flatten_ids`` (int32 [n_isects]) as the tile loops read them: the grid covers the image.
+    Returns (th, tw). Their index ranges are checked by :func:`_check_ranges` once the entries'
+    count is known."""
+    lead = (...,) if image_dims is None else tuple(image_dims)
+    _checks.tensor("isect_offsets", isect_offsets, lead + (None, None), dtype=torch.int32, finite=False)
+    _checks.tensor("flatten_ids", flatten_ids, (None,), dtype=torch.int32, finite=False)
+    th, tw = isect_offsets.shape[-2:]
+    if th * tile_size < image_height or tw * tile_size < image_width:
+        raise ValueError(f"isect_offsets: a {th}x{tw} tile grid of {tile_size} px does not cover {image_width}x{image_height}")
+    return th, tw
+
+
 def _masked(isect_offsets: Tensor, flatten_ids: Tensor, masks: Tensor) -> tuple[Tensor, Tensor]:
     """The intersections of the tiles ``masks`` keeps, with their offsets: masked tiles get empty
     ranges (the kernels then render the background there)."""
@@ -409,8 +424,7 @@ def rasterize_to_pixels(
     """
     image_width, image_height = _checks.image_size(image_width, image_height)
     tile_size = _checks.integer("tile_size", tile_size)
-    _checks.tensor("isect_offsets", isect_offsets, (..., None, None), dtype=torch.int32, finite=False)
-    _checks.tensor("flatten_ids", flatten_ids, (None,), dtype=torch.int32, finite=False)
+    th, tw = check_tile_grid(isect_offsets, flatten_ids, None, tile_size, image_width, image_height)
     if packed:
         _checks.tensor("means2d", means2d, (None, 2))
         lead = means2d.shape[:1]
@@ -422,9 +436,6 @@ def rasterize_to_pixels(
     _checks.tensor("opacities", opacities, tuple(lead))
     image_dims = isect_offsets.shape[:-2]
     I = math.prod(image_dims)
-    th, tw = isect_offsets.shape[-2:]
-    if th * tile_size < image_height or tw * tile_size < image_width:
-        raise ValueError(f"isect_offsets: a {th}x{tw} tile grid of {tile_size} px does not cover {image_width}x{image_height}")
     if backgrounds is not None:
         _checks.tensor("backgrounds", backgrounds, tuple(image_dims) + (colors.shape[-1],))
     _checks.same_device(means2d=means2d, conics=conics, colors=colors, opacities=opacities,

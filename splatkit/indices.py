@@ -11,7 +11,7 @@ from torch import Tensor
 
 from splatkit import _checks
 from splatkit._warp import launch, launch_scope, run_pieces, split_range
-from splatkit.compositing import _check_ranges
+from splatkit.compositing import _check_ranges, check_tile_grid
 from splatkit.kernels import indices as K
 
 
@@ -56,13 +56,9 @@ def rasterize_to_indices_in_range(
     _checks.tensor("conics", conics, lead + (3,))
     _checks.tensor("opacities", opacities, lead)
     _checks.tensor("transmittances", transmittances, image_dims + (image_height, image_width))
-    _checks.tensor("isect_offsets", isect_offsets, image_dims + (None, None), dtype=torch.int32, finite=False)
-    _checks.tensor("flatten_ids", flatten_ids, (None,), dtype=torch.int32, finite=False)
+    th, tw = check_tile_grid(isect_offsets, flatten_ids, image_dims, tile_size, image_width, image_height)
     _checks.same_device(transmittances=transmittances, means2d=means2d, conics=conics, opacities=opacities,
                         isect_offsets=isect_offsets, flatten_ids=flatten_ids)
-    th, tw = isect_offsets.shape[-2:]
-    if th * tile_size < image_height or tw * tile_size < image_width:
-        raise ValueError(f"isect_offsets: a {th}x{tw} tile grid of {tile_size} px does not cover {image_width}x{image_height}")
     _check_ranges(isect_offsets, flatten_ids, math.prod(lead))
     I, N = math.prod(image_dims), lead[-1]
     n_pix = I * image_height * image_width

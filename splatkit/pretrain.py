@@ -343,9 +343,7 @@ def save_checkpoint(path: str | os.PathLike, module: Pretrainer, optimizer: torc
         "train_seconds": repr(float(train_seconds)),
         "schedule_changes": json.dumps(schedule_changes or []),
     }
-    states = rng_states if rng_states is not None else [_rng_state()]
-    meta["world_size"] = str(len(states))
-    for rank, st in enumerate(states):
+    for rank, st in enumerate(rng_states if rng_states is not None else [_rng_state()]):
         k_torch, k_cuda, k_py, k_np = _rng_keys(rank)
         tensors[k_torch] = st["torch"]
         for i, c in enumerate(st.get("cuda", [])):

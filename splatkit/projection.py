@@ -123,7 +123,10 @@ def quat_scale_to_covar_preci(
 # --------------------------------------------------------------------------------------------
 
 
-def _projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev):
+def _projection_args(dev, means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d, near_plane,
+                     far_plane, radius_clip, calc_compensations, camera) -> list:
+    """The leading arguments every projection kernel shares, in its order: the inputs (placeholders
+    for the unused ones), then N, C and the settings."""
     use_covars = covars is not None
     return [
         means,
@@ -133,7 +136,26 @@ def _projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
         opacities if opacities is not None else dummy(float, dev),
         viewmats,
         Ks,
+        means.shape[-2], viewmats.shape[-3], width, height, eps2d, near_plane, far_plane, radius_clip, int(use_covars),
+        int(opacities is not None), int(calc_compensations), int(camera),
     ]
+
+
+def _zeros_if_none(v: Optional[Tensor], shape: tuple, like: Tensor) -> Tensor:
+    """An incoming gradient autograd left as None (``set_materialize_grads(False)``), as zeros."""
+    return like.new_zeros(shape) if v is None else v.contiguous()
+
+
+def _input_grads(names: tuple, covars: Optional[Tensor], g_means: Tensor, g_covars: Tensor, g_quats: Tensor,
+                 g_scales: Tensor, g_viewmats: Optional[Tensor], g_opacities: Optional[Tensor] = None) -> tuple:
+    """One gradient per op input in ``names`` (None for those without): means, covars or quats and
+    scales, and viewmats / opacities where given."""
+    grads = {"means": g_means, "viewmats": g_viewmats, "opacities": g_opacities}
+    if covars is not None:
+        grads["covars"] = g_covars
+    else:
+        grads.update(quats=g_quats, scales=g_scales)
+    return tuple(grads.get(k) for k in names)
 
 
 def _projection_impl(
@@ -166,10 +188,9 @@ def _projection_impl(
         with launch_scope(means) as dev:
             launch(
                 K.fully_fused_projection_kernel, dim=radii.numel() // 2,
-                inputs=_projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
-                + [N, C, width, height, eps2d, near_plane, far_plane, radius_clip, int(covars is not None),
-                   int(opacities is not None), int(calc_compensations), int(camera), max(tile_size, 0), tile_width,
-                   tile_height, 0],
+                inputs=_projection_args(dev, means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d,
+                                        near_plane, far_plane, radius_clip, calc_compensations, camera)
+                + [max(tile_size, 0), tile_width, tile_height, 0],
                 outputs=[radii, means2d, depths, conics, comps if comps.numel() else dummy(float, dev),
                          tiles if tiles.numel() else dummy(wp.int32, dev), vis if vis.numel() else dummy(wp.int32, dev)],
                 device=dev,
@@ -207,8 +228,7 @@ def _projection_setup(ctx, inputs, output):
     # the int radii alone 8 B per camera and Gaussian); every backward here handles None.
     ctx.set_materialize_grads(False)
     # Only the inputs: the backward recomputes each entry's forward instead of keeping the [C, N]
-    # outputs alive (in packed mode nothing else needs them after the gather; about 30 MB at 100k
-    # Gaussians x 8 views).
+    # outputs alive (about 30 MB at 100k Gaussians x 8 views).
     ctx.save_for_backward(means, covars, quats, scales, opacities, viewmats, Ks)
 
 
@@ -216,26 +236,13 @@ def _projection_backward(ctx, v_radii, v_means2d, v_depths, v_conics, v_comps, v
     means, covars, quats, scales, opacities, viewmats, Ks = ctx.saved_tensors
     calc_comp = ctx.scalars[-2]
     e = (*means.shape[:-2], viewmats.shape[-3], means.shape[-2])
-
-    def grad_or_zeros(v, shape):
-        return means.new_zeros(shape) if v is None else v.contiguous()
-
-    v_means2d = grad_or_zeros(v_means2d, (*e, 2))
-    v_depths = grad_or_zeros(v_depths, e)
-    v_conics = grad_or_zeros(v_conics, (*e, 3))
-    v_comps = grad_or_zeros(v_comps, e if calc_comp else (0,))
     need_vm = ctx.needs_input_grad[_PROJECTION_INPUTS.index("viewmats")]
     _, g_means, g_covars, g_quats, g_scales, g_viewmats = _projection_bwd_op(
-        means, covars, quats, scales, opacities, viewmats, Ks, v_means2d, v_depths, v_conics, v_comps,
-        *ctx.scalars, need_vm, None, None)
-    grads = {"means": g_means}
-    if covars is not None:
-        grads["covars"] = g_covars
-    else:
-        grads.update(quats=g_quats, scales=g_scales)
-    if need_vm:
-        grads["viewmats"] = g_viewmats
-    return tuple(grads.get(k) for k in _PROJECTION_INPUTS)
+        means, covars, quats, scales, opacities, viewmats, Ks, _zeros_if_none(v_means2d, (*e, 2), means),
+        _zeros_if_none(v_depths, e, means), _zeros_if_none(v_conics, (*e, 3), means),
+        _zeros_if_none(v_comps, e if calc_comp else (0,), means), *ctx.scalars, need_vm, None, None)
+    return _input_grads(_PROJECTION_INPUTS, covars, g_means, g_covars, g_quats, g_scales,
+                        g_viewmats if need_vm else None)
 
 
 def _projection_bwd_impl(
@@ -247,7 +254,6 @@ def _projection_bwd_impl(
     """Gradients of opacities (of the packed pairs' opacities ``v_opacs``), means, covars, quats,
     scales and viewmats ([0] where not an input or not asked). With ``slot`` the incoming
     gradients are of the packed pairs ([nnz]), else of the dense entries ([..., C, N])."""
-    C, N = viewmats.shape[-3], means.shape[-2]
     g_opac, g_means, g_covars, g_quats, g_scales, g_viewmats = _projection_bwd_fake(
         means, covars, quats, scales, opacities, viewmats, Ks, v_means2d, v_depths, v_conics, v_comps,
         width, height, eps2d, near_plane, far_plane, radius_clip, calc_comp, camera, need_viewmats, slot, v_opacs)
@@ -258,9 +264,9 @@ def _projection_bwd_impl(
             use_covars = covars is not None
             launch(
                 K.fully_fused_projection_bwd_kernel, dim=means.numel() // 3,
-                inputs=_projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
-                + [N, C, width, height, eps2d, near_plane, far_plane, radius_clip, int(use_covars),
-                   int(opacities is not None), int(calc_comp), int(camera), int(need_viewmats), int(slot is not None),
+                inputs=_projection_args(dev, means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d,
+                                        near_plane, far_plane, radius_clip, calc_comp, camera)
+                + [int(need_viewmats), int(slot is not None),
                    slot if slot is not None else dummy(wp.int32, dev), int(v_opacs is not None),
                    v_means2d, v_depths, v_conics, v_comps if calc_comp else dummy(float, dev),
                    v_opacs if v_opacs is not None else dummy(float, dev)],
@@ -375,10 +381,9 @@ def _visibility_impl(
             d = [dummy(wp.vec2i, dev), dummy(wp.vec2, dev), dummy(float, dev), dummy(wp.vec3, dev), dummy(float, dev)]
             launch(
                 K.fully_fused_projection_kernel, dim=vis.numel(),
-                inputs=_projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
-                + [means.shape[-2], viewmats.shape[-3], width, height, eps2d, near_plane, far_plane, radius_clip,
-                   int(covars is not None), int(opacities is not None), int(calc_compensations), int(camera),
-                   max(tile_size, 0), tile_width, tile_height, 1],
+                inputs=_projection_args(dev, means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d,
+                                        near_plane, far_plane, radius_clip, calc_compensations, camera)
+                + [max(tile_size, 0), tile_width, tile_height, 1],
                 outputs=d + [tiles if tiles.numel() else dummy(wp.int32, dev), vis], device=dev,
             )
     return tiles, vis
@@ -405,10 +410,9 @@ def _packed_impl(
         with launch_scope(means) as dev:
             launch(
                 K.packed_projection_kernel, dim=slot.shape[0],
-                inputs=_projection_args(means, covars, quats, scales, opacities, viewmats, Ks, dev)
-                + [means.shape[-2], viewmats.shape[-3], width, height, eps2d, near_plane, far_plane, radius_clip,
-                   int(covars is not None), int(opacities is not None), int(calc_compensations), int(camera), slot,
-                   tiles if tiles.numel() else dummy(wp.int32, dev), cum if cum.numel() else dummy(wp.int32, dev),
+                inputs=_projection_args(dev, means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d,
+                                        near_plane, far_plane, radius_clip, calc_compensations, camera)
+                + [slot, tiles if tiles.numel() else dummy(wp.int32, dev), cum if cum.numel() else dummy(wp.int32, dev),
                    int(tiles.numel() > 0)],
                 outputs=[o if o.numel() else dummy(d, dev) for o, d in zip(out, _PACKED_DTYPES)], device=dev,
             )
@@ -449,27 +453,16 @@ def _packed_backward(ctx, v_ids, v_gids, v_src, v_radii, v_means2d, v_depths, v_
                      v_cum):
     means, covars, quats, scales, opacities, viewmats, Ks, slot = ctx.saved_tensors
     calc_comp, nnz = ctx.scalars[6], ctx.nnz
-
-    def grad(v, shape):
-        return means.new_zeros(shape) if v is None else v.contiguous()
-
     use_opac = opacities is not None and v_opac is not None
     need_vm = ctx.needs_input_grad[_PACKED_INPUTS.index("viewmats")]
     # straight from the packed gradients (through slot): nothing of size [..., C, N] is allocated
     g_opac, g_means, g_covars, g_quats, g_scales, g_viewmats = _projection_bwd_op(
-        means, covars, quats, scales, opacities, viewmats, Ks, grad(v_means2d, (nnz, 2)), grad(v_depths, (nnz,)),
-        grad(v_conics, (nnz, 3)), grad(v_comps, (nnz,)) if calc_comp else means.new_empty(0), *ctx.scalars, need_vm,
+        means, covars, quats, scales, opacities, viewmats, Ks, _zeros_if_none(v_means2d, (nnz, 2), means),
+        _zeros_if_none(v_depths, (nnz,), means), _zeros_if_none(v_conics, (nnz, 3), means),
+        _zeros_if_none(v_comps, (nnz,) if calc_comp else (0,), means), *ctx.scalars, need_vm,
         slot, v_opac.contiguous() if use_opac else None)
-    grads = {"means": g_means}
-    if covars is not None:
-        grads["covars"] = g_covars
-    else:
-        grads.update(quats=g_quats, scales=g_scales)
-    if use_opac:
-        grads["opacities"] = g_opac
-    if need_vm:
-        grads["viewmats"] = g_viewmats
-    return tuple(grads.get(k) for k in _PACKED_INPUTS)
+    return _input_grads(_PACKED_INPUTS, covars, g_means, g_covars, g_quats, g_scales,
+                        g_viewmats if need_vm else None, g_opac if use_opac else None)
 
 
 _packed_op = _ops.define("splatkit::packed_projection", _packed_impl, _packed_fake, _packed_setup, _packed_backward)
