@@ -1,0 +1,209 @@
+"""Warp kernels of the fused SSIM (``splatkit.losses.fused_ssim``): an 11x11 Gaussian window
+(sigma 1.5) applied as two separable passes with zero padding, forward and backward.
+
+Images are flat float32 planes (``B * C`` planes of ``H * W`` pixels, row-major), one thread per
+pixel; ``offset`` is the first pixel of a launch (CPU launches are split over threads). Every
+buffer is its own 1-D array: Warp's byte offsets are int32 products, so the host keeps each
+launch's buffers under 2**29 floats (it splits larger batches by planes).
+
+Forward: :func:`ssim_rows_kernel` filters the rows of x, x^2, y, y^2 and x*y into five buffers;
+:func:`ssim_cols_kernel` filters their columns into the local means, variances and covariance,
+then writes the SSIM map and the map's partial derivatives with respect to the local statistics
+of ``img1`` (mu1, E[x^2], E[xy]) that the backward needs.
+
+Backward of the mean SSIM: the partials (zero outside the averaged region) are filtered by the
+same window again (it is symmetric, so it is its own adjoint): :func:`ssim_grad_rows_kernel`, then
+:func:`ssim_grad_cols_kernel`, which applies the chain rule through mu1 = w * x, E[x^2] = w * x^2
+and E[xy] = w * (x y) and scales by d loss / d map (the upstream gradient over the pixel count).
+"""
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+RADIUS = 5  # the window is 2 * RADIUS + 1 = 11 taps
+C1 = 0.01**2
+C2 = 0.03**2
+
+_vec11 = wp.types.vector(length=11, dtype=wp.float32)
+# exp(-(d - 5)^2 / (2 * 1.5^2)) normalised to sum 1, as float32 (the classic pytorch-ssim window
+# computed in float32, whose values the fused-ssim package uses; taps 4 and 6 sit one float32 ulp
+# below the float64 normalisation rounded)
+GAUSS = (
+    0.001028380123898387,
+    0.0075987582094967365,
+    0.036000773310661316,
+    0.10936068743467331,
+    0.21300552785396576,
+    0.26601171493530273,
+    0.21300552785396576,
+    0.10936068743467331,
+    0.036000773310661316,
+    0.0075987582094967365,
+    0.001028380123898387,
+)
+_W = wp.constant(_vec11(*GAUSS))
+
+
+@wp.func
+def _tap_range(pos: int, size: int) -> wp.vec2i:
+    """The taps [lo, hi) of the window centred at ``pos`` that fall inside [0, size) (zero padding)."""
+    return wp.vec2i(wp.max(0, RADIUS - pos), wp.min(2 * RADIUS + 1, size + RADIUS - pos))
+
+
+@wp.kernel
+def ssim_rows_kernel(
+    offset: int,
+    width: int,
+    img1: wp.array(dtype=float),  # [P * H * W]
+    img2: wp.array(dtype=float),
+    r0: wp.array(dtype=float),  # [P * H * W] each: x, x^2, y, y^2 and x*y filtered along rows
+    r1: wp.array(dtype=float),
+    r2: wp.array(dtype=float),
+    r3: wp.array(dtype=float),
+    r4: wp.array(dtype=float),
+):
+    i = wp.tid() + offset
+    taps = _tap_range(i % width, width)
+    s0 = float(0.0)
+    s1 = float(0.0)
+    s2 = float(0.0)
+    s3 = float(0.0)
+    s4 = float(0.0)
+    for d in range(taps[0], taps[1]):
+        w = _W[d]
+        a = img1[i + d - RADIUS]
+        b = img2[i + d - RADIUS]
+        s0 += a * w
+        s1 += (a * a) * w
+        s2 += b * w
+        s3 += (b * b) * w
+        s4 += (a * b) * w
+    r0[i] = s0
+    r1[i] = s1
+    r2[i] = s2
+    r3[i] = s3
+    r4[i] = s4
+
+
+@wp.kernel
+def ssim_cols_kernel(
+    offset: int,
+    width: int,
+    height: int,
+    c1: float,
+    c2: float,
+    valid: int,  # 1: only pixels >= RADIUS from every edge are averaged (partials zero elsewhere)
+    train: int,  # 1: write the partials
+    r0: wp.array(dtype=float),  # [P * H * W] each, from ssim_rows_kernel
+    r1: wp.array(dtype=float),
+    r2: wp.array(dtype=float),
+    r3: wp.array(dtype=float),
+    r4: wp.array(dtype=float),
+    ssim_map: wp.array(dtype=float),  # [P * H * W]
+    p0: wp.array(dtype=float),  # [P * H * W] each: d map / d mu1, d map / d E[x^2], d map / d E[xy]
+    p1: wp.array(dtype=float),
+    p2: wp.array(dtype=float),
+):
+    i = wp.tid() + offset
+    x = i % width
+    y = (i // width) % height
+    taps = _tap_range(y, height)
+    m1 = float(0.0)
+    e11 = float(0.0)
+    m2 = float(0.0)
+    e22 = float(0.0)
+    e12 = float(0.0)
+    for d in range(taps[0], taps[1]):
+        w = _W[d]
+        j = i + (d - RADIUS) * width
+        m1 += r0[j] * w
+        e11 += r1[j] * w
+        m2 += r2[j] * w
+        e22 += r3[j] * w
+        e12 += r4[j] * w
+    mu1_sq = m1 * m1
+    mu2_sq = m2 * m2
+    # variances are >= 0 in exact arithmetic; float32 cancellation in flat regions can dip below
+    sigma1_sq = wp.max(0.0, e11 - mu1_sq)
+    sigma2_sq = wp.max(0.0, e22 - mu2_sq)
+    sigma12 = e12 - m1 * m2
+    A = mu1_sq + mu2_sq + c1
+    B = sigma1_sq + sigma2_sq + c2
+    C = 2.0 * m1 * m2 + c1
+    D = 2.0 * sigma12 + c2
+    val = (C * D) / (A * B)
+    # |SSIM| <= 1 in exact arithmetic; a rounded value outside is clamped, with no gradient there
+    clamped = val < -1.0 or val > 1.0
+    ssim_map[i] = wp.clamp(val, -1.0, 1.0)
+    if train == 1:
+        inside = True
+        if valid == 1:
+            inside = x >= RADIUS and x < width - RADIUS and y >= RADIUS and y < height - RADIUS
+        g_mu = float(0.0)
+        g_e11 = float(0.0)
+        g_e12 = float(0.0)
+        if inside and not clamped:
+            AB = A * B
+            # sigma1_sq = E[x^2] - mu1^2 and sigma12 = E[xy] - mu1 mu2 depend on mu1 too
+            g_mu = (2.0 * m2 * D - 2.0 * m2 * C) / AB - (2.0 * m1 * C * D) / (A * AB) + (2.0 * m1 * C * D) / (AB * B)
+            g_e11 = -(C * D) / (AB * B)
+            g_e12 = (2.0 * C) / AB
+        p0[i] = g_mu
+        p1[i] = g_e11
+        p2[i] = g_e12
+
+
+@wp.kernel
+def ssim_grad_rows_kernel(
+    offset: int,
+    width: int,
+    p0: wp.array(dtype=float),  # [P * H * W] each, from ssim_cols_kernel
+    p1: wp.array(dtype=float),
+    p2: wp.array(dtype=float),
+    q0: wp.array(dtype=float),  # [P * H * W] each: p0, p1, p2 filtered along rows
+    q1: wp.array(dtype=float),
+    q2: wp.array(dtype=float),
+):
+    i = wp.tid() + offset
+    taps = _tap_range(i % width, width)
+    s0 = float(0.0)
+    s1 = float(0.0)
+    s2 = float(0.0)
+    for d in range(taps[0], taps[1]):
+        w = _W[d]
+        j = i + d - RADIUS
+        s0 += p0[j] * w
+        s1 += p1[j] * w
+        s2 += p2[j] * w
+    q0[i] = s0
+    q1[i] = s1
+    q2[i] = s2
+
+
+@wp.kernel
+def ssim_grad_cols_kernel(
+    offset: int,
+    width: int,
+    height: int,
+    q0: wp.array(dtype=float),  # [P * H * W] each, from ssim_grad_rows_kernel
+    q1: wp.array(dtype=float),
+    q2: wp.array(dtype=float),
+    img1: wp.array(dtype=float),
+    img2: wp.array(dtype=float),
+    scale: wp.array(dtype=float),  # [1]: d loss / d map on the averaged pixels (upstream / their count)
+    grad: wp.array(dtype=float),  # [P * H * W]: d loss / d img1
+):
+    i = wp.tid() + offset
+    taps = _tap_range((i // width) % height, height)
+    s0 = float(0.0)
+    s1 = float(0.0)
+    s2 = float(0.0)
+    for d in range(taps[0], taps[1]):
+        w = _W[d]
+        j = i + (d - RADIUS) * width
+        s0 += q0[j] * w
+        s1 += q1[j] * w
+        s2 += q2[j] * w
+    # mu1 = w * x, E[x^2] = w * x^2, E[xy] = w * (x y): the adjoint of each filter is the filter
+    grad[i] = scale[0] * (s0 + 2.0 * img1[i] * s1 + img2[i] * s2)
