@@ -45,10 +45,128 @@ GAUSS = (
 _W = wp.constant(_vec11(*GAUSS))
 
 
+# Each filter sums its taps in one of two loops: all 11 (a literal range, which Warp unrolls into
+# constant weights: 2-3x faster on the CPU) where the window lies inside the image, else only the
+# taps inside (zero padding). ``step`` is 1 along rows and the width along columns.
+
+
 @wp.func
 def _tap_range(pos: int, size: int) -> wp.vec2i:
-    """The taps [lo, hi) of the window centred at ``pos`` that fall inside [0, size) (zero padding)."""
+    """The taps [lo, hi) of the window centred at ``pos`` that fall inside [0, size)."""
     return wp.vec2i(wp.max(0, RADIUS - pos), wp.min(2 * RADIUS + 1, size + RADIUS - pos))
+
+
+@wp.func
+def _stats_all(img1: wp.array(dtype=float), img2: wp.array(dtype=float), i: int, step: int):
+    """Filtered x, x^2, y, y^2, x*y over all 11 taps."""
+    s0 = float(0.0)
+    s1 = float(0.0)
+    s2 = float(0.0)
+    s3 = float(0.0)
+    s4 = float(0.0)
+    for d in range(11):
+        w = _W[d]
+        a = img1[i + (d - RADIUS) * step]
+        b = img2[i + (d - RADIUS) * step]
+        s0 += a * w
+        s1 += (a * a) * w
+        s2 += b * w
+        s3 += (b * b) * w
+        s4 += (a * b) * w
+    return s0, s1, s2, s3, s4
+
+
+@wp.func
+def _stats_some(img1: wp.array(dtype=float), img2: wp.array(dtype=float), i: int, step: int, taps: wp.vec2i):
+    """Filtered x, x^2, y, y^2, x*y over the taps [taps[0], taps[1])."""
+    s0 = float(0.0)
+    s1 = float(0.0)
+    s2 = float(0.0)
+    s3 = float(0.0)
+    s4 = float(0.0)
+    for d in range(taps[0], taps[1]):
+        w = _W[d]
+        a = img1[i + (d - RADIUS) * step]
+        b = img2[i + (d - RADIUS) * step]
+        s0 += a * w
+        s1 += (a * a) * w
+        s2 += b * w
+        s3 += (b * b) * w
+        s4 += (a * b) * w
+    return s0, s1, s2, s3, s4
+
+
+@wp.func
+def _filter5_all(r0: wp.array(dtype=float), r1: wp.array(dtype=float), r2: wp.array(dtype=float),
+                 r3: wp.array(dtype=float), r4: wp.array(dtype=float), i: int, step: int):
+    s0 = float(0.0)
+    s1 = float(0.0)
+    s2 = float(0.0)
+    s3 = float(0.0)
+    s4 = float(0.0)
+    for d in range(11):
+        w = _W[d]
+        j = i + (d - RADIUS) * step
+        s0 += r0[j] * w
+        s1 += r1[j] * w
+        s2 += r2[j] * w
+        s3 += r3[j] * w
+        s4 += r4[j] * w
+    return s0, s1, s2, s3, s4
+
+
+@wp.func
+def _filter5_some(r0: wp.array(dtype=float), r1: wp.array(dtype=float), r2: wp.array(dtype=float),
+                  r3: wp.array(dtype=float), r4: wp.array(dtype=float), i: int, step: int, taps: wp.vec2i):
+    s0 = float(0.0)
+    s1 = float(0.0)
+    s2 = float(0.0)
+    s3 = float(0.0)
+    s4 = float(0.0)
+    for d in range(taps[0], taps[1]):
+        w = _W[d]
+        j = i + (d - RADIUS) * step
+        s0 += r0[j] * w
+        s1 += r1[j] * w
+        s2 += r2[j] * w
+        s3 += r3[j] * w
+        s4 += r4[j] * w
+    return s0, s1, s2, s3, s4
+
+
+@wp.func
+def _filter3_all(p0: wp.array(dtype=float), p1: wp.array(dtype=float), p2: wp.array(dtype=float), i: int, step: int):
+    s0 = float(0.0)
+    s1 = float(0.0)
+    s2 = float(0.0)
+    for d in range(11):
+        w = _W[d]
+        j = i + (d - RADIUS) * step
+        s0 += p0[j] * w
+        s1 += p1[j] * w
+        s2 += p2[j] * w
+    return s0, s1, s2
+
+
+@wp.func
+def _filter3_some(p0: wp.array(dtype=float), p1: wp.array(dtype=float), p2: wp.array(dtype=float), i: int, step: int,
+                  taps: wp.vec2i):
+    s0 = float(0.0)
+    s1 = float(0.0)
+    s2 = float(0.0)
+    for d in range(taps[0], taps[1]):
+        w = _W[d]
+        j = i + (d - RADIUS) * step
+        s0 += p0[j] * w
+        s1 += p1[j] * w
+        s2 += p2[j] * w
+    return s0, s1, s2
+
+
+@wp.func
+def _inner(pos: int, size: int) -> bool:
+    """Whether the whole window centred at ``pos`` lies in [0, size)."""
+    return pos >= RADIUS and pos < size - RADIUS
 
 
 @wp.kernel
@@ -64,21 +182,11 @@ def ssim_rows_kernel(
     r4: wp.array(dtype=float),
 ):
     i = wp.tid() + offset
-    taps = _tap_range(i % width, width)
-    s0 = float(0.0)
-    s1 = float(0.0)
-    s2 = float(0.0)
-    s3 = float(0.0)
-    s4 = float(0.0)
-    for d in range(taps[0], taps[1]):
-        w = _W[d]
-        a = img1[i + d - RADIUS]
-        b = img2[i + d - RADIUS]
-        s0 += a * w
-        s1 += (a * a) * w
-        s2 += b * w
-        s3 += (b * b) * w
-        s4 += (a * b) * w
+    x = i % width
+    if _inner(x, width):
+        s0, s1, s2, s3, s4 = _stats_all(img1, img2, i, 1)
+    else:
+        s0, s1, s2, s3, s4 = _stats_some(img1, img2, i, 1, _tap_range(x, width))
     r0[i] = s0
     r1[i] = s1
     r2[i] = s2
@@ -108,20 +216,10 @@ def ssim_cols_kernel(
     i = wp.tid() + offset
     x = i % width
     y = (i // width) % height
-    taps = _tap_range(y, height)
-    m1 = float(0.0)
-    e11 = float(0.0)
-    m2 = float(0.0)
-    e22 = float(0.0)
-    e12 = float(0.0)
-    for d in range(taps[0], taps[1]):
-        w = _W[d]
-        j = i + (d - RADIUS) * width
-        m1 += r0[j] * w
-        e11 += r1[j] * w
-        m2 += r2[j] * w
-        e22 += r3[j] * w
-        e12 += r4[j] * w
+    if _inner(y, height):
+        m1, e11, m2, e22, e12 = _filter5_all(r0, r1, r2, r3, r4, i, width)
+    else:
+        m1, e11, m2, e22, e12 = _filter5_some(r0, r1, r2, r3, r4, i, width, _tap_range(y, height))
     mu1_sq = m1 * m1
     mu2_sq = m2 * m2
     # variances are >= 0 in exact arithmetic; float32 cancellation in flat regions can dip below
@@ -139,7 +237,7 @@ def ssim_cols_kernel(
     if train == 1:
         inside = True
         if valid == 1:
-            inside = x >= RADIUS and x < width - RADIUS and y >= RADIUS and y < height - RADIUS
+            inside = _inner(x, width) and _inner(y, height)
         g_mu = float(0.0)
         g_e11 = float(0.0)
         g_e12 = float(0.0)
@@ -166,16 +264,11 @@ def ssim_grad_rows_kernel(
     q2: wp.array(dtype=float),
 ):
     i = wp.tid() + offset
-    taps = _tap_range(i % width, width)
-    s0 = float(0.0)
-    s1 = float(0.0)
-    s2 = float(0.0)
-    for d in range(taps[0], taps[1]):
-        w = _W[d]
-        j = i + d - RADIUS
-        s0 += p0[j] * w
-        s1 += p1[j] * w
-        s2 += p2[j] * w
+    x = i % width
+    if _inner(x, width):
+        s0, s1, s2 = _filter3_all(p0, p1, p2, i, 1)
+    else:
+        s0, s1, s2 = _filter3_some(p0, p1, p2, i, 1, _tap_range(x, width))
     q0[i] = s0
     q1[i] = s1
     q2[i] = s2
@@ -195,15 +288,10 @@ def ssim_grad_cols_kernel(
     grad: wp.array(dtype=float),  # [P * H * W]: d loss / d img1
 ):
     i = wp.tid() + offset
-    taps = _tap_range((i // width) % height, height)
-    s0 = float(0.0)
-    s1 = float(0.0)
-    s2 = float(0.0)
-    for d in range(taps[0], taps[1]):
-        w = _W[d]
-        j = i + (d - RADIUS) * width
-        s0 += q0[j] * w
-        s1 += q1[j] * w
-        s2 += q2[j] * w
+    y = (i // width) % height
+    if _inner(y, height):
+        s0, s1, s2 = _filter3_all(q0, q1, q2, i, width)
+    else:
+        s0, s1, s2 = _filter3_some(q0, q1, q2, i, width, _tap_range(y, height))
     # mu1 = w * x, E[x^2] = w * x^2, E[xy] = w * (x y): the adjoint of each filter is the filter
     grad[i] = scale[0] * (s0 + 2.0 * img1[i] * s1 + img2[i] * s2)
