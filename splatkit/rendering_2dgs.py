@@ -1,0 +1,594 @@
+"""2D Gaussian splatting (surfels): gsplat 1.5.3's ``fully_fused_projection_2dgs``,
+``rasterize_to_pixels_2dgs`` and ``rasterization_2dgs`` as differentiable torch ops over Warp
+kernels (``splatkit.kernels.projection_2dgs`` and ``splatkit.kernels.composite_2dgs``), CPU and
+CUDA. Binning is the 3DGS path's (``splatkit.tiles``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Literal, Optional
+
+import torch
+import torch.nn.functional as F
+import warp as wp
+from torch import Tensor
+
+from splatkit import _checks, _ops
+from splatkit._warp import dummy, launch, launch_scope, load_module, run_pieces, split_range
+from splatkit.rendering import _validate
+from splatkit.compositing import _check_ranges, _masked, check_tile_grid, deal, use_tile_order
+from splatkit.kernels import composite_2dgs as KC
+from splatkit.kernels import projection_2dgs as KP
+from splatkit.sh import spherical_harmonics
+from splatkit.tiles import isect_offset_encode, isect_tiles, offsets_and_order
+
+RENDER_MODES = ("RGB", "D", "ED", "RGB+D", "RGB+ED")
+DEPTH_MODES = ("expected", "median")
+
+# --------------------------------------------------------------------------------------------
+# projection
+# --------------------------------------------------------------------------------------------
+
+
+def _proj_fake(means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip):
+    e = (*means.shape[:-2], viewmats.shape[-3], means.shape[-2])
+    f = means.new_empty
+    return (f((*e, 2), dtype=torch.int32), f((*e, 2)), f(e), f((*e, 3, 3)), f((*e, 3)))
+
+
+def _proj_impl(means: Tensor, quats: Tensor, scales: Tensor, viewmats: Tensor, Ks: Tensor, width: int, height: int,
+               near_plane: float, far_plane: float, radius_clip: float) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """radii, means2d, depths, ray_transforms, normals, each [..., C, N, *] (every entry written)."""
+    out = _proj_fake(means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip)
+    if out[2].numel():
+        with launch_scope(means) as dev:
+            launch(KP.projection_2dgs_kernel, dim=out[2].numel(),
+                   inputs=[means, quats, scales, viewmats, Ks, means.shape[-2], viewmats.shape[-3], width, height,
+                           near_plane, far_plane, radius_clip],
+                   outputs=list(out), device=dev)
+    return out
+
+
+def _proj_setup(ctx, inputs, output):
+    means, quats, scales, viewmats, Ks, *scalars = inputs
+    ctx.scalars = tuple(scalars)
+    ctx.set_materialize_grads(False)
+    ctx.save_for_backward(means, quats, scales, viewmats, Ks)  # the backward recomputes each entry
+
+
+def _zeros_if_none(v: Optional[Tensor], shape: tuple, like: Tensor) -> Tensor:
+    return like.new_zeros(shape) if v is None else v.contiguous()
+
+
+def _proj_backward(ctx, v_radii, v_means2d, v_depths, v_rts, v_normals):
+    means, quats, scales, viewmats, Ks = ctx.saved_tensors
+    e = (*means.shape[:-2], viewmats.shape[-3], means.shape[-2])
+    need_vm = bool(ctx.needs_input_grad[3])
+    g_means, g_quats, g_scales, g_viewmats = _proj_bwd_op(
+        means, quats, scales, viewmats, Ks, _zeros_if_none(v_means2d, (*e, 2), means),
+        _zeros_if_none(v_depths, e, means), _zeros_if_none(v_rts, (*e, 3, 3), means),
+        _zeros_if_none(v_normals, (*e, 3), means), *ctx.scalars, need_vm)
+    return g_means, g_quats, g_scales, (g_viewmats if need_vm else None), None, None, None, None, None, None
+
+
+def _proj_bwd_impl(means: Tensor, quats: Tensor, scales: Tensor, viewmats: Tensor, Ks: Tensor, v_means2d: Tensor,
+                   v_depths: Tensor, v_rts: Tensor, v_normals: Tensor, width: int, height: int, near_plane: float,
+                   far_plane: float, radius_clip: float, need_viewmats: bool) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    g_means, g_quats, g_scales, g_viewmats = _proj_bwd_fake(means, quats, scales, viewmats, Ks, v_means2d, v_depths,
+                                                            v_rts, v_normals, width, height, near_plane, far_plane,
+                                                            radius_clip, need_viewmats)
+    if need_viewmats:
+        g_viewmats.zero_()
+    if means.numel():
+        with launch_scope(means) as dev:
+            launch(KP.projection_2dgs_bwd_kernel, dim=means.numel() // 3,
+                   inputs=[means, quats, scales, viewmats, Ks, means.shape[-2], viewmats.shape[-3], width, height,
+                           near_plane, far_plane, radius_clip, int(need_viewmats), v_means2d, v_depths, v_rts, v_normals],
+                   outputs=[g_means, g_quats, g_scales, g_viewmats if need_viewmats else dummy(wp.mat44, dev)],
+                   device=dev)
+    else:
+        for g in (g_means, g_quats, g_scales):
+            g.zero_()
+    return g_means, g_quats, g_scales, g_viewmats
+
+
+def _proj_bwd_fake(means, quats, scales, viewmats, Ks, v_means2d, v_depths, v_rts, v_normals, width, height, near_plane,
+                   far_plane, radius_clip, need_viewmats):
+    return (torch.empty_like(means), torch.empty_like(quats), torch.empty_like(scales),
+            torch.empty_like(viewmats) if need_viewmats else means.new_empty((0,)))
+
+
+_proj_bwd_op = _ops.define_plain("splatkit::projection_2dgs_backward", _proj_bwd_impl, _proj_bwd_fake)
+_proj_op = _ops.define("splatkit::projection_2dgs", _proj_impl, _proj_fake, _proj_setup, _proj_backward)
+
+
+def _projection_inputs(means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip, eps2d,
+                       opacities=None, finite=True):
+    if quats is None or scales is None:
+        raise ValueError("quats, scales: both are required for 2D Gaussians")
+    lead, C, N = _checks.projection_inputs(means, None, quats, scales, opacities, viewmats, Ks, finite=finite)
+    width, height = _checks.image_size(width, height)
+    near_plane, far_plane, radius_clip, _ = _checks.planes(near_plane, far_plane, radius_clip, eps2d)
+    return lead, C, N, width, height, near_plane, far_plane, radius_clip
+
+
+def _pack(radii: Tensor, *dense: Tensor) -> tuple[Tensor, ...]:
+    """The visible entries (radii > 0) of dense [B, C, N, *] outputs: batch, camera and Gaussian
+    ids (int64, ordered by batch, camera, Gaussian), then each output at those entries."""
+    b, c, n = torch.nonzero((radii > 0).all(-1), as_tuple=True)
+    return (b, c, n, radii[b, c, n], *(d[b, c, n] for d in dense))
+
+
+def fully_fused_projection_2dgs(
+    means: Tensor,
+    quats: Tensor,
+    scales: Tensor,
+    viewmats: Tensor,
+    Ks: Tensor,
+    width: int,
+    height: int,
+    eps2d: float = 0.3,
+    near_plane: float = 0.01,
+    far_plane: float = 1e10,
+    radius_clip: float = 0.0,
+    packed: bool = False,
+    sparse_grad: bool = False,
+) -> tuple[Tensor, ...]:
+    """Projects 2D Gaussians (surfels) into each camera (gsplat 1.5.3 semantics).
+
+    Args:
+        means: [..., N, 3] centres (world units). quats: [..., N, 4] wxyz rotations (normalised
+        inside); the surfel lies in the plane of the rotation's first two axes. scales: [..., N, 3]
+        standard deviations along those axes (the third is not used). viewmats: [..., C, 4, 4]
+        world-to-camera (OpenCV axes). Ks: [..., C, 3, 3] pinhole intrinsics (fx, fy, cx, cy
+        read). width, height: image size (pixels). eps2d: accepted, not used (as gsplat's).
+        near_plane, far_plane: camera-z range kept, exclusive. radius_clip: drop surfels whose
+        pixel radii are both <= this. packed: return only the visible (camera, surfel) pairs.
+        sparse_grad: accepted; gradients are dense.
+
+    Returns:
+        Unpacked: (radii [..., C, N, 2] int32, means2d [..., C, N, 2], depths [..., C, N] (camera
+        z), ray_transforms [..., C, N, 3, 3] (``K [s0 R r0 | s1 R r1 | p]``: pixel homogeneous
+        coordinates of the surfel's (u, v, 1)), normals [..., C, N, 3] (camera space, flipped to
+        face the camera)); culled entries have radii 0 and zeros elsewhere. Packed: (batch_ids,
+        camera_ids, gaussian_ids [nnz] int64, then the same five at the visible pairs, [nnz, *]).
+    """
+    lead, C, N, width, height, near_plane, far_plane, radius_clip = _projection_inputs(
+        means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip, eps2d)
+    out = _proj_op(means.contiguous(), quats.contiguous(), scales.contiguous(), viewmats.contiguous(), Ks.contiguous(),
+                   width, height, near_plane, far_plane, radius_clip)
+    if not packed:
+        return out
+    B = math.prod(lead)
+    radii, *rest = (o.reshape(B, C, N, *o.shape[len(lead) + 2:]) for o in out)
+    return _pack(radii, *rest)
+
+
+# --------------------------------------------------------------------------------------------
+# compositing
+# --------------------------------------------------------------------------------------------
+
+
+class _Launch:
+    """The arguments shared by the forward and backward compositing launches of one call."""
+
+    def __init__(self, means2d, rts, colors, opacities, normals, backgrounds, tile_offsets, tile_order, flatten_ids,
+                 width, height, tile_size, dev):
+        I, th, tw = tile_offsets.shape
+        self.dev, self.I, self.n_feat = dev, I, colors.shape[-1]
+        self.threads = I * th * tw * tile_size * tile_size
+        self.pieces = split_range(self.threads, dev)
+        order = None
+        if tile_order is not None:
+            order = deal(tile_order, len(self.pieces)) if dev.is_cpu else tile_order
+        self.args = [
+            means2d, rts, colors, opacities, normals,
+            backgrounds if backgrounds is not None else dummy(float, dev), int(backgrounds is not None),
+            tile_offsets, order if order is not None else dummy(wp.int32, dev), int(order is not None),
+            flatten_ids if flatten_ids.numel() else dummy(wp.int32, dev), flatten_ids.shape[0],
+            width, height, tile_size, tw, th * tw, self.n_feat,
+        ]
+
+    def run(self, kernel, outputs_for) -> None:
+        if self.dev.is_cpu:
+            load_module(kernel.module, self.dev)
+        outs = [outputs_for(p) for p in range(len(self.pieces))]
+
+        def piece(p: int, offset: int, count: int) -> None:
+            launch(kernel, dim=count, inputs=self.args + [offset] + outs[p], device=self.dev)
+
+        run_pieces(piece, self.pieces)
+
+
+def _comp_fake(means2d, rts, colors, opacities, normals, densify, backgrounds, tile_offsets, tile_order, flatten_ids,
+               width, height, tile_size, absgrad_sink):
+    I = tile_offsets.shape[0]
+    f = means2d.new_empty
+    px = (I, height, width)
+    return (f((*px, colors.shape[-1])), f((*px, 1)), f((*px, 3)), f((*px, 1)), f((*px, 1)),
+            f(px, dtype=torch.int32), f(px, dtype=torch.int32))
+
+
+def _comp_impl(means2d: Tensor, rts: Tensor, colors: Tensor, opacities: Tensor, normals: Tensor, densify: Tensor,
+               backgrounds: Optional[Tensor], tile_offsets: Tensor, tile_order: Optional[Tensor], flatten_ids: Tensor,
+               width: int, height: int, tile_size: int, absgrad_sink: Optional[Tensor],
+               ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """render [I, H, W, D], alphas, normals [.., 3], distortion, median depth, last and median ids."""
+    out = _comp_fake(means2d, rts, colors, opacities, normals, densify, backgrounds, tile_offsets, tile_order,
+                     flatten_ids, width, height, tile_size, absgrad_sink)
+    with launch_scope(means2d) as dev:
+        L = _Launch(means2d, rts, colors, opacities, normals, backgrounds, tile_offsets, tile_order, flatten_ids,
+                    width, height, tile_size, dev)
+        L.run(KC.composite_2dgs_fwd_kernel, lambda p: list(out))
+    return out
+
+
+_COMP_INPUTS = ("means2d", "rts", "colors", "opacities", "normals", "densify", "backgrounds", "tile_offsets",
+                "tile_order", "flatten_ids", "width", "height", "tile_size", "absgrad_sink")
+
+
+def _comp_setup(ctx, inputs, output):
+    x = dict(zip(_COMP_INPUTS, inputs))
+    ctx.scalars = (x["width"], x["height"], x["tile_size"])
+    ctx.want_abs = x["absgrad_sink"] is not None
+    ctx.set_materialize_grads(False)
+    render, alphas, _, _, _, last_ids, median_ids = output
+    ctx.save_for_backward(*(x[k] for k in _COMP_INPUTS[:10]), render, alphas, last_ids, median_ids)
+
+
+def _comp_backward(ctx, v_render, v_alphas, v_normals, v_distort, v_median, _v_last, _v_med_ids):
+    (means2d, rts, colors, opacities, normals, densify, backgrounds, tile_offsets, tile_order, flatten_ids,
+     render, alphas, last_ids, median_ids) = ctx.saved_tensors
+    g_means2d, g_rts, g_colors, g_opac, g_normals, g_abs = _comp_bwd_op(
+        means2d, rts, colors, opacities, normals, backgrounds, tile_offsets, tile_order, flatten_ids, render, alphas,
+        last_ids, median_ids, _zeros_if_none(v_render, render.shape, render), _zeros_if_none(v_alphas, alphas.shape, alphas),
+        _zeros_if_none(v_normals, render.shape[:-1] + (3,), render), _zeros_if_none(v_distort, alphas.shape, alphas),
+        _zeros_if_none(v_median, alphas.shape, alphas), *ctx.scalars, ctx.want_abs)
+    # gsplat's densification gradient: d loss / d (T02, T12), times the depth T22
+    g_densify = torch.stack([g_rts[:, 0, 2], g_rts[:, 1, 2]], -1) * rts[:, 2, 2, None]
+    g_bg = None
+    if backgrounds is not None and ctx.needs_input_grad[_COMP_INPUTS.index("backgrounds")] and v_render is not None:
+        g_bg = (v_render * (1.0 - alphas)).sum(dim=(1, 2))
+    return (g_means2d, g_rts, g_colors, g_opac, g_normals, g_densify, g_bg, None, None, None, None, None, None,
+            g_abs if ctx.want_abs else None)
+
+
+def _comp_bwd_impl(means2d: Tensor, rts: Tensor, colors: Tensor, opacities: Tensor, normals: Tensor,
+                   backgrounds: Optional[Tensor], tile_offsets: Tensor, tile_order: Optional[Tensor], flatten_ids: Tensor,
+                   render: Tensor, alphas: Tensor, last_ids: Tensor, median_ids: Tensor, v_render: Tensor,
+                   v_alphas: Tensor, v_normals: Tensor, v_distort: Tensor, v_median: Tensor, width: int, height: int,
+                   tile_size: int, want_abs: bool) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Gradients of means2d, ray transforms, colours, opacities, normals and |means2d| ([0] unless asked)."""
+    G, dev_t = means2d.shape[0], means2d.device
+    shapes = [(G, 2), (G, 3, 3), tuple(colors.shape), (G,), (G, 3), (G, 2) if want_abs else None]
+    grads: list[list[Tensor]] = []
+    with launch_scope(means2d) as dev:
+        unused = dummy(wp.vec2, dev)
+
+        def new_buffers() -> list[Tensor]:
+            return [torch.zeros(s, device=dev_t) if s else unused for s in shapes]
+
+        def outputs_for(p: int) -> list:
+            grads.append(new_buffers())  # CPU threads each get their own (plain read-modify-write atomics)
+            return [render, alphas, last_ids, median_ids, v_render, v_alphas, v_normals, v_distort, v_median,
+                    int(want_abs), *grads[p]]
+
+        L = _Launch(means2d, rts, colors, opacities, normals, backgrounds, tile_offsets, tile_order, flatten_ids,
+                    width, height, tile_size, dev)
+        L.run(KC.composite_2dgs_bwd_kernel, outputs_for)
+    total = grads[0] if grads else new_buffers()
+    for extra in grads[1:]:
+        for a, b, s in zip(total, extra, shapes):
+            if s:
+                a += b
+    if not want_abs:
+        total[-1] = means2d.new_empty((0,))
+    return tuple(total)
+
+
+def _comp_bwd_fake(means2d, rts, colors, opacities, normals, backgrounds, tile_offsets, tile_order, flatten_ids, render,
+                   alphas, last_ids, median_ids, v_render, v_alphas, v_normals, v_distort, v_median, width, height,
+                   tile_size, want_abs):
+    G, f = means2d.shape[0], means2d.new_empty
+    return (f((G, 2)), f((G, 3, 3)), f(colors.shape), f((G,)), f((G, 3)), f((G, 2)) if want_abs else f((0,)))
+
+
+_comp_bwd_op = _ops.define_plain("splatkit::composite_2dgs_backward", _comp_bwd_impl, _comp_bwd_fake)
+_comp_op = _ops.define("splatkit::composite_2dgs", _comp_impl, _comp_fake, _comp_setup, _comp_backward)
+
+
+def _composite(means2d: Tensor, rts: Tensor, colors: Tensor, opacities: Tensor, normals: Tensor, densify: Tensor,
+               backgrounds: Optional[Tensor], tile_offsets: Tensor, flatten_ids: Tensor, width: int, height: int,
+               tile_size: int, absgrad_of: Optional[Tensor] = None, tile_order: Optional[Tensor] = None):
+    """The compositing op over flat entries ([G, *]; ``tile_offsets`` [I, th, tw])."""
+    if means2d.is_cuda and (tile_size * tile_size) % 32:
+        raise ValueError(f"tile_size: on CUDA tile_size**2 must be a multiple of 32 (8, 16, 24, 32), got {tile_size}")
+    sink = None
+    if absgrad_of is not None and torch.is_grad_enabled():
+        # |d loss / d means2d| arrives as the "gradient" of this leaf; the hook moves it onto the
+        # caller's tensor as ``.absgrad`` (where gsplat's strategies read it)
+        sink = torch.zeros(means2d.shape, device=means2d.device, requires_grad=True)
+
+        def _store(g: Tensor, target: Tensor = absgrad_of) -> None:
+            target.absgrad = g.reshape(target.shape)
+
+        sink.register_hook(_store)
+    return _comp_op(means2d.contiguous(), rts.contiguous(), colors.contiguous(), opacities.contiguous(),
+                    normals.contiguous(), densify.contiguous(), None if backgrounds is None else backgrounds.contiguous(),
+                    tile_offsets.contiguous(), None if tile_order is None else tile_order.contiguous(),
+                    flatten_ids.contiguous(), int(width), int(height), int(tile_size), sink)
+
+
+def rasterize_to_pixels_2dgs(
+    means2d: Tensor,
+    ray_transforms: Tensor,
+    colors: Tensor,
+    opacities: Tensor,
+    normals: Tensor,
+    densify: Tensor,
+    image_width: int,
+    image_height: int,
+    tile_size: int,
+    isect_offsets: Tensor,
+    flatten_ids: Tensor,
+    backgrounds: Optional[Tensor] = None,
+    masks: Optional[Tensor] = None,
+    packed: bool = False,
+    absgrad: bool = False,
+    distloss: bool = False,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Composites projected surfels into images (gsplat 1.5.3 semantics).
+
+    Args:
+        means2d: [..., N, 2] or packed [nnz, 2] pixel means. ray_transforms: [..., N, 3, 3] or
+        [nnz, 3, 3] from :func:`fully_fused_projection_2dgs`. colors: [..., N, D] or [nnz, D], any
+        D >= 1; the last channel is read as depth by the distortion and median maps. opacities:
+        [..., N] or [nnz]. normals: [..., N, 3] or [nnz, 3] camera-space normals. densify:
+        [..., N, 2] or [nnz, 2], any values (zeros, ``requires_grad``): its gradient is gsplat's
+        densification signal d loss / d (T02, T12) times the depth. image_width, image_height,
+        tile_size: pixels. isect_offsets: int32 [..., th, tw], flatten_ids: int32 [n_isects] (from
+        ``isect_offset_encode`` / ``isect_tiles``). backgrounds: [..., D] or None. masks: bool
+        [..., th, tw] or None: tiles where False render the background and zeros elsewhere.
+        packed: inputs packed. absgrad: also write |d loss / d means2d| (summed per pixel) to
+        ``means2d.absgrad`` on backward. distloss: accepted; the distortion is always rendered
+        and differentiable (as gsplat's).
+
+    Returns:
+        (render_colors [..., H, W, D], render_alphas [..., H, W, 1], render_normals
+        [..., H, W, 3] (camera space), render_distort [..., H, W, 1], render_median [..., H, W, 1]).
+    """
+    image_width, image_height = _checks.image_size(image_width, image_height)
+    tile_size = _checks.integer("tile_size", tile_size)
+    th, tw = check_tile_grid(isect_offsets, flatten_ids, None, tile_size, image_width, image_height)
+    if packed:
+        _checks.tensor("means2d", means2d, (None, 2))
+    else:
+        _checks.tensor("means2d", means2d, (..., None, 2))
+    lead = tuple(means2d.shape[:-1])
+    _checks.tensor("ray_transforms", ray_transforms, lead + (3, 3))
+    _checks.tensor("colors", colors, lead + (None,))
+    _checks.tensor("opacities", opacities, lead)
+    _checks.tensor("normals", normals, lead + (3,))
+    _checks.tensor("densify", densify, lead + (2,))
+    image_dims = tuple(isect_offsets.shape[:-2])
+    if not packed and image_dims != lead[:-1]:
+        raise ValueError(f"isect_offsets: expected leading shape {list(lead[:-1])} like means2d, got {list(image_dims)}")
+    d = colors.shape[-1]
+    if d < 1:
+        raise ValueError("colors: expected at least one channel, got D = 0")
+    if backgrounds is not None:
+        _checks.tensor("backgrounds", backgrounds, image_dims + (d,))
+    _checks.same_device(means2d=means2d, ray_transforms=ray_transforms, colors=colors, opacities=opacities,
+                        normals=normals, densify=densify, isect_offsets=isect_offsets, flatten_ids=flatten_ids,
+                        backgrounds=backgrounds)
+    _check_ranges(isect_offsets, flatten_ids, math.prod(lead))
+    if masks is not None:
+        _checks.tensor("masks", masks, tuple(isect_offsets.shape), dtype=torch.bool)
+        _checks.same_device(masks=masks, isect_offsets=isect_offsets)
+        isect_offsets, flatten_ids = _masked(isect_offsets, flatten_ids, masks)
+    I = math.prod(image_dims)
+    render, alphas, nrm, dist, med, _, _ = _composite(
+        means2d.reshape(-1, 2), ray_transforms.reshape(-1, 3, 3), colors.reshape(-1, d), opacities.reshape(-1),
+        normals.reshape(-1, 3), densify.reshape(-1, 2), None if backgrounds is None else backgrounds.reshape(I, d),
+        isect_offsets.reshape(I, th, tw), flatten_ids, image_width, image_height, tile_size,
+        absgrad_of=means2d if absgrad else None)
+    px = (*image_dims, image_height, image_width)
+    return (render.reshape(*px, d), alphas.reshape(*px, 1), nrm.reshape(*px, 3), dist.reshape(*px, 1),
+            med.reshape(*px, 1))
+
+
+# --------------------------------------------------------------------------------------------
+# depth maps to points and normals (gsplat.utils)
+# --------------------------------------------------------------------------------------------
+
+
+def depth_to_points(depths: Tensor, camtoworlds: Tensor, Ks: Tensor, z_depth: bool = True) -> Tensor:
+    """World points [..., H, W, 3] of depth maps [..., H, W, 1] seen by cameras (camera-to-world
+    [..., 4, 4], intrinsics [..., 3, 3]) through pixel centres; ``z_depth``: depth along the
+    optical axis, else along the ray (gsplat.utils semantics)."""
+    _checks.tensor("depths", depths, (..., None, None, 1), dtype=None, finite=False)
+    _checks.tensor("camtoworlds", camtoworlds, tuple(depths.shape[:-3]) + (4, 4), dtype=None, finite=False)
+    _checks.tensor("Ks", Ks, tuple(depths.shape[:-3]) + (3, 3), dtype=None, finite=False)
+    height, width = depths.shape[-3:-1]
+    y, x = torch.meshgrid(torch.arange(height, device=depths.device, dtype=depths.dtype),
+                          torch.arange(width, device=depths.device, dtype=depths.dtype), indexing="ij")
+    fx, fy = Ks[..., 0, 0, None, None], Ks[..., 1, 1, None, None]
+    cx, cy = Ks[..., 0, 2, None, None], Ks[..., 1, 2, None, None]
+    dirs = torch.stack([(x - cx + 0.5) / fx, (y - cy + 0.5) / fy, torch.ones_like(x - cx)], -1)
+    dirs = torch.einsum("...ij,...hwj->...hwi", camtoworlds[..., :3, :3], dirs)
+    if not z_depth:
+        dirs = F.normalize(dirs, dim=-1)
+    return camtoworlds[..., None, None, :3, 3] + depths * dirs
+
+
+def depth_to_normal(depths: Tensor, camtoworlds: Tensor, Ks: Tensor, z_depth: bool = True) -> Tensor:
+    """World-space surface normals [..., H, W, 3] of depth maps [..., H, W, 1]: the normalised
+    cross product of the points' central differences down and across (one-pixel border zero)."""
+    points = depth_to_points(depths, camtoworlds, Ks, z_depth)
+    dx = points[..., 2:, 1:-1, :] - points[..., :-2, 1:-1, :]
+    dy = points[..., 1:-1, 2:, :] - points[..., 1:-1, :-2, :]
+    normals = F.normalize(torch.cross(dx, dy, dim=-1), dim=-1)
+    return F.pad(normals, (0, 0, 1, 1, 1, 1), value=0.0)
+
+
+# --------------------------------------------------------------------------------------------
+# rasterization_2dgs
+# --------------------------------------------------------------------------------------------
+
+
+def rasterization_2dgs(
+    means: Tensor,
+    quats: Tensor,
+    scales: Tensor,
+    opacities: Tensor,
+    colors: Tensor,
+    viewmats: Tensor,
+    Ks: Tensor,
+    width: int,
+    height: int,
+    near_plane: float = 0.01,
+    far_plane: float = 1e10,
+    radius_clip: float = 0.0,
+    eps2d: float = 0.3,
+    sh_degree: Optional[int] = None,
+    packed: bool = False,
+    tile_size: int = 16,
+    backgrounds: Optional[Tensor] = None,
+    render_mode: Literal["RGB", "D", "ED", "RGB+D", "RGB+ED"] = "RGB",
+    sparse_grad: bool = False,
+    absgrad: bool = False,
+    distloss: bool = False,
+    depth_mode: Literal["expected", "median"] = "expected",
+) -> tuple[Tensor, Tensor, Tensor, Optional[Tensor], Tensor, Tensor, dict[str, Any]]:
+    """Renders 2D Gaussians (surfels) into C images: the drop-in for gsplat 1.5.3's
+    ``rasterization_2dgs`` (same arguments, defaults, returns and meta).
+
+    Args:
+        means [..., N, 3], quats [..., N, 4] (wxyz, normalised inside), scales [..., N, 3] (the
+        third unused), opacities [..., N]; colors [..., (C,) N, D] features or, with
+        ``sh_degree``, SH coefficients [..., (C,) N, K, 3]; viewmats [..., C, 4, 4]
+        (world-to-camera, OpenCV); Ks [..., C, 3, 3]; width, height (pixels). near_plane,
+        far_plane, radius_clip, eps2d (unused, as gsplat's), sh_degree, packed, tile_size,
+        backgrounds [..., C, D], render_mode ("RGB", "D", "ED", "RGB+D", "RGB+ED"), sparse_grad
+        (accepted; gradients are dense), absgrad (``meta["means2d"].absgrad``), distloss (needs a
+        depth render mode), depth_mode ("expected" or "median": the depth the surface normals are
+        taken from).
+
+    Returns:
+        (render_colors [..., C, H, W, X] (X = D, 1 or D + 1 by mode), render_alphas
+        [..., C, H, W, 1], render_normals [..., C, H, W, 3] (world space), surf_normals (normals of
+        the rendered depth, world space, [..., C, H, W, 3] with gsplat's ``squeeze(0)``: [H, W, 3]
+        for one camera and no batch dims; None unless the mode is "RGB+D" or "RGB+ED"),
+        render_distort [..., C, H, W, 1], render_median [..., C, H, W, 1] (the last rendered
+        channel: the depth in depth modes), meta). ``meta["gradient_2dgs"]`` is the densify
+        tensor whose ``.grad`` gsplat's strategies read.
+    """
+    if render_mode not in RENDER_MODES:
+        raise ValueError(f"render_mode: expected one of {RENDER_MODES}, got {render_mode!r}")
+    if depth_mode not in DEPTH_MODES:
+        raise ValueError(f"depth_mode: expected one of {DEPTH_MODES}, got {depth_mode!r}")
+    if distloss and render_mode == "RGB":
+        raise ValueError("distloss: requires depth rendering (render_mode 'D', 'ED', 'RGB+D' or 'RGB+ED'), got 'RGB'")
+    tile_size = _checks.integer("tile_size", tile_size)
+    lead, C, N, n_feat = _validate(means, quats, scales, opacities, colors, viewmats, Ks, sh_degree, None, backgrounds,
+                                   render_mode, "classic", tile_size, 32)
+    _, _, _, width, height, near_plane, far_plane, radius_clip = _projection_inputs(
+        means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip, eps2d, opacities)
+    for name, t in (("colors", colors), ("backgrounds", backgrounds)):
+        if t is not None and t.numel() and not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{name}: contains NaN or infinite values")
+    B, I = math.prod(lead), math.prod(lead) * C
+    dev = means.device
+
+    radii, means2d, depths, rts, normals = _proj_op(
+        means.contiguous(), quats.contiguous(), scales.contiguous(), viewmats.contiguous(), Ks.contiguous(),
+        width, height, near_plane, far_plane, radius_clip)
+    shared = colors.dim() == len(lead) + (2 if sh_degree is None else 3)  # not per camera
+    if packed:
+        bc = lambda t: t.reshape(B, C, N, *t.shape[len(lead) + 2:])  # noqa: E731
+        batch_ids, camera_ids, gaussian_ids, radii, means2d, depths, rts, normals = _pack(
+            bc(radii), bc(means2d), bc(depths), bc(rts), bc(normals))
+        opac = opacities.reshape(B, N)[batch_ids, gaussian_ids]
+        image_ids = batch_ids * C + camera_ids
+        rows = colors.reshape(B, N, *colors.shape[len(lead) + 1:])[batch_ids, gaussian_ids] if shared else \
+            colors.reshape(B, C, N, *colors.shape[len(lead) + 2:])[batch_ids, camera_ids, gaussian_ids]
+    else:
+        opac = torch.broadcast_to(opacities[..., None, :], (*lead, C, N))
+        batch_ids = camera_ids = gaussian_ids = image_ids = None
+        rows = torch.broadcast_to(colors[..., None, :, :] if sh_degree is None else colors[..., None, :, :, :],
+                                  (*lead, C, N, *colors.shape[-(1 if sh_degree is None else 2):])) if shared else colors
+    densify = torch.zeros_like(means2d, dtype=means.dtype, requires_grad=True)
+
+    tile_width, tile_height = math.ceil(width / tile_size), math.ceil(height / tile_size)
+    tiles_per_gauss, isect_ids, flatten_ids = isect_tiles(
+        means2d, radii, depths, tile_size, tile_width, tile_height, packed=packed, n_images=I, image_ids=image_ids,
+        gaussian_ids=gaussian_ids)
+    order = None
+    if use_tile_order(dev.type, n_feat + (1 if render_mode != "RGB" else 0)):
+        isect_offsets, order = offsets_and_order(isect_ids, I, tile_width, tile_height)
+    else:
+        isect_offsets = isect_offset_encode(isect_ids, I, tile_width, tile_height)
+
+    feats = None
+    if n_feat:
+        feats = rows
+        if sh_degree is not None:
+            campos = torch.inverse(viewmats.reshape(B * C, 4, 4))[:, :3, 3]
+            if packed:
+                dirs = means.reshape(B * N, 3)[batch_ids * N + gaussian_ids] - campos[image_ids]
+                feats = spherical_harmonics(sh_degree, dirs, rows)
+            else:
+                dirs = means.reshape(B, 1, N, 3) - campos.view(B, C, 1, 3)
+                feats = spherical_harmonics(sh_degree, dirs.reshape(*lead, C, N, 3), rows,
+                                            masks=(radii > 0).all(-1))
+            feats = torch.clamp_min(feats + 0.5, 0.0)
+    bg = backgrounds
+    if render_mode in ("RGB+D", "RGB+ED"):
+        feats = torch.cat([feats, depths[..., None]], -1)
+        if bg is not None:
+            bg = torch.cat([bg, torch.zeros_like(bg[..., :1])], -1)
+    elif render_mode in ("D", "ED"):
+        feats, bg = depths[..., None], None
+    D = feats.shape[-1]
+
+    render, alphas, r_normals, distort, median, _, _ = _composite(
+        means2d.reshape(-1, 2), rts.reshape(-1, 3, 3), feats.reshape(-1, D), opac.reshape(-1), normals.reshape(-1, 3),
+        densify.reshape(-1, 2), None if bg is None else bg.reshape(I, D), isect_offsets, flatten_ids, width, height,
+        tile_size, absgrad_of=means2d if absgrad else None, tile_order=order)
+    px = (*lead, C, height, width)
+    render, alphas = render.reshape(*px, D), alphas.reshape(*px, 1)
+    r_normals, distort, median = r_normals.reshape(*px, 3), distort.reshape(*px, 1), median.reshape(*px, 1)
+    if render_mode in ("ED", "RGB+ED"):
+        render = torch.cat([render[..., :-1], render[..., -1:] / alphas.clamp(min=1e-10)], -1)
+    camtoworlds = torch.linalg.inv(viewmats)
+    surf_normals = None
+    if render_mode in ("RGB+D", "RGB+ED"):
+        depth_for_normal = render[..., -1:] if depth_mode == "expected" else median
+        surf_normals = depth_to_normal(depth_for_normal, camtoworlds, Ks).squeeze(0)
+    meta = {
+        "batch_ids": batch_ids,
+        "camera_ids": camera_ids,
+        "gaussian_ids": gaussian_ids,
+        "radii": radii,
+        "means2d": means2d,
+        "depths": depths,
+        "ray_transforms": rts,
+        "opacities": opac,
+        "normals": normals,
+        "tile_width": tile_width,
+        "tile_height": tile_height,
+        "tiles_per_gauss": tiles_per_gauss,
+        "isect_ids": isect_ids,
+        "flatten_ids": flatten_ids,
+        "isect_offsets": isect_offsets.reshape(*lead, C, tile_height, tile_width),
+        "width": width,
+        "height": height,
+        "tile_size": tile_size,
+        "n_cameras": C,
+        "n_batches": B,
+        "render_distort": distort,
+        "gradient_2dgs": densify,
+    }
+    r_normals = torch.einsum("...ij,...hwj->...hwi", camtoworlds[..., :3, :3], r_normals)
+    return render, alphas, r_normals, surf_normals, distort, median, meta
