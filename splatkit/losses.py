@@ -140,10 +140,10 @@ def _check_pair(img1: Any, img2: Any, ndim: int | None) -> None:
 
 
 def _check_finite(img1: Tensor, img2: Tensor) -> None:
-    ok = torch.stack([torch.isfinite(img1).all(), torch.isfinite(img2).all()]).tolist()  # one host read
-    for name, good in zip(("img1", "img2"), ok):
-        if not good:
-            raise ValueError(f"{name}: contains NaN or infinite values")
+    # one host read (under torch.compile, the one graph break)
+    if not bool(torch.isfinite(img1).all() & torch.isfinite(img2).all()):
+        name = "img1" if not bool(torch.isfinite(img1).all()) else "img2"
+        raise ValueError(f"{name}: contains NaN or infinite values")
 
 
 def fused_ssim(img1: Tensor, img2: Tensor, padding: Literal["same", "valid"] = "same", train: bool = True) -> Tensor:

@@ -223,6 +223,26 @@ def test_ops_pass_opcheck():
         torch.library.opcheck(_ssim_bwd_op.op, (a, b, partials, torch.tensor(0.5), valid), test_utils=utils)
 
 
+def test_under_torch_compile_equals_eager():
+    """The SSIM op is a registered custom op (its backward too): torch.compile traces it, and the
+    loss and gradient equal eager mode's (the inputs' finiteness check is a graph break)."""
+    import torch._dynamo
+
+    a, b = _pair((1, 3, 20, 24), seed=6)
+
+    def loss(x, y):
+        return 1.0 - fused_ssim(x, y, padding="valid")
+
+    torch._dynamo.reset()
+    out = []
+    for fn in (loss, torch.compile(loss, backend="aot_eager")):
+        x = a.clone().requires_grad_()
+        v = fn(x, b)
+        v.backward()
+        out.append((v.detach(), x.grad))
+    assert torch.equal(out[0][0], out[1][0]) and torch.equal(out[0][1], out[1][1])
+
+
 def test_psnr_against_formula():
     g = torch.Generator().manual_seed(4)
     a = torch.rand(3, 4, 5, 3, generator=g)
