@@ -162,8 +162,9 @@ def fused_ssim(img1: Tensor, img2: Tensor, padding: Literal["same", "valid"] = "
         padding: "same" averages the SSIM map over every pixel; "valid" only over the pixels at
             least 5 from every edge (the map a convolution without padding gives), which needs
             H, W >= 11. gsplat's simple_trainer trains with "valid".
-        train: False keeps nothing for the backward (evaluation); a backward through such a
-            result still works, recomputing what it needs (one more forward pass).
+        train: True keeps three float32 maps of img1's size for the backward (only where img1
+            requires grad and grad mode is on); False keeps nothing (evaluation): a backward
+            through such a result still works, recomputing them (one more forward pass).
 
     Returns:
         The mean SSIM, a float32 scalar tensor on the inputs' device (1 for identical images).
@@ -184,6 +185,8 @@ def fused_ssim(img1: Tensor, img2: Tensor, padding: Literal["same", "valid"] = "
     _check_finite(img1, img2)
     img1 = img1.to(torch.float32).contiguous()
     img2 = img2.detach().to(torch.float32).contiguous()
+    # nothing to save where no gradient is wanted (evaluation under no_grad, a constant img1)
+    train = train and torch.is_grad_enabled() and img1.requires_grad
     return _ssim_op(img1, img2, valid, train)[0]
 
 
