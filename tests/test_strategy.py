@@ -584,14 +584,14 @@ def _train(strategy, device, steps, packed, seed=0, on_refine=None, after=None):
     return params, optimizers, counts
 
 
-def _train_checked_default(packed):
+def _train_checked_default(packed, device="cpu"):
     """DefaultStrategy in the loop, with each refinement's count predicted by the test from its
     own accumulation of the meta's gradients: N + n_dupli + n_split - n_prune, where the pruned
     set is counted over the grown set (duplicates and both halves inherit opacity)."""
     strategy = DefaultStrategy(grow_grad2d=2e-3, grow_scale3d=0.02, prune_opa=0.1, refine_start_iter=1,
                                refine_every=3, reset_every=7, refine_stop_iter=11)
     torch.manual_seed(0)
-    params, optimizers, views, Ks, target = _scene("cpu")
+    params, optimizers, views, Ks, target = _scene(device)
     requires_grad = {k: v.requires_grad for k, v in params.items()}
     strategy.check_sanity(params, optimizers)
     state = strategy.initialize_state()
@@ -609,11 +609,11 @@ def _train_checked_default(packed):
             opt.zero_grad(set_to_none=True)
         n = params["means"].shape[0]
         # the test's own accumulation (float64): per visible (camera, Gaussian) pair
-        g = info["means2d"].grad.double() * torch.tensor([W / 2 * C, H / 2 * C], dtype=torch.float64)
+        g = info["means2d"].grad.double().cpu() * torch.tensor([W / 2 * C, H / 2 * C], dtype=torch.float64)
         if packed:
-            ids, norms = info["gaussian_ids"], g.norm(dim=-1)
+            ids, norms = info["gaussian_ids"].cpu(), g.norm(dim=-1)
         else:
-            vis = (info["radii"] > 0).all(-1)
+            vis = (info["radii"] > 0).all(-1).cpu()
             ids, norms = torch.where(vis)[1], g[vis].norm(dim=-1)
         if grad2d is None:
             grad2d, count = torch.zeros(n, dtype=torch.float64), torch.zeros(n, dtype=torch.float64)
@@ -624,15 +624,16 @@ def _train_checked_default(packed):
             mean = grad2d / count.clamp_min(1)
             assert ((mean / 2e-3 - 1).abs() > 1e-4).all()  # no borderline case for float32 to flip
             high = mean > 2e-3
-            small = torch.exp(params["scales"].detach()).max(-1).values <= 0.02
-            low = torch.sigmoid(params["opacities"].detach()) < 0.1
+            scales, opac = params["scales"].detach().cpu(), params["opacities"].detach().cpu()
+            small = torch.exp(scales).max(-1).values <= 0.02
+            low = torch.sigmoid(opac) < 0.1
             dup, spl = high & small, high & ~small
             n_prune = int((low & ~spl).sum() + (low & dup).sum() + 2 * (low & spl).sum())
             if step > 7:
-                big = torch.exp(params["scales"].detach()).max(-1).values > 0.1
+                big = torch.exp(scales).max(-1).values > 0.1
                 n_prune += int((big & ~low & ~spl).sum() + (big & ~low & dup).sum())
                 # split halves have scale / 1.6: re-test them
-                half_big = torch.exp(params["scales"].detach()).max(-1).values / 1.6 > 0.1
+                half_big = torch.exp(scales).max(-1).values / 1.6 > 0.1
                 n_prune += 2 * int((half_big & ~low & spl).sum())
             expect = n + int(dup.sum()) + int(spl.sum()) - n_prune
             history.append((step, int(dup.sum()), int(spl.sum()), n_prune))
@@ -644,10 +645,10 @@ def _train_checked_default(packed):
             assert params["means"].shape[0] == expect, (step, history[-1])
             grad2d = torch.zeros(expect, dtype=torch.float64)
             count = torch.zeros(expect, dtype=torch.float64)
-            torch.testing.assert_close(state["grad2d"], torch.zeros(expect))
+            assert torch.equal(state["grad2d"].cpu(), torch.zeros(expect))
         else:
-            torch.testing.assert_close(state["grad2d"].double(), grad2d, rtol=1e-5, atol=1e-9)
-            assert torch.equal(state["count"].double(), count)
+            torch.testing.assert_close(state["grad2d"].double().cpu(), grad2d, rtol=1e-5, atol=1e-9)
+            assert torch.equal(state["count"].double().cpu(), count)
         if step == 7:  # opacity reset at reset_every
             assert torch.sigmoid(params["opacities"]).max().item() <= 0.2 + 1e-6
         _assert_consistent(params, optimizers, requires_grad)
@@ -655,15 +656,17 @@ def _train_checked_default(packed):
     return history
 
 
+@pytest.mark.parametrize("device", devices)
 @pytest.mark.parametrize("packed", [False, True])
-def test_default_strategy_loop_counts(packed):
-    history = _train_checked_default(packed)
+def test_default_strategy_loop_counts(device, packed):
+    history = _train_checked_default(packed, device)
     assert sum(d for _, d, _, _ in history) > 0  # duplicated
     assert sum(s for _, _, s, _ in history) > 0  # split
     assert sum(p for _, _, _, p in history) > 0  # pruned
 
 
-def test_mcmc_strategy_training_loop():
+@pytest.mark.parametrize("device", devices)
+def test_mcmc_strategy_training_loop(device):
     strategy = MCMCStrategy(cap_max=140, refine_start_iter=1, refine_every=2, refine_stop_iter=9, min_opacity=0.15,
                             noise_lr=5e5)
     dead_before, dead_after = [], []
@@ -672,7 +675,7 @@ def test_mcmc_strategy_training_loop():
         return int((torch.sigmoid(params["opacities"]) < 0.15 * (1 - 1e-5)).sum())
 
     params, optimizers, counts = _train(
-        strategy, "cpu", 11, packed=True,
+        strategy, device, 11, packed=True,
         on_refine=lambda step, params, state: dead_before.append(dead(step, params)) if step in (2, 4, 6, 8) else None,
         after=lambda step, params, state: dead_after.append(dead(step, params)) if step in (2, 4, 6, 8) else None)
     # +5% per refinement (steps 2, 4, 6, 8), capped: 120 -> 126 -> 132 -> 138 -> 140
@@ -693,10 +696,11 @@ def test_training_loops_deterministic():
             assert torch.equal(a[k], b[k]), k
 
 
-def test_meta_has_what_the_strategies_read():
+@pytest.mark.parametrize("device", devices)
+def test_meta_has_what_the_strategies_read(device):
     """splatkit.rasterization's meta as gsplat 1.5.3's: the keys, shapes and dtypes read by the
     strategies, a means2d that keeps its gradient, and .absgrad with absgrad=True."""
-    params, optimizers, views, Ks, target = _scene("cpu", n=40)
+    params, optimizers, views, Ks, target = _scene(device, n=40)
     n = 40
     for packed in (False, True):
         renders, _, info = rasterization(params["means"], params["quats"], torch.exp(params["scales"]),
@@ -719,3 +723,32 @@ def test_meta_has_what_the_strategies_read():
         assert m.grad is not None and m.grad.shape == m.shape and m.grad.abs().sum() > 0
         assert m.absgrad.shape == m.shape
         assert (m.absgrad >= m.grad.abs() - 1e-9).all()
+
+
+@pytest.mark.parametrize("device", devices)
+@pytest.mark.parametrize("packed", [False, True])
+def test_default_strategy_reads_2dgs_meta(device, packed):
+    """key_for_gradient="gradient_2dgs" with rasterization_2dgs's meta (gsplat's 2DGS trainer):
+    the state accumulates the normalised norms of meta["gradient_2dgs"].grad per visible pair."""
+    from splatkit.rendering_2dgs import rasterization_2dgs
+
+    params, optimizers, views, Ks, target = _scene(device, n=40)
+    with torch.no_grad():
+        params["scales"].add_(2.5)  # surfels large enough that the densify gradient is not 0
+    strategy = DefaultStrategy(key_for_gradient="gradient_2dgs", refine_start_iter=10)
+    state = strategy.initialize_state()
+    renders, alphas, *_, info = rasterization_2dgs(
+        params["means"], params["quats"], torch.exp(params["scales"]), torch.sigmoid(params["opacities"]),
+        params["sh0"], views, Ks, W, H, sh_degree=0, packed=packed)
+    strategy.step_pre_backward(params, optimizers, state, 0, info)
+    torch.nn.functional.l1_loss(renders, target).backward()
+    strategy.step_post_backward(params, optimizers, state, 0, info, packed=packed)
+    g = info["gradient_2dgs"].grad.double().cpu() * torch.tensor([W / 2 * C, H / 2 * C], dtype=torch.float64)
+    if packed:
+        ids, norms = info["gaussian_ids"].cpu(), g.norm(dim=-1)
+    else:
+        vis = (info["radii"] > 0).all(-1).cpu()
+        ids, norms = torch.where(vis)[1], g[vis].norm(dim=-1)
+    expect = torch.zeros(40, dtype=torch.float64).index_add(0, ids, norms)
+    assert expect.max() > 0
+    torch.testing.assert_close(state["grad2d"].double().cpu(), expect, rtol=1e-5, atol=1e-9)
