@@ -230,7 +230,9 @@ def ssim_cols_kernel(
     B = sigma1_sq + sigma2_sq + c2
     C = 2.0 * m1 * m2 + c1
     D = 2.0 * sigma12 + c2
-    val = (C * D) / (A * B)
+    inv_a = 1.0 / A
+    inv_b = 1.0 / B
+    val = C * D * (inv_a * inv_b)  # SSIM = C D / (A B)
     # |SSIM| <= 1 in exact arithmetic; a rounded value outside is clamped, with no gradient there
     clamped = val < -1.0 or val > 1.0
     ssim_map[i] = wp.clamp(val, -1.0, 1.0)
@@ -242,11 +244,12 @@ def ssim_cols_kernel(
         g_e11 = float(0.0)
         g_e12 = float(0.0)
         if inside and not clamped:
-            AB = A * B
-            # sigma1_sq = E[x^2] - mu1^2 and sigma12 = E[xy] - mu1 mu2 depend on mu1 too
-            g_mu = (2.0 * m2 * D - 2.0 * m2 * C) / AB - (2.0 * m1 * C * D) / (A * AB) + (2.0 * m1 * C * D) / (AB * B)
-            g_e11 = -(C * D) / (AB * B)
-            g_e12 = (2.0 * C) / AB
+            # d SSIM / d (mu1, E[x^2], E[xy]), where sigma1_sq = E[x^2] - mu1^2 and
+            # sigma12 = E[xy] - mu1 mu2 depend on mu1 too:
+            #   2 mu2 (D - C) / (A B) - 2 mu1 SSIM / A + 2 mu1 SSIM / B,  -SSIM / B,  2 C / (A B)
+            g_mu = 2.0 * (m2 * (D - C) * (inv_a * inv_b) + m1 * val * (inv_b - inv_a))
+            g_e11 = -val * inv_b
+            g_e12 = 2.0 * C * (inv_a * inv_b)
         p0[i] = g_mu
         p1[i] = g_e11
         p2[i] = g_e12
