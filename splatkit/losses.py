@@ -6,16 +6,17 @@ from __future__ import annotations
 from typing import Any, Literal
 
 import torch
+import warp as wp
 from torch import Tensor
 
 from splatkit import _checks, _ops
-from splatkit._warp import launch, launch_scope, load_module, run_pieces, split_range
+from splatkit._warp import dummy, launch, launch_scope, load_module, run_pieces, split_range
 from splatkit.kernels import ssim as K
 
 PADDINGS = ("same", "valid")
-# Pixels of one launch group: Warp's byte offsets are int32 products (4 bytes * 2**28 < 2**31),
-# so larger batches are split by planes; this also bounds the 5 temporary filter buffers.
-_MAX_GROUP = 2**28
+# Pixels of one launch group: Warp's byte offsets are int32 products (20-byte vec5 * 2**26 < 2**31),
+# so larger batches are split by planes; this also bounds the temporary filter buffer.
+_MAX_GROUP = 2**26
 _MIN_PER_THREAD = 8192  # CPU pixels per thread (one pixel is ~60 multiply-adds)
 
 
@@ -31,22 +32,21 @@ def _run(kernel: Any, n: int, dev: Any, args: list) -> None:
 
 
 def _forward(img1: Tensor, img2: Tensor, valid: bool, train: bool) -> tuple[Tensor, Tensor]:
-    """(SSIM map [B*C*H*W], partials [3, B*C*H*W] or [0]) of contiguous float32 images."""
+    """(SSIM map [B*C*H*W], partials [B*C*H*W, 3] or [0, 3]) of contiguous float32 images."""
     B, C, H, W = img1.shape
     n = img1.numel()
     x1, x2 = img1.reshape(-1), img2.reshape(-1)
     ssim_map = torch.empty(n, dtype=torch.float32, device=img1.device)
-    partials = torch.empty((3, n) if train else (0,), dtype=torch.float32, device=img1.device)
+    partials = torch.empty((n, 3) if train else (0, 3), dtype=torch.float32, device=img1.device)
     with launch_scope(img1) as dev:
         if dev.is_cpu:  # before the threads start (CUDA launches load on first use)
             load_module(K.ssim_rows_kernel.module, dev)
-        rows = torch.empty((5, min(n, _MAX_GROUP)), dtype=torch.float32, device=img1.device)
+        rows = torch.empty((min(n, _MAX_GROUP), 5), dtype=torch.float32, device=img1.device)
         for lo, m in _groups(B * C, H * W):
-            r = [rows[k, :m] for k in range(5)]
             s = slice(lo, lo + m)
-            p = [partials[k, s] for k in range(3)] if train else [partials] * 3
-            _run(K.ssim_rows_kernel, m, dev, [W, x1[s], x2[s], *r])
-            _run(K.ssim_cols_kernel, m, dev, [W, H, K.C1, K.C2, int(valid), int(train), *r, ssim_map[s], *p])
+            p = partials[s] if train else dummy(wp.vec3, dev)
+            _run(K.ssim_rows_kernel, m, dev, [W, x1[s], x2[s], rows[:m]])
+            _run(K.ssim_cols_kernel, m, dev, [W, H, K.C1, K.C2, int(valid), int(train), rows[:m], ssim_map[s], p])
     return ssim_map, partials
 
 
@@ -64,13 +64,13 @@ def _averaged(shape: tuple, valid: bool) -> int:
 
 
 def _ssim_impl(img1: Tensor, img2: Tensor, valid: bool, train: bool) -> tuple[Tensor, Tensor]:
-    """(mean SSIM [], partials for the backward [3, B*C*H*W], or [0] when not ``train``)."""
+    """(mean SSIM [], partials for the backward [B*C*H*W, 3], or [0, 3] when not ``train``)."""
     ssim_map, partials = _forward(img1, img2, valid, train)
     return _mean_of(ssim_map, tuple(img1.shape), valid), partials
 
 
 def _ssim_fake(img1, img2, valid, train):
-    return img1.new_empty(()), img1.new_empty((3, img1.numel()) if train else (0,))
+    return img1.new_empty(()), img1.new_empty((img1.numel(), 3) if train else (0, 3))
 
 
 def _ssim_bwd_impl(img1: Tensor, img2: Tensor, partials: Tensor, grad_mean: Tensor, valid: bool) -> Tensor:
@@ -85,12 +85,11 @@ def _ssim_bwd_impl(img1: Tensor, img2: Tensor, partials: Tensor, grad_mean: Tens
     with launch_scope(img1) as dev:
         if dev.is_cpu:
             load_module(K.ssim_grad_rows_kernel.module, dev)
-        rows = torch.empty((3, min(n, _MAX_GROUP)), dtype=torch.float32, device=img1.device)
+        rows = torch.empty((min(n, _MAX_GROUP), 3), dtype=torch.float32, device=img1.device)
         for lo, m in _groups(B * C, H * W):
-            q = [rows[k, :m] for k in range(3)]
             s = slice(lo, lo + m)
-            _run(K.ssim_grad_rows_kernel, m, dev, [W, *(partials[k, s] for k in range(3)), *q])
-            _run(K.ssim_grad_cols_kernel, m, dev, [W, H, *q, x1[s], x2[s], scale, grad[s]])
+            _run(K.ssim_grad_rows_kernel, m, dev, [W, partials[s], rows[:m]])
+            _run(K.ssim_grad_cols_kernel, m, dev, [W, H, rows[:m], x1[s], x2[s], scale, grad[s]])
     return grad.view(img1.shape)
 
 
