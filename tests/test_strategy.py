@@ -402,30 +402,42 @@ def test_compute_relocation(device):
         ops.compute_relocation(o, s, ratios.float(), binoms)
 
 
-def _mcmc_case(device, n=10):
+def _mcmc_case(device, n=10, column=False):
+    """Ten Gaussians, four of them dead (opacity <= 0.005); ``column``: opacities [N, 1] (gsplat
+    takes [N] or [N, 1])."""
     params, optimizers = _gaussians(n, device, seed=9, extra=True)
     with torch.no_grad():
         params["opacities"].copy_(torch.tensor([2.0, -7.0, 0.5, -8.0, 1.5, -6.0, 3.0, 0.0, -9.0, 1.0][:n]))
+    if column:
+        params["opacities"] = torch.nn.Parameter(params["opacities"].detach()[:, None].clone())
+        optimizers["opacities"] = torch.optim.Adam([params["opacities"]], lr=1e-3)
+        params["opacities"].grad = torch.ones_like(params["opacities"])
+        optimizers["opacities"].step()
+        optimizers["opacities"].zero_grad(set_to_none=True)
     return params, optimizers
 
 
 @pytest.mark.parametrize("device", devices)
-def test_relocate(device):
-    params, optimizers = _mcmc_case(device)
+@pytest.mark.parametrize("column", [False, True])
+def test_relocate(device, column):
+    params, optimizers = _mcmc_case(device, column=column)
     p0, s0 = _snapshot(params, optimizers)
     binoms = MCMCStrategy().initialize_state()["binoms"].to(device)
     state = {"extra": torch.ones(10, device=device)}
-    dead = torch.sigmoid(p0["opacities"]) <= 0.005  # 1, 3, 5, 8
+    logits0 = p0["opacities"].flatten()
+    dead = torch.sigmoid(logits0) <= 0.005  # 1, 3, 5, 8
     alive = torch.where(~dead)[0]
     torch.manual_seed(4)
     ops.relocate(params, optimizers, state, dead, binoms, min_opacity=0.005)
     torch.manual_seed(4)
-    sampled = alive[torch.multinomial(torch.sigmoid(p0["opacities"])[alive], 4, replacement=True)]
+    sampled = alive[torch.multinomial(torch.sigmoid(logits0)[alive], 4, replacement=True)]
     dead_idx = torch.where(dead)[0]
     ratios = torch.bincount(sampled)[sampled] + 1
-    x, ref_s = _relocation_reference(torch.sigmoid(p0["opacities"][sampled]), torch.exp(p0["scales"][sampled]), ratios)
+    x, ref_s = _relocation_reference(torch.sigmoid(logits0[sampled]), torch.exp(p0["scales"][sampled]), ratios)
     x = x.clamp(0.005, 1 - EPS32)
-    torch.testing.assert_close(torch.sigmoid(params["opacities"][sampled].double()).cpu(), x, rtol=1e-6, atol=1e-7)
+    assert params["opacities"].shape == p0["opacities"].shape
+    torch.testing.assert_close(torch.sigmoid(params["opacities"].flatten()[sampled].double()).cpu(), x, rtol=1e-6,
+                               atol=1e-7)
     torch.testing.assert_close(torch.exp(params["scales"][sampled].double()).cpu(), ref_s, rtol=2e-6, atol=0)
     for k, v in params.items():
         assert torch.equal(v[dead_idx], v[sampled]), k  # the dead take their draw's parameters
@@ -447,20 +459,23 @@ def test_relocate(device):
 
 
 @pytest.mark.parametrize("device", devices)
-def test_sample_add(device):
-    params, optimizers = _mcmc_case(device)
+@pytest.mark.parametrize("column", [False, True])
+def test_sample_add(device, column):
+    params, optimizers = _mcmc_case(device, column=column)
     p0, s0 = _snapshot(params, optimizers)
     binoms = MCMCStrategy().initialize_state()["binoms"].to(device)
     state = {"extra": torch.ones(10, device=device)}
     torch.manual_seed(8)
     ops.sample_add(params, optimizers, state, 6, binoms, min_opacity=0.005)
     torch.manual_seed(8)
-    sampled = torch.multinomial(torch.sigmoid(p0["opacities"]), 6, replacement=True)
+    logits0 = p0["opacities"].flatten()
+    sampled = torch.multinomial(torch.sigmoid(logits0), 6, replacement=True)
     ratios = torch.bincount(sampled)[sampled] + 1
-    x, ref_s = _relocation_reference(torch.sigmoid(p0["opacities"][sampled]), torch.exp(p0["scales"][sampled]), ratios)
+    x, ref_s = _relocation_reference(torch.sigmoid(logits0[sampled]), torch.exp(p0["scales"][sampled]), ratios)
     x = x.clamp(0.005, 1 - EPS32)
-    assert params["means"].shape[0] == 16
-    torch.testing.assert_close(torch.sigmoid(params["opacities"][10:].double()).cpu(), x, rtol=1e-6, atol=1e-7)
+    assert params["means"].shape[0] == 16 and params["opacities"].shape[1:] == p0["opacities"].shape[1:]
+    torch.testing.assert_close(torch.sigmoid(params["opacities"][10:].flatten().double()).cpu(), x, rtol=1e-6,
+                               atol=1e-7)
     torch.testing.assert_close(torch.exp(params["scales"][10:].double()).cpu(), ref_s, rtol=2e-6, atol=0)
     for k, v in params.items():
         assert torch.equal(v[10:], v[sampled]), k  # the originals drawn were updated in place too
