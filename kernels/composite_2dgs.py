@@ -20,21 +20,30 @@ from .composite import ALPHA_THRESHOLD, MAX_ALPHA, T_EPS, thread_pixel
 
 # gsplat's FILTER_INV_SQUARE_2DGS: the 2D filter's exponent is 2 |d|^2 (a Gaussian of variance 1/2 px^2)
 FILTER_INV_SQUARE = wp.constant(2.0)
+# 2 x 5.55: exp(-5.55) < 1/255 (ln 255 = 5.5413; the margin covers rounding)
+CULL_W = wp.constant(11.1)
 
 
 @wp.func
-def surfel_hit(M: wp.mat33, xy: wp.vec2, px: float, py: float):
-    """(weight exponent terms |s|^2 and 2 |d|^2, s, h_u, h_v, cross z) of one surfel at a pixel;
-    cross z == 0 means the ray misses the surfel's plane."""
-    h_u = px * wp.vec3(M[2, 0], M[2, 1], M[2, 2]) - wp.vec3(M[0, 0], M[0, 1], M[0, 2])
-    h_v = py * wp.vec3(M[2, 0], M[2, 1], M[2, 2]) - wp.vec3(M[1, 0], M[1, 1], M[1, 2])
+def surfel_hit(M: wp.mat33, xy: wp.vec2, opac: float, px: float, py: float):
+    """(hit, |s|^2, 2 |d|^2, s, h_u, h_v, cross) of one surfel at a pixel centre. hit is 0 where
+    the ray misses the surfel's plane, or where both exponent terms exceed CULL_W: there no
+    opacity <= 1 reaches the alpha threshold, so the loops would skip the surfel anyway (the
+    test needs no division, and the exp is skipped)."""
+    w_M = wp.vec3(M[2, 0], M[2, 1], M[2, 2])
+    h_u = px * w_M - wp.vec3(M[0, 0], M[0, 1], M[0, 2])
+    h_v = py * w_M - wp.vec3(M[1, 0], M[1, 1], M[1, 2])
     cr = wp.cross(h_u, h_v)
-    s = wp.vec2(0.0, 0.0)
-    if cr[2] != 0.0:
-        s = wp.vec2(cr[0] / cr[2], cr[1] / cr[2])
     dx = xy[0] - px
     dy = xy[1] - py
-    return s[0] * s[0] + s[1] * s[1], FILTER_INV_SQUARE * (dx * dx + dy * dy), s, h_u, h_v, cr
+    w2 = FILTER_INV_SQUARE * (dx * dx + dy * dy)
+    hit = int(cr[2] != 0.0)
+    if opac <= 1.0 and w2 > CULL_W and cr[0] * cr[0] + cr[1] * cr[1] > CULL_W * (cr[2] * cr[2]):
+        hit = 0
+    s = wp.vec2(0.0, 0.0)
+    if hit == 1:
+        s = wp.vec2(cr[0] / cr[2], cr[1] / cr[2])
+    return hit, s[0] * s[0] + s[1] * s[1], w2, s, h_u, h_v, cr
 
 
 @wp.func
@@ -46,7 +55,7 @@ def tile_range(tile_offsets: wp.array(dtype=wp.int32), ftile: int, n_isects: int
     return wp.vec2i(start, end)
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)
 def composite_2dgs_fwd_kernel(
     means2d: wp.array(dtype=wp.vec2),  # [G] flat over images (or packed)
     ray_transforms: wp.array(dtype=wp.mat33),  # [G]
@@ -99,11 +108,12 @@ def composite_2dgs_fwd_kernel(
     cur = int(-1)
     for k in range(rng[0], rng[1]):
         g = int(flatten_ids[k])
-        w3, w2, s, h_u, h_v, cr = surfel_hit(ray_transforms[g], means2d[g], px, py)
-        if cr[2] == 0.0:
+        opac = opacities[g]
+        hit, w3, w2, s, h_u, h_v, cr = surfel_hit(ray_transforms[g], means2d[g], opac, px, py)
+        if hit == 0:
             continue
         sigma = 0.5 * wp.min(w3, w2)
-        alpha = wp.min(MAX_ALPHA, opacities[g] * wp.exp(-sigma))
+        alpha = wp.min(MAX_ALPHA, opac * wp.exp(-sigma))
         if sigma < 0.0 or alpha < ALPHA_THRESHOLD:
             continue
         next_T = T * (1.0 - alpha)
@@ -133,7 +143,7 @@ def composite_2dgs_fwd_kernel(
     median_ids[pix] = med_id
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)
 def composite_2dgs_bwd_kernel(
     means2d: wp.array(dtype=wp.vec2),
     ray_transforms: wp.array(dtype=wp.mat33),
@@ -216,12 +226,15 @@ def composite_2dgs_bwd_kernel(
         g = int(flatten_ids[k])
         M = ray_transforms[g]
         xy = means2d[g]
-        w3, w2, s, h_u, h_v, cr = surfel_hit(M, xy, px, py)
         opac = opacities[g]
+        hit, w3, w2, s, h_u, h_v, cr = surfel_hit(M, xy, opac, px, py)
         sigma = 0.5 * wp.min(w3, w2)
-        vis = wp.exp(-sigma)
-        alpha = wp.min(MAX_ALPHA, opac * vis)
-        if cr[2] != 0.0 and sigma >= 0.0 and alpha >= ALPHA_THRESHOLD:
+        vis = float(0.0)
+        alpha = float(0.0)
+        if hit == 1:
+            vis = wp.exp(-sigma)
+            alpha = wp.min(MAX_ALPHA, opac * vis)
+        if hit == 1 and sigma >= 0.0 and alpha >= ALPHA_THRESHOLD:
             ra = 1.0 / (1.0 - alpha)
             T = T * ra
             fac = alpha * T

@@ -62,7 +62,7 @@ def surfel_entry(mean: wp.vec3, q: wp.vec4, s: wp.vec3, vm: wp.mat44, K: wp.mat3
     return valid, rot, p, r, sign, T, wp.vec2(mx, my), wp.vec2(rx, ry)
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)
 def projection_2dgs_kernel(
     means: wp.array(dtype=wp.vec3),  # [B*N]
     quats: wp.array(dtype=wp.vec4),  # [B*N]
@@ -102,7 +102,7 @@ def projection_2dgs_kernel(
         normals[idx] = wp.vec3()
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)
 def projection_2dgs_bwd_kernel(
     means: wp.array(dtype=wp.vec3),
     quats: wp.array(dtype=wp.vec4),
