@@ -54,7 +54,7 @@ def _pair(shape, seed, device="cpu"):
     return a.to(device), b.to(device)
 
 
-SHAPES = [(1, 3, 32, 32), (2, 1, 23, 17), (1, 3, 11, 40), (3, 3, 16, 19), (1, 1, 5, 7), (2, 3, 1, 13)]
+SHAPES = [(1, 3, 32, 32), (2, 1, 23, 17), (1, 3, 11, 40), (3, 3, 16, 19), (1, 1, 5, 7), (2, 3, 1, 13), (1, 2, 9, 1)]
 # (shape, padding) pairs: "valid" needs H, W >= 11
 CASES = [(s, p) for s in SHAPES for p in ("same", "valid") if p == "same" or min(s[2:]) >= 11]
 
