@@ -283,3 +283,69 @@ def composite_2dgs_bwd_kernel(
             buf_c += cv * fac
             buf_n += nv * fac
         k -= 1
+
+
+@wp.kernel(enable_backward=False)
+def indices_in_range_2dgs_kernel(
+    offset: int,  # first pixel of this launch (flat over [I, H, W])
+    range_start: int,  # batches of ``batch`` intersections of each tile, [range_start, range_end)
+    range_end: int,
+    batch: int,
+    n_gauss: int,
+    n_isects: int,
+    width: int,
+    height: int,
+    tile_size: int,
+    tile_width: int,
+    tile_height: int,
+    means2d: wp.array(dtype=wp.vec2),  # [I * N]
+    ray_transforms: wp.array(dtype=wp.mat33),
+    opacities: wp.array(dtype=float),
+    tile_offsets: wp.array(dtype=wp.int32),  # [I * th * tw]
+    flatten_ids: wp.array(dtype=wp.int32),
+    transmittances: wp.array(dtype=float),  # [I * H * W]
+    starts: wp.array(dtype=wp.int64),  # [I * H * W] first output slot of each pixel (write pass)
+    write: int,  # 0: count, 1: write
+    counts: wp.array(dtype=wp.int32),  # [I * H * W] written by the count pass
+    gaussian_ids: wp.array(dtype=wp.int64),  # written by the write pass
+    pixel_ids: wp.array(dtype=wp.int64),  # flat over [I, H, W]
+):
+    """One thread per pixel walks its tile's intersections in the range as the compositing
+    forward does (same skips, same stop), from the given transmittance."""
+    tid = wp.tid() + offset
+    hw = width * height
+    image = tid // hw
+    pix = tid - image * hw
+    i = pix // width
+    j = pix - i * width
+    rng = tile_range(tile_offsets, image * tile_width * tile_height + (i // tile_size) * tile_width + j // tile_size,
+                     n_isects)
+    lo = wp.min(rng[0] + range_start * batch, rng[1])
+    hi = wp.min(rng[0] + range_end * batch, rng[1])
+    T = transmittances[tid]
+    px = float(j) + 0.5
+    py = float(i) + 0.5
+    base = wp.int64(0)
+    if write == 1:
+        base = starts[tid]
+    cnt = int(0)
+    for k in range(lo, hi):
+        g = int(flatten_ids[k])
+        opac = opacities[g]
+        hit, w3, w2, s, h_u, h_v, cr = surfel_hit(ray_transforms[g], means2d[g], opac, px, py)
+        if hit == 0:
+            continue
+        sigma = 0.5 * wp.min(w3, w2)
+        alpha = wp.min(MAX_ALPHA, opac * wp.exp(-sigma))
+        if sigma < 0.0 or alpha < ALPHA_THRESHOLD:
+            continue
+        next_T = T * (1.0 - alpha)
+        if next_T <= T_EPS:
+            break
+        if write == 1:
+            gaussian_ids[base + wp.int64(cnt)] = wp.int64(g % n_gauss)
+            pixel_ids[base + wp.int64(cnt)] = wp.int64(tid)
+        cnt += 1
+        T = next_T
+    if write == 0:
+        counts[tid] = cnt

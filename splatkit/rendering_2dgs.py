@@ -399,6 +399,146 @@ def rasterize_to_pixels_2dgs(
 
 
 # --------------------------------------------------------------------------------------------
+# per-pixel indices and compositing over them
+# --------------------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def rasterize_to_indices_in_range_2dgs(
+    range_start: int,
+    range_end: int,
+    transmittances: Tensor,
+    means2d: Tensor,
+    ray_transforms: Tensor,
+    opacities: Tensor,
+    image_width: int,
+    image_height: int,
+    tile_size: int,
+    isect_offsets: Tensor,
+    flatten_ids: Tensor,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The (surfel, pixel, image) pairs that 2DGS compositing blends, near to far (gsplat 1.5.3).
+
+    As :func:`splatkit.rasterize_to_indices_in_range` with the surfel weights of
+    :func:`rasterize_to_pixels_2dgs`: each tile's sorted intersections in batches of
+    ``tile_size**2``, batches ``[range_start, range_end)`` walked from ``transmittances``
+    [..., H, W]. means2d [..., N, 2], ray_transforms [..., N, 3, 3], opacities [..., N]
+    (unpacked); isect_offsets int32 [..., th, tw], flatten_ids int32 [n_isects].
+
+    Returns:
+        gaussian_ids [M] (within the image's N), pixel_ids [M] (row-major) and image_ids [M]
+        (flat over the leading dims), int64, ordered by image, pixel, then depth.
+    """
+    image_width, image_height = _checks.image_size(image_width, image_height)
+    tile_size = _checks.integer("tile_size", tile_size)
+    range_start = _checks.integer("range_start", int(range_start) if isinstance(range_start, float) else range_start, 0)
+    range_end = _checks.integer("range_end", int(min(range_end, 2**62)) if isinstance(range_end, float) else range_end, 0)
+    _checks.tensor("means2d", means2d, (..., None, 2))
+    lead = tuple(means2d.shape[:-1])
+    image_dims = lead[:-1]
+    _checks.tensor("ray_transforms", ray_transforms, lead + (3, 3))
+    _checks.tensor("opacities", opacities, lead)
+    _checks.tensor("transmittances", transmittances, image_dims + (image_height, image_width))
+    th, tw = check_tile_grid(isect_offsets, flatten_ids, image_dims, tile_size, image_width, image_height)
+    _checks.same_device(transmittances=transmittances, means2d=means2d, ray_transforms=ray_transforms,
+                        opacities=opacities, isect_offsets=isect_offsets, flatten_ids=flatten_ids)
+    _check_ranges(isect_offsets, flatten_ids, math.prod(lead))
+    I, N = math.prod(image_dims), lead[-1]
+    n_pix, n_isects, batch = I * image_height * image_width, flatten_ids.numel(), tile_size * tile_size
+    most = n_isects // batch + 1  # (batches past the last intersection are empty)
+    range_start, range_end = min(range_start, most), min(range_end, most)
+    dev_t = means2d.device
+    empty = torch.empty(0, dtype=torch.int64, device=dev_t)
+    if n_pix == 0 or n_isects == 0 or range_end <= range_start:
+        return empty, empty.clone(), empty.clone()
+    counts = torch.zeros(n_pix, dtype=torch.int32, device=dev_t)
+    args = [range_start, range_end, batch, N, n_isects, image_width, image_height, tile_size, tw, th,
+            means2d.contiguous(), ray_transforms.contiguous(), opacities.contiguous(), isect_offsets.contiguous(),
+            flatten_ids.contiguous(), transmittances.contiguous()]
+    with launch_scope(means2d) as dev:
+        def walk(starts, write, gids, pids):
+            run_pieces(lambda p, o, n: launch(KC.indices_in_range_2dgs_kernel, dim=n,
+                                              inputs=[o, *args, starts, write], outputs=[counts, gids, pids],
+                                              device=dev),
+                       split_range(n_pix, dev, 1024))
+
+        walk(empty, 0, empty, empty)
+        ends = torch.cumsum(counts, 0, dtype=torch.int64)
+        total = int(ends[-1])
+        gaussian_ids = torch.empty(total, dtype=torch.int64, device=dev_t)
+        flat_pixels = torch.empty(total, dtype=torch.int64, device=dev_t)
+        if total:
+            walk(ends - counts, 1, gaussian_ids, flat_pixels)
+    hw = image_height * image_width
+    return gaussian_ids, flat_pixels % hw, flat_pixels // hw
+
+
+def accumulate_2dgs(
+    means2d: Tensor,
+    ray_transforms: Tensor,
+    opacities: Tensor,
+    colors: Tensor,
+    normals: Tensor,
+    gaussian_ids: Tensor,
+    pixel_ids: Tensor,
+    image_ids: Tensor,
+    image_width: int,
+    image_height: int,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """2DGS alpha compositing over given (surfel, pixel, image) pairs in plain torch (gsplat
+    1.5.3's ``accumulate_2dgs``, without its nerfacc dependency); differentiable by autograd.
+
+    The pairs of one pixel must be contiguous and ordered near to far, as
+    :func:`rasterize_to_indices_in_range_2dgs` returns them. means2d [..., N, 2], ray_transforms
+    [..., N, 3, 3], opacities [..., N], colors [..., N, D], normals [..., N, 3]; ids int64 [M].
+
+    Returns:
+        renders [..., H, W, D], alphas [..., H, W, 1] and normals [..., H, W, 3].
+    """
+    image_width, image_height = _checks.image_size(image_width, image_height)
+    _checks.tensor("means2d", means2d, (..., None, 2), dtype=None)
+    lead = tuple(means2d.shape[:-1])
+    image_dims, N = lead[:-1], lead[-1]
+    _checks.tensor("ray_transforms", ray_transforms, lead + (3, 3), dtype=None)
+    _checks.tensor("opacities", opacities, lead, dtype=None)
+    _checks.tensor("colors", colors, lead + (None,), dtype=None)
+    _checks.tensor("normals", normals, lead + (3,), dtype=None)
+    _checks.tensor("gaussian_ids", gaussian_ids, (None,), dtype=torch.int64, finite=False)
+    m = gaussian_ids.shape[0]
+    _checks.tensor("pixel_ids", pixel_ids, (m,), dtype=torch.int64, finite=False)
+    _checks.tensor("image_ids", image_ids, (m,), dtype=torch.int64, finite=False)
+    I, D, hw = math.prod(image_dims), colors.shape[-1], image_height * image_width
+    rows = image_ids * N + gaussian_ids
+    px = (pixel_ids % image_width).to(means2d.dtype) + 0.5
+    py = (pixel_ids // image_width).to(means2d.dtype) + 0.5
+    M = ray_transforms.reshape(-1, 3, 3)[rows]
+    h_u = px[:, None] * M[:, 2] - M[:, 0]
+    h_v = py[:, None] * M[:, 2] - M[:, 1]
+    cr = torch.linalg.cross(h_u, h_v)
+    w3 = (cr[:, 0] / cr[:, 2]) ** 2 + (cr[:, 1] / cr[:, 2]) ** 2
+    delta = torch.stack([px, py], -1) - means2d.reshape(-1, 2)[rows]
+    w2 = 2.0 * (delta**2).sum(-1)
+    alpha = torch.clamp_max(opacities.reshape(-1)[rows] * torch.exp(-0.5 * torch.minimum(w3, w2)), 0.999)
+    ray = image_ids * hw + pixel_ids
+    # transmittance before each pair: the exclusive product of (1 - alpha) over the pixel's earlier
+    # pairs (float64 keeps a long running sum's per-pixel differences exact)
+    log_t = torch.log1p(-alpha.double())
+    inclusive = torch.cumsum(log_t, 0)
+    first = torch.ones_like(ray, dtype=torch.bool)
+    first[1:] = ray[1:] != ray[:-1]
+    seg_start = torch.cummax(torch.where(first, torch.arange(m, device=ray.device), 0), 0).values
+    before = inclusive - log_t - (inclusive[seg_start] - log_t[seg_start])
+    weights = alpha * torch.exp(before).to(alpha.dtype)
+    renders = torch.zeros(I * hw, D, dtype=colors.dtype, device=colors.device).index_add(
+        0, ray, weights[:, None] * colors.reshape(-1, D)[rows])
+    alphas = torch.zeros(I * hw, dtype=weights.dtype, device=weights.device).index_add(0, ray, weights)
+    nrm = torch.zeros(I * hw, 3, dtype=normals.dtype, device=normals.device).index_add(
+        0, ray, weights[:, None] * normals.reshape(-1, 3)[rows])
+    px_shape = (*image_dims, image_height, image_width)
+    return renders.reshape(*px_shape, D), alphas.reshape(*px_shape, 1), nrm.reshape(*px_shape, 3)
+
+
+# --------------------------------------------------------------------------------------------
 # depth maps to points and normals (gsplat.utils)
 # --------------------------------------------------------------------------------------------
 

@@ -11,8 +11,8 @@ import torch
 
 from conftest import look_at, random_scene, to
 import reference_2dgs as ref
-from splatkit.rendering_2dgs import (depth_to_normal, fully_fused_projection_2dgs, rasterization_2dgs,
-                                     rasterize_to_pixels_2dgs)
+from splatkit.rendering_2dgs import (accumulate_2dgs, depth_to_normal, fully_fused_projection_2dgs, rasterization_2dgs,
+                                     rasterize_to_indices_in_range_2dgs, rasterize_to_pixels_2dgs)
 from splatkit.tiles import isect_offset_encode, isect_tiles
 
 W, H = 32, 24
@@ -204,6 +204,49 @@ def test_rasterize_masks_and_absgrad(device):
     # absgrad sums |d loss / d means2d| over pixels: at least the plain gradient's magnitude
     assert m2.absgrad.shape == m2.shape
     assert bool((m2.absgrad >= m2.grad.abs() - 1e-6).all()) and float(m2.absgrad.max()) > 0
+
+
+def test_indices_and_accumulate(device):
+    """The pairs rasterize_to_indices_in_range_2dgs lists, composited by accumulate_2dgs, give
+    rasterize_to_pixels_2dgs' images and gradients; walking the batches in steps (gsplat's
+    iterative scheme) lists the same pairs."""
+    sc = _scene(14, n=60)
+    p = _projected(sc, device, tile_size=4)  # small tiles: lists of several batches
+    C = p["radii"].shape[0]
+    ones = torch.ones(C, H, W, device=device)
+    args = (p["means2d"], p["ray_transforms"], p["opacities"], W, H, p["tile_size"], p["offsets"], p["flatten_ids"])
+    gids, pids, iids = rasterize_to_indices_in_range_2dgs(0, 1e10, ones, *args)
+    assert gids.numel() > 0
+    names = ("means2d", "ray_transforms", "colors", "opacities", "normals")
+    inputs = {k: p[k] for k in names}
+
+    def acc(d):
+        return accumulate_2dgs(d["means2d"], d["ray_transforms"], d["opacities"], d["colors"], d["normals"], gids, pids,
+                               iids, W, H)
+
+    def full(d):
+        return rasterize_to_pixels_2dgs(d["means2d"], d["ray_transforms"], d["colors"], d["opacities"], d["normals"],
+                                        torch.zeros_like(d["means2d"]), W, H, p["tile_size"], p["offsets"],
+                                        p["flatten_ids"])[:3]
+
+    for a, b in zip(acc(inputs), full(inputs)):
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-5)
+    _assert_close_grads(_grads(acc, inputs, names), _grads(full, inputs, names), tol=1e-4)
+    # in steps of one batch, each from the transmittance left by the earlier ones
+    alphas = torch.zeros(C, H, W, device=device)
+    found = []
+    for step in range(0, 40):
+        g_, p_, i_ = rasterize_to_indices_in_range_2dgs(step, step + 1, 1.0 - alphas, *args)
+        if g_.numel() == 0:
+            continue
+        found.append(torch.stack([i_, p_, g_], -1))
+        _, a_, _ = accumulate_2dgs(p["means2d"], p["ray_transforms"], p["opacities"], p["colors"], p["normals"], g_, p_,
+                                   i_, W, H)
+        alphas = 1.0 - (1.0 - alphas) * (1.0 - a_[..., 0])
+    steps = torch.cat(found)
+    one = torch.stack([iids, pids, gids], -1)
+    key = lambda t: t[:, 0] * (H * W) + t[:, 1]  # noqa: E731 - pixel order; the per-pixel depth order is kept
+    assert torch.equal(steps[torch.sort(key(steps), stable=True).indices], one)
 
 
 # --------------------------------------------------------------------------------------------
