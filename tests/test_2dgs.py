@@ -330,11 +330,14 @@ def test_rasterization_2dgs_batched_and_densify(device):
                 assert torch.allclose(x[i], y, atol=1e-6)
     # meta["gradient_2dgs"] collects the densification gradient, as gsplat's strategies read it
     sc = to(a, device)
-    img, alphas, *_, meta = rasterization_2dgs(**sc)
+    sc["means"] = sc["means"].clone().requires_grad_(True)
+    img, alphas, *_, meta = rasterization_2dgs(**sc, absgrad=True)
     _loss((img, alphas)).backward()
     grad = meta["gradient_2dgs"].grad
     assert grad is not None and grad.shape == meta["means2d"].shape and float(grad.abs().max()) > 0
     assert grad[(meta["radii"] == 0).all(-1)].abs().max() == 0
+    absgrad = meta["means2d"].absgrad
+    assert absgrad.shape == meta["means2d"].shape and float(absgrad.max()) > 0 and float(absgrad.min()) >= 0
 
 
 def test_reference_gradients_match_finite_differences():
