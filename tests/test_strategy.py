@@ -767,3 +767,89 @@ def test_default_strategy_reads_2dgs_meta(device, packed):
     expect = torch.zeros(40, dtype=torch.float64).index_add(0, ids, norms)
     assert expect.max() > 0
     torch.testing.assert_close(state["grad2d"].double().cpu(), expect, rtol=1e-5, atol=1e-9)
+
+
+# ---------------------------------------------------------------------------------------------
+# against gsplat 1.5.3 itself, where it is importable (its strategy code is plain torch on the CPU;
+# its relocation kernel and covariance are CUDA-only, so those two come from splatkit / the
+# float64 reference there: the formulas are checked above)
+
+
+def _synthetic_info(n, C, seed, packed):
+    g = torch.Generator().manual_seed(seed)
+    radii = torch.randint(0, 4, (C, n, 2), generator=g, dtype=torch.int32)
+    grad = torch.randn(C, n, 2, generator=g) * 1e-4
+    vis = (radii > 0).all(-1)
+    if packed:
+        grad, radii, gids = grad[vis], radii[vis], torch.where(vis)[1]
+    m = torch.zeros(grad.shape, requires_grad=True)
+    m.grad, m.absgrad = grad, grad.abs() * 1.5
+    return {"width": 40, "height": 30, "n_cameras": C, "radii": radii, "means2d": m,
+            "gaussian_ids": gids if packed else None}
+
+
+def _assert_same_run(pa, oa, pb, ob, tag):
+    for k in pa:
+        assert torch.equal(pa[k].detach(), pb[k].detach()), (tag, k)
+        sa, sb = oa[k].state[pa[k]], ob[k].state[pb[k]]
+        assert sa.keys() == sb.keys() and all(torch.equal(sa[kk], sb[kk]) for kk in sa), (tag, k)
+
+
+@pytest.mark.parametrize("packed", [False, True])
+def test_matches_gsplat_153(packed, monkeypatch):
+    """Bitwise the same params, optimizer state and strategy state as gsplat 1.5.3's strategies
+    over seeded runs. Two known differences are kept out: gsplat's opacity reset never fires (its
+    test reads as a chained comparison; splatkit's is switched off here, past reset_every), and
+    gsplat keeps one camera's 2D radius where several cameras see a Gaussian (the 2D case runs
+    with one camera)."""
+    gsplat = pytest.importorskip("gsplat")
+    if getattr(gsplat, "__version__", "") != "1.5.3":
+        pytest.skip(f"gsplat {gsplat.__version__} is not 1.5.3")
+    import gsplat.strategy as G
+    import gsplat.strategy.ops as Gops
+
+    import splatkit.strategy.default as SD
+
+    monkeypatch.setattr(SD, "reset_opa", lambda **kw: None)
+    cases = [dict(), dict(absgrad=True), dict(revised_opacity=True),
+             dict(refine_scale2d_stop_iter=30, grow_scale2d=0.04, prune_scale2d=0.07),
+             dict(reset_every=8, pause_refine_after_reset=2, prune_scale3d=0.05)]
+    for kw in cases:
+        cfg = dict(refine_start_iter=2, refine_every=3, reset_every=20, prune_opa=0.05, grow_grad2d=5e-3)
+        cfg.update(kw)
+        a, b = G.DefaultStrategy(**cfg), DefaultStrategy(**cfg)
+        (pa, oa), (pb, ob) = _gaussians(150, "cpu", seed=1), _gaussians(150, "cpu", seed=1)
+        sa, sb = a.initialize_state(scene_scale=0.5), b.initialize_state(scene_scale=0.5)
+        C = 1 if "grow_scale2d" in kw else 2
+        for step in range(16):
+            n = pa["means"].shape[0]
+            for s, p, o, st in ((a, pa, oa, sa), (b, pb, ob, sb)):
+                torch.manual_seed(step)
+                s.step_post_backward(p, o, st, step, _synthetic_info(n, C, 100 + step, packed), packed=packed)
+            _assert_same_run(pa, oa, pb, ob, (kw, step))
+            assert all(torch.equal(sa[k], sb[k]) for k in sa if isinstance(sa[k], torch.Tensor))
+        assert pb["means"].shape[0] != 150
+
+    monkeypatch.setattr(Gops, "compute_relocation", ops.compute_relocation)
+    monkeypatch.setattr(Gops, "quat_scale_to_covar_preci", lambda q, s, **kw: (covar_preci(q, s)[0], None))
+    for cap in (10**6, 165):
+        a, b = (M(cap_max=cap, refine_start_iter=1, refine_every=2, min_opacity=0.02)
+                for M in (G.MCMCStrategy, MCMCStrategy))
+        (pa, oa), (pb, ob) = _gaussians(150, "cpu", seed=2), _gaussians(150, "cpu", seed=2)
+        with torch.no_grad():
+            for p in (pa, pb):
+                p["opacities"].mul_(3.0)  # some dead (<= 0.02)
+        sa, sb = a.initialize_state(), b.initialize_state()
+        for step in range(9):
+            for s, p, o, st in ((a, pa, oa, sa), (b, pb, ob, sb)):
+                torch.manual_seed(step)
+                s.step_post_backward(p, o, st, step, {}, lr=1e-4)
+            # the noise: splatkit's kernel against gsplat's torch expression (rounding apart)
+            torch.testing.assert_close(pb["means"].detach(), pa["means"].detach(), rtol=1e-5, atol=1e-6)
+            with torch.no_grad():
+                pb["means"].copy_(pa["means"])
+            _assert_same_run(pa, oa, pb, ob, ("mcmc", step))
+        n = 150
+        for _ in (2, 4, 6, 8):  # +5% per refinement, capped
+            n = max(n, min(cap, int(1.05 * n)))
+        assert pb["means"].shape[0] == n
