@@ -14,6 +14,8 @@ The backward walks each pixel's list back to front from the last contributing en
 the transmittance by division, with scalar running sums of the later entries' contributions.
 """
 
+import functools
+
 import warp as wp
 
 from .composite import ALPHA_THRESHOLD, MAX_ALPHA, T_EPS, thread_pixel
@@ -55,234 +57,285 @@ def tile_range(tile_offsets: wp.array(dtype=wp.int32), ftile: int, n_isects: int
     return wp.vec2i(start, end)
 
 
-@wp.kernel(enable_backward=False)
-def composite_2dgs_fwd_kernel(
-    means2d: wp.array(dtype=wp.vec2),  # [G] flat over images (or packed)
-    ray_transforms: wp.array(dtype=wp.mat33),  # [G]
-    colors: wp.array(dtype=float),  # [G * D]
-    opacities: wp.array(dtype=float),  # [G]
-    normals: wp.array(dtype=wp.vec3),  # [G]
-    backgrounds: wp.array(dtype=float),  # [I * D], read when use_bg
-    use_bg: int,
-    tile_offsets: wp.array(dtype=wp.int32),  # [I * th * tw]
-    tile_order: wp.array(dtype=wp.int32),  # launch order of the flat tiles, read when use_order
-    use_order: int,
-    flatten_ids: wp.array(dtype=wp.int32),
-    n_isects: int,
-    width: int,
-    height: int,
-    tile_size: int,
-    tile_width: int,
-    n_tiles: int,
-    n_feat: int,
-    offset: int,  # first thread of this launch (CPU pieces)
-    # outputs per pixel, flat over [I, H, W]
-    render: wp.array(dtype=float),  # [P * D]
-    alphas: wp.array(dtype=float),
-    render_normals: wp.array(dtype=wp.vec3),
-    distort: wp.array(dtype=float),
-    median: wp.array(dtype=float),
-    last_ids: wp.array(dtype=wp.int32),  # last contributing intersection (-1: none)
-    median_ids: wp.array(dtype=wp.int32),  # intersection giving the median (-1: none)
-):
-    tid = wp.tid() + offset
-    loc = thread_pixel(tid, tile_size, tile_width, n_tiles, 1, tile_order, use_order)
-    image = loc[0]
-    i = loc[3]
-    j = loc[4]
-    if i >= height or j >= width:
-        return
-    pix = (image * height + i) * width + j
-    rng = tile_range(tile_offsets, image * n_tiles + loc[1], n_isects)
-    px = float(j) + 0.5
-    py = float(i) + 0.5
-    base = pix * n_feat
-    for c in range(n_feat):
-        render[base + c] = 0.0
-    T = float(1.0)
-    nrm = wp.vec3()
-    dist = float(0.0)
-    acc_vd = float(0.0)  # sum of weight * depth so far
-    med = float(0.0)
-    med_id = int(-1)
-    cur = int(-1)
-    for k in range(rng[0], rng[1]):
-        g = int(flatten_ids[k])
-        opac = opacities[g]
-        hit, w3, w2, s, h_u, h_v, cr = surfel_hit(ray_transforms[g], means2d[g], opac, px, py)
-        if hit == 0:
-            continue
-        sigma = 0.5 * wp.min(w3, w2)
-        alpha = wp.min(MAX_ALPHA, opac * wp.exp(-sigma))
-        if sigma < 0.0 or alpha < ALPHA_THRESHOLD:
-            continue
-        next_T = T * (1.0 - alpha)
-        if next_T <= T_EPS:
-            break
-        vis = alpha * T
-        cb = g * n_feat
-        for c in range(n_feat):
-            render[base + c] += colors[cb + c] * vis
-        nrm = nrm + normals[g] * vis
-        depth = colors[cb + n_feat - 1]
-        dist += 2.0 * (vis * depth * (1.0 - T) - vis * acc_vd)
-        acc_vd += vis * depth
-        if T > 0.5:
-            med = depth
-            med_id = k
-        cur = k
-        T = next_T
-    if use_bg == 1:
-        for c in range(n_feat):
-            render[base + c] += T * backgrounds[image * n_feat + c]
-    alphas[pix] = 1.0 - T
-    render_normals[pix] = nrm
-    distort[pix] = dist
-    median[pix] = med
-    last_ids[pix] = cur
-    median_ids[pix] = med_id
+#: colour widths with a compiled variant that keeps the pixel's colours in registers (colours
+#: are zero-padded to the next one); wider colours use the variant of width 0, which
+#: accumulates in the output array
+CHUNKS = (1, 2, 3, 4, 8, 16, 32)
 
 
-@wp.kernel(enable_backward=False)
-def composite_2dgs_bwd_kernel(
-    means2d: wp.array(dtype=wp.vec2),
-    ray_transforms: wp.array(dtype=wp.mat33),
-    colors: wp.array(dtype=float),
-    opacities: wp.array(dtype=float),
-    normals: wp.array(dtype=wp.vec3),
-    backgrounds: wp.array(dtype=float),
-    use_bg: int,
-    tile_offsets: wp.array(dtype=wp.int32),
-    tile_order: wp.array(dtype=wp.int32),
-    use_order: int,
-    flatten_ids: wp.array(dtype=wp.int32),
-    n_isects: int,
-    width: int,
-    height: int,
-    tile_size: int,
-    tile_width: int,
-    n_tiles: int,
-    n_feat: int,
-    offset: int,
-    # forward outputs
-    render: wp.array(dtype=float),
-    alphas: wp.array(dtype=float),
-    last_ids: wp.array(dtype=wp.int32),
-    median_ids: wp.array(dtype=wp.int32),
-    # incoming gradients per pixel
-    v_render: wp.array(dtype=float),  # [P * D]
-    v_alphas: wp.array(dtype=float),
-    v_render_normals: wp.array(dtype=wp.vec3),
-    v_distort: wp.array(dtype=float),
-    v_median: wp.array(dtype=float),
-    want_abs: int,
-    # outgoing gradients per entry, accumulated (atomics; per-thread buffers on the CPU)
-    g_means2d: wp.array(dtype=wp.vec2),
-    g_ray_transforms: wp.array(dtype=wp.mat33),
-    g_colors: wp.array(dtype=float),  # [G * D]
-    g_opacities: wp.array(dtype=float),
-    g_normals: wp.array(dtype=wp.vec3),
-    g_abs: wp.array(dtype=wp.vec2),  # |d loss / d means2d| per pixel, summed; when want_abs
-):
-    tid = wp.tid() + offset
-    loc = thread_pixel(tid, tile_size, tile_width, n_tiles, 1, tile_order, use_order)
-    image = loc[0]
-    i = loc[3]
-    j = loc[4]
-    if i >= height or j >= width:
-        return
-    pix = (image * height + i) * width + j
-    last = int(last_ids[pix])
-    rng = tile_range(tile_offsets, image * n_tiles + loc[1], n_isects)
-    if last < rng[0]:
-        return  # nothing was blended here
-    px = float(j) + 0.5
-    py = float(i) + 0.5
-    base = pix * n_feat
-    med_id = int(median_ids[pix])
-    T_final = 1.0 - alphas[pix]
-    T = T_final
-    v_a = v_alphas[pix]
-    v_n = v_render_normals[pix]
-    v_dist = v_distort[pix]
-    v_med = v_median[pix]
-    bg_dot = float(0.0)
-    if use_bg == 1:
-        for c in range(n_feat):
-            bg_dot += backgrounds[image * n_feat + c] * v_render[base + c]
-    # the blended depth, without the background (gsplat reads the rendered channel, background
-    # included, which is the same where that channel's background is 0, as rasterization_2dgs pads it)
-    acc_d = render[base + n_feat - 1]
-    if use_bg == 1:
-        acc_d -= T_final * backgrounds[image * n_feat + n_feat - 1]
-    acc_w = 1.0 - T_final
-    acc_d_buf = acc_d
-    acc_w_buf = acc_w
-    dist_buf = float(0.0)
-    buf_c = float(0.0)  # sum over later entries of weight * (colour . v_render)
-    buf_n = float(0.0)  # the same for normals
-    k = last
-    while k >= rng[0]:
-        g = int(flatten_ids[k])
-        M = ray_transforms[g]
-        xy = means2d[g]
-        opac = opacities[g]
-        hit, w3, w2, s, h_u, h_v, cr = surfel_hit(M, xy, opac, px, py)
-        sigma = 0.5 * wp.min(w3, w2)
-        vis = float(0.0)
-        alpha = float(0.0)
-        if hit == 1:
-            vis = wp.exp(-sigma)
-            alpha = wp.min(MAX_ALPHA, opac * vis)
-        if hit == 1 and sigma >= 0.0 and alpha >= ALPHA_THRESHOLD:
-            ra = 1.0 / (1.0 - alpha)
-            T = T * ra
-            fac = alpha * T
-            cb = g * n_feat
-            cv = float(0.0)
+def chunk_for(n_feat: int) -> int:
+    """The kernel variant's colour width for ``n_feat`` channels (0: the unbounded variant)."""
+    for ch in CHUNKS:
+        if ch >= n_feat:
+            return ch
+    return 0
+
+
+@functools.cache
+def composite_2dgs_kernels(CH: int):
+    """(forward, backward) compositing kernels for colours padded to ``CH`` channels per row
+    (``CH`` 0: ``n_feat`` per row, any number)."""
+    vec_t = wp.types.vector(length=max(CH, 1), dtype=float)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def composite_2dgs_fwd_kernel(
+        means2d: wp.array(dtype=wp.vec2),  # [G] flat over images (or packed)
+        ray_transforms: wp.array(dtype=wp.mat33),  # [G]
+        colors: wp.array(dtype=float),  # [G * stride]
+        opacities: wp.array(dtype=float),  # [G]
+        normals: wp.array(dtype=wp.vec3),  # [G]
+        backgrounds: wp.array(dtype=float),  # [I * stride], read when use_bg
+        use_bg: int,
+        tile_offsets: wp.array(dtype=wp.int32),  # [I * th * tw]
+        tile_order: wp.array(dtype=wp.int32),  # launch order of the flat tiles, read when use_order
+        use_order: int,
+        flatten_ids: wp.array(dtype=wp.int32),
+        n_isects: int,
+        width: int,
+        height: int,
+        tile_size: int,
+        tile_width: int,
+        n_tiles: int,
+        n_feat: int,
+        offset: int,  # first thread of this launch (CPU pieces)
+        # outputs per pixel, flat over [I, H, W]
+        render: wp.array(dtype=float),  # [P * D]
+        alphas: wp.array(dtype=float),
+        render_normals: wp.array(dtype=wp.vec3),
+        distort: wp.array(dtype=float),
+        median: wp.array(dtype=float),
+        last_ids: wp.array(dtype=wp.int32),  # last contributing intersection (-1: none)
+        median_ids: wp.array(dtype=wp.int32),  # intersection giving the median (-1: none)
+    ):
+        tid = wp.tid() + offset
+        loc = thread_pixel(tid, tile_size, tile_width, n_tiles, 1, tile_order, use_order)
+        image = loc[0]
+        i = loc[3]
+        j = loc[4]
+        if i >= height or j >= width:
+            return
+        pix = (image * height + i) * width + j
+        rng = tile_range(tile_offsets, image * n_tiles + loc[1], n_isects)
+        px = float(j) + 0.5
+        py = float(i) + 0.5
+        base = pix * n_feat
+        stride = n_feat  # colour row width (padded to CH in the register variants)
+        acc = vec_t()
+        if wp.static(CH > 0):
+            stride = CH
+        else:
             for c in range(n_feat):
-                vc = v_render[base + c]
-                cv += colors[cb + c] * vc
-                wp.atomic_add(g_colors, cb + c, fac * vc)
+                render[base + c] = 0.0
+        T = float(1.0)
+        nrm = wp.vec3()
+        dist = float(0.0)
+        acc_vd = float(0.0)  # sum of weight * depth so far
+        med = float(0.0)
+        med_id = int(-1)
+        cur = int(-1)
+        for k in range(rng[0], rng[1]):
+            g = int(flatten_ids[k])
+            opac = opacities[g]
+            hit, w3, w2, s, h_u, h_v, cr = surfel_hit(ray_transforms[g], means2d[g], opac, px, py)
+            if hit == 0:
+                continue
+            sigma = 0.5 * wp.min(w3, w2)
+            alpha = wp.min(MAX_ALPHA, opac * wp.exp(-sigma))
+            if sigma < 0.0 or alpha < ALPHA_THRESHOLD:
+                continue
+            next_T = T * (1.0 - alpha)
+            if next_T <= T_EPS:
+                break
+            vis = alpha * T
+            cb = g * stride
+            if wp.static(CH > 0):
+                for c in range(CH):
+                    acc[c] = acc[c] + colors[cb + c] * vis
+            else:
+                for c in range(n_feat):
+                    render[base + c] += colors[cb + c] * vis
+            nrm = nrm + normals[g] * vis
             depth = colors[cb + n_feat - 1]
-            v_depth = float(0.0)
-            if k == med_id:
-                v_depth += v_med
-            nv = wp.dot(normals[g], v_n)
-            wp.atomic_add(g_normals, g, fac * v_n)
-            v_alpha = cv * T - buf_c * ra + nv * T - buf_n * ra + T_final * ra * v_a
-            if use_bg == 1:
-                v_alpha -= T_final * ra * bg_dot
-            # distortion: d/d w_k of sum_{i>j} 2 w_i w_j (d_i - d_j), with buffers of the later entries
-            dl_dw = 2.0 * (2.0 * (depth * acc_w_buf - acc_d_buf) + (acc_d - depth * acc_w))
-            v_alpha += (dl_dw * T - dist_buf * ra) * v_dist
-            acc_d_buf -= fac * depth
-            acc_w_buf -= fac
-            dist_buf += dl_dw * fac
-            v_depth += 2.0 * fac * (2.0 - 2.0 * T - acc_w + fac) * v_dist
-            wp.atomic_add(g_colors, cb + n_feat - 1, v_depth)
-            if opac * vis <= MAX_ALPHA:  # alpha not clipped
-                v_G = opac * v_alpha
-                if w3 <= w2:  # the ray-splat intersection was used
-                    v_s = -v_G * vis * s
-                    iz = 1.0 / cr[2]
-                    v_cr = wp.vec3(v_s[0] * iz, v_s[1] * iz, -(v_s[0] * s[0] + v_s[1] * s[1]) * iz)
-                    v_hu = wp.cross(h_v, v_cr)
-                    v_hv = wp.cross(v_cr, h_u)
-                    v_wM = px * v_hu + py * v_hv
-                    wp.atomic_add(g_ray_transforms, g, wp.mat33(-v_hu[0], -v_hu[1], -v_hu[2],
-                                                                -v_hv[0], -v_hv[1], -v_hv[2],
-                                                                v_wM[0], v_wM[1], v_wM[2]))
-                else:  # the 2D filter was used
-                    f = -v_G * vis * FILTER_INV_SQUARE
-                    v_xy = wp.vec2(f * (xy[0] - px), f * (xy[1] - py))
-                    wp.atomic_add(g_means2d, g, v_xy)
-                    if want_abs == 1:
-                        wp.atomic_add(g_abs, g, wp.vec2(wp.abs(v_xy[0]), wp.abs(v_xy[1])))
-                wp.atomic_add(g_opacities, g, vis * v_alpha)
-            buf_c += cv * fac
-            buf_n += nv * fac
-        k -= 1
+            dist += 2.0 * (vis * depth * (1.0 - T) - vis * acc_vd)
+            acc_vd += vis * depth
+            if T > 0.5:
+                med = depth
+                med_id = k
+            cur = k
+            T = next_T
+        if wp.static(CH > 0):
+            for c in range(CH):
+                if c < n_feat:
+                    out = acc[c]
+                    if use_bg == 1:
+                        out += T * backgrounds[image * stride + c]
+                    render[base + c] = out
+        elif use_bg == 1:
+            for c in range(n_feat):
+                render[base + c] += T * backgrounds[image * stride + c]
+        alphas[pix] = 1.0 - T
+        render_normals[pix] = nrm
+        distort[pix] = dist
+        median[pix] = med
+        last_ids[pix] = cur
+        median_ids[pix] = med_id
+
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def composite_2dgs_bwd_kernel(
+        means2d: wp.array(dtype=wp.vec2),
+        ray_transforms: wp.array(dtype=wp.mat33),
+        colors: wp.array(dtype=float),
+        opacities: wp.array(dtype=float),
+        normals: wp.array(dtype=wp.vec3),
+        backgrounds: wp.array(dtype=float),
+        use_bg: int,
+        tile_offsets: wp.array(dtype=wp.int32),
+        tile_order: wp.array(dtype=wp.int32),
+        use_order: int,
+        flatten_ids: wp.array(dtype=wp.int32),
+        n_isects: int,
+        width: int,
+        height: int,
+        tile_size: int,
+        tile_width: int,
+        n_tiles: int,
+        n_feat: int,
+        offset: int,
+        # forward outputs
+        render: wp.array(dtype=float),
+        alphas: wp.array(dtype=float),
+        last_ids: wp.array(dtype=wp.int32),
+        median_ids: wp.array(dtype=wp.int32),
+        # incoming gradients per pixel
+        v_render: wp.array(dtype=float),  # [P * D]
+        v_alphas: wp.array(dtype=float),
+        v_render_normals: wp.array(dtype=wp.vec3),
+        v_distort: wp.array(dtype=float),
+        v_median: wp.array(dtype=float),
+        want_abs: int,
+        # outgoing gradients per entry, accumulated (atomics; per-thread buffers on the CPU)
+        g_means2d: wp.array(dtype=wp.vec2),
+        g_ray_transforms: wp.array(dtype=wp.mat33),
+        g_colors: wp.array(dtype=float),  # [G * stride]
+        g_opacities: wp.array(dtype=float),
+        g_normals: wp.array(dtype=wp.vec3),
+        g_abs: wp.array(dtype=wp.vec2),  # |d loss / d means2d| per pixel, summed; when want_abs
+    ):
+        tid = wp.tid() + offset
+        loc = thread_pixel(tid, tile_size, tile_width, n_tiles, 1, tile_order, use_order)
+        image = loc[0]
+        i = loc[3]
+        j = loc[4]
+        if i >= height or j >= width:
+            return
+        pix = (image * height + i) * width + j
+        last = int(last_ids[pix])
+        rng = tile_range(tile_offsets, image * n_tiles + loc[1], n_isects)
+        if last < rng[0]:
+            return  # nothing was blended here
+        px = float(j) + 0.5
+        py = float(i) + 0.5
+        base = pix * n_feat
+        med_id = int(median_ids[pix])
+        T_final = 1.0 - alphas[pix]
+        T = T_final
+        v_a = v_alphas[pix]
+        v_n = v_render_normals[pix]
+        v_dist = v_distort[pix]
+        v_med = v_median[pix]
+        stride = n_feat
+        vr = vec_t()  # this pixel's colour gradient (register variants)
+        if wp.static(CH > 0):
+            stride = CH
+            for c in range(CH):
+                if c < n_feat:
+                    vr[c] = v_render[base + c]
+        bg_dot = float(0.0)
+        if use_bg == 1:
+            for c in range(n_feat):
+                bg_dot += backgrounds[image * stride + c] * v_render[base + c]
+        # the blended depth, without the background (gsplat reads the rendered channel, background
+        # included, which is the same where that channel's background is 0, as rasterization_2dgs pads it)
+        acc_d = render[base + n_feat - 1]
+        if use_bg == 1:
+            acc_d -= T_final * backgrounds[image * stride + n_feat - 1]
+        acc_w = 1.0 - T_final
+        acc_d_buf = acc_d
+        acc_w_buf = acc_w
+        dist_buf = float(0.0)
+        buf_c = float(0.0)  # sum over later entries of weight * (colour . v_render)
+        buf_n = float(0.0)  # the same for normals
+        k = last
+        while k >= rng[0]:
+            g = int(flatten_ids[k])
+            M = ray_transforms[g]
+            xy = means2d[g]
+            opac = opacities[g]
+            hit, w3, w2, s, h_u, h_v, cr = surfel_hit(M, xy, opac, px, py)
+            sigma = 0.5 * wp.min(w3, w2)
+            vis = float(0.0)
+            alpha = float(0.0)
+            if hit == 1:
+                vis = wp.exp(-sigma)
+                alpha = wp.min(MAX_ALPHA, opac * vis)
+            if hit == 1 and sigma >= 0.0 and alpha >= ALPHA_THRESHOLD:
+                ra = 1.0 / (1.0 - alpha)
+                T = T * ra
+                fac = alpha * T
+                cb = g * stride
+                cv = float(0.0)
+                if wp.static(CH > 0):
+                    for c in range(CH):
+                        if c < n_feat:
+                            cv += colors[cb + c] * vr[c]
+                            wp.atomic_add(g_colors, cb + c, fac * vr[c])
+                else:
+                    for c in range(n_feat):
+                        vc = v_render[base + c]
+                        cv += colors[cb + c] * vc
+                        wp.atomic_add(g_colors, cb + c, fac * vc)
+                depth = colors[cb + n_feat - 1]
+                v_depth = float(0.0)
+                if k == med_id:
+                    v_depth += v_med
+                nv = wp.dot(normals[g], v_n)
+                wp.atomic_add(g_normals, g, fac * v_n)
+                v_alpha = cv * T - buf_c * ra + nv * T - buf_n * ra + T_final * ra * v_a
+                if use_bg == 1:
+                    v_alpha -= T_final * ra * bg_dot
+                # distortion: d/d w_k of sum_{i>j} 2 w_i w_j (d_i - d_j), with buffers of the later entries
+                dl_dw = 2.0 * (2.0 * (depth * acc_w_buf - acc_d_buf) + (acc_d - depth * acc_w))
+                v_alpha += (dl_dw * T - dist_buf * ra) * v_dist
+                acc_d_buf -= fac * depth
+                acc_w_buf -= fac
+                dist_buf += dl_dw * fac
+                v_depth += 2.0 * fac * (2.0 - 2.0 * T - acc_w + fac) * v_dist
+                wp.atomic_add(g_colors, cb + n_feat - 1, v_depth)
+                if opac * vis <= MAX_ALPHA:  # alpha not clipped
+                    v_G = opac * v_alpha
+                    if w3 <= w2:  # the ray-splat intersection was used
+                        v_s = -v_G * vis * s
+                        iz = 1.0 / cr[2]
+                        v_cr = wp.vec3(v_s[0] * iz, v_s[1] * iz, -(v_s[0] * s[0] + v_s[1] * s[1]) * iz)
+                        v_hu = wp.cross(h_v, v_cr)
+                        v_hv = wp.cross(v_cr, h_u)
+                        v_wM = px * v_hu + py * v_hv
+                        wp.atomic_add(g_ray_transforms, g, wp.mat33(-v_hu[0], -v_hu[1], -v_hu[2],
+                                                                    -v_hv[0], -v_hv[1], -v_hv[2],
+                                                                    v_wM[0], v_wM[1], v_wM[2]))
+                    else:  # the 2D filter was used
+                        f = -v_G * vis * FILTER_INV_SQUARE
+                        v_xy = wp.vec2(f * (xy[0] - px), f * (xy[1] - py))
+                        wp.atomic_add(g_means2d, g, v_xy)
+                        if want_abs == 1:
+                            wp.atomic_add(g_abs, g, wp.vec2(wp.abs(v_xy[0]), wp.abs(v_xy[1])))
+                    wp.atomic_add(g_opacities, g, vis * v_alpha)
+                buf_c += cv * fac
+                buf_n += nv * fac
+            k -= 1
+
+    return composite_2dgs_fwd_kernel, composite_2dgs_bwd_kernel
 
 
 @wp.kernel(enable_backward=False)

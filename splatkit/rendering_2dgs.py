@@ -170,6 +170,13 @@ def fully_fused_projection_2dgs(
 # --------------------------------------------------------------------------------------------
 
 
+def _padded(x: Tensor, width: int) -> Tensor:
+    """[R, D] -> contiguous [R, width] (zero-padded)."""
+    if x.shape[-1] == width:
+        return x.contiguous()
+    return F.pad(x, (0, width - x.shape[-1]))
+
+
 class _Launch:
     """The arguments shared by the forward and backward compositing launches of one call."""
 
@@ -177,6 +184,12 @@ class _Launch:
                  width, height, tile_size, dev):
         I, th, tw = tile_offsets.shape
         self.dev, self.I, self.n_feat = dev, I, colors.shape[-1]
+        # a register variant for narrow colours: rows zero-padded to its width
+        self.ch = KC.chunk_for(self.n_feat)
+        self.stride = self.ch or self.n_feat
+        self.fwd, self.bwd = KC.composite_2dgs_kernels(self.ch)
+        colors = _padded(colors, self.stride)
+        backgrounds = None if backgrounds is None else _padded(backgrounds, self.stride)
         self.threads = I * th * tw * tile_size * tile_size
         self.pieces = split_range(self.threads, dev)
         order = None
@@ -220,7 +233,7 @@ def _comp_impl(means2d: Tensor, rts: Tensor, colors: Tensor, opacities: Tensor, 
     with launch_scope(means2d) as dev:
         L = _Launch(means2d, rts, colors, opacities, normals, backgrounds, tile_offsets, tile_order, flatten_ids,
                     width, height, tile_size, dev)
-        L.run(KC.composite_2dgs_fwd_kernel, lambda p: list(out))
+        L.run(L.fwd, lambda p: list(out))
     return out
 
 
@@ -261,9 +274,11 @@ def _comp_bwd_impl(means2d: Tensor, rts: Tensor, colors: Tensor, opacities: Tens
                    tile_size: int, want_abs: bool) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Gradients of means2d, ray transforms, colours, opacities, normals and |means2d| ([0] unless asked)."""
     G, dev_t = means2d.shape[0], means2d.device
-    shapes = [(G, 2), (G, 3, 3), tuple(colors.shape), (G,), (G, 3), (G, 2) if want_abs else None]
     grads: list[list[Tensor]] = []
     with launch_scope(means2d) as dev:
+        L = _Launch(means2d, rts, colors, opacities, normals, backgrounds, tile_offsets, tile_order, flatten_ids,
+                    width, height, tile_size, dev)
+        shapes = [(G, 2), (G, 3, 3), (G, L.stride), (G,), (G, 3), (G, 2) if want_abs else None]
         unused = dummy(wp.vec2, dev)
 
         def new_buffers() -> list[Tensor]:
@@ -274,9 +289,7 @@ def _comp_bwd_impl(means2d: Tensor, rts: Tensor, colors: Tensor, opacities: Tens
             return [render, alphas, last_ids, median_ids, v_render, v_alphas, v_normals, v_distort, v_median,
                     int(want_abs), *grads[p]]
 
-        L = _Launch(means2d, rts, colors, opacities, normals, backgrounds, tile_offsets, tile_order, flatten_ids,
-                    width, height, tile_size, dev)
-        L.run(KC.composite_2dgs_bwd_kernel, outputs_for)
+        L.run(L.bwd, outputs_for)
     total = grads[0] if grads else new_buffers()
     for extra in grads[1:]:
         for a, b, s in zip(total, extra, shapes):
@@ -284,6 +297,8 @@ def _comp_bwd_impl(means2d: Tensor, rts: Tensor, colors: Tensor, opacities: Tens
                 a += b
     if not want_abs:
         total[-1] = means2d.new_empty((0,))
+    if L.stride != colors.shape[-1]:
+        total[2] = total[2][:, : colors.shape[-1]].contiguous()
     return tuple(total)
 
 

@@ -130,26 +130,27 @@ def to_dev(t, device):
 # --------------------------------------------------------------------------------------------
 
 
-def _projected(sc, device, tile_size=8):
+def _projected(sc, device, tile_size=8, channels=4):
     radii, m2, dep, rts, nrm = fully_fused_projection_2dgs(*_proj_args(to(sc, device)), W, H)
     C, N = radii.shape[:2]
     tw, th = math.ceil(W / tile_size), math.ceil(H / tile_size)
     _, isect_ids, flatten_ids = isect_tiles(m2, radii, dep, tile_size, tw, th)
     offsets = isect_offset_encode(isect_ids, C, tw, th)
     g = torch.Generator().manual_seed(5)
-    colors = torch.rand(C, N, 4, generator=g)
+    colors = torch.rand(C, N, channels, generator=g)
     colors[..., -1] = dep.cpu() + torch.rand(C, N, generator=g)  # a depth-like last channel
     opac = sc["opacities"][None].expand(C, N).contiguous()
     return dict(radii=radii, means2d=m2, depths=dep, ray_transforms=rts, normals=nrm, colors=colors.to(device),
                 opacities=opac.to(device), offsets=offsets, flatten_ids=flatten_ids, tile_size=tile_size)
 
 
-@pytest.mark.parametrize("background", [False, True])
-def test_rasterize_to_pixels_2dgs(device, background):
+@pytest.mark.parametrize("background,channels", [(False, 4), (True, 4), (True, 5), (False, 40)])
+def test_rasterize_to_pixels_2dgs(device, background, channels):
+    """Colour widths: 4 and 5 (padded to 8) run register variants, 40 the unbounded one."""
     sc = _scene(4, n=50)
-    p = _projected(sc, device)
+    p = _projected(sc, device, channels=channels)
     C = p["radii"].shape[0]
-    bg = torch.rand(C, 4, generator=torch.Generator().manual_seed(9)).to(device) if background else None
+    bg = torch.rand(C, channels, generator=torch.Generator().manual_seed(9)).to(device) if background else None
     names = ("means2d", "ray_transforms", "colors", "opacities", "normals", "densify")
 
     def ours(d):
@@ -178,7 +179,7 @@ def test_rasterize_to_pixels_2dgs(device, background):
     # gsplat's densification signal: d loss / d (T02, T12) times the depth T22
     rts = p["ray_transforms"].cpu().double()
     dens = torch.stack([g_want["ray_transforms"][..., 0, 2], g_want["ray_transforms"][..., 1, 2]], -1) * rts[..., 2, 2, None]
-    assert torch.allclose(g_ours["densify"], dens, rtol=1e-3, atol=1e-6)
+    _assert_close_grads({"densify": g_ours["densify"]}, {"densify": dens})
     assert g_ours["densify"].abs().max() > 0
 
 
