@@ -315,6 +315,7 @@ def fully_fused_projection_kernel(
     tile_width: int,
     tile_height: int,
     counts_only: int,  # 1: write only the tile counts and the visibility (the packed path's first pass)
+    offset: int,  # first entry of this launch (CPU launches are split over threads)
     # outputs, flat over [B, C, N] (B batches of C cameras and N Gaussians)
     radii: wp.array(dtype=wp.vec2i),
     means2d: wp.array(dtype=wp.vec2),
@@ -324,7 +325,7 @@ def fully_fused_projection_kernel(
     tiles: wp.array(dtype=wp.int32),  # written when tile_size > 0
     visible: wp.array(dtype=wp.int32),  # written when tile_size > 0 or counts_only: 1 where the radii are > 0
 ):
-    idx = wp.tid()
+    idx = wp.tid() + offset
     valid, cam, gid, opac, uv, depth, conic, comp, r = entry_outputs(
         means, covars, quats, scales, opacities, viewmats, Ks, idx, n_gauss, n_cams, width, height, eps2d, near_plane,
         far_plane, radius_clip, use_covars, use_opacities, calc_compensations, camera)
@@ -367,6 +368,7 @@ def packed_projection_kernel(
     tiles: wp.array(dtype=wp.int32),  # [B*C*N] the first pass's tile counts and their inclusive
     cum: wp.array(dtype=wp.int32),  # scan, read when use_tiles
     use_tiles: int,
+    offset: int,  # first dense entry of this launch
     # outputs: [nnz] in (batch, camera, Gaussian) order
     image_ids: wp.array(dtype=wp.int64),
     gaussian_ids: wp.array(dtype=wp.int64),  # within the batch
@@ -383,7 +385,7 @@ def packed_projection_kernel(
     """The packed path's second pass: each visible entry recomputed (the same function as the
     first pass, so the same entries are valid) and written to its packed slot. Memory per
     (camera, Gaussian) pair is the first pass's counts and scans only."""
-    idx = wp.tid()
+    idx = wp.tid() + offset
     k = packed_slot(slot, idx)
     if k < 0:
         return
@@ -459,6 +461,7 @@ def fully_fused_projection_bwd_kernel(
     v_conics: wp.array(dtype=wp.vec3),
     v_comps: wp.array(dtype=float),  # read when calc_compensations
     v_opacs: wp.array(dtype=float),  # read when use_opac_grad
+    offset: int,  # first Gaussian of this launch
     # outgoing gradients: written (one thread per Gaussian, cameras in order), viewmats accumulated
     g_opacities: wp.array(dtype=float),  # written when use_opac_grad
     g_means: wp.array(dtype=wp.vec3),
@@ -470,7 +473,7 @@ def fully_fused_projection_bwd_kernel(
     """Backward of :func:`fully_fused_projection_kernel`, by hand: one thread per Gaussian sums
     its cameras' contributions in a fixed order (no atomics, deterministic), recomputing each
     entry's forward with the same functions, so that it sees the same culling."""
-    gid = wp.tid()  # over [B, N]
+    gid = wp.tid() + offset  # over [B, N]
     batch = gid // n_gauss
     first = (batch * n_cams) * n_gauss + gid - batch * n_gauss  # entry of the batch's first camera
     mean = means[gid]

@@ -38,9 +38,10 @@ def tiles_per_gauss_kernel(
     tile_size: int,
     tile_width: int,
     tile_height: int,
+    offset: int,  # first entry of this launch (CPU launches are split over threads)
     counts: wp.array(dtype=wp.int32),
 ):
-    i = wp.tid()
+    i = wp.tid() + offset
     counts[i] = tile_count(means2d[i], radii[i], tile_size, tile_width, tile_height)
 
 
@@ -57,10 +58,11 @@ def isect_fill_kernel(
     tile_width: int,
     tile_height: int,
     tile_bits: int,
+    offset: int,  # first entry of this launch
     isect_ids: wp.array(dtype=wp.int64),
     flatten_ids: wp.array(dtype=wp.int32),
 ):
-    i = wp.tid()
+    i = wp.tid() + offset
     r = radii[i]
     if r[0] <= 0 or r[1] <= 0:
         return
@@ -110,6 +112,7 @@ def tile_offsets_kernel(
     n_tiles: int,
     tile_bits: int,
     with_order: int,
+    offset: int,  # first flat tile of this launch
     offsets: wp.array(dtype=wp.int32),  # [I * n_tiles]
     order_keys: wp.array(dtype=wp.int32),  # written when with_order: [I * n_tiles] (+ the sort's scratch)
     order_tiles: wp.array(dtype=wp.int32),
@@ -117,7 +120,7 @@ def tile_offsets_kernel(
     """offsets[t] = first sorted intersection of flat tile t (empty tiles point at the next one),
     by binary search; with_order also the key that sorts the busiest tiles first (n_isects minus
     the tile's intersections) and t."""
-    t = wp.tid()
+    t = wp.tid() + offset
     start = lower_bound(isect_ids, n_isects, tile_prefix(t, n_tiles, tile_bits))
     offsets[t] = wp.int32(start)
     if with_order == 1:

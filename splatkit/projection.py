@@ -16,6 +16,7 @@ from torch import Tensor
 
 from splatkit import _checks, _ops
 from splatkit._warp import dummy, launch, launch_scope
+from splatkit.tiles import launch_split
 from splatkit.kernels import projection as K
 
 _TRIU = ([0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2])
@@ -186,14 +187,13 @@ def _projection_impl(
                                                                            means)
     if radii.numel():
         with launch_scope(means) as dev:
-            launch(
-                K.fully_fused_projection_kernel, dim=radii.numel() // 2,
-                inputs=_projection_args(dev, means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d,
-                                        near_plane, far_plane, radius_clip, calc_compensations, camera)
+            launch_split(
+                K.fully_fused_projection_kernel, radii.numel() // 2,
+                _projection_args(dev, means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d,
+                                 near_plane, far_plane, radius_clip, calc_compensations, camera)
                 + [max(tile_size, 0), tile_width, tile_height, 0],
-                outputs=[radii, means2d, depths, conics, comps if comps.numel() else dummy(float, dev),
-                         tiles if tiles.numel() else dummy(wp.int32, dev), vis if vis.numel() else dummy(wp.int32, dev)],
-                device=dev,
+                [radii, means2d, depths, conics, comps if comps.numel() else dummy(float, dev),
+                 tiles if tiles.numel() else dummy(wp.int32, dev), vis if vis.numel() else dummy(wp.int32, dev)], dev,
             )
     return radii, means2d, depths, conics, comps, tiles, vis
 
@@ -262,18 +262,20 @@ def _projection_bwd_impl(
     if means.numel():
         with launch_scope(means) as dev:
             use_covars = covars is not None
-            launch(
-                K.fully_fused_projection_bwd_kernel, dim=means.numel() // 3,
-                inputs=_projection_args(dev, means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d,
-                                        near_plane, far_plane, radius_clip, calc_comp, camera)
+            n_gauss = means.numel() // 3
+            launch_split(
+                K.fully_fused_projection_bwd_kernel, n_gauss,
+                _projection_args(dev, means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d,
+                                 near_plane, far_plane, radius_clip, calc_comp, camera)
                 + [int(need_viewmats), int(slot is not None),
                    slot if slot is not None else dummy(wp.int32, dev), int(v_opacs is not None),
                    v_means2d, v_depths, v_conics, v_comps if calc_comp else dummy(float, dev),
                    v_opacs if v_opacs is not None else dummy(float, dev)],
-                outputs=[g_opac if g_opac.numel() else dummy(float, dev), g_means, g_covars if use_covars else dummy(float, dev, 2),
-                         dummy(wp.vec4, dev) if use_covars else g_quats, dummy(wp.vec3, dev) if use_covars else g_scales,
-                         g_viewmats if need_viewmats else dummy(wp.mat44, dev)],
-                device=dev,
+                [g_opac if g_opac.numel() else dummy(float, dev), g_means, g_covars if use_covars else dummy(float, dev, 2),
+                 dummy(wp.vec4, dev) if use_covars else g_quats, dummy(wp.vec3, dev) if use_covars else g_scales,
+                 g_viewmats if need_viewmats else dummy(wp.mat44, dev)], dev,
+                # every Gaussian adds into the viewmats' gradients: one piece keeps the sum's order
+                min_per_thread=n_gauss if need_viewmats else 1024,
             )
     else:
         for g in (g_opac, g_means, g_covars, g_quats, g_scales, g_viewmats):
@@ -379,12 +381,12 @@ def _visibility_impl(
     if vis.numel():
         with launch_scope(means) as dev:
             d = [dummy(wp.vec2i, dev), dummy(wp.vec2, dev), dummy(float, dev), dummy(wp.vec3, dev), dummy(float, dev)]
-            launch(
-                K.fully_fused_projection_kernel, dim=vis.numel(),
-                inputs=_projection_args(dev, means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d,
-                                        near_plane, far_plane, radius_clip, calc_compensations, camera)
+            launch_split(
+                K.fully_fused_projection_kernel, vis.numel(),
+                _projection_args(dev, means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d,
+                                 near_plane, far_plane, radius_clip, calc_compensations, camera)
                 + [max(tile_size, 0), tile_width, tile_height, 1],
-                outputs=d + [tiles if tiles.numel() else dummy(wp.int32, dev), vis], device=dev,
+                d + [tiles if tiles.numel() else dummy(wp.int32, dev), vis], dev,
             )
     return tiles, vis
 
@@ -408,13 +410,13 @@ def _packed_impl(
                        eps2d, near_plane, far_plane, radius_clip, calc_compensations, camera)
     if nnz:
         with launch_scope(means) as dev:
-            launch(
-                K.packed_projection_kernel, dim=slot.shape[0],
-                inputs=_projection_args(dev, means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d,
-                                        near_plane, far_plane, radius_clip, calc_compensations, camera)
+            launch_split(
+                K.packed_projection_kernel, slot.shape[0],
+                _projection_args(dev, means, covars, quats, scales, opacities, viewmats, Ks, width, height, eps2d,
+                                 near_plane, far_plane, radius_clip, calc_compensations, camera)
                 + [slot, tiles if tiles.numel() else dummy(wp.int32, dev), cum if cum.numel() else dummy(wp.int32, dev),
                    int(tiles.numel() > 0)],
-                outputs=[o if o.numel() else dummy(d, dev) for o, d in zip(out, _PACKED_DTYPES)], device=dev,
+                [o if o.numel() else dummy(d, dev) for o, d in zip(out, _PACKED_DTYPES)], dev,
             )
     return out
 

@@ -11,8 +11,24 @@ from torch import Tensor
 
 from splatkit import _checks, _ops
 from splatkit._host_read import host_stats
-from splatkit._warp import device_of, dummy, launch, launch_scope, sort_pairs
+from splatkit._warp import device_of, dummy, launch, launch_scope, load_module, run_pieces, sort_pairs, split_range
 from splatkit.kernels import tiles as K
+
+
+def launch_split(kernel: wp.Kernel, total: int, inputs: list, outputs: list, dev: wp.context.Device,
+                 min_per_thread: int = 4096) -> None:
+    """``launch`` of a 1-D ``kernel`` over indices [0, total) whose last input is the first index
+    of the launch: on the CPU one contiguous piece per thread (``split_range``, ``run_pieces``),
+    so each piece must write only its own indices' outputs; on CUDA one launch from 0."""
+    if total <= 0:
+        return
+    if not dev.is_cpu:
+        launch(kernel, dim=total, inputs=[*inputs, 0], outputs=outputs, device=dev)
+        return
+    pieces = split_range(total, dev, min_per_thread)
+    if len(pieces) > 1:  # loaded once, before the threads start
+        load_module(kernel.module, dev)
+    run_pieces(lambda p, o, n: launch(kernel, dim=n, inputs=[*inputs, o], outputs=outputs, device=dev), pieces)
 
 
 def tile_bits(n_tiles: int) -> int:
@@ -25,11 +41,8 @@ def count_tiles(means2d: Tensor, radii: Tensor, tile_size: int, tile_width: int,
     counts = torch.empty(means2d.shape[0], dtype=torch.int32, device=means2d.device)
     if counts.numel():
         with launch_scope(means2d) as dev:
-            launch(
-                K.tiles_per_gauss_kernel, dim=counts.numel(),
-                inputs=[means2d, radii, tile_size, tile_width, tile_height],
-                outputs=[counts], device=dev,
-            )
+            launch_split(K.tiles_per_gauss_kernel, counts.numel(),
+                         [means2d, radii, tile_size, tile_width, tile_height], [counts], dev)
     return counts
 
 
@@ -86,13 +99,12 @@ def _fill_sort_impl(means2d: Tensor, radii: Tensor, depths: Tensor, cum_counts: 
     keys, vals = _fill_sort_buffers(n_isects, means2d)
     if n_isects:
         with launch_scope(means2d) as dev:
-            launch(
-                K.isect_fill_kernel, dim=means2d.shape[0],
-                inputs=[means2d, radii, depths.view(torch.int32), cum_counts,
-                        image_ids if image_ids is not None else dummy(wp.int64, dev),
-                        int(image_ids is not None), n_per_image, tile_size, tile_width, tile_height, tbits],
-                outputs=[keys, vals], device=dev,
-            )
+            # (each entry writes its own range of the scan)
+            launch_split(K.isect_fill_kernel, means2d.shape[0],
+                         [means2d, radii, depths.view(torch.int32), cum_counts,
+                          image_ids if image_ids is not None else dummy(wp.int64, dev),
+                          int(image_ids is not None), n_per_image, tile_size, tile_width, tile_height, tbits],
+                         [keys, vals], dev)
             if sort_bits:
                 sort_pairs(keys, vals, n_isects, sort_bits)
     return keys, vals
@@ -208,12 +220,9 @@ def _offsets_impl(isect_ids: Tensor, n_images: int, tile_width: int, tile_height
     if T:
         order_keys = torch.empty_like(order_tiles) if with_order else dummy(wp.int32, device_of(offsets))
         with launch_scope(isect_ids) as dev:
-            launch(
-                K.tile_offsets_kernel, dim=T,
-                inputs=[isect_ids if n else dummy(wp.int64, dev), n, n_tiles, tile_bits(n_tiles), int(with_order)],
-                outputs=[offsets, order_keys, order_tiles if with_order else order_keys],
-                device=dev,
-            )
+            launch_split(K.tile_offsets_kernel, T,
+                         [isect_ids if n else dummy(wp.int64, dev), n, n_tiles, tile_bits(n_tiles), int(with_order)],
+                         [offsets, order_keys, order_tiles if with_order else order_keys], dev, min_per_thread=1024)
             if with_order:
                 sort_pairs(order_keys, order_tiles, T, max(n.bit_length(), 1))
     return offsets, order_tiles
