@@ -317,8 +317,6 @@ def _composite(means2d: Tensor, rts: Tensor, colors: Tensor, opacities: Tensor, 
                backgrounds: Optional[Tensor], tile_offsets: Tensor, flatten_ids: Tensor, width: int, height: int,
                tile_size: int, absgrad_of: Optional[Tensor] = None, tile_order: Optional[Tensor] = None):
     """The compositing op over flat entries ([G, *]; ``tile_offsets`` [I, th, tw])."""
-    if means2d.is_cuda and (tile_size * tile_size) % 32:
-        raise ValueError(f"tile_size: on CUDA tile_size**2 must be a multiple of 32 (8, 16, 24, 32), got {tile_size}")
     sink = None
     if absgrad_of is not None and torch.is_grad_enabled():
         # |d loss / d means2d| arrives as the "gradient" of this leaf; the hook moves it onto the
