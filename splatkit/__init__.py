@@ -5,9 +5,13 @@ from splatkit.compositing import rasterize_to_pixels
 from splatkit.indices import accumulate, rasterize_to_indices_in_range
 from splatkit.geometry import (LocalGeometry, curve_codes, knn, local_covariance, local_geometry,
                                mean_neighbor_distance, pca_normals, principal_frames, voxel_downsample)
+from splatkit.ply import export_splats
 from splatkit.projection import fully_fused_projection, quat_scale_to_covar_preci
 from splatkit.rendering import rasterization
+from splatkit.rendering_2dgs import (accumulate_2dgs, fully_fused_projection_2dgs, rasterization_2dgs,
+                                     rasterize_to_indices_in_range_2dgs, rasterize_to_pixels_2dgs)
 from splatkit.sh import spherical_harmonics
+from splatkit.strategy import DefaultStrategy, MCMCStrategy, Strategy
 from splatkit.tiles import isect_offset_encode, isect_tiles
 
 __version__ = "0.1.0"
@@ -24,6 +28,16 @@ __all__ = [
     "spherical_harmonics",
     "rasterize_to_indices_in_range",
     "accumulate",
+    "rasterization_2dgs",
+    "fully_fused_projection_2dgs",
+    "rasterize_to_pixels_2dgs",
+    "rasterize_to_indices_in_range_2dgs",
+    "accumulate_2dgs",
+    # training tools (gsplat 1.5.3 API)
+    "Strategy",
+    "DefaultStrategy",
+    "MCMCStrategy",
+    "export_splats",
     # geometry
     "knn",
     "curve_codes",

@@ -30,7 +30,7 @@ import splatkit  # noqa: E402
 
 SWAP = ["quat_scale_to_covar_preci", "fully_fused_projection", "isect_tiles", "isect_offset_encode",
         "rasterize_to_pixels", "spherical_harmonics", "rasterize_to_indices_in_range",
-        "fully_fused_projection_2dgs", "rasterize_to_pixels_2dgs"]
+        "fully_fused_projection_2dgs", "rasterize_to_pixels_2dgs", "rasterize_to_indices_in_range_2dgs"]
 for name in SWAP:
     if hasattr(splatkit, name):
         for module in (W, R):
