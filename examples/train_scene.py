@@ -68,12 +68,12 @@ class TrainSceneConfig:
     init_scale: float | None = None  # None: 1.0 (default) or 0.1 (mcmc)
     voxel_size: float = 0.04
     # schedule
-    steps: int = 500
+    steps: int = 400
     sh_degree: int = 3
-    sh_degree_interval: int = 100
+    sh_degree_interval: int = 80
     strategy: Literal["default", "mcmc"] = "default"
     refine_start: int = 100
-    refine_stop: int = 400
+    refine_stop: int = 320
     refine_every: int = 50
     reset_every: int = 100_000  # no opacity reset in a short run
     cap_max: int = 40_000  # MCMC's Gaussian budget
@@ -90,7 +90,7 @@ class TrainSceneConfig:
     near_plane: float = 0.01
     far_plane: float = 1e10
     # run
-    eval_every: int = 250
+    eval_every: int = 200
     out: str = "outputs/train_scene"
     device: str = "cpu"
     seed: int = 0

@@ -97,3 +97,38 @@ def test_bad_settings(tmp_path, data_dir):
         split_views(8, 1)
     tr, te = split_views(9, 8)
     assert te.tolist() == [0, 8] and tr.tolist() == list(range(1, 8))
+
+
+def test_colmap_capture_fit(tmp_path, data_dir):
+    """The --colmap --images path: the tiny bundled views written as a COLMAP model (pycolmap's API)
+    and PNGs train as well as the bundled path does."""
+    pycolmap = pytest.importorskip("pycolmap")
+    import cv2
+    import numpy as np
+
+    from splatkit.scenes.multiview import bundled_views
+
+    data = bundled_views(data_dir, views=10, width=64, height=48, test_every=5, voxel_size=0.05)
+    rec = pycolmap.Reconstruction()
+    K = data.Ks[0].double()
+    cam = pycolmap.Camera.create_from_model_name(1, "PINHOLE", 1.0, data.width, data.height)
+    cam.params = [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]
+    rec.add_camera_with_trivial_rig(cam)
+    (tmp_path / "images").mkdir()
+    for v in range(data.images.shape[0]):
+        name = f"v{v:02d}.png"
+        vm = data.viewmats[v].double().numpy()
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=name, camera_id=1, image_id=v + 1), pycolmap.Rigid3d(vm[:3]))
+        rgb = (data.images[v].numpy() * 255 + 0.5).astype(np.uint8)
+        cv2.imwrite(str(tmp_path / "images" / name), rgb[..., ::-1])
+    for p, c in zip(data.points.double().numpy(), data.colors.numpy()):
+        rec.add_point3D(p, pycolmap.Track(), (c * 255 + 0.5).astype(np.uint8))
+    (tmp_path / "sparse").mkdir()
+    rec.write_binary(str(tmp_path / "sparse"))
+    ts = _load()
+    out = tmp_path / "colmap_run"
+    m = ts.main([*TINY, "--steps", "50", "--colmap", str(tmp_path / "sparse"), "--images", str(tmp_path / "images"),
+                 "--out", str(out)])
+    assert m["test_views"] == 2 and m["init_gaussians"] == data.points.shape[0]
+    assert m["psnr"] > m["baseline_mean_color_psnr"] + 5.0, (m["psnr"], m["baseline_mean_color_psnr"])
+    assert (out / "point_cloud.ply").is_file()
