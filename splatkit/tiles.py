@@ -11,7 +11,8 @@ from torch import Tensor
 
 from splatkit import _checks, _ops
 from splatkit._host_read import host_stats
-from splatkit._warp import device_of, dummy, launch, launch_scope, load_module, run_pieces, sort_pairs, split_range
+from splatkit._warp import (_warp_args, device_of, dummy, launch, launch_scope, load_module, run_pieces, sort_pairs,
+                            split_range)
 from splatkit.kernels import tiles as K
 
 
@@ -26,8 +27,11 @@ def launch_split(kernel: wp.Kernel, total: int, inputs: list, outputs: list, dev
         launch(kernel, dim=total, inputs=[*inputs, 0], outputs=outputs, device=dev)
         return
     pieces = split_range(total, dev, min_per_thread)
-    if len(pieces) > 1:  # loaded once, before the threads start
-        load_module(kernel.module, dev)
+    if len(pieces) > 1:
+        load_module(kernel.module, dev)  # once, before the threads start
+        # the tensors as array arguments once: each piece's launch then packs them as they are
+        # (the packing holds the GIL, so the pieces would wait on each other's)
+        inputs, outputs = _warp_args(kernel, inputs, 0), _warp_args(kernel, outputs, len(inputs) + 1)
     run_pieces(lambda p, o, n: launch(kernel, dim=n, inputs=[*inputs, o], outputs=outputs, device=dev), pieces)
 
 
