@@ -202,3 +202,47 @@ def test_newton_reads_the_ply(tmp_path):
     # SH: 3 dc then the 45 rest in the file's channel-major order
     sh = torch.cat([p["sh0"][:, 0], p["shN"].transpose(1, 2).reshape(50, -1)], 1)
     np.testing.assert_array_equal(g.sh_coeffs, sh.numpy())
+
+
+def test_newton_renders_the_ply_like_splatkit(tmp_path):
+    """Splats written by export_splats, loaded by Newton and ray traced by its SensorCamera, cover the
+    same pixels with the same colours as splatkit's rasterization of the same parameters (an
+    elongated, rotated Gaussian catches a wxyz / xyzw or log / linear mix-up)."""
+    G = _newton_gaussian()
+    pytest.importorskip("open3d", reason="newton.Gaussian.create_from_ply reads PLY files through open3d>=0.20")
+    newton = pytest.importorskip("newton")
+    from splatkit import rasterization
+    from splatkit.cameras import intrinsics_from_fovy, look_at
+    from splatkit.scenes.render import SceneRenderer
+
+    c, s = math.cos(math.pi / 8), math.sin(math.pi / 8)
+    means = torch.tensor([[-0.3, 0.0, 0.0], [0.35, 0.0, 0.1]])
+    scales = torch.log(torch.tensor([[0.25, 0.05, 0.05], [0.1, 0.1, 0.1]]))
+    quats = torch.tensor([[c, 0.0, s, 0.0], [1.0, 0.0, 0.0, 0.0]])  # 45 deg about y: the long x axis -> (1, 0, -1)
+    opacities = torch.full((2,), 6.0)
+    rgb = torch.tensor([[0.9, 0.2, 0.1], [0.1, 0.8, 0.3]])
+    sh0 = ((rgb - 0.5) / 0.28209479177387814)[:, None]
+    shN = torch.zeros(2, 0, 3)
+    path = tmp_path / "two.ply"
+    export_splats(means, scales, quats, opacities, sh0, shN, save_to=path)
+    builder = newton.ModelBuilder()
+    builder.add_shape_gaussian(body=-1, gaussian=G.create_from_ply(str(path)))
+    model = builder.finalize(device="cpu")
+    W, H, fovy = 64, 48, math.radians(50)
+    vm = look_at(torch.tensor([[0.0, -2.0, 0.0]]), torch.zeros(1, 3))
+    ray = SceneRenderer(model, W, H, fovy, shadows=False).render(model.state(), vm).rgb[0].astype(np.float32) / 255
+    K = intrinsics_from_fovy(fovy, W, H)[None]
+    img, alpha, _ = rasterization(means, quats, scales.exp(), torch.sigmoid(opacities), rgb, vm, K, W, H)
+    img, alpha = img[0].numpy(), alpha[0, ..., 0].numpy()
+    hit_ray = ray.max(-1) > 0.05
+    hit_ras = alpha > 0.5
+    iou = (hit_ray & hit_ras).sum() / (hit_ray | hit_ras).sum()
+    assert hit_ras.sum() > 40 and iou > 0.7, (hit_ras.sum(), hit_ray.sum(), iou)
+    # the red Gaussian's long axis runs from the upper left to the lower right (image x = world x,
+    # image down = world -z), at 45 degrees
+    rows, cols = np.nonzero(hit_ray & (ray[..., 0] > ray[..., 1]))
+    cov = np.cov(np.stack([cols, rows]).astype(np.float64))
+    angle = math.degrees(0.5 * math.atan2(2 * cov[0, 1], cov[0, 0] - cov[1, 1]))
+    assert abs(angle - 45.0) < 10.0 and cov[0, 0] + cov[1, 1] > 8.0, (angle, cov)
+    core = hit_ray & hit_ras & (alpha > 0.9)
+    assert np.abs(ray[core] - img[core]).mean() < 0.08
