@@ -29,6 +29,7 @@ VARIANTS: dict[str, list[str]] = {
     "skip1": ["--skip-levels", "1"],  # encoder features at the finest level only
     "default_light": ["--light-jitter", "1.0"],  # recoloured light: colours must come through z
     "default_albedo": ["--color-jitter", "1.0"],  # recoloured objects
+    "default_yaw": ["--yaw-jitter", "1.0"],  # turned worlds: positions no longer tell the objects apart
 }
 
 COLUMNS = [("latent_active_units_f", "active mu_f", "{:d}"), ("latent_active_units_p", "active mu_p", "{:d}"),

@@ -80,6 +80,10 @@ class PretrainConfig:
     # (color_jitter); the semantic target sees the original views. 0: off
     light_jitter: float = 0.0
     color_jitter: float = 0.0
+    # pose augmentation: each step turns its sample's world (cloud and cameras together) about the
+    # vertical axis through the workspace centre by a random angle of up to this fraction of a half
+    # turn, so that where a point lies no longer tells which object it is. 0: off
+    yaw_jitter: float = 0.0
     plvae: bool = True  # ablation: False removes the PL-VAE
     # decoder levels whose skips carry encoder features (finest first; see PTv3Config.skip_levels):
     # 0 routes everything but the points' positions through the latent
@@ -114,14 +118,14 @@ class PretrainConfig:
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"{name}: expected an int >= {lo}, got {v!r}")
         for name in ("lr", "weight_decay", "render_scale", "w_start", "w_end", "kl_weight", "kl_free_bits",
-                     "light_jitter", "color_jitter"):
+                     "light_jitter", "color_jitter", "yaw_jitter"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f"{name}: expected a finite number, got {v!r}")
         for name, ok in (("lr", self.lr > 0), ("render_scale", self.render_scale > 0)):
             if not ok:
                 raise ValueError(f"{name}: expected > 0, got {getattr(self, name)!r}")
-        for name in ("light_jitter", "color_jitter"):
+        for name in ("light_jitter", "color_jitter", "yaw_jitter"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name}: expected a value in [0, 1], got {getattr(self, name)!r}")
         for name in ("weight_decay", "kl_weight", "kl_free_bits"):
@@ -141,7 +145,7 @@ PRECISIONS = ("float32", "bfloat16")
 
 #: settings that define the network or the samples it trains on: a resume must use the checkpoint's
 MODEL_DATA_FIELDS = ("scenes", "frames", "views", "width", "height", "model", "semantic_dim", "teacher", "plvae", "reasoned_geometry", "splat_color", "seed", "batch_size",
-                     "voxel_size", "max_points", "render_scale", "light_jitter", "color_jitter", "skip_levels", "detach_vae_target", "kl_free_bits")
+                     "voxel_size", "max_points", "render_scale", "light_jitter", "color_jitter", "yaw_jitter", "skip_levels", "detach_vae_target", "kl_free_bits")
 #: settings of the lr and loss-weight schedules: a resume that changes them follows the new values
 #: from the checkpoint's step on
 SCHEDULE_FIELDS = ("steps", "lr", "weight_decay", "warmup_steps", "w_start", "w_end", "w_steps", "w_kind",
@@ -209,6 +213,8 @@ class Pretrainer(nn.Module):
             depth = torch.nn.functional.interpolate(depth[:, None], size=size, mode="nearest")[:, 0]
             seg = torch.nn.functional.interpolate(seg[:, None].float(), size=size, mode="nearest")[:, 0].long()
         semantic = self.teacher(teacher_rgb, seg, instance_classes=sample.get("instance_classes"))
+        if "world_motion" in sample:  # (the workspace box is in the frame before jitter_pose)
+            viewmats = viewmats @ sample["world_motion"]
         return {"rgb": rgb, "depth": depth, "semantic": semantic,
                 "depth_valid": in_workspace(depth, Ks, viewmats, sample["workspace"])}
 
@@ -570,6 +576,29 @@ def jitter_colors(sample: dict, light: float, albedo: float, generator: torch.Ge
     return out
 
 
+def jitter_pose(sample: dict, yaw: float, generator: torch.Generator) -> dict:
+    """The sample in a world turned about the vertical (z) axis through the workspace centre by an
+    angle drawn from [-yaw pi, yaw pi] (``PretrainConfig.yaw_jitter``): P_raw's points and every
+    camera move together, so the views, depths and segmentation stay as they are. The motion
+    [4, 4] (old world -> new) is kept as ``world_motion``."""
+    if yaw <= 0:
+        return sample
+    angle = float((torch.rand((), generator=generator) * 2 - 1) * yaw * math.pi)
+    pts = sample["points"]
+    c, s = math.cos(angle), math.sin(angle)
+    rot = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=pts.dtype)
+    center = sample["workspace"].to(pts.dtype).mean(0)
+    center[2] = 0.0
+    motion = torch.eye(4, dtype=sample["viewmats"].dtype)
+    motion[:3, :3] = rot.to(motion.dtype)
+    motion[:3, 3] = (center - rot @ center).to(motion.dtype)
+    out = dict(sample)
+    out["points"] = pts @ rot.T + (center - rot @ center)
+    out["viewmats"] = sample["viewmats"] @ torch.linalg.inv(motion)
+    out["world_motion"] = motion
+    return out
+
+
 def make_optimizer(module: nn.Module, cfg: PretrainConfig):
     opt = torch.optim.AdamW(module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
 
@@ -679,7 +708,8 @@ def train(cfg: PretrainConfig, dataset, resume: bool = True, stop_at: Optional[i
         logs: dict[str, float] = {}
         for j, i in enumerate(idx):
             sample = subsample(dataset[i], cfg.max_points, gen)
-            sample = to_device(jitter_colors(sample, cfg.light_jitter, cfg.color_jitter, gen), device)
+            sample = jitter_pose(jitter_colors(sample, cfg.light_jitter, cfg.color_jitter, gen), cfg.yaw_jitter, gen)
+            sample = to_device(sample, device)
             # DDP all-reduces the gradients once per step, in the backward of the rank's last sample
             with net.no_sync() if distributed and j < len(idx) - 1 else contextlib.nullcontext():
                 losses, renders = net(sample, w, cfg.kl_at(step))

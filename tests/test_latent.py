@@ -157,3 +157,32 @@ def test_color_jitter_recolours_each_object_in_cloud_and_views_alike():
     assert torch.equal(c[0], c[1]) and torch.equal(c[1], c[2]) and (c[0] - 0.5).abs().max() > 0.01
     with pytest.raises(ValueError, match="color_jitter"):
         PretrainConfig(color_jitter=1.5).check()
+
+
+def test_yaw_jitter_turns_cloud_and_cameras_together(pretrain_dataset):
+    # Every point projects to the same pixel at the same depth in every view after the turn, the
+    # cloud itself moves, and the workspace mask of the targets is unchanged.
+    from splatkit.pretrain import in_workspace, jitter_pose
+
+    s = pretrain_dataset[0]
+    assert jitter_pose(s, 0.0, torch.Generator().manual_seed(0)) is s
+    t = jitter_pose(s, 1.0, torch.Generator().manual_seed(3))
+    again = jitter_pose(s, 1.0, torch.Generator().manual_seed(3))
+    assert torch.equal(t["points"], again["points"])  # seeded
+    p0, p1 = s["points"].double(), t["points"].double()
+    # a rigid turn about a vertical axis: heights and pairwise distances kept, positions moved
+    torch.testing.assert_close(p1[:, 2], p0[:, 2], atol=1e-6, rtol=0)
+    torch.testing.assert_close(torch.cdist(p1[:200], p1[:200]), torch.cdist(p0[:200], p0[:200]), atol=1e-5, rtol=0)
+    assert (p1 - p0).abs().max() > 0.05
+    for v in range(s["viewmats"].shape[0]):
+        a = p0 @ s["viewmats"][v, :3, :3].double().T + s["viewmats"][v, :3, 3].double()
+        b = p1 @ t["viewmats"][v, :3, :3].double().T + t["viewmats"][v, :3, 3].double()
+        torch.testing.assert_close(b, a, atol=1e-5, rtol=0)  # same camera-space points: same pixels and depths
+    views = s["target_views"]
+    m0 = in_workspace(s["depths"][views], s["Ks"][views], s["viewmats"][views], s["workspace"])
+    module = Pretrainer(PretrainConfig(teacher="class", semantic_dim=8))
+    size = tuple(s["depths"].shape[-2:])
+    m1 = module.targets(t, views, size, t["Ks"][views], t["viewmats"][views])["depth_valid"]
+    assert torch.equal(m0, m1) and m0.any() and not m0.all()
+    with pytest.raises(ValueError, match="yaw_jitter"):
+        PretrainConfig(yaw_jitter=-0.1).check()
