@@ -29,8 +29,8 @@ def launch_split(kernel: wp.Kernel, total: int, inputs: list, outputs: list, dev
     pieces = split_range(total, dev, min_per_thread)
     if len(pieces) > 1:
         load_module(kernel.module, dev)  # once, before the threads start
-        # the tensors as array arguments once: each piece's launch then packs them as they are
-        # (the packing holds the GIL, so the pieces would wait on each other's)
+        # tensors turned into array arguments once, not per piece (that work holds the GIL, so
+        # the pieces would wait on each other's)
         inputs, outputs = _warp_args(kernel, inputs, 0), _warp_args(kernel, outputs, len(inputs) + 1)
     run_pieces(lambda p, o, n: launch(kernel, dim=n, inputs=[*inputs, o], outputs=outputs, device=dev), pieces)
 
