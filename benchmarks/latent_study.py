@@ -30,6 +30,7 @@ VARIANTS: dict[str, list[str]] = {
     "default_light": ["--light-jitter", "1.0"],  # recoloured light: colours must come through z
     "default_albedo": ["--color-jitter", "1.0"],  # recoloured objects
     "default_yaw": ["--yaw-jitter", "1.0"],  # turned worlds: positions no longer tell the objects apart
+    "free_bits_2": ["--kl-free-bits", "2.0"],  # a sharper posterior for free: a less noisy z
 }
 
 COLUMNS = [("latent_active_units_f", "active mu_f", "{:d}"), ("latent_active_units_p", "active mu_p", "{:d}"),
