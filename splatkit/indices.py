@@ -5,6 +5,7 @@ differentiated by torch's autograd."""
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -61,23 +62,32 @@ def rasterize_to_indices_in_range(
                         isect_offsets=isect_offsets, flatten_ids=flatten_ids)
     _check_ranges(isect_offsets, flatten_ids, math.prod(lead))
     I, N = math.prod(image_dims), lead[-1]
-    n_pix = I * image_height * image_width
-    n_isects = flatten_ids.numel()
+    args = [image_width, image_height, tile_size, tw, th, means2d.contiguous(), conics.contiguous(),
+            opacities.contiguous(), isect_offsets.contiguous(), flatten_ids.contiguous(), transmittances.contiguous()]
+    return walk_in_range(K.indices_in_range_kernel, range_start, range_end, N, args, I * image_height * image_width,
+                         flatten_ids.numel(), tile_size, image_height * image_width, means2d)
+
+
+def walk_in_range(kernel: Any, range_start: int, range_end: int, n_gauss: int, args: list, n_pix: int,
+                  n_isects: int, tile_size: int, hw: int, like: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The two passes of an indices-in-range ``kernel`` (3DGS's or 2DGS's) over ``n_pix`` pixels:
+    count each pixel's pairs, then write them into the pixel's slots of the output.
+
+    ``args`` are the kernel's arguments from ``width`` to ``transmittances``. Returns
+    (gaussian_ids, pixel_ids within the image, image_ids), int64, on ``like``'s device."""
     batch = tile_size * tile_size
     # (batches past the last intersection are empty: clamping keeps the kernel's int32 products in range)
     most = n_isects // batch + 1
     range_start, range_end = min(range_start, most), min(range_end, most)
-    dev_t = means2d.device
-    counts = torch.zeros(n_pix, dtype=torch.int32, device=dev_t)
+    dev_t = like.device
     empty = torch.empty(0, dtype=torch.int64, device=dev_t)
     if n_pix == 0 or n_isects == 0 or range_end <= range_start:
         return empty, empty.clone(), empty.clone()
-    args = [range_start, range_end, batch, N, n_isects, image_width, image_height, tile_size, tw, th,
-            means2d.contiguous(), conics.contiguous(), opacities.contiguous(), isect_offsets.contiguous(),
-            flatten_ids.contiguous(), transmittances.contiguous()]
-    with launch_scope(means2d) as dev:
+    counts = torch.zeros(n_pix, dtype=torch.int32, device=dev_t)
+    head = [range_start, range_end, batch, n_gauss, n_isects]
+    with launch_scope(like) as dev:
         def walk(starts, write, gids, pids):
-            run_pieces(lambda p, o, n: launch(K.indices_in_range_kernel, dim=n, inputs=[o, *args, starts, write],
+            run_pieces(lambda p, o, n: launch(kernel, dim=n, inputs=[o, *head, *args, starts, write],
                                               outputs=[counts, gids, pids], device=dev),
                        split_range(n_pix, dev, 1024))
 
@@ -88,7 +98,6 @@ def rasterize_to_indices_in_range(
         flat_pixels = torch.empty(total, dtype=torch.int64, device=dev_t)
         if total:
             walk(ends - counts, 1, gaussian_ids, flat_pixels)
-    hw = image_height * image_width
     return gaussian_ids, flat_pixels % hw, flat_pixels // hw
 
 

@@ -18,6 +18,7 @@ from splatkit import _checks, _ops
 from splatkit._warp import dummy, launch, launch_scope, load_module, run_pieces, split_range
 from splatkit.rendering import _validate
 from splatkit.compositing import _check_ranges, _masked, check_tile_grid, deal, use_tile_order
+from splatkit.indices import walk_in_range
 from splatkit.kernels import composite_2dgs as KC
 from splatkit.kernels import projection_2dgs as KP
 from splatkit.sh import spherical_harmonics
@@ -457,33 +458,11 @@ def rasterize_to_indices_in_range_2dgs(
                         opacities=opacities, isect_offsets=isect_offsets, flatten_ids=flatten_ids)
     _check_ranges(isect_offsets, flatten_ids, math.prod(lead))
     I, N = math.prod(image_dims), lead[-1]
-    n_pix, n_isects, batch = I * image_height * image_width, flatten_ids.numel(), tile_size * tile_size
-    most = n_isects // batch + 1  # (batches past the last intersection are empty)
-    range_start, range_end = min(range_start, most), min(range_end, most)
-    dev_t = means2d.device
-    empty = torch.empty(0, dtype=torch.int64, device=dev_t)
-    if n_pix == 0 or n_isects == 0 or range_end <= range_start:
-        return empty, empty.clone(), empty.clone()
-    counts = torch.zeros(n_pix, dtype=torch.int32, device=dev_t)
-    args = [range_start, range_end, batch, N, n_isects, image_width, image_height, tile_size, tw, th,
-            means2d.contiguous(), ray_transforms.contiguous(), opacities.contiguous(), isect_offsets.contiguous(),
-            flatten_ids.contiguous(), transmittances.contiguous()]
-    with launch_scope(means2d) as dev:
-        def walk(starts, write, gids, pids):
-            run_pieces(lambda p, o, n: launch(KC.indices_in_range_2dgs_kernel, dim=n,
-                                              inputs=[o, *args, starts, write], outputs=[counts, gids, pids],
-                                              device=dev),
-                       split_range(n_pix, dev, 1024))
-
-        walk(empty, 0, empty, empty)
-        ends = torch.cumsum(counts, 0, dtype=torch.int64)
-        total = int(ends[-1])
-        gaussian_ids = torch.empty(total, dtype=torch.int64, device=dev_t)
-        flat_pixels = torch.empty(total, dtype=torch.int64, device=dev_t)
-        if total:
-            walk(ends - counts, 1, gaussian_ids, flat_pixels)
-    hw = image_height * image_width
-    return gaussian_ids, flat_pixels % hw, flat_pixels // hw
+    args = [image_width, image_height, tile_size, tw, th, means2d.contiguous(), ray_transforms.contiguous(),
+            opacities.contiguous(), isect_offsets.contiguous(), flatten_ids.contiguous(), transmittances.contiguous()]
+    return walk_in_range(KC.indices_in_range_2dgs_kernel, range_start, range_end, N, args,
+                         I * image_height * image_width, flatten_ids.numel(), tile_size, image_height * image_width,
+                         means2d)
 
 
 def accumulate_2dgs(
