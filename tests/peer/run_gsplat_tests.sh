@@ -3,7 +3,7 @@
 # by splatkit's, gsplat's PyTorch references stay; gsplat's CUDA extension is never built or called.
 #   bash tests/peer/run_gsplat_tests.sh GSPLAT_CHECKOUT [cpu|cuda] [pytest args...]
 # GSPLAT_CHECKOUT: gsplat at v1.5.3 (its tests/ and assets/); gsplat itself must be importable
-# (pip install --no-deps gsplat==1.5.3). nerfacc, which two references call, is replaced by a
+# (the dev extra installs gsplat 1.5.3). nerfacc, which two references call, is replaced by a
 # pure-torch stand-in (shim/). On "cpu" the tests are copied and pointed at the CPU.
 set -euo pipefail
 src=$(cd "$1" && pwd); dev=${2:-cuda}; shift 2 || shift $#
