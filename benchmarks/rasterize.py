@@ -5,6 +5,8 @@
 
 Suites:
     cpu       20k Gaussians, one 256x256 view, D=32, RGB+ED (the CPU target), vs gsplat's pure-PyTorch path
+              (--impls splatkit,gsplat_torch: gsplat's _rasterization with splatkit's binning and index
+              walk standing in for the CUDA calls it makes)
     workload  100k Gaussians, 8 views at 256x256, D in {3, 32, 64, 128}, RGB+ED (the CUDA target)
     sweep     N, cameras, resolution and D varied one at a time around the workload
     packed    1M Gaussians x 8 views at 256x256, D in {3, 32}: packed mode's peak memory and time
@@ -68,6 +70,15 @@ def make_calls(impl: str, scene: dict, channel_chunk: int = 32):
         raster = splatkit.rasterization
     elif impl == "gsplat":
         from gsplat import rasterization as raster
+    elif impl == "gsplat_torch":  # gsplat's PyTorch path (_rasterization), as on a machine without its CUDA build
+        import sys
+        from pathlib import Path
+
+        peer = Path(__file__).resolve().parents[1] / "tests" / "peer"
+        sys.path[:0] = [str(peer), str(peer / "shim")]
+        # its binning and index walk are CUDA calls: splatkit's stand in; nerfacc: a torch stand-in
+        import gsplat_plugin  # noqa: F401
+        from gsplat.rendering import _rasterization as raster
     else:
         raise ValueError(impl)
     kwargs = dict(render_mode="RGB+ED", channel_chunk=channel_chunk)
