@@ -101,6 +101,28 @@ def walk_in_range(kernel: Any, range_start: int, range_end: int, n_gauss: int, a
     return gaussian_ids, flat_pixels % hw, flat_pixels // hw
 
 
+def check_pairs(gaussian_ids: Tensor, pixel_ids: Tensor, image_ids: Tensor) -> None:
+    """The (Gaussian, pixel, image) ids of the accumulate functions: int64 [M] each."""
+    _checks.tensor("gaussian_ids", gaussian_ids, (None,), dtype=torch.int64, finite=False)
+    m = gaussian_ids.shape[0]
+    _checks.tensor("pixel_ids", pixel_ids, (m,), dtype=torch.int64, finite=False)
+    _checks.tensor("image_ids", image_ids, (m,), dtype=torch.int64, finite=False)
+
+
+def pair_weights(alpha: Tensor, ray: Tensor) -> Tensor:
+    """Blending weights [M] of pairs grouped by pixel (``ray`` [M], each pixel's pairs contiguous
+    and near to far): alpha times the exclusive product of (1 - alpha) over the pixel's earlier
+    pairs. The running sum of log(1 - alpha) over all pixels grows large: float64 keeps each
+    pixel's differences exact."""
+    log_t = torch.log1p(-alpha.double())
+    inclusive = torch.cumsum(log_t, 0)
+    first = torch.ones_like(ray, dtype=torch.bool)
+    first[1:] = ray[1:] != ray[:-1]
+    seg_start = torch.cummax(torch.where(first, torch.arange(ray.shape[0], device=ray.device), 0), 0).values
+    before = inclusive - log_t - (inclusive[seg_start] - log_t[seg_start])
+    return alpha * torch.exp(before).to(alpha.dtype)
+
+
 def accumulate(
     means2d: Tensor,
     conics: Tensor,
@@ -132,10 +154,7 @@ def accumulate(
     _checks.tensor("conics", conics, lead + (3,), dtype=None)
     _checks.tensor("opacities", opacities, lead, dtype=None)
     _checks.tensor("colors", colors, lead + (None,), dtype=None)
-    _checks.tensor("gaussian_ids", gaussian_ids, (None,), dtype=torch.int64, finite=False)
-    m = gaussian_ids.shape[0]
-    _checks.tensor("pixel_ids", pixel_ids, (m,), dtype=torch.int64, finite=False)
-    _checks.tensor("image_ids", image_ids, (m,), dtype=torch.int64, finite=False)
+    check_pairs(gaussian_ids, pixel_ids, image_ids)
     I, D, hw = math.prod(image_dims), colors.shape[-1], image_height * image_width
     rows = image_ids * N + gaussian_ids
     px = torch.stack([pixel_ids % image_width, pixel_ids // image_width], -1).to(means2d.dtype) + 0.5
@@ -143,16 +162,8 @@ def accumulate(
     c = conics.reshape(-1, 3)[rows]
     sigma = 0.5 * (c[:, 0] * delta[:, 0] ** 2 + c[:, 2] * delta[:, 1] ** 2) + c[:, 1] * delta[:, 0] * delta[:, 1]
     alpha = torch.clamp_max(opacities.reshape(-1)[rows] * torch.exp(-sigma), 0.999)
-    # transmittance before each pair: exclusive product of (1 - alpha) over the pixel's earlier pairs
     ray = image_ids * hw + pixel_ids
-    # (a running sum over all pixels grows large: float64 keeps each pixel's differences exact)
-    log_t = torch.log1p(-alpha.double())
-    inclusive = torch.cumsum(log_t, 0)
-    first = torch.ones_like(ray, dtype=torch.bool)
-    first[1:] = ray[1:] != ray[:-1]
-    seg_start = torch.cummax(torch.where(first, torch.arange(m, device=ray.device), 0), 0).values
-    before = inclusive - log_t - (inclusive[seg_start] - log_t[seg_start])
-    weights = alpha * torch.exp(before).to(alpha.dtype)
+    weights = pair_weights(alpha, ray)
     renders = torch.zeros(I * hw, D, dtype=colors.dtype, device=colors.device)
     renders = renders.index_add(0, ray, weights[:, None] * colors.reshape(-1, D)[rows])
     alphas = torch.zeros(I * hw, dtype=weights.dtype, device=weights.device).index_add(0, ray, weights)

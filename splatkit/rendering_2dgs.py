@@ -18,7 +18,7 @@ from splatkit import _checks, _ops
 from splatkit._warp import dummy, launch, launch_scope, load_module, run_pieces, split_range
 from splatkit.rendering import _validate
 from splatkit.compositing import _check_ranges, _masked, check_tile_grid, deal, use_tile_order
-from splatkit.indices import walk_in_range
+from splatkit.indices import check_pairs, pair_weights, walk_in_range
 from splatkit.kernels import composite_2dgs as KC
 from splatkit.kernels import projection_2dgs as KP
 from splatkit.sh import spherical_harmonics
@@ -495,10 +495,7 @@ def accumulate_2dgs(
     _checks.tensor("opacities", opacities, lead, dtype=None)
     _checks.tensor("colors", colors, lead + (None,), dtype=None)
     _checks.tensor("normals", normals, lead + (3,), dtype=None)
-    _checks.tensor("gaussian_ids", gaussian_ids, (None,), dtype=torch.int64, finite=False)
-    m = gaussian_ids.shape[0]
-    _checks.tensor("pixel_ids", pixel_ids, (m,), dtype=torch.int64, finite=False)
-    _checks.tensor("image_ids", image_ids, (m,), dtype=torch.int64, finite=False)
+    check_pairs(gaussian_ids, pixel_ids, image_ids)
     I, D, hw = math.prod(image_dims), colors.shape[-1], image_height * image_width
     rows = image_ids * N + gaussian_ids
     px = (pixel_ids % image_width).to(means2d.dtype) + 0.5
@@ -512,15 +509,7 @@ def accumulate_2dgs(
     w2 = 2.0 * (delta**2).sum(-1)
     alpha = torch.clamp_max(opacities.reshape(-1)[rows] * torch.exp(-0.5 * torch.minimum(w3, w2)), 0.999)
     ray = image_ids * hw + pixel_ids
-    # transmittance before each pair: the exclusive product of (1 - alpha) over the pixel's earlier
-    # pairs (float64 keeps a long running sum's per-pixel differences exact)
-    log_t = torch.log1p(-alpha.double())
-    inclusive = torch.cumsum(log_t, 0)
-    first = torch.ones_like(ray, dtype=torch.bool)
-    first[1:] = ray[1:] != ray[:-1]
-    seg_start = torch.cummax(torch.where(first, torch.arange(m, device=ray.device), 0), 0).values
-    before = inclusive - log_t - (inclusive[seg_start] - log_t[seg_start])
-    weights = alpha * torch.exp(before).to(alpha.dtype)
+    weights = pair_weights(alpha, ray)
     renders = torch.zeros(I * hw, D, dtype=colors.dtype, device=colors.device).index_add(
         0, ray, weights[:, None] * colors.reshape(-1, D)[rows])
     alphas = torch.zeros(I * hw, dtype=weights.dtype, device=weights.device).index_add(0, ray, weights)

@@ -15,9 +15,12 @@ class Strategy:
     """Base class of the densification strategies: callbacks run around ``loss.backward()``
     that grow, prune and move the Gaussians in ``params`` and keep ``optimizers`` in step."""
 
+    _required = ()  # the params a strategy reads (a class attribute, not a dataclass field)
+
     def check_sanity(self, params: Params, optimizers: Dict[str, torch.optim.Optimizer]) -> None:
         """Checks that the trainable parameters (``requires_grad``) and ``optimizers`` have the
-        same names and that each optimizer has exactly one param group.
+        same names, that each optimizer has exactly one param group, and that ``params`` has the
+        entries the strategy reads.
 
         Raises:
             StrategyError (an ``AssertionError``, as gsplat raises, and a ``ValueError``).
@@ -30,9 +33,7 @@ class Strategy:
             _require(len(optimizer.param_groups) == 1,
                      f"optimizers[{name!r}]: expected exactly one param_group (the parameter {name!r}), "
                      f"got {len(optimizer.param_groups)}")
-
-    def _check_keys(self, params: Params) -> None:
-        for key in ("means", "scales", "quats", "opacities"):
+        for key in self._required:
             _require(key in params, f"params: {key!r} is required but missing")
 
     def step_pre_backward(self, *args: Any, **kwargs: Any) -> None:

@@ -54,6 +54,8 @@ class DefaultStrategy(Strategy):
             strategy.step_post_backward(params, optimizers, state, step, info, packed=packed)
     """
 
+    _required = ("means", "scales", "quats", "opacities")
+
     prune_opa: float = 0.005
     grow_grad2d: float = 0.0002
     grow_scale3d: float = 0.01
@@ -80,11 +82,6 @@ class DefaultStrategy(Strategy):
         if self.refine_scale2d_stop_iter > 0:
             state["radii"] = None
         return state
-
-    def check_sanity(self, params: Params, optimizers: Dict[str, torch.optim.Optimizer]) -> None:
-        """:meth:`Strategy.check_sanity`, and "means", "scales", "quats", "opacities" in params."""
-        super().check_sanity(params, optimizers)
-        self._check_keys(params)
 
     def step_pre_backward(
         self,

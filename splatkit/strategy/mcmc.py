@@ -41,6 +41,8 @@ class MCMCStrategy(Strategy):
             strategy.step_post_backward(params, optimizers, state, step, info, lr=means_lr)
     """
 
+    _required = ("means", "scales", "quats", "opacities")
+
     cap_max: int = 1_000_000
     noise_lr: float = 5e5
     refine_start_iter: int = 500
@@ -58,11 +60,6 @@ class MCMCStrategy(Strategy):
             for k in range(n + 1):
                 binoms[n, k] = math.comb(n, k)
         return {"binoms": binoms}
-
-    def check_sanity(self, params: Params, optimizers: Dict[str, torch.optim.Optimizer]) -> None:
-        """:meth:`Strategy.check_sanity`, and "means", "scales", "quats", "opacities" in params."""
-        super().check_sanity(params, optimizers)
-        self._check_keys(params)
 
     def step_post_backward(
         self,
