@@ -579,3 +579,22 @@ def run_pieces(launch: Callable[[int, int, int], None], pieces: list[tuple[int, 
     futures = [_POOL.submit(launch, p, o, c) for p, (o, c) in enumerate(pieces)]
     for f in futures:
         f.result()
+
+
+def launch_split(kernel: wp.Kernel, total: int, inputs: list, outputs: list, dev: wp.context.Device,
+                 min_per_thread: int = 4096) -> None:
+    """``launch`` of a 1-D ``kernel`` over indices [0, total) whose last input is the first index
+    of the launch: on the CPU one contiguous piece per thread (``split_range``, ``run_pieces``),
+    so each piece must write only its own indices' outputs; on CUDA one launch from 0."""
+    if total <= 0:
+        return
+    if not dev.is_cpu:
+        launch(kernel, dim=total, inputs=[*inputs, 0], outputs=outputs, device=dev)
+        return
+    pieces = split_range(total, dev, min_per_thread)
+    if len(pieces) > 1:
+        load_module(kernel.module, dev)  # once, before the threads start
+        # tensors turned into array arguments once, not per piece (that work holds the GIL, so
+        # the pieces would wait on each other's)
+        inputs, outputs = _warp_args(kernel, inputs, 0), _warp_args(kernel, outputs, len(inputs) + 1)
+    run_pieces(lambda p, o, n: launch(kernel, dim=n, inputs=[*inputs, o], outputs=outputs, device=dev), pieces)

@@ -15,8 +15,7 @@ import warp as wp
 from torch import Tensor
 
 from splatkit import _checks, _ops
-from splatkit._warp import dummy, launch, launch_scope
-from splatkit.tiles import launch_split
+from splatkit._warp import dummy, launch, launch_scope, launch_split
 from splatkit.kernels import projection as K
 
 _TRIU = ([0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2])

@@ -11,28 +11,8 @@ from torch import Tensor
 
 from splatkit import _checks, _ops
 from splatkit._host_read import host_stats
-from splatkit._warp import (_warp_args, device_of, dummy, launch, launch_scope, load_module, run_pieces, sort_pairs,
-                            split_range)
+from splatkit._warp import device_of, dummy, launch_scope, launch_split, sort_pairs
 from splatkit.kernels import tiles as K
-
-
-def launch_split(kernel: wp.Kernel, total: int, inputs: list, outputs: list, dev: wp.context.Device,
-                 min_per_thread: int = 4096) -> None:
-    """``launch`` of a 1-D ``kernel`` over indices [0, total) whose last input is the first index
-    of the launch: on the CPU one contiguous piece per thread (``split_range``, ``run_pieces``),
-    so each piece must write only its own indices' outputs; on CUDA one launch from 0."""
-    if total <= 0:
-        return
-    if not dev.is_cpu:
-        launch(kernel, dim=total, inputs=[*inputs, 0], outputs=outputs, device=dev)
-        return
-    pieces = split_range(total, dev, min_per_thread)
-    if len(pieces) > 1:
-        load_module(kernel.module, dev)  # once, before the threads start
-        # tensors turned into array arguments once, not per piece (that work holds the GIL, so
-        # the pieces would wait on each other's)
-        inputs, outputs = _warp_args(kernel, inputs, 0), _warp_args(kernel, outputs, len(inputs) + 1)
-    run_pieces(lambda p, o, n: launch(kernel, dim=n, inputs=[*inputs, o], outputs=outputs, device=dev), pieces)
 
 
 def tile_bits(n_tiles: int) -> int:

@@ -10,6 +10,7 @@ import torch
 
 import splatkit
 from splatkit import fully_fused_projection, isect_offset_encode, isect_tiles
+from splatkit import _warp
 from splatkit._warp import device_of, split_range
 from splatkit.cameras import look_at
 
@@ -56,10 +57,22 @@ def _with_threads(monkeypatch, n: int, fn):
 
 
 def test_the_launches_are_split(monkeypatch):
+    # the projection and binning launches of one rasterization really run as three pieces that
+    # cover the entries once, so the comparisons below compare split launches with single ones
     dev = device_of(torch.zeros(1))
     monkeypatch.setenv("SPLATKIT_CPU_THREADS", "3")
     assert len(split_range(N, dev)) == 3
-    assert len(split_range(N, dev, 1024)) == 3
+    dims: dict[str, list[int]] = {}
+    real = _warp.launch
+
+    def counting(kernel, dim, *args, **kwargs):
+        dims.setdefault(kernel.key, []).append(dim)
+        return real(kernel, dim, *args, **kwargs)
+
+    monkeypatch.setattr(_warp, "launch", counting)  # the launch that launch_split calls
+    splatkit.rasterization(**_scene(N, 1, 96), render_mode="RGB+ED", packed=False)
+    for key in ("fully_fused_projection_kernel", "isect_fill_kernel"):
+        assert len(dims[key]) == 3 and sum(dims[key]) == N, (key, dims)
 
 
 @pytest.mark.parametrize("packed", [True, False])
