@@ -14,6 +14,8 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from splatkit.cameras import camera_centers, camera_extent
+
 
 @dataclass
 class MultiViewScene:
@@ -48,14 +50,12 @@ class MultiViewScene:
         return int(self.images.shape[2])
 
     def camera_centers(self) -> Tensor:
-        """[V, 3] camera positions."""
-        R, t = self.viewmats[:, :3, :3], self.viewmats[:, :3, 3:]
-        return -(R.transpose(1, 2) @ t)[..., 0]
+        """[V, 3] camera positions in the world (:func:`splatkit.cameras.camera_centers`)."""
+        return camera_centers(self.viewmats)
 
     def scene_scale(self) -> float:
-        """gsplat's camera extent: the largest distance of a camera centre from their mean [m]."""
-        c = self.camera_centers().double()
-        return float((c - c.mean(0)).norm(dim=-1).max())
+        """gsplat's scene extent (:func:`splatkit.cameras.camera_extent`) [m]."""
+        return camera_extent(self.viewmats)
 
 
 def split_views(V: int, test_every: int) -> tuple[Tensor, Tensor]:

@@ -121,6 +121,13 @@ def camera_centers(viewmat: Tensor) -> Tensor:
     return -(R.transpose(-1, -2) @ t).squeeze(-1)
 
 
+def camera_extent(viewmats: Tensor) -> float:
+    """gsplat's scene scale of a camera set: the largest distance [m] of a camera centre of
+    viewmats [V, 4, 4] from their mean."""
+    c = camera_centers(viewmats).double()
+    return float((c - c.mean(0)).norm(dim=-1).max())
+
+
 def pixel_centers(height: int, width: int, *, dtype: torch.dtype = torch.float32, device=None) -> Tensor:
     """Pixel-centre coordinates [H, W, 2] as (u, v) = (column + 0.5, row + 0.5)."""
     v, u = torch.meshgrid(

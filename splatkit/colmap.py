@@ -22,6 +22,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from splatkit.cameras import camera_centers, camera_extent
+
 __all__ = ["ColmapScene", "read_colmap", "load_image", "undistort", "SUPPORTED_MODELS"]
 
 #: model name -> number of distortion coefficients it has (of k1, k2, p1, p2)
@@ -81,14 +83,12 @@ class ColmapScene:
         return len(self.names)
 
     def camera_centers(self) -> Tensor:
-        """[N, 3] camera positions in the world."""
-        R, t = self.viewmats[:, :3, :3], self.viewmats[:, :3, 3:]
-        return -(R.transpose(1, 2) @ t)[..., 0]
+        """[V, 3] camera positions in the world (:func:`splatkit.cameras.camera_centers`)."""
+        return camera_centers(self.viewmats)
 
     def scene_scale(self) -> float:
-        """gsplat's scene extent: the largest distance of a camera centre from their mean."""
-        c = self.camera_centers().double()
-        return float((c - c.mean(0)).norm(dim=-1).max())
+        """gsplat's scene extent (:func:`splatkit.cameras.camera_extent`) [m]."""
+        return camera_extent(self.viewmats)
 
 
 def _camera_K_dist(cam, name: str) -> tuple[np.ndarray, np.ndarray, str]:
