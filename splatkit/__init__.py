@@ -7,6 +7,7 @@ from splatkit.geometry import (LocalGeometry, curve_codes, knn, local_covariance
                                mean_neighbor_distance, pca_normals, principal_frames, voxel_downsample)
 from splatkit.ply import export_splats
 from splatkit.projection import fully_fused_projection, quat_scale_to_covar_preci
+from splatkit.projection_ut import UnscentedTransformParameters, fully_fused_projection_with_ut
 from splatkit.rendering import rasterization
 from splatkit.rendering_2dgs import (accumulate_2dgs, fully_fused_projection_2dgs, rasterization_2dgs,
                                      rasterize_to_indices_in_range_2dgs, rasterize_to_pixels_2dgs)
@@ -22,6 +23,8 @@ __all__ = [
     "RollingShutterType",
     "quat_scale_to_covar_preci",
     "fully_fused_projection",
+    "fully_fused_projection_with_ut",
+    "UnscentedTransformParameters",
     "isect_tiles",
     "isect_offset_encode",
     "rasterize_to_pixels",

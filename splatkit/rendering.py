@@ -16,6 +16,7 @@ from splatkit._warp import launch_scope
 from splatkit import compositing
 from splatkit.compositing import composite
 from splatkit.projection import _TRIU, _projection_op, packed_pairs, visibility
+from splatkit.projection_ut import UnscentedTransformParameters, check_ut_options, project_ut
 from splatkit.sh import MAX_DEGREE, spherical_harmonics
 from splatkit.tiles import check_total, fill_and_sort, isect_offset_encode, offsets_and_order, tile_scan
 
@@ -133,9 +134,15 @@ def rasterization(
         camera_model: "pinhole", "ortho" (u = fx x + cx, v = fy y + cy in camera coordinates) or
             "fisheye" (equidistant: u = fx x theta / r + cx, theta the angle off the axis).
         covars: [..., N, 3, 3] covariances used instead of quats and scales.
-        radial_coeffs, tangential_coeffs, thin_prism_coeffs, ftheta_coeffs, rolling_shutter,
-            viewmats_rs: gsplat's lens distortion and rolling shutter; only their defaults (None,
-            ``RollingShutterType.GLOBAL``) are accepted.
+        with_ut: project with gsplat's unscented transform (``fully_fused_projection_with_ut``:
+            "pinhole" or "fisheye" with lens distortion; needs quats and scales, packed=False and
+            sparse_grad=False). The projection is not differentiable, as gsplat's: means, quats and
+            scales get no gradient from it; colours, opacities (and SH directions) still do.
+        radial_coeffs: [..., C, 6] (pinhole k1..k6) or [..., C, 4] (fisheye k1..k4),
+            tangential_coeffs: [..., C, 2], thin_prism_coeffs: [..., C, 4] (pinhole only): OpenCV
+            lens distortion, with ``with_ut=True`` only.
+        with_eval3d, ftheta_coeffs, rolling_shutter, viewmats_rs: only their defaults (False, None,
+            ``RollingShutterType.GLOBAL``, None) are accepted.
         _lanes: not gsplat's: the compositing loop variant (see ``compositing.composite``); tests
             run CUDA's lane-batched loops on the CPU with it.
 
@@ -151,17 +158,27 @@ def rasterization(
     """
     if unsupported:
         raise ValueError(f"{next(iter(unsupported))}: not supported by splatkit.rasterization")
-    for name, flag in (("distributed", distributed), ("with_ut", with_ut), ("with_eval3d", with_eval3d)):
+    for name, flag in (("distributed", distributed), ("with_eval3d", with_eval3d)):
         if flag:
             raise ValueError(f"{name}: not supported by splatkit.rasterization (pass False)")
-    for name, value in (("radial_coeffs", radial_coeffs), ("tangential_coeffs", tangential_coeffs),
-                        ("thin_prism_coeffs", thin_prism_coeffs), ("ftheta_coeffs", ftheta_coeffs),
-                        ("viewmats_rs", viewmats_rs)):
+    for name, value in (("ftheta_coeffs", ftheta_coeffs), ("viewmats_rs", viewmats_rs)):
         if value is not None:
-            raise ValueError(f"{name}: lens distortion and rolling shutter are not supported by splatkit.rasterization "
-                             "(pass None)")
+            raise ValueError(f"{name}: the ftheta camera and rolling shutter are not supported by "
+                             "splatkit.rasterization (pass None)")
     if getattr(rolling_shutter, "name", rolling_shutter) != "GLOBAL":
         raise ValueError(f"rolling_shutter: only RollingShutterType.GLOBAL is supported, got {rolling_shutter!r}")
+    if with_ut:  # gsplat's UT projection: dense, from quats and scales, not differentiable
+        for name, flag in (("packed", packed), ("sparse_grad", sparse_grad)):
+            if flag:
+                raise ValueError(f"with_ut: not supported with {name}=True (pass {name}=False)")
+        if covars is not None or quats is None or scales is None:
+            raise ValueError("with_ut: needs quats and scales (covars cannot be used)")
+    else:
+        for name, value in (("radial_coeffs", radial_coeffs), ("tangential_coeffs", tangential_coeffs),
+                            ("thin_prism_coeffs", thin_prism_coeffs)):
+            if value is not None:
+                raise ValueError(f"{name}: lens distortion needs with_ut=True (pass None, or with_ut=True and "
+                                 "packed=False)")
     camera = _checks.camera_model(camera_model)
     width, height = _checks.image_size(width, height)
     near_plane, far_plane, radius_clip, eps2d = _checks.planes(near_plane, far_plane, radius_clip, eps2d)
@@ -169,6 +186,11 @@ def rasterization(
     channel_chunk = _checks.integer("channel_chunk", channel_chunk)
     lead, C, N, n_feat = _validate(means, quats, scales, opacities, colors, viewmats, Ks, sh_degree, covars,
                                    backgrounds, render_mode, rasterize_mode, tile_size, channel_chunk)
+    if with_ut:
+        camera = check_ut_options(camera_model, lead, C, radial_coeffs, tangential_coeffs, thin_prism_coeffs, None,
+                                  rolling_shutter, None, finite=True)
+        _checks.same_device(means=means, radial_coeffs=radial_coeffs, tangential_coeffs=tangential_coeffs,
+                            thin_prism_coeffs=thin_prism_coeffs)
     B = math.prod(lead)
     # One stream scope for all the ops below (each op's own scope then costs nothing). Not under
     # torch.compile: dynamo cannot break a graph inside it (the ops open their own scopes anyway).
@@ -185,6 +207,12 @@ def rasterization(
         # the projection also counts the tiles each entry touches (one launch fewer than binning apart)
         if packed:  # two passes: only counts and scans are [..., C, N]
             counts, slot = visibility(*args, camera, int(tile_size), tile_width, tile_height)
+        elif with_ut:
+            radii, means2d, depths, conics, comps, counts, visible = project_ut(
+                means, quats, scales, opacities, viewmats, Ks, width, height, eps2d, near_plane, far_plane,
+                radius_clip, rasterize_mode == "antialiased", camera, UnscentedTransformParameters(), radial_coeffs,
+                tangential_coeffs, thin_prism_coeffs, int(tile_size), tile_width, tile_height)
+            counts, slot = counts.reshape(-1), None
         else:
             radii, means2d, depths, conics, comps, counts, visible = _projection_op(
                 *args, int(tile_size), tile_width, tile_height, camera)

@@ -1,0 +1,218 @@
+"""gsplat 1.5.3's unscented-transform projection (``fully_fused_projection_with_ut``) with lens
+distortion: OpenCV pinhole (rational radial k1..k6, tangential p1 p2, thin prism s1..s4) and OpenCV
+fisheye (k1..k4), global shutter. Not differentiable to any input, as gsplat's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal, Optional
+
+import torch
+import warp as wp
+from torch import Tensor
+
+from splatkit import _checks, _ops
+from splatkit._warp import dummy, launch_scope, launch_split
+from splatkit.cameras import RollingShutterType
+from splatkit.kernels import projection_ut as K
+
+#: camera models of the UT projection, by their kernel code (as splatkit._checks.CAMERA_MODELS)
+_UT_CAMERAS = {"pinhole": 0, "fisheye": 2}
+#: radial coefficients per camera, by camera model (gsplat's kernel reads this many)
+_RADIAL = {"pinhole": 6, "fisheye": 4}
+
+
+@dataclass(frozen=True)
+class UnscentedTransformParameters:
+    """gsplat's sigma-point settings (same fields and defaults as ``gsplat.cuda._wrapper``'s).
+
+    alpha, beta, kappa: the scaled UT's spread (lambda = alpha^2 (3 + kappa) - 3), prior
+    knowledge and secondary scaling. in_image_margin_factor: a sigma point counts as valid inside
+    the image grown by this fraction of its size on every side. require_all_sigma_points_valid:
+    True culls a Gaussian with any invalid sigma point; False keeps it while one is valid.
+    """
+
+    alpha: float = 0.1
+    beta: float = 2.0
+    kappa: float = 0.0
+    in_image_margin_factor: float = 0.1
+    require_all_sigma_points_valid: bool = True
+
+
+def _ut_settings(ut_params: Any) -> tuple[float, float, float, float, bool]:
+    """(alpha, beta, kappa, margin, require_all) of splatkit's or gsplat's parameters object."""
+    try:
+        alpha, beta, kappa = ut_params.alpha, ut_params.beta, ut_params.kappa
+        margin, require_all = ut_params.in_image_margin_factor, ut_params.require_all_sigma_points_valid
+    except AttributeError:
+        raise ValueError("ut_params: expected an UnscentedTransformParameters (alpha, beta, kappa, "
+                         f"in_image_margin_factor, require_all_sigma_points_valid), got {type(ut_params).__name__}") from None
+    alpha = _checks.number("ut_params.alpha", alpha)
+    beta = _checks.number("ut_params.beta", beta)
+    kappa = _checks.number("ut_params.kappa", kappa)
+    margin = _checks.number("ut_params.in_image_margin_factor", margin)
+    if not alpha * alpha * (3.0 + kappa) > 0.0:  # 3 + lambda, under a square root and divided by
+        raise ValueError(f"ut_params: expected alpha^2 (3 + kappa) > 0, got alpha={alpha!r}, kappa={kappa!r}")
+    if not isinstance(require_all, (bool, int)):
+        raise ValueError(f"ut_params.require_all_sigma_points_valid: expected a bool, got {require_all!r}")
+    return alpha, beta, kappa, margin, bool(require_all)
+
+
+def check_ut_options(camera_model: Any, lead: tuple, C: int, radial_coeffs: Any, tangential_coeffs: Any,
+                     thin_prism_coeffs: Any, ftheta_coeffs: Any, rolling_shutter: Any, viewmats_rs: Any,
+                     finite: bool = True) -> int:
+    """Validates the UT projection's camera model and distortion for batch dims ``lead`` and C
+    cameras; returns the camera's kernel code."""
+    if ftheta_coeffs is not None:
+        raise ValueError("ftheta_coeffs: the ftheta camera model is not supported by splatkit (pass None)")
+    if viewmats_rs is not None:
+        raise ValueError("viewmats_rs: rolling shutter is not supported by splatkit (pass None)")
+    if getattr(rolling_shutter, "name", rolling_shutter) != RollingShutterType.GLOBAL.name:
+        raise ValueError(f"rolling_shutter: only RollingShutterType.GLOBAL is supported, got {rolling_shutter!r}")
+    if camera_model not in _UT_CAMERAS:
+        raise ValueError(f"camera_model: the UT projection supports {tuple(_UT_CAMERAS)}, got {camera_model!r}")
+    if radial_coeffs is not None:
+        _checks.tensor("radial_coeffs", radial_coeffs, lead + (C, _RADIAL[camera_model]), finite=finite)
+    if camera_model == "fisheye":
+        for name, value in (("tangential_coeffs", tangential_coeffs), ("thin_prism_coeffs", thin_prism_coeffs)):
+            if value is not None:
+                raise ValueError(f"{name}: not used by the fisheye camera model (pass None)")
+    if tangential_coeffs is not None:
+        _checks.tensor("tangential_coeffs", tangential_coeffs, lead + (C, 2), finite=finite)
+    if thin_prism_coeffs is not None:
+        _checks.tensor("thin_prism_coeffs", thin_prism_coeffs, lead + (C, 4), finite=finite)
+    return _UT_CAMERAS[camera_model]
+
+
+def _ut_buffers(lead: tuple, C: int, N: int, calc_comp: bool, tile_size: int, like: Tensor) -> tuple[Tensor, ...]:
+    f, i32, f32, e = like.new_empty, torch.int32, torch.float32, (*lead, C, N)
+    return (f((*e, 2), dtype=i32), f((*e, 2), dtype=f32), f(e, dtype=f32), f((*e, 3), dtype=f32),
+            f(e if calc_comp else (0,), dtype=f32), f(e if tile_size > 0 else (0,), dtype=i32),
+            f(e if tile_size > 0 else (0,), dtype=i32))
+
+
+def _ut_impl(
+    means: Tensor, quats: Tensor, scales: Tensor, opacities: Optional[Tensor], viewmats: Tensor, Ks: Tensor,
+    radial_coeffs: Optional[Tensor], tangential_coeffs: Optional[Tensor], thin_prism_coeffs: Optional[Tensor],
+    width: int, height: int, eps2d: float, near_plane: float, far_plane: float, radius_clip: float,
+    calc_compensations: bool, camera: int, alpha: float, beta: float, kappa: float, margin: float,
+    require_all: bool, tile_size: int, tile_width: int, tile_height: int,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """radii, means2d, depths, conics, compensations ([0] unless asked), and with ``tile_size`` > 0
+    the tiles each entry touches and its visibility ([0] else), each [..., C, N, *]; inputs
+    validated and contiguous."""
+    lead, C, N = means.shape[:-2], viewmats.shape[-3], means.shape[-2]
+    out = _ut_buffers(lead, C, N, calc_compensations, tile_size, means)
+    radii, means2d, depths, conics, comps, tiles, vis = out
+    if radii.numel():
+        with launch_scope(means) as dev:
+            launch_split(
+                K.projection_ut_kernel, radii.numel() // 2,
+                [means, quats, scales, opacities if opacities is not None else dummy(float, dev), viewmats, Ks,
+                 radial_coeffs if radial_coeffs is not None else dummy(float, dev, 2),
+                 tangential_coeffs if tangential_coeffs is not None else dummy(wp.vec2, dev),
+                 thin_prism_coeffs if thin_prism_coeffs is not None else dummy(wp.vec4, dev),
+                 N, C, width, height, eps2d, near_plane, far_plane, radius_clip, int(opacities is not None),
+                 int(calc_compensations), camera, int(radial_coeffs is not None), int(tangential_coeffs is not None),
+                 int(thin_prism_coeffs is not None), alpha, beta, kappa, margin, int(require_all), max(tile_size, 0),
+                 tile_width, tile_height],
+                [radii, means2d, depths, conics, comps if comps.numel() else dummy(float, dev),
+                 tiles if tiles.numel() else dummy(wp.int32, dev), vis if vis.numel() else dummy(wp.int32, dev)], dev,
+            )
+    return out
+
+
+def _ut_fake(means, quats, scales, opacities, viewmats, Ks, radial_coeffs, tangential_coeffs, thin_prism_coeffs,
+             width, height, eps2d, near_plane, far_plane, radius_clip, calc_compensations, camera, alpha, beta, kappa,
+             margin, require_all, tile_size, tile_width, tile_height):
+    return _ut_buffers(means.shape[:-2], viewmats.shape[-3], means.shape[-2], calc_compensations, tile_size, means)
+
+
+_ut_op = _ops.define_plain("splatkit::projection_ut", _ut_impl, _ut_fake)
+
+
+def project_ut(
+    means: Tensor, quats: Tensor, scales: Tensor, opacities: Optional[Tensor], viewmats: Tensor, Ks: Tensor,
+    width: int, height: int, eps2d: float, near_plane: float, far_plane: float, radius_clip: float,
+    calc_compensations: bool, camera: int, ut_params: Any, radial_coeffs: Optional[Tensor],
+    tangential_coeffs: Optional[Tensor], thin_prism_coeffs: Optional[Tensor], tile_size: int = 0,
+    tile_width: int = 0, tile_height: int = 0,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The UT projection of validated inputs (rasterization's entry point): as ``_ut_impl``, on
+    detached contiguous copies (nothing here is differentiable)."""
+    def c(t: Optional[Tensor]) -> Optional[Tensor]:
+        return None if t is None else t.detach().contiguous()
+
+    return _ut_op(c(means), c(quats), c(scales), c(opacities), c(viewmats), c(Ks), c(radial_coeffs),
+                  c(tangential_coeffs), c(thin_prism_coeffs), int(width), int(height), float(eps2d), float(near_plane),
+                  float(far_plane), float(radius_clip), bool(calc_compensations), int(camera), *_ut_settings(ut_params),
+                  int(tile_size), int(tile_width), int(tile_height))
+
+
+def fully_fused_projection_with_ut(
+    means: Tensor,
+    quats: Tensor,
+    scales: Tensor,
+    opacities: Optional[Tensor],
+    viewmats: Tensor,
+    Ks: Tensor,
+    width: int,
+    height: int,
+    eps2d: float = 0.3,
+    near_plane: float = 0.01,
+    far_plane: float = 1e10,
+    radius_clip: float = 0.0,
+    calc_compensations: bool = False,
+    camera_model: Literal["pinhole", "fisheye"] = "pinhole",
+    ut_params: UnscentedTransformParameters = UnscentedTransformParameters(),
+    radial_coeffs: Optional[Tensor] = None,
+    tangential_coeffs: Optional[Tensor] = None,
+    thin_prism_coeffs: Optional[Tensor] = None,
+    ftheta_coeffs: Any = None,
+    rolling_shutter: RollingShutterType = RollingShutterType.GLOBAL,
+    viewmats_rs: Optional[Tensor] = None,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Optional[Tensor]]:
+    """Projects 3D Gaussians to 2D with the unscented transform (gsplat 1.5.3 semantics).
+
+    The 7 sigma points of each Gaussian (its mean, and mean +- sqrt(3 + lambda) s_i times the
+    i-th rotated axis) go through the camera model with its lens distortion; their weighted mean
+    and covariance are the 2D Gaussian, then blurred by ``eps2d`` and culled and bounded as
+    gsplat's UT kernel does. Not differentiable to any input (outputs are detached).
+
+    Args:
+        means: [..., N, 3] world positions. quats: [..., N, 4] wxyz (normalised inside).
+            scales: [..., N, 3] standard deviations (world units). opacities: [..., N] or None;
+            if given, radii are tightened by opacity times compensation and alpha-invisible
+            Gaussians culled. viewmats: [..., C, 4, 4] world-to-camera (OpenCV axes, rigid).
+            Ks: [..., C, 3, 3] intrinsics (pixels). Leading dims ``...`` are batches.
+        width, height: image size (pixels). eps2d: screen-space blur (pixels^2). near_plane,
+            far_plane: camera-z range of the mean kept. radius_clip: cull when both radii are
+            <= this (pixels). calc_compensations: also return sqrt(det(cov2d) / det(cov2d + eps2d I)).
+        camera_model: "pinhole" (OpenCV: u = fx (x' icD + dx) + cx with x' = x / z,
+            icD = (1 + k1 r2 + k2 r2^2 + k3 r2^3) / (1 + k4 r2 + k5 r2^2 + k6 r2^3), dx = 2 p1 x' y'
+            + p2 (r2 + 2 x'^2) + s1 r2 + s2 r2^2, and likewise v) or "fisheye" (OpenCV: u = fx
+            x theta_d / |(x, y)| + cx, theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 +
+            k4 theta^8), theta = atan2(|(x, y)|, z)).
+        ut_params: sigma-point settings (:class:`UnscentedTransformParameters`; gsplat's own works).
+        radial_coeffs: [..., C, 6] (k1..k6) for "pinhole", [..., C, 4] (k1..k4) for "fisheye".
+        tangential_coeffs: [..., C, 2] (p1, p2), thin_prism_coeffs: [..., C, 4] (s1..s4):
+            "pinhole" only. None means zeros.
+        ftheta_coeffs, rolling_shutter, viewmats_rs: only their defaults (None, GLOBAL, None).
+
+    Returns:
+        (radii [..., C, N, 2] int32, means2d [..., C, N, 2], depths [..., C, N], conics
+        [..., C, N, 3], compensations [..., C, N] or None). Culled entries have radii 0 and zeros
+        elsewhere.
+    """
+    lead, C, N = _checks.projection_inputs(means, None, quats, scales, opacities, viewmats, Ks)
+    camera = check_ut_options(camera_model, lead, C, radial_coeffs, tangential_coeffs, thin_prism_coeffs,
+                              ftheta_coeffs, rolling_shutter, viewmats_rs)
+    _checks.same_device(means=means, radial_coeffs=radial_coeffs, tangential_coeffs=tangential_coeffs,
+                        thin_prism_coeffs=thin_prism_coeffs)
+    width, height = _checks.image_size(width, height)
+    near_plane, far_plane, radius_clip, eps2d = _checks.planes(near_plane, far_plane, radius_clip, eps2d)
+    radii, means2d, depths, conics, comps, _, _ = project_ut(
+        means, quats, scales, opacities, viewmats, Ks, width, height, eps2d, near_plane, far_plane, radius_clip,
+        calc_compensations, camera, ut_params, radial_coeffs, tangential_coeffs, thin_prism_coeffs)
+    return radii, means2d, depths, conics, comps if calc_compensations else None

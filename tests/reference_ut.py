@@ -1,0 +1,162 @@
+"""An independent float64 PyTorch version of gsplat 1.5.3's unscented-transform projection, for the
+tests (written from the math; it never calls splatkit's kernels).
+
+Sigma points are built in world space and their mean taken as the plain weighted sum, as
+gsplat's formulas read; the fisheye's maximum angle is the smallest positive root of
+d theta_d / d theta found with numpy's polynomial roots (not gsplat's closed form or Newton).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from reference import rotmat
+
+ALPHA_T = 1.0 / 255.0
+
+
+def sigma_points(means: Tensor, quats: Tensor, scales: Tensor, alpha: float, beta: float, kappa: float):
+    """World sigma points [..., N, 7, 3] (mean, mean + gamma s_i R e_i, mean - gamma s_i R e_i) and
+    the mean and covariance weights [7]."""
+    lam = alpha * alpha * (3.0 + kappa) - 3.0
+    gamma = math.sqrt(3.0 + lam)
+    axes = rotmat(quats) * scales[..., None, :]  # column i: s_i R e_i
+    d = gamma * axes.transpose(-1, -2)  # row i
+    pts = torch.cat([means[..., None, :], means[..., None, :] + d, means[..., None, :] - d], dim=-2)
+    wm = torch.full((7,), 1.0 / (2.0 * (3.0 + lam)), dtype=torch.float64)
+    wc = wm.clone()
+    wm[0] = lam / (3.0 + lam)
+    wc[0] = lam / (3.0 + lam) + (1.0 - alpha * alpha + beta)
+    return pts, wm, wc
+
+
+def in_image(pt: Tensor, width: int, height: int, margin: float) -> Tensor:
+    mx, my = width * margin, height * margin
+    return (pt[..., 0] >= -mx) & (pt[..., 0] < width + mx) & (pt[..., 1] >= -my) & (pt[..., 1] < height + my)
+
+
+def opencv_pinhole(p: Tensor, K: Tensor, radial: Tensor, tangential: Tensor, prism: Tensor, width: int, height: int,
+                   margin: float) -> tuple[Tensor, Tensor]:
+    """p [..., 3] camera points; K [..., 3, 3], radial [..., 6], tangential [..., 2], prism [..., 4]
+    broadcast against p's leading dims. Returns (pixels [..., 2], valid [...])."""
+    z = p[..., 2]
+    front = z > 0
+    zs = torch.where(front, z, torch.ones_like(z))
+    x, y = p[..., 0] / zs, p[..., 1] / zs
+    r2 = x * x + y * y
+    k = radial
+    icd = (1 + k[..., 0] * r2 + k[..., 1] * r2 ** 2 + k[..., 2] * r2 ** 3) / \
+          (1 + k[..., 3] * r2 + k[..., 4] * r2 ** 2 + k[..., 5] * r2 ** 3)
+    p1, p2 = tangential[..., 0], tangential[..., 1]
+    s = prism
+    xd = x * icd + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s[..., 0] * r2 + s[..., 1] * r2 ** 2
+    yd = y * icd + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s[..., 2] * r2 + s[..., 3] * r2 ** 2
+    pt = torch.stack([K[..., 0, 0] * xd + K[..., 0, 2], K[..., 1, 1] * yd + K[..., 1, 2]], dim=-1)
+    pt = torch.where(front[..., None], pt, torch.zeros_like(pt))
+    return pt, front & (icd > 0.8) & in_image(pt, width, height, margin)
+
+
+def fisheye_max_angle(k: Tensor, fx: float, fy: float, cx: float, cy: float, width: int, height: int) -> float:
+    """The smallest positive angle where theta (1 + k1 theta^2 + ... + k4 theta^8) stops growing
+    (inf if never), capped at max(R / fx, R / fy), R = the principal point's farthest corner."""
+    k1, k2, k3, k4 = (float(v) for v in k)
+    # d theta_d / d theta = 1 + 3 k1 x + 5 k2 x^2 + 7 k3 x^3 + 9 k4 x^4, x = theta^2 (highest first)
+    coeffs = np.trim_zeros(np.array([9 * k4, 7 * k3, 5 * k2, 3 * k1, 1.0]), "f")
+    roots = np.roots(coeffs) if len(coeffs) > 1 else np.array([])
+    pos = [r.real for r in roots if abs(r.imag) < 1e-9 and r.real > 0]
+    root = math.sqrt(min(pos)) if pos else math.inf
+    r = math.hypot(max(width - cx, cx), max(height - cy, cy))
+    return min(root, max(r / fx, r / fy))
+
+
+def opencv_fisheye(p: Tensor, K: Tensor, radial: Tensor, max_angle: Tensor, width: int, height: int,
+                   margin: float) -> tuple[Tensor, Tensor]:
+    """p [..., 3]; K [..., 3, 3], radial [..., 4], max_angle [...] broadcast. Returns (pixels, valid)."""
+    z = p[..., 2]
+    rho = torch.sqrt(p[..., 0] ** 2 + p[..., 1] ** 2)
+    theta = torch.minimum(torch.atan2(rho, z), max_angle)
+    t2 = theta * theta
+    k = radial
+    theta_d = theta * (1 + k[..., 0] * t2 + k[..., 1] * t2 ** 2 + k[..., 2] * t2 ** 3 + k[..., 3] * t2 ** 4)
+    delta = theta_d / torch.clamp_min(rho, 1.1920928955078125e-07)
+    ok = (z > 0) & (delta > 0)
+    pt = torch.stack([K[..., 0, 0] * delta * p[..., 0] + K[..., 0, 2], K[..., 1, 1] * delta * p[..., 1] + K[..., 1, 2]],
+                     dim=-1)
+    pt = torch.where(ok[..., None], pt, torch.zeros_like(pt))
+    return pt, ok & in_image(pt, width, height, margin)
+
+
+def project_ut(means: Tensor, quats: Tensor, scales: Tensor, opacities: Optional[Tensor], viewmats: Tensor, Ks: Tensor,
+               width: int, height: int, eps2d: float = 0.3, near_plane: float = 0.01, far_plane: float = 1e10,
+               radius_clip: float = 0.0, camera_model: str = "pinhole", radial_coeffs: Optional[Tensor] = None,
+               tangential_coeffs: Optional[Tensor] = None, thin_prism_coeffs: Optional[Tensor] = None,
+               alpha: float = 0.1, beta: float = 2.0, kappa: float = 0.0, margin: float = 0.1,
+               require_all: bool = True) -> dict[str, Tensor]:
+    """gsplat's UT projection in float64. Inputs [..., N, *] and [..., C, *] as gsplat's; returns
+    radii, means2d, depths, conics, compensations ([..., C, N, *], zeros where culled), valid
+    [..., C, N], and radius_raw [..., C, N, 2], the radii before their ceil (for boundary checks),
+    and the UT's unblurred mean and covariance (mean2d_ut, cov2d_ut) before any culling but the
+    sigma points'."""
+    d = torch.float64
+    lead, N, C = means.shape[:-2], means.shape[-2], viewmats.shape[-3]
+    B = math.prod(lead)
+    m, q, s = (t.to(d).reshape(B, N, -1) for t in (means, quats, scales))
+    vm, K = viewmats.to(d).reshape(B, C, 4, 4), Ks.to(d).reshape(B, C, 3, 3)
+    fisheye = camera_model == "fisheye"
+    nrad = 4 if fisheye else 6
+    rad = torch.zeros(B, C, nrad, dtype=d) if radial_coeffs is None else radial_coeffs.to(d).reshape(B, C, nrad)
+    tan = torch.zeros(B, C, 2, dtype=d) if tangential_coeffs is None else tangential_coeffs.to(d).reshape(B, C, 2)
+    pri = torch.zeros(B, C, 4, dtype=d) if thin_prism_coeffs is None else thin_prism_coeffs.to(d).reshape(B, C, 4)
+
+    pts, wm, wc = sigma_points(m, q, s, alpha, beta, kappa)  # [B, N, 7, 3]
+    R, t = vm[..., :3, :3], vm[..., :3, 3]
+    pc = torch.einsum("bcij,bnkj->bcnki", R, pts) + t[:, :, None, None, :]  # [B, C, N, 7, 3]
+    Kb = K[:, :, None, None]
+    if fisheye:
+        ma = torch.tensor([[fisheye_max_angle(rad[b, c], K[b, c, 0, 0].item(), K[b, c, 1, 1].item(),
+                                              K[b, c, 0, 2].item(), K[b, c, 1, 2].item(), width, height)
+                            for c in range(C)] for b in range(B)], dtype=d)
+        img, ok = opencv_fisheye(pc, Kb, rad[:, :, None, None], ma[:, :, None, None], width, height, margin)
+    else:
+        img, ok = opencv_pinhole(pc, Kb, rad[:, :, None, None], tan[:, :, None, None], pri[:, :, None, None],
+                                 width, height, margin)
+    ut_ok = ok.all(-1) if require_all else ok.any(-1)
+    mean2d = (wm[:, None] * img).sum(-2)  # [B, C, N, 2]
+    dv = img - mean2d[..., None, :]
+    cov = (wc[:, None, None] * dv[..., :, None] * dv[..., None, :]).sum(-3)  # [B, C, N, 2, 2]
+
+    depth = pc[..., 0, 2]
+    valid = ut_ok & (depth >= near_plane) & (depth <= far_plane)
+    a, b, c = cov[..., 0, 0] + eps2d, cov[..., 0, 1], cov[..., 1, 1] + eps2d
+    det = a * c - b * b
+    det0 = cov[..., 0, 0] * cov[..., 1, 1] - b * b
+    comp = torch.sqrt(torch.clamp_min(det0 / det, 0.0))
+    valid &= det > 0
+    extend = torch.full_like(det, 3.33)
+    if opacities is not None:
+        op = opacities.to(d).reshape(B, 1, N) * comp
+        valid &= op >= ALPHA_T
+        extend = torch.minimum(extend, torch.sqrt(2 * torch.log(torch.clamp_min(op, ALPHA_T) / ALPHA_T)))
+    half = 0.5 * (a + c)
+    r1 = extend * torch.sqrt(half + torch.sqrt(torch.clamp_min(half * half - det, 0.01)))
+    raw = torch.stack([torch.minimum(extend * torch.sqrt(a), r1), torch.minimum(extend * torch.sqrt(c), r1)], -1)
+    rad_px = torch.ceil(raw)
+    valid &= ~((rad_px[..., 0] <= radius_clip) & (rad_px[..., 1] <= radius_clip))
+    valid &= ~((mean2d[..., 0] + rad_px[..., 0] <= 0) | (mean2d[..., 0] - rad_px[..., 0] >= width)
+               | (mean2d[..., 1] + rad_px[..., 1] <= 0) | (mean2d[..., 1] - rad_px[..., 1] >= height))
+    v = valid[..., None]
+    conics = torch.stack([c / det, -b / det, a / det], -1)
+    zero = torch.zeros((), dtype=d)
+    out = dict(
+        radii=torch.where(v, rad_px, zero).to(torch.int32), means2d=torch.where(v, mean2d, zero),
+        depths=torch.where(valid, depth, zero), conics=torch.where(v, conics, zero),
+        compensations=torch.where(valid, comp, zero), valid=valid, radius_raw=raw, mean2d_ut=mean2d, cov2d_ut=cov,
+    )
+    shapes = {"radii": (2,), "means2d": (2,), "conics": (3,), "radius_raw": (2,), "mean2d_ut": (2,),
+              "cov2d_ut": (2, 2)}
+    return {k: t.reshape(*lead, C, N, *shapes.get(k, ())) for k, t in out.items()}
