@@ -252,9 +252,7 @@ def projection_ut_kernel(
         # without the world coordinates' rounding)
         lam = ut_alpha * ut_alpha * (3.0 + ut_kappa) - 3.0
         gamma = wp.sqrt(3.0 + lam)
-        w0 = lam / (3.0 + lam)
         wi = 1.0 / (2.0 * (3.0 + lam))
-        wc0 = w0 + (1.0 - ut_alpha * ut_alpha + ut_beta)
         R = rot * quat_to_rotmat(quats[gid])
         s = scales[gid]
         d0 = gamma * s[0] * wp.vec3(R[0, 0], R[1, 0], R[2, 0])
@@ -275,8 +273,10 @@ def projection_ut_kernel(
         elif n_ok == 0:
             valid = 0
         if valid == 1:
-            # the weights sum to 1: the mean as p0 plus weighted offsets, the same value without
-            # the cancellation of w0 = -99 (the defaults) against the other six
+            # The weights sum to 1, so with e_i = p_i - p0 and o = sum_i w_i e_i the mean is p0 + o
+            # and the covariance sum_i wc_i (p_i - mean)(p_i - mean)^T is sum_i w_i e_i e_i^T +
+            # (beta - alpha^2) o o^T: the same values without the cancellation of w0 = -99 and
+            # wc0 = -96 (the defaults) against the other six weights.
             e1 = p1 - p0
             e2 = p2 - p0
             e3 = p3 - p0
@@ -285,19 +285,13 @@ def projection_ut_kernel(
             e6 = p6 - p0
             off = wi * (e1 + e2 + e3 + e4 + e5 + e6)
             uv = p0 + off
-            c0 = -off
-            c1 = e1 - off
-            c2 = e2 - off
-            c3 = e3 - off
-            c4 = e4 - off
-            c5 = e5 - off
-            c6 = e6 - off
-            sxx = wi * (c1[0] * c1[0] + c2[0] * c2[0] + c3[0] * c3[0] + c4[0] * c4[0] + c5[0] * c5[0]
-                        + c6[0] * c6[0]) + wc0 * c0[0] * c0[0]
-            sxy = wi * (c1[0] * c1[1] + c2[0] * c2[1] + c3[0] * c3[1] + c4[0] * c4[1] + c5[0] * c5[1]
-                        + c6[0] * c6[1]) + wc0 * c0[0] * c0[1]
-            syy = wi * (c1[1] * c1[1] + c2[1] * c2[1] + c3[1] * c3[1] + c4[1] * c4[1] + c5[1] * c5[1]
-                        + c6[1] * c6[1]) + wc0 * c0[1] * c0[1]
+            wo = ut_beta - ut_alpha * ut_alpha
+            sxx = wi * (e1[0] * e1[0] + e2[0] * e2[0] + e3[0] * e3[0] + e4[0] * e4[0] + e5[0] * e5[0]
+                        + e6[0] * e6[0]) + wo * off[0] * off[0]
+            sxy = wi * (e1[0] * e1[1] + e2[0] * e2[1] + e3[0] * e3[1] + e4[0] * e4[1] + e5[0] * e5[1]
+                        + e6[0] * e6[1]) + wo * off[0] * off[1]
+            syy = wi * (e1[1] * e1[1] + e2[1] * e2[1] + e3[1] * e3[1] + e4[1] * e4[1] + e5[1] * e5[1]
+                        + e6[1] * e6[1]) + wo * off[1] * off[1]
             cov = wp.vec3(sxx, sxy, syy)
 
     r = wp.vec2i(0, 0)

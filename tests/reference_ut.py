@@ -99,9 +99,9 @@ def project_ut(means: Tensor, quats: Tensor, scales: Tensor, opacities: Optional
                require_all: bool = True) -> dict[str, Tensor]:
     """gsplat's UT projection in float64. Inputs [..., N, *] and [..., C, *] as gsplat's; returns
     radii, means2d, depths, conics, compensations ([..., C, N, *], zeros where culled), valid
-    [..., C, N], and radius_raw [..., C, N, 2], the radii before their ceil (for boundary checks),
-    and the UT's unblurred mean and covariance (mean2d_ut, cov2d_ut) before any culling but the
-    sigma points'."""
+    [..., C, N], ut_ok [..., C, N] (the sigma-point rule alone), radius_raw [..., C, N, 2], the
+    radii before their ceil (for boundary checks), and the UT's unblurred mean and covariance
+    (mean2d_ut, cov2d_ut, computed for every entry)."""
     d = torch.float64
     lead, N, C = means.shape[:-2], means.shape[-2], viewmats.shape[-3]
     B = math.prod(lead)
@@ -155,7 +155,7 @@ def project_ut(means: Tensor, quats: Tensor, scales: Tensor, opacities: Optional
     out = dict(
         radii=torch.where(v, rad_px, zero).to(torch.int32), means2d=torch.where(v, mean2d, zero),
         depths=torch.where(valid, depth, zero), conics=torch.where(v, conics, zero),
-        compensations=torch.where(valid, comp, zero), valid=valid, radius_raw=raw, mean2d_ut=mean2d, cov2d_ut=cov,
+        compensations=torch.where(valid, comp, zero), valid=valid, ut_ok=ut_ok, radius_raw=raw, mean2d_ut=mean2d, cov2d_ut=cov,
     )
     shapes = {"radii": (2,), "means2d": (2,), "conics": (3,), "radius_raw": (2,), "mean2d_ut": (2,),
               "cov2d_ut": (2, 2)}

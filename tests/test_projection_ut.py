@@ -1,0 +1,514 @@
+"""gsplat 1.5.3's unscented-transform projection (``with_ut=True``) with OpenCV pinhole and fisheye
+lens distortion, against the float64 reference of tests/reference_ut.py, the EWA projection in the
+limit of small Gaussians, hand-computed distortion, and through ``rasterization``.
+
+Tolerances (float32 kernel against float64): the UT's mean is p0 + sum_i w_i (p_i - p0) with
+w_i = 1 / (2 (3 + lambda)) = 16.7 at gsplat's alpha = 0.1, so the float32 rounding of each
+sigma point's pixel coordinates (about 2^-24 x 64 px = 4e-6 px) is amplified about 100-fold:
+means2d agree to 2e-3 px. Conics (relative to the entry's largest) and compensations agree to
+2e-3. Radii are compared exactly, except where the float64 value before the ceil lies within 1e-4
+of an integer (counted, at most 1 % of the entries, and then off by at most 1).
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+import splatkit
+from splatkit import UnscentedTransformParameters, fully_fused_projection_with_ut
+from splatkit import _warp
+from splatkit._warp import device_of, split_range
+from splatkit.cameras import RollingShutterType
+
+import reference_ut as ref_ut
+
+W, H = 64, 48
+
+
+def _rot(axis: tuple, angle: float) -> torch.Tensor:
+    a = torch.tensor(axis, dtype=torch.float64)
+    a = a / a.norm()
+    K = torch.tensor([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]], dtype=torch.float64)
+    return (torch.eye(3, dtype=torch.float64) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K).float()
+
+
+def _scene(lead: tuple = (2,), C: int = 3, N: int = 200, seed: int = 0) -> dict:
+    """Gaussians around z = 2.5 in front of C cameras per batch (turned and shifted a little):
+    some behind the near plane, some outside the image, some large enough to leave it."""
+    g = torch.Generator().manual_seed(seed)
+    B = math.prod(lead)
+    means = torch.randn(B, N, 3, generator=g) * torch.tensor([1.2, 1.0, 1.0]) + torch.tensor([0.0, 0.0, 2.5])
+    scales = torch.exp(torch.randn(B, N, 3, generator=g) * 0.5) * 0.05
+    vms = torch.eye(4).repeat(B, C, 1, 1)
+    Ks = torch.zeros(B, C, 3, 3)
+    for b in range(B):
+        for c in range(C):
+            vms[b, c, :3, :3] = _rot((0.3 * c - 0.2, 1.0, 0.1 * b), 0.12 * (c - 1) + 0.05 * b)
+            vms[b, c, :3, 3] = torch.tensor([0.1 * c - 0.1, -0.05 * b, 0.1 * c])
+            Ks[b, c] = torch.tensor([[40.0 + 3 * c, 0, 32.0 + c], [0, 42.0 - 2 * b, 24.0 - c], [0, 0, 1]])
+    return dict(means=means.reshape(*lead, N, 3), quats=torch.randn(*lead, N, 4, generator=g),
+                scales=scales.reshape(*lead, N, 3), opacities=(torch.rand(*lead, N, generator=g) * 0.95 + 0.02),
+                viewmats=vms.reshape(*lead, C, 4, 4), Ks=Ks.reshape(*lead, C, 3, 3))
+
+
+def _per_camera(base: list, lead: tuple, C: int) -> torch.Tensor:
+    """Coefficients [*lead, C, k]: ``base`` scaled differently for each camera and batch."""
+    B = math.prod(lead)
+    f = 1.0 + 0.25 * torch.arange(B * C, dtype=torch.float32).reshape(*lead, C, 1)
+    return torch.tensor(base, dtype=torch.float32) * f
+
+
+def _amax(t: torch.Tensor) -> float:
+    """The largest value of ``t`` (0 when empty)."""
+    return float(t.max()) if t.numel() else 0.0
+
+
+def _compare(out: tuple, ref: dict, calc_comp: bool = True) -> int:
+    """Kernel outputs against the reference's (see the module docstring); returns how many radii
+    sat at a ceil boundary."""
+    radii, means2d, depths, conics, comps = out
+    valid = (radii > 0).any(-1)
+    assert torch.equal(valid, ref["valid"]), "culled entries differ"
+    v = valid
+    assert torch.equal(radii[~v], torch.zeros_like(radii[~v])) and not means2d[~v].any() and not conics[~v].any()
+    raw = ref["radius_raw"][v]
+    boundary = ((raw - raw.round()).abs() < 1e-4) & (raw.round() > 0)
+    diff = (radii[v].long() - ref["radii"][v].long()).abs()
+    assert _amax(diff[~boundary]) == 0
+    assert _amax(diff[boundary]) <= 1
+    n_boundary = int(boundary.sum())
+    assert n_boundary <= max(1, v.sum().item() // 50)
+    assert _amax((means2d.double() - ref["means2d"])[v].abs()) < 2e-3
+    assert _amax((depths.double() - ref["depths"])[v].abs()) < 1e-5
+    rc = ref["conics"][v]
+    assert _amax((conics[v].double() - rc).abs() / rc.abs().amax(-1, keepdim=True)) < 2e-3
+    if calc_comp:
+        assert _amax((comps.double() - ref["compensations"])[v].abs()) < 2e-3
+    else:
+        assert comps is None
+    return n_boundary
+
+
+PINHOLE_RADIAL = [0.08, -0.04, 0.01, 0.02, -0.01, 0.004]
+PINHOLE_TANGENTIAL = [0.006, -0.004]
+PINHOLE_PRISM = [0.004, -0.002, -0.003, 0.001]
+
+CASES = {
+    "perfect_pinhole": dict(camera_model="pinhole"),
+    "opencv_radial": dict(camera_model="pinhole", radial=PINHOLE_RADIAL),
+    "opencv_all": dict(camera_model="pinhole", radial=PINHOLE_RADIAL, tangential=PINHOLE_TANGENTIAL,
+                       prism=PINHOLE_PRISM),
+    "opencv_tangential_prism": dict(camera_model="pinhole", tangential=PINHOLE_TANGENTIAL, prism=PINHOLE_PRISM),
+    "opencv_any_sigma_valid": dict(camera_model="pinhole", radial=PINHOLE_RADIAL, tangential=PINHOLE_TANGENTIAL,
+                                   require_all=False),
+    "fisheye_equidistant": dict(camera_model="fisheye"),
+    "fisheye_k1_k4": dict(camera_model="fisheye", radial=[-0.04, 0.008, -0.002, 0.0004]),
+    "fisheye_any_sigma_valid": dict(camera_model="fisheye", radial=[-0.04, 0.008, -0.002, 0.0], require_all=False),
+}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_matches_reference(name):
+    case = CASES[name]
+    lead, C = (2,), 3
+    sc = _scene(lead, C)
+    coeffs = {k: (_per_camera(case[k], lead, C) if k in case else None) for k in ("radial", "tangential", "prism")}
+    require_all = case.get("require_all", True)
+    near = 0.3
+    out = fully_fused_projection_with_ut(
+        **sc, width=W, height=H, near_plane=near, calc_compensations=True, camera_model=case["camera_model"],
+        ut_params=UnscentedTransformParameters(require_all_sigma_points_valid=require_all),
+        radial_coeffs=coeffs["radial"], tangential_coeffs=coeffs["tangential"], thin_prism_coeffs=coeffs["prism"])
+    assert out[0].shape == (*lead, C, 200, 2) and out[0].dtype == torch.int32
+    assert out[1].shape == (*lead, C, 200, 2) and out[3].shape == (*lead, C, 200, 3) and out[4].shape == (*lead, C, 200)
+    ref = ref_ut.project_ut(**sc, width=W, height=H, near_plane=near, camera_model=case["camera_model"],
+                            radial_coeffs=coeffs["radial"], tangential_coeffs=coeffs["tangential"],
+                            thin_prism_coeffs=coeffs["prism"], require_all=require_all)
+    _compare(out, ref)
+    # the scene exercises every culling rule: near plane, sigma points, and some Gaussians drawn
+    depth = (sc["viewmats"][..., None, :3, :3] @ sc["means"][..., None, :, :, None]).squeeze(-1)[..., 2] \
+        + sc["viewmats"][..., None, 2, 3]
+    assert int((depth < near).sum()) > 5
+    assert int((~ref["ut_ok"] & (depth >= near)).sum()) > 20
+    assert int(ref["valid"].sum()) > 300
+
+
+def test_no_batch_dims_no_opacities_and_radius_clip():
+    sc = _scene((1,), 2, 150, seed=3)
+    sc = {k: v[0] for k, v in sc.items()}
+    sc["opacities"] = None
+    kw = dict(width=W, height=H, radius_clip=2.0, eps2d=0.1, far_plane=3.5)
+    rad = _per_camera(PINHOLE_RADIAL, (), 2)
+    out = fully_fused_projection_with_ut(**sc, **kw, radial_coeffs=rad)
+    assert out[4] is None and out[0].shape == (2, 150, 2)
+    ref = ref_ut.project_ut(**sc, **kw, radial_coeffs=rad)
+    _compare(out, ref, calc_comp=False)
+    v = ref["valid"]
+    assert bool((ref["radii"][v] > 2).any(-1).all()) and bool((ref["depths"][v] <= 3.5).all())
+    # the clip and far plane did cull: without them more entries are drawn
+    more = ref_ut.project_ut(**sc, width=W, height=H, eps2d=0.1, radial_coeffs=rad)["valid"]
+    assert int(more.sum()) > int(v.sum()) + 10
+
+
+def test_batch_dims_of_two():
+    lead, C = (2, 1), 2
+    sc = _scene(lead, C, 80, seed=5)
+    rad, tan = _per_camera(PINHOLE_RADIAL, lead, C), _per_camera(PINHOLE_TANGENTIAL, lead, C)
+    out = fully_fused_projection_with_ut(**sc, width=W, height=H, calc_compensations=True, radial_coeffs=rad,
+                                         tangential_coeffs=tan)
+    assert out[0].shape == (2, 1, 2, 80, 2)
+    _compare(out, ref_ut.project_ut(**sc, width=W, height=H, radial_coeffs=rad, tangential_coeffs=tan))
+    # batch b sees only its own Gaussians: each batch alone gives the same entries
+    for b in range(2):
+        one = fully_fused_projection_with_ut(**{k: v[b, 0] for k, v in sc.items()}, width=W, height=H,
+                                             calc_compensations=True, radial_coeffs=rad[b, 0],
+                                             tangential_coeffs=tan[b, 0])
+        for x, y in zip(out, one):
+            assert torch.equal(x[b, 0], y)
+
+
+def _one(mean, scale=(0.01, 0.01, 0.01), quat=(1.0, 0.0, 0.0, 0.0), opacity=None, f=40.0):
+    """One Gaussian and one identity camera (fx = fy = f, centre (W / 2, H / 2))."""
+    return dict(means=torch.tensor([mean]), quats=torch.tensor([quat]), scales=torch.tensor([scale]),
+                opacities=None if opacity is None else torch.tensor([opacity]), viewmats=torch.eye(4)[None],
+                Ks=torch.tensor([[[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]]]))
+
+
+def _drawn(out) -> bool:
+    return bool((out[0] > 0).any())
+
+
+def test_near_and_far_plane_cull_by_the_mean():
+    for z, near, far, drawn in ((1.0, 0.5, 2.0, True), (0.4, 0.5, 2.0, False), (2.5, 0.5, 2.0, False),
+                                (0.45, 0.4, 2.0, True)):
+        sc = _one((0.0, 0.0, z), scale=(0.01, 0.01, 0.01))
+        out = fully_fused_projection_with_ut(**sc, width=W, height=H, near_plane=near, far_plane=far)
+        assert _drawn(out) == drawn, (z, near, far)
+        assert _drawn(out) == bool(ref_ut.project_ut(**sc, width=W, height=H, near_plane=near,
+                                                    far_plane=far)["valid"].any())
+        if drawn:
+            assert out[2][0, 0].item() == pytest.approx(z, rel=1e-6)
+
+
+def test_out_of_image_and_sigma_point_rules():
+    # pixels per world unit at z = 4, f = 40: 10; the image plus its 10 % margin spans u in [-6.4, 70.4)
+    z = 4.0
+    inside_margin = ((66.0 - 32.0) / 10.0 * z / z, 0.0, z)  # u = 66: beyond the image, inside the margin
+    for mean, scale, all_drawn, any_drawn in (
+        ((0.0, 0.0, z), (0.05, 0.05, 0.05), True, True),  # centred, small
+        ((20.0, 0.0, z), (0.05, 0.05, 0.05), False, False),  # far outside the image
+        (inside_margin, (0.05, 0.05, 0.05), True, True),  # mean beyond the edge; its box reaches in
+        (inside_margin, (4.0, 0.05, 0.05), False, True),  # the +x sigma point (u = 66 + 6.9) leaves the margin
+        ((0.0, 0.0, 0.5), (0.05, 0.05, 4.0), False, True),  # the -z sigma point (z = 0.5 - 0.69) is behind
+    ):
+        sc = _one(mean, scale)
+        for require_all, want in ((True, all_drawn), (False, any_drawn)):
+            up = UnscentedTransformParameters(require_all_sigma_points_valid=require_all)
+            out = fully_fused_projection_with_ut(**sc, width=W, height=H, ut_params=up)
+            ref = ref_ut.project_ut(**sc, width=W, height=H, require_all=require_all)
+            assert _drawn(out) == want == bool(ref["valid"].any()), (mean, scale, require_all)
+            if want:
+                _compare((*out[:4], None), ref, calc_comp=False)
+
+
+def test_radial_flip_rule():
+    # icD = 1 + k1 r2 (k1 < 0): at x / z = 0.7 the point still lands in the image, yet icD <= 0.8
+    # marks it invalid (too close to flipping), unless the distortion is mild
+    sc = _one((0.7 * 3.0, 0.0, 3.0), scale=(0.002, 0.002, 0.002))
+    for k1, drawn in ((-0.5, False), (-0.1, True)):
+        rad = torch.tensor([[k1, 0, 0, 0, 0, 0]])
+        out = fully_fused_projection_with_ut(**sc, width=W, height=H, radial_coeffs=rad)
+        u = 40.0 * 0.7 * (1 + k1 * 0.49) + 32.0
+        assert 0 < u < W
+        assert _drawn(out) == drawn
+        assert bool(ref_ut.project_ut(**sc, width=W, height=H, radial_coeffs=rad)["valid"].any()) == drawn
+
+
+def test_fisheye_max_angle_clamp():
+    # k1 = -0.3: theta_d = theta - 0.3 theta^3 peaks at theta = sqrt(1 / 0.9) (63.4 degrees), below
+    # the cap max(R / fx, R / fy) = 40 / 20 = 2: angles beyond it are clamped onto the peak's circle
+    f = 20.0
+    peak = math.sqrt(1 / 0.9)
+    rad = torch.tensor([[-0.3, 0.0, 0.0, 0.0]])
+    r_px = f * peak * (1 - 0.3 * peak * peak)
+    for angle in (1.3, 1.45):  # both beyond the peak: the same image point
+        sc = _one((math.sin(angle), 0.0, math.cos(angle)), scale=(0.01, 0.01, 0.01), f=f)
+        out = fully_fused_projection_with_ut(**sc, width=W, height=H, camera_model="fisheye", radial_coeffs=rad)
+        assert _drawn(out)
+        assert out[1][0, 0, 0].item() == pytest.approx(W / 2 + r_px, abs=2e-3)
+        ref = ref_ut.project_ut(**sc, width=W, height=H, camera_model="fisheye", radial_coeffs=rad)
+        _compare((*out[:4], None), ref, calc_comp=False)
+    # k4 != 0 (the Newton search): theta_d' = 1 - 0.9 t^2 + 9 k4 t^8 has its first root near the
+    # k1-only one; the reference finds it with numpy's roots
+    rad4 = torch.tensor([[-0.3, 0.0, 0.0, 0.001]])
+    sc = _one((math.sin(1.3), 0.0, math.cos(1.3)), f=f)
+    out = fully_fused_projection_with_ut(**sc, width=W, height=H, camera_model="fisheye", radial_coeffs=rad4)
+    ref = ref_ut.project_ut(**sc, width=W, height=H, camera_model="fisheye", radial_coeffs=rad4)
+    assert _drawn(out)
+    _compare((*out[:4], None), ref, calc_comp=False)
+
+
+@pytest.mark.parametrize("camera_model", ["pinhole", "fisheye"])
+def test_small_gaussians_tend_to_the_ewa_projection(camera_model):
+    # With no distortion the camera models are splatkit's pinhole and equidistant fisheye. For an
+    # isotropic sigma = 0.01 at z >= 2 (about 0.2 px) the UT's second-order terms are of order
+    # (sigma / z)^2 ~ 2.5e-5 relative: its mean moves by < 1e-3 px from the EWA one (plus the
+    # float32 noise above), its covariance by < 1e-3 relative. Without opacities both bound the
+    # radii by 3.33 sqrt of the diagonal, so they agree but at ceil boundaries.
+    g = torch.Generator().manual_seed(1)
+    N = 300
+    means = torch.randn(N, 3, generator=g) * torch.tensor([0.5, 0.4, 0.3]) + torch.tensor([0.0, 0.0, 2.5])
+    quats = torch.randn(N, 4, generator=g)
+    scales = torch.full((N, 3), 0.01)
+    vm, K = torch.eye(4)[None], torch.tensor([[[40.0, 0, 32], [0, 42.0, 24], [0, 0, 1]]])
+    kw = dict(width=W, height=H, calc_compensations=True, camera_model=camera_model)
+    ut = fully_fused_projection_with_ut(means, quats, scales, None, vm, K, **kw)
+    ewa = splatkit.fully_fused_projection(means, None, quats, scales, vm, K, **kw)
+    v = (ut[0] > 0).all(-1)
+    assert torch.equal(v, (ewa[0] > 0).all(-1)) and int(v.sum()) > 200
+    assert (ut[1] - ewa[1])[v].abs().max() < 2e-3
+    assert (ut[2] - ewa[2])[v].abs().max() < 1e-6
+    assert ((ut[3] - ewa[3]).abs() / ewa[3].abs().amax(-1, keepdim=True))[v].max() < 2e-3
+    assert (ut[4] - ewa[4])[v].abs().max() < 2e-3
+    assert int((ut[0] != ewa[0])[v].any(-1).sum()) <= 3
+    # larger Gaussians: the UT and the linearisation part ways (the comparison above can fail)
+    big = fully_fused_projection_with_ut(means, quats, scales * 30, None, vm, K, **kw)
+    big_ewa = splatkit.fully_fused_projection(means, None, quats, scales * 30, vm, K, **kw)
+    vb = (big[0] > 0).all(-1) & (big_ewa[0] > 0).all(-1)
+    assert (big[1] - big_ewa[1])[vb].abs().max() > 0.1
+
+
+def test_distorted_mean_of_a_tiny_gaussian_is_the_distorted_point():
+    # camera point (0.6, -0.4, 2): x' = 0.3, y' = -0.2, r2 = 0.13, written out by hand
+    x, y = 0.3, -0.2
+    r2 = x * x + y * y
+    radial, tangential, prism = [0.3, -0.1, 0.02, 0.05, -0.02, 0.01], [0.02, -0.015], [0.01, -0.005, 0.008, 0.003]
+    k1, k2, k3, k4, k5, k6 = radial
+    p1, p2 = tangential
+    s1, s2, s3, s4 = prism
+    icd = (1 + k1 * r2 + k2 * r2 ** 2 + k3 * r2 ** 3) / (1 + k4 * r2 + k5 * r2 ** 2 + k6 * r2 ** 3)
+    xd = x * icd + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + s1 * r2 + s2 * r2 ** 2
+    yd = y * icd + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + s3 * r2 + s4 * r2 ** 2
+    sc = _one((0.6, -0.4, 2.0), scale=(1e-4, 1e-4, 1e-4))
+    out = fully_fused_projection_with_ut(
+        **sc, width=W, height=H, radial_coeffs=torch.tensor([radial]), tangential_coeffs=torch.tensor([tangential]),
+        thin_prism_coeffs=torch.tensor([prism]))
+    assert _drawn(out)
+    assert out[1][0, 0].tolist() == pytest.approx([40 * xd + 32, 40 * yd + 24], abs=2e-3)
+    # and differs from the undistorted point by far more than that
+    assert math.dist(out[1][0, 0].tolist(), [40 * x + 32, 40 * y + 24]) > 0.1
+
+    # fisheye: theta = atan(|(x, y)| / z), r_d = theta (1 + k1 theta^2 + ... + k4 theta^8)
+    k = [-0.04, 0.008, -0.002, 0.0004]
+    rho = math.hypot(0.6, -0.4)
+    th = math.atan2(rho, 2.0)
+    rd = th * (1 + k[0] * th ** 2 + k[1] * th ** 4 + k[2] * th ** 6 + k[3] * th ** 8)
+    out = fully_fused_projection_with_ut(**sc, width=W, height=H, camera_model="fisheye",
+                                         radial_coeffs=torch.tensor([k]))
+    assert out[1][0, 0].tolist() == pytest.approx([40 * rd * 0.6 / rho + 32, 40 * rd * -0.4 / rho + 24], abs=2e-3)
+    assert abs(out[1][0, 0, 0].item() - (40 * th * 0.6 / rho + 32)) > 0.05  # k moved it
+
+
+def test_outputs_are_detached_and_deterministic():
+    sc = _scene((1,), 2, 60, seed=7)
+    sc = {k: v.requires_grad_(True) if v.is_floating_point() else v for k, v in sc.items()}
+    rad = _per_camera(PINHOLE_RADIAL, (1,), 2).requires_grad_(True)
+    a = fully_fused_projection_with_ut(**sc, width=W, height=H, calc_compensations=True, radial_coeffs=rad)
+    b = fully_fused_projection_with_ut(**sc, width=W, height=H, calc_compensations=True, radial_coeffs=rad)
+    for x, y in zip(a, b):
+        assert not x.requires_grad and torch.equal(x, y)
+
+
+def test_cpu_launch_is_split_and_threads_change_nothing(monkeypatch):
+    sc = _scene((2,), 3, 2200, seed=2)  # 13 200 entries: three pieces at three threads
+    rad = _per_camera(PINHOLE_RADIAL, (2,), 3)
+    dims: list[int] = []
+    real = _warp.launch
+
+    def counting(kernel, dim, *args, **kwargs):
+        if kernel.key == "projection_ut_kernel":
+            dims.append(dim)
+        return real(kernel, dim, *args, **kwargs)
+
+    def run(threads: int) -> tuple:
+        monkeypatch.setenv("SPLATKIT_CPU_THREADS", str(threads))
+        try:
+            return fully_fused_projection_with_ut(**sc, width=W, height=H, calc_compensations=True, radial_coeffs=rad)
+        finally:
+            monkeypatch.delenv("SPLATKIT_CPU_THREADS")
+
+    monkeypatch.setattr(_warp, "launch", counting)
+    one = run(1)
+    dims.clear()
+    three = run(3)
+    monkeypatch.setenv("SPLATKIT_CPU_THREADS", "3")
+    assert len(split_range(13_200, device_of(torch.zeros(1)))) == 3
+    monkeypatch.delenv("SPLATKIT_CPU_THREADS")
+    assert len(dims) == 3 and sum(dims) == 13_200
+    for x, y in zip(one, three):
+        assert torch.equal(x, y)
+
+
+# --------------------------------------------------------------------------------------------
+# rasterization(with_ut=True)
+# --------------------------------------------------------------------------------------------
+
+
+def _render_scene(n: int = 60, seed: int = 0, scale: float = 0.06) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    C = 2
+    vms = torch.eye(4).repeat(C, 1, 1)
+    vms[1, :3, :3] = _rot((0.0, 1.0, 0.0), 0.1)
+    vms[1, 0, 3] = 0.2
+    return dict(means=torch.randn(n, 3, generator=g) * torch.tensor([0.5, 0.4, 0.3]) + torch.tensor([0.0, 0.0, 2.5]),
+                quats=torch.randn(n, 4, generator=g), scales=torch.rand(n, 3, generator=g) * scale + 0.01,
+                opacities=torch.rand(n, generator=g) * 0.8 + 0.1, colors=torch.rand(n, 3, generator=g),
+                viewmats=vms, Ks=torch.tensor([[40.0, 0, 32], [0, 42.0, 24], [0, 0, 1]]).expand(C, 3, 3).contiguous(),
+                width=W, height=H)
+
+
+@pytest.mark.parametrize("camera_model", ["pinhole", "fisheye"])
+def test_rasterization_zero_distortion_matches_the_ewa_render(camera_model):
+    # Small Gaussians (sigma <= 0.07 at z ~ 2.5, up to ~1 px): the UT's 2D Gaussians sit up to
+    # ~0.02 px from the EWA ones (its second-order term) with covariances ~1e-3 relative apart.
+    # "antialiased" has both kernels tighten radii by opacity x compensation (gsplat's UT kernel
+    # does so in every mode), so the footprints agree; a 0.02 px shift of a ~1 px Gaussian moves
+    # alpha by < 1e-2 (colours alike; the depth channel, depth ~2.5 times alpha, by < 3e-2).
+    sc = _render_scene()
+    zeros = dict(radial_coeffs=torch.zeros(2, 6 if camera_model == "pinhole" else 4))
+    if camera_model == "pinhole":
+        zeros.update(tangential_coeffs=torch.zeros(2, 2), thin_prism_coeffs=torch.zeros(2, 4))
+    kw = dict(packed=False, camera_model=camera_model, rasterize_mode="antialiased", render_mode="RGB+D")
+    img, alpha, meta = splatkit.rasterization(**sc, **kw, with_ut=True, **zeros)
+    img0, alpha0, meta0 = splatkit.rasterization(**sc, **kw)
+    assert torch.isfinite(img).all() and float(alpha.max()) > 0.5
+    assert torch.equal(meta["radii"], meta0["radii"])
+    assert (img[..., :3] - img0[..., :3]).abs().max() < 1e-2 and (alpha - alpha0).abs().max() < 1e-2
+    assert (img[..., 3] - img0[..., 3]).abs().max() < 3e-2
+    assert (img - img0).abs().mean() < 1e-3
+    for k in ("radii", "means2d", "depths", "conics", "opacities", "tiles_per_gauss", "isect_ids", "flatten_ids",
+              "isect_offsets"):
+        assert k in meta
+    assert meta["radii"].shape == (2, 60, 2) and meta["camera_ids"] is None
+
+
+def test_rasterization_with_distortion_renders_and_differs():
+    sc = _render_scene(seed=1)
+    rad = torch.tensor([[0.3, 0.05, 0.0, 0.0, 0.0, 0.0], [-0.2, 0.02, 0.0, 0.01, 0.0, 0.0]])
+    img, alpha, meta = splatkit.rasterization(**sc, packed=False, with_ut=True, radial_coeffs=rad,
+                                              tangential_coeffs=torch.tensor([[0.01, 0.0], [0.0, -0.01]]))
+    img0, _, _ = splatkit.rasterization(**sc, packed=False, with_ut=True)
+    assert torch.isfinite(img).all() and float(alpha.max()) > 0.5
+    assert (img - img0).abs().max() > 0.1  # the distortion moved the Gaussians
+    # the meta holds the UT projection of the same call
+    out = fully_fused_projection_with_ut(sc["means"], sc["quats"], sc["scales"], sc["opacities"], sc["viewmats"],
+                                         sc["Ks"], W, H, radial_coeffs=rad,
+                                         tangential_coeffs=torch.tensor([[0.01, 0.0], [0.0, -0.01]]))
+    assert torch.equal(meta["radii"], out[0]) and torch.equal(meta["means2d"], out[1])
+    # batched, per-camera colours, fisheye with coefficients and SH colours
+    scb = {k: (torch.stack([v, v.flip(0)]) if isinstance(v, torch.Tensor) else v) for k, v in sc.items()}
+    sh = torch.randn(2, 60, 4, 3) * 0.3
+    scb["colors"] = sh
+    img_b, alpha_b, meta_b = splatkit.rasterization(**scb, sh_degree=1, packed=False, with_ut=True,
+                                                    camera_model="fisheye",
+                                                    radial_coeffs=torch.tensor([0.02, -0.01, 0.0, 0.0]).repeat(2, 2, 1))
+    assert img_b.shape == (2, 2, H, W, 3) and torch.isfinite(img_b).all() and float(alpha_b.max()) > 0.5
+
+
+def test_rasterization_gradients_reach_colors_and_opacities_not_means():
+    sc = _render_scene(n=30, seed=2)
+    rad = torch.tensor([[0.1, -0.02, 0.0, 0.0, 0.0, 0.0]]).repeat(2, 1)
+    leaf = {k: sc[k].clone().requires_grad_(True) for k in ("means", "quats", "scales", "opacities", "colors")}
+    w = torch.randn(2, H, W, 3, generator=torch.Generator().manual_seed(0))
+
+    def loss(colors: torch.Tensor) -> torch.Tensor:
+        img, _, _ = splatkit.rasterization(**{**sc, **leaf, "colors": colors}, packed=False, with_ut=True,
+                                           radial_coeffs=rad)
+        return (img * w).sum()
+
+    loss(leaf["colors"]).backward()
+    for k in ("means", "quats", "scales"):
+        assert leaf[k].grad is None
+    g_op = leaf["opacities"].grad
+    assert g_op is not None and torch.isfinite(g_op).all() and g_op.abs().max() > 0
+    g = leaf["colors"].grad
+    # the image is linear in the colours: central differences are exact up to float32 rounding
+    h = 0.05
+    with torch.no_grad():
+        for i, ch in ((0, 0), (5, 1), (11, 2), (17, 0), (23, 1)):
+            d = torch.zeros_like(sc["colors"])
+            d[i, ch] = h
+            fd = (loss(sc["colors"] + d) - loss(sc["colors"] - d)) / (2 * h)
+            assert g[i, ch].item() == pytest.approx(fd.item(), rel=1e-3, abs=1e-3)
+    assert g.abs().max() > 0.1
+
+
+# --------------------------------------------------------------------------------------------
+# errors
+# --------------------------------------------------------------------------------------------
+
+
+def _bad_raster(**change):
+    kw = dict(_render_scene(n=10), packed=False, with_ut=True)
+    kw.update(change)
+    return splatkit.rasterization(**kw)
+
+
+@pytest.mark.parametrize("change, match", [
+    (dict(with_eval3d=True), r"^with_eval3d: not supported"),
+    (dict(camera_model="ftheta"), r"^camera_model: expected one of"),
+    (dict(camera_model="ortho"), r"^camera_model: the UT projection supports \('pinhole', 'fisheye'\)"),
+    (dict(ftheta_coeffs=object()), r"^ftheta_coeffs: "),
+    (dict(rolling_shutter=RollingShutterType.ROLLING_TOP_TO_BOTTOM), r"^rolling_shutter: only"),
+    (dict(viewmats_rs=torch.eye(4).repeat(2, 1, 1)), r"^viewmats_rs: "),
+    (dict(packed=True), r"^with_ut: not supported with packed=True"),
+    (dict(sparse_grad=True), r"^with_ut: not supported with sparse_grad=True"),
+    (dict(covars=torch.eye(3).repeat(10, 1, 1) * 0.01, quats=None, scales=None), r"^with_ut: needs quats and scales"),
+    (dict(radial_coeffs=torch.zeros(2, 4)), r"^radial_coeffs: expected shape \[2, 6\]"),
+    (dict(radial_coeffs=torch.zeros(2, 6), camera_model="fisheye"), r"^radial_coeffs: expected shape \[2, 4\]"),
+    (dict(radial_coeffs=torch.zeros(1, 6)), r"^radial_coeffs: expected shape \[2, 6\]"),
+    (dict(radial_coeffs=torch.zeros(2, 6, dtype=torch.float64)), r"^radial_coeffs: expected dtype torch.float32"),
+    (dict(radial_coeffs=torch.full((2, 6), float("nan"))), r"^radial_coeffs: contains NaN"),
+    (dict(tangential_coeffs=torch.zeros(2, 3)), r"^tangential_coeffs: expected shape \[2, 2\]"),
+    (dict(thin_prism_coeffs=torch.zeros(2, 2)), r"^thin_prism_coeffs: expected shape \[2, 4\]"),
+    (dict(tangential_coeffs=torch.zeros(2, 2), camera_model="fisheye"), r"^tangential_coeffs: not used by the fisheye"),
+    (dict(thin_prism_coeffs=torch.zeros(2, 4), camera_model="fisheye"), r"^thin_prism_coeffs: not used by the fisheye"),
+    (dict(with_ut=False, radial_coeffs=torch.zeros(2, 6)), r"^radial_coeffs: lens distortion needs with_ut=True"),
+    (dict(with_ut=False, tangential_coeffs=torch.zeros(2, 2)), r"^tangential_coeffs: lens distortion needs with_ut"),
+    (dict(with_ut=False, thin_prism_coeffs=torch.zeros(2, 4)), r"^thin_prism_coeffs: lens distortion needs with_ut"),
+])
+def test_rasterization_errors_name_the_argument(change, match):
+    with pytest.raises(ValueError, match=match):
+        _bad_raster(**change)
+
+
+def test_projection_errors_name_the_argument():
+    sc = _one((0.0, 0.0, 2.0))
+    kw = dict(width=W, height=H)
+    cases = [
+        (dict(radial_coeffs=torch.zeros(1, 5)), r"^radial_coeffs: expected shape \[1, 6\]"),
+        (dict(radial_coeffs=torch.zeros(1, 6), camera_model="fisheye"), r"^radial_coeffs: expected shape \[1, 4\]"),
+        (dict(tangential_coeffs=torch.zeros(2)), r"^tangential_coeffs: expected shape \[1, 2\]"),
+        (dict(thin_prism_coeffs=torch.zeros(1, 4, 1)), r"^thin_prism_coeffs: expected shape \[1, 4\]"),
+        (dict(camera_model="ortho"), r"^camera_model: the UT projection supports"),
+        (dict(camera_model="ftheta"), r"^camera_model: the UT projection supports"),
+        (dict(ftheta_coeffs=object()), r"^ftheta_coeffs: "),
+        (dict(viewmats_rs=torch.eye(4)[None]), r"^viewmats_rs: "),
+        (dict(rolling_shutter=RollingShutterType.ROLLING_LEFT_TO_RIGHT), r"^rolling_shutter: "),
+        (dict(ut_params=UnscentedTransformParameters(alpha=0.0)), r"^ut_params: expected alpha\^2 \(3 \+ kappa\) > 0"),
+        (dict(ut_params=UnscentedTransformParameters(kappa=-3.0)), r"^ut_params: expected alpha"),
+        (dict(ut_params=UnscentedTransformParameters(beta=float("nan"))), r"^ut_params.beta: expected a finite"),
+        (dict(ut_params=object()), r"^ut_params: expected an UnscentedTransformParameters"),
+        (dict(width=0), r"^width: expected an integer"),
+        (dict(near_plane=1.0, far_plane=0.5), r"^far_plane: expected a value above near_plane"),
+    ]
+    for change, match in cases:
+        with pytest.raises(ValueError, match=match):
+            fully_fused_projection_with_ut(**{**sc, **kw, **change})
+    with pytest.raises(ValueError, match=r"^quats: expected shape \[1, 4\]"):
+        fully_fused_projection_with_ut(**{**sc, **kw, "quats": torch.zeros(2, 4)})
+    with pytest.raises(ValueError, match=r"^means: contains NaN"):
+        fully_fused_projection_with_ut(**{**sc, **kw, "means": torch.tensor([[float("nan"), 0.0, 2.0]])})
