@@ -135,7 +135,8 @@ def rasterization(
             "fisheye" (equidistant: u = fx x theta / r + cx, theta the angle off the axis).
         covars: [..., N, 3, 3] covariances used instead of quats and scales.
         with_ut: project with gsplat's unscented transform (``fully_fused_projection_with_ut``:
-            "pinhole" or "fisheye" with lens distortion; needs quats and scales, packed=False and
+            "pinhole" or "fisheye", OpenCV's models with lens distortion, which reduce to the
+            pinhole and equidistant fisheye without it; needs quats and scales, packed=False and
             sparse_grad=False). The projection is not differentiable, as gsplat's: means, quats and
             scales get no gradient from it; colours, opacities (and SH directions) still do.
         radial_coeffs: [..., C, 6] (pinhole k1..k6) or [..., C, 4] (fisheye k1..k4),

@@ -227,28 +227,33 @@ def test_radial_flip_rule():
         assert bool(ref_ut.project_ut(**sc, width=W, height=H, radial_coeffs=rad)["valid"].any()) == drawn
 
 
-def test_fisheye_max_angle_clamp():
-    # k1 = -0.3: theta_d = theta - 0.3 theta^3 peaks at theta = sqrt(1 / 0.9) (63.4 degrees), below
-    # the cap max(R / fx, R / fy) = 40 / 20 = 2: angles beyond it are clamped onto the peak's circle
+@pytest.mark.parametrize("k", [
+    (-0.3, 0.0, 0.0, 0.0),  # theta_d' = 1 - 0.9 t^2: linear in t^2
+    (-0.3, 0.02, 0.0, 0.0),  # quadratic in t^2
+    (-0.1, 0.02, -0.05, 0.0),  # cubic, one real root
+    (0.1, -0.2, 0.02, 0.0),  # cubic, three real roots
+    (-0.3, 0.0, 0.0, 0.001),  # k4 != 0: Newton's search
+])
+def test_fisheye_max_angle_clamp(k):
+    # Where theta_d = theta (1 + k1 theta^2 + ... + k4 theta^8) peaks below the cap max(R / fx,
+    # R / fy) = 40 / 20 = 2, angles beyond the peak are clamped onto its circle: two such points
+    # land on one image point, r = f theta_d(peak) from the centre (the peak from numpy's roots).
     f = 20.0
-    peak = math.sqrt(1 / 0.9)
-    rad = torch.tensor([[-0.3, 0.0, 0.0, 0.0]])
-    r_px = f * peak * (1 - 0.3 * peak * peak)
-    for angle in (1.3, 1.45):  # both beyond the peak: the same image point
+    rad = torch.tensor([k])
+    peak = ref_ut.fisheye_max_angle(rad[0], f, f, W / 2, H / 2, W, H)
+    assert 0.9 < peak < 1.3
+    r_px = f * peak * (1 + k[0] * peak ** 2 + k[1] * peak ** 4 + k[2] * peak ** 6 + k[3] * peak ** 8)
+    for angle in (peak + 0.1, peak + 0.25):
         sc = _one((math.sin(angle), 0.0, math.cos(angle)), scale=(0.01, 0.01, 0.01), f=f)
         out = fully_fused_projection_with_ut(**sc, width=W, height=H, camera_model="fisheye", radial_coeffs=rad)
         assert _drawn(out)
         assert out[1][0, 0, 0].item() == pytest.approx(W / 2 + r_px, abs=2e-3)
         ref = ref_ut.project_ut(**sc, width=W, height=H, camera_model="fisheye", radial_coeffs=rad)
         _compare((*out[:4], None), ref, calc_comp=False)
-    # k4 != 0 (the Newton search): theta_d' = 1 - 0.9 t^2 + 9 k4 t^8 has its first root near the
-    # k1-only one; the reference finds it with numpy's roots
-    rad4 = torch.tensor([[-0.3, 0.0, 0.0, 0.001]])
-    sc = _one((math.sin(1.3), 0.0, math.cos(1.3)), f=f)
-    out = fully_fused_projection_with_ut(**sc, width=W, height=H, camera_model="fisheye", radial_coeffs=rad4)
-    ref = ref_ut.project_ut(**sc, width=W, height=H, camera_model="fisheye", radial_coeffs=rad4)
-    assert _drawn(out)
-    _compare((*out[:4], None), ref, calc_comp=False)
+    # below the peak the point moves on
+    sc = _one((math.sin(peak - 0.2), 0.0, math.cos(peak - 0.2)), f=f)
+    out = fully_fused_projection_with_ut(**sc, width=W, height=H, camera_model="fisheye", radial_coeffs=rad)
+    assert out[1][0, 0, 0].item() < W / 2 + r_px - 0.05
 
 
 @pytest.mark.parametrize("camera_model", ["pinhole", "fisheye"])
