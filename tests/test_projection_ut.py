@@ -107,6 +107,11 @@ CASES = {
     "fisheye_equidistant": dict(camera_model="fisheye"),
     "fisheye_k1_k4": dict(camera_model="fisheye", radial=[-0.04, 0.008, -0.002, 0.0004]),
     "fisheye_any_sigma_valid": dict(camera_model="fisheye", radial=[-0.04, 0.008, -0.002, 0.0], require_all=False),
+    # other sigma-point settings: wider points (alpha 0.5, kappa 1), no margin; beta - alpha^2 < 0
+    "opencv_wide_sigma": dict(camera_model="pinhole", radial=PINHOLE_RADIAL, ut=dict(alpha=0.5, beta=1.0, kappa=1.0,
+                                                                                  margin=0.0)),
+    "fisheye_unit_alpha": dict(camera_model="fisheye", radial=[-0.04, 0.008, -0.002, 0.0004],
+                               ut=dict(alpha=1.0, beta=0.0, kappa=0.0, margin=0.2), require_all=False),
 }
 
 
@@ -117,16 +122,19 @@ def test_matches_reference(name):
     sc = _scene(lead, C)
     coeffs = {k: (_per_camera(case[k], lead, C) if k in case else None) for k in ("radial", "tangential", "prism")}
     require_all = case.get("require_all", True)
+    ut = case.get("ut", {})
     near = 0.3
+    up = UnscentedTransformParameters(require_all_sigma_points_valid=require_all,
+                                      **{("in_image_margin_factor" if k == "margin" else k): v for k, v in ut.items()})
     out = fully_fused_projection_with_ut(
         **sc, width=W, height=H, near_plane=near, calc_compensations=True, camera_model=case["camera_model"],
-        ut_params=UnscentedTransformParameters(require_all_sigma_points_valid=require_all),
-        radial_coeffs=coeffs["radial"], tangential_coeffs=coeffs["tangential"], thin_prism_coeffs=coeffs["prism"])
+        ut_params=up, radial_coeffs=coeffs["radial"], tangential_coeffs=coeffs["tangential"],
+        thin_prism_coeffs=coeffs["prism"])
     assert out[0].shape == (*lead, C, 200, 2) and out[0].dtype == torch.int32
     assert out[1].shape == (*lead, C, 200, 2) and out[3].shape == (*lead, C, 200, 3) and out[4].shape == (*lead, C, 200)
     ref = ref_ut.project_ut(**sc, width=W, height=H, near_plane=near, camera_model=case["camera_model"],
                             radial_coeffs=coeffs["radial"], tangential_coeffs=coeffs["tangential"],
-                            thin_prism_coeffs=coeffs["prism"], require_all=require_all)
+                            thin_prism_coeffs=coeffs["prism"], require_all=require_all, **ut)
     _compare(out, ref)
     # the scene exercises every culling rule: near plane, sigma points, and some Gaussians drawn
     depth = (sc["viewmats"][..., None, :3, :3] @ sc["means"][..., None, :, :, None]).squeeze(-1)[..., 2] \
