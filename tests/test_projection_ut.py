@@ -116,7 +116,7 @@ CASES = {
 
 
 @pytest.mark.parametrize("name", list(CASES))
-def test_matches_reference(name):
+def test_matches_reference(name, device):
     case = CASES[name]
     lead, C = (2,), 3
     sc = _scene(lead, C)
@@ -126,10 +126,13 @@ def test_matches_reference(name):
     near = 0.3
     up = UnscentedTransformParameters(require_all_sigma_points_valid=require_all,
                                       **{("in_image_margin_factor" if k == "margin" else k): v for k, v in ut.items()})
+    on = {k: (None if v is None else v.to(device)) for k, v in coeffs.items()}
     out = fully_fused_projection_with_ut(
-        **sc, width=W, height=H, near_plane=near, calc_compensations=True, camera_model=case["camera_model"],
-        ut_params=up, radial_coeffs=coeffs["radial"], tangential_coeffs=coeffs["tangential"],
-        thin_prism_coeffs=coeffs["prism"])
+        **{k: v.to(device) for k, v in sc.items()}, width=W, height=H, near_plane=near, calc_compensations=True,
+        camera_model=case["camera_model"], ut_params=up, radial_coeffs=on["radial"], tangential_coeffs=on["tangential"],
+        thin_prism_coeffs=on["prism"])
+    assert out[0].device.type == device
+    out = tuple(o.cpu() for o in out)
     assert out[0].shape == (*lead, C, 200, 2) and out[0].dtype == torch.int32
     assert out[1].shape == (*lead, C, 200, 2) and out[3].shape == (*lead, C, 200, 3) and out[4].shape == (*lead, C, 200)
     ref = ref_ut.project_ut(**sc, width=W, height=H, near_plane=near, camera_model=case["camera_model"],
@@ -384,16 +387,16 @@ def _render_scene(n: int = 60, seed: int = 0, scale: float = 0.06) -> dict:
 
 
 @pytest.mark.parametrize("camera_model", ["pinhole", "fisheye"])
-def test_rasterization_zero_distortion_matches_the_ewa_render(camera_model):
+def test_rasterization_zero_distortion_matches_the_ewa_render(camera_model, device):
     # Small Gaussians (sigma <= 0.07 at z ~ 2.5, up to ~1 px): the UT's 2D Gaussians sit up to
     # ~0.02 px from the EWA ones (its second-order term) with covariances ~1e-3 relative apart.
     # "antialiased" has both kernels tighten radii by opacity x compensation (gsplat's UT kernel
     # does so in every mode), so the footprints agree; a 0.02 px shift of a ~1 px Gaussian moves
     # alpha by < 1e-2 (colours alike; the depth channel, depth ~2.5 times alpha, by < 3e-2).
-    sc = _render_scene()
-    zeros = dict(radial_coeffs=torch.zeros(2, 6 if camera_model == "pinhole" else 4))
+    sc = {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in _render_scene().items()}
+    zeros = dict(radial_coeffs=torch.zeros(2, 6 if camera_model == "pinhole" else 4, device=device))
     if camera_model == "pinhole":
-        zeros.update(tangential_coeffs=torch.zeros(2, 2), thin_prism_coeffs=torch.zeros(2, 4))
+        zeros.update(tangential_coeffs=torch.zeros(2, 2, device=device), thin_prism_coeffs=torch.zeros(2, 4, device=device))
     kw = dict(packed=False, camera_model=camera_model, rasterize_mode="antialiased", render_mode="RGB+D")
     img, alpha, meta = splatkit.rasterization(**sc, **kw, with_ut=True, **zeros)
     img0, alpha0, meta0 = splatkit.rasterization(**sc, **kw)

@@ -458,7 +458,7 @@ def _with(t, index, value):
     (lambda sc: _bad(sc, sh_degree=5), r"sh_degree: expected None or an integer in 0..4"),
     (lambda sc: _bad(sc, backgrounds=torch.zeros(1, 2)), r"backgrounds: expected shape \[1, 3\]"),
     (lambda sc: _bad(sc, camera_model="ftheta"), r"camera_model: expected one of"),
-    (lambda sc: _bad(sc, with_ut=True), r"with_ut: not supported"),
+    (lambda sc: _bad(sc, with_ut=True), r"with_ut: not supported with packed=True"),
     (lambda sc: _bad(sc, masks=None), r"masks: not supported"),
     (lambda sc: _bad(sc, means=sc["means"].to("meta")), r"expected all inputs on one device"),
     (lambda sc: _bad(sc, means=_with(sc["means"], (3, 1), float("nan"))), r"means: contains NaN or infinite"),
