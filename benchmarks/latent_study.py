@@ -19,6 +19,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
+#: the data of the GPU configuration (48 samples of 24 generated scenes)
+GEN24 = ["--data-dir", "data/gpu24", "--scenes", "24", "--frames", "2"]
 #: variant -> the flags of examples/pretrain.py that make it (the defaults fill in the rest)
 VARIANTS: dict[str, list[str]] = {
     # the U-Net as it was: encoder features at every decoder level, L_vae moving the encoder, KL in full
@@ -26,11 +28,25 @@ VARIANTS: dict[str, list[str]] = {
     "detached": ["--skip-levels", "99", "--kl-free-bits", "0"],  # L_vae target detached
     "skip0": ["--skip-levels", "0", "--kl-free-bits", "0"],  # positions only below the latent
     "default": [],  # skip0 with 0.5 free nats per latent dimension
+    "standardized": ["--vae-standardize"],  # ... and the PL-VAE sees P_sparse standardised per channel
     "skip1": ["--skip-levels", "1"],  # encoder features at the finest level only
-    "default_light": ["--light-jitter", "1.0"],  # recoloured light: colours must come through z
+    # recoloured light: colours must come through z
+    "default_light": ["--light-jitter", "1.0"],
     "default_albedo": ["--color-jitter", "1.0"],  # recoloured objects
-    "default_yaw": ["--yaw-jitter", "1.0"],  # turned worlds: positions no longer tell the objects apart
-    "free_bits_2": ["--kl-free-bits", "2.0"],  # a sharper posterior for free: a less noisy z
+    # turned worlds: positions no longer tell the objects apart
+    "default_yaw": ["--yaw-jitter", "1.0"],
+    # a sharper posterior for free: a less noisy z
+    "free_bits_2": ["--kl-free-bits", "2.0"],
+    # twice the schedule: does the decoder learn to read z later?
+    "steps_1600": ["--steps", "1600"],
+    # 48 samples of 24 generated scenes (random objects and colours: shape no longer tells colour),
+    # the GPU configuration's data: python examples/pretrain.py --scenes 24 --frames 2 --data-dir data/gpu24 --steps 1
+    "generated_24": GEN24,
+    "generated_24_kl_0.1": [*GEN24, "--kl-weight", "0.1"],
+    "generated_24_standardized": [*GEN24, "--vae-standardize"],
+    # ... with input colours at every decoder level / at the finest one
+    "generated_24_standardized_full_skips": [*GEN24, "--vae-standardize", "--skip-levels", "99"],
+    "generated_24_standardized_skip1": [*GEN24, "--vae-standardize", "--skip-levels", "1"],
 }
 
 COLUMNS = [("latent_active_units_f", "active mu_f", "{:d}"), ("latent_active_units_p", "active mu_p", "{:d}"),

@@ -45,6 +45,27 @@ def test_skip_levels_is_checked():
         build_model("tiny", skip_levels=-1)
 
 
+@pytest.mark.parametrize("standardize", [True, False])
+def test_the_pl_vae_sees_p_sparse_standardised_per_channel(standardize):
+    # What the PL-VAE encodes and L_vae reconstructs: P_sparse's features, with vae_standardize
+    # shifted and scaled per channel to mean 0 and variance 1 over the cloud's points (float64
+    # statistics here); without it, the encoder's features as they are.
+    torch.manual_seed(0)
+    model = build_model("tiny", vae_standardize=standardize).train()
+    out = model(_cloud(2))
+    raw, seen = out["sparse_feat"].detach().double(), out["vae_feat"].detach().double()
+    if standardize:
+        expect = (raw - raw.mean(0)) / torch.sqrt(raw.var(0, unbiased=False) + 1e-5)
+        assert torch.allclose(seen, expect, atol=1e-4)
+        assert seen.mean(0).abs().max() < 1e-4
+    else:
+        assert torch.equal(seen, raw)
+    losses = total_loss(out, None, {}, w=0.0)
+    recon = (0.1 * (out["vae_feat"] - out["sparse_feat_hat"]).abs().sum(1)
+             + (out["sparse_coord"] - out["sparse_coord_hat"]).abs().sum(1)).mean()
+    assert torch.allclose(losses["vae"], recon)
+
+
 def test_detached_vae_target_sends_no_gradient_into_the_encoder():
     # With z drawn from the prior, P^_sparse does not depend on the encoder: L_vae reaches the
     # encoder only through its target, P_sparse, which the default detaches.

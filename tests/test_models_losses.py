@@ -82,7 +82,7 @@ def _fake_outputs(gen, plvae=True):
     if plvae:
         out.update({k: torch.randn(7, 3, generator=gen) for k in ("sparse_coord", "sparse_coord_hat",
                                                                  "mu_p", "logvar_p")})
-        out.update({k: torch.randn(7, 5, generator=gen) for k in ("sparse_feat", "sparse_feat_hat",
+        out.update({k: torch.randn(7, 5, generator=gen) for k in ("vae_feat", "sparse_feat_hat",
                                                                  "mu_f", "logvar_f")})
     return out
 
@@ -99,7 +99,7 @@ def test_total_loss_is_the_papers_sum():
     l_render = render_loss(renders["rgb"], targets["rgb"], renders["depth"], targets["depth"],
                            renders["semantic"], targets["semantic"])["render"]
     l_recon = recon_loss(out["recon_xyz"], out["coord_norm"], out["recon_rgb"], out["color"])
-    l_vae = vae_loss(out["sparse_coord"], out["sparse_coord_hat"], out["sparse_feat"], out["sparse_feat_hat"])
+    l_vae = vae_loss(out["sparse_coord"], out["sparse_coord_hat"], out["vae_feat"], out["sparse_feat_hat"])
     l_kl = kl_loss(out["mu_f"], out["logvar_f"], out["mu_p"], out["logvar_p"])
     torch.testing.assert_close(got["total"], (1 - w) * l_render + w * l_recon + l_vae + l_kl)
     half_kl = total_loss(out, renders, targets, w, kl_weight=0.5)["total"]

@@ -159,7 +159,8 @@ def total_loss(outputs: dict[str, Tensor], renders: dict[str, Tensor] | None, ta
 
     Args:
         outputs: the model's output dict (`StructuralLatentModel.forward`): recon_xyz, recon_rgb,
-            coord_norm, color and, with the PL-VAE, sparse_coord/feat(_hat), mu/logvar_f/p.
+            coord_norm, color and, with the PL-VAE, sparse_coord(_hat), vae_feat, sparse_feat_hat,
+            mu/logvar_f/p.
         renders: {"rgb" [V,H,W,3], "depth" [V,H,W(,1)], "semantic" [V,H,W,Ds] (optional)} from the
             rasterizer and `RenderHeads`, or None to skip L_render (e.g. reconstruction warm-up).
         targets: {"rgb", "depth", "semantic" (optional), "depth_valid" (optional)} matching renders.
@@ -186,7 +187,7 @@ def total_loss(outputs: dict[str, Tensor], renders: dict[str, Tensor] | None, ta
         out.update(render=zero, rgb=zero, depth=zero, semantic=zero)
     out["recon"] = recon_loss(outputs["recon_xyz"], outputs["coord_norm"], outputs["recon_rgb"], outputs["color"])
     if "mu_f" in outputs:  # absent in the no-PL-VAE ablation
-        coord, feat = outputs["sparse_coord"], outputs["sparse_feat"]
+        coord, feat = outputs["sparse_coord"], outputs["vae_feat"]
         if detach_vae_target:
             coord, feat = coord.detach(), feat.detach()
         out["vae"] = vae_loss(coord, outputs["sparse_coord_hat"], feat, outputs["sparse_feat_hat"], omega)

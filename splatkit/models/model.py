@@ -47,6 +47,11 @@ class ModelConfig:
     vae_hidden: int | None = None
     vae_pool_heads: int = 4
     coord_residual: bool = True
+    # The PL-VAE encodes and reconstructs P_sparse standardised per channel over its points
+    # (BatchNorm without affine): the encoder's features can carry a common offset much larger
+    # than their variation across points, which the VAE's MLP then flattens into a constant mu
+    # (seen on generated scenes; docs/pretraining.md has both settings measured).
+    vae_standardize: bool = False
     semantic_dim: int = 64
     head_hidden: int = 64
     splat_color: bool = False
@@ -87,6 +92,7 @@ class StructuralLatentModel(nn.Module):
         c = self.encoder.out_channels
         self.plvae = (PLVAE(c, cfg.latent_dim, cfg.vae_hidden, cfg.vae_pool_heads, cfg.coord_residual)
                       if cfg.plvae else None)
+        self.vae_norm = nn.BatchNorm1d(c, affine=False) if cfg.plvae and cfg.vae_standardize else None
         self.decoder = PTv3Decoder(cfg.backbone)
         d = self.decoder.out_channels
         self.recon_head = ReconstructionHead(d, cfg.head_hidden)
@@ -119,7 +125,8 @@ class StructuralLatentModel(nn.Module):
                "center": center, "scale": scale, "voxel_inverse": inverse,
                "sparse_coord": sparse.coord, "sparse_feat": sparse.feat, "sparse_batch": sparse.batch}
         if self.plvae is not None:
-            vae = self.plvae(sparse.feat, sparse.coord, sparse.batch, latent)
+            out["vae_feat"] = sparse.feat if self.vae_norm is None else self.vae_norm(sparse.feat)
+            vae = self.plvae(out["vae_feat"], sparse.coord, sparse.batch, latent)
             out.update({k: vae[k] for k in ("mu_f", "logvar_f", "mu_p", "logvar_p", "z_f", "z_p")})
             out["sparse_coord_hat"], out["sparse_feat_hat"] = vae["coord_hat"], vae["feat_hat"]
         return out, sparse, inverse
@@ -137,8 +144,9 @@ class StructuralLatentModel(nn.Module):
             feat [N, D] (P_dense), splat_feat [N, splat_dim], recon_xyz [N, 3] (normalised),
             recon_rgb [N, 3]; inputs coord, color, batch, coord_norm [N, 3], center [B, 3], scale [B],
             voxel_inverse [N]; P_sparse as sparse_coord [M, 3], sparse_feat [M, C], sparse_batch [M];
-            with the PL-VAE also mu_f, logvar_f, z_f [M, L], mu_p, logvar_p, z_p [M, 3],
-            sparse_coord_hat [M, 3], sparse_feat_hat [M, C]; with colour splatting color_splat [N, 3].
+            with the PL-VAE also vae_feat [M, C] (what it encodes and reconstructs: P_sparse's
+            features, standardised per channel with ``vae_standardize``), mu_f, logvar_f, z_f [M, L],
+            mu_p, logvar_p, z_p [M, 3], sparse_coord_hat [M, 3], sparse_feat_hat [M, C]; with colour splatting color_splat [N, 3].
         """
         out, sparse, inverse = self._encode(points, latent)
         if self.plvae is not None:
