@@ -2,8 +2,10 @@
 tests (written from the math; it never calls splatkit's kernels).
 
 Sigma points are built in world space and their mean taken as the plain weighted sum, as
-gsplat's formulas read; the fisheye's maximum angle is the smallest positive root of
-d theta_d / d theta found with numpy's polynomial roots (not gsplat's closed form or Newton).
+gsplat's formulas read. The fisheye's maximum angle without k4 is the smallest positive root of
+d theta_d / d theta found with numpy's polynomial roots (not gsplat's closed form, which finds the
+same root); with k4 gsplat defines it as the root its Newton search from theta = 1.57 reaches,
+which need not be the smallest, so that branch runs the search (in float64).
 """
 
 from __future__ import annotations
@@ -62,14 +64,28 @@ def opencv_pinhole(p: Tensor, K: Tensor, radial: Tensor, tangential: Tensor, pri
 
 
 def fisheye_max_angle(k: Tensor, fx: float, fy: float, cx: float, cy: float, width: int, height: int) -> float:
-    """The smallest positive angle where theta (1 + k1 theta^2 + ... + k4 theta^8) stops growing
-    (inf if never), capped at max(R / fx, R / fy), R = the principal point's farthest corner."""
+    """The angle where theta (1 + k1 theta^2 + ... + k4 theta^8) stops growing, capped at
+    max(R / fx, R / fy), R = the principal point's farthest corner. Without k4: the smallest such
+    positive angle (inf if none). With k4: the root of d theta_d / d theta that Newton's method
+    from 1.57 reaches (at most 20 steps, until a step is below 1e-6), inf if it does not converge
+    or reaches a root <= 0."""
     k1, k2, k3, k4 = (float(v) for v in k)
-    # d theta_d / d theta = 1 + 3 k1 x + 5 k2 x^2 + 7 k3 x^3 + 9 k4 x^4, x = theta^2 (highest first)
-    coeffs = np.trim_zeros(np.array([9 * k4, 7 * k3, 5 * k2, 3 * k1, 1.0]), "f")
-    roots = np.roots(coeffs) if len(coeffs) > 1 else np.array([])
-    pos = [r.real for r in roots if abs(r.imag) < 1e-9 and r.real > 0]
-    root = math.sqrt(min(pos)) if pos else math.inf
+    if k4 == 0.0:
+        # d theta_d / d theta = 1 + 3 k1 x + 5 k2 x^2 + 7 k3 x^3, x = theta^2 (highest first)
+        coeffs = np.trim_zeros(np.array([7 * k3, 5 * k2, 3 * k1, 1.0]), "f")
+        roots = np.roots(coeffs) if len(coeffs) > 1 else np.array([])
+        pos = [r.real for r in roots if abs(r.imag) < 1e-9 and r.real > 0]
+        root = math.sqrt(min(pos)) if pos else math.inf
+    else:
+        g = np.polynomial.Polynomial([1.0, 0.0, 3 * k1, 0.0, 5 * k2, 0.0, 7 * k3, 0.0, 9 * k4])  # in theta
+        dg = g.deriv()
+        root, t = math.inf, 1.57
+        for _ in range(20):
+            step = g(t) / dg(t)
+            t -= step
+            if abs(step) < 1e-6:
+                root = t if t > 0 else math.inf
+                break
     r = math.hypot(max(width - cx, cx), max(height - cy, cy))
     return min(root, max(r / fx, r / fy))
 

@@ -267,6 +267,29 @@ def test_fisheye_max_angle_clamp(k):
     assert out[1][0, 0, 0].item() < W / 2 + r_px - 0.05
 
 
+def test_fisheye_max_angle_with_k4_is_the_root_newton_reaches_from_1_57():
+    # d theta_d / d theta = (1 - x / 0.81) (1 - x / 2.25) (1 + 0.1 x^2), x = theta^2: theta_d peaks
+    # at 0.9 and has a minimum at 1.5. gsplat's Newton search from 1.57 (k4 != 0) settles on 1.5,
+    # not on the smallest root: a point at 1.2 is not clamped, one at 1.55 is clamped onto 1.5.
+    q = [1.0, -1 / 0.81 - 1 / 2.25, 1 / (0.81 * 2.25) + 0.1, -0.1 / 0.81 - 0.1 / 2.25, 0.1 / (0.81 * 2.25)]
+    rad = torch.tensor([[q[1] / 3, q[2] / 5, q[3] / 7, q[4] / 9]])
+    k = rad[0].double().tolist()
+    f = 20.0  # the cap max(R / fx, R / fy) is 2
+    assert ref_ut.fisheye_max_angle(rad[0], f, f, W / 2, H / 2, W, H) == pytest.approx(1.5, abs=1e-5)
+
+    def theta_d(t: float) -> float:
+        return t * (1 + k[0] * t ** 2 + k[1] * t ** 4 + k[2] * t ** 6 + k[3] * t ** 8)
+
+    assert theta_d(1.2) < theta_d(0.9) - 0.05  # clamping at 0.9 would move the point outwards
+    for angle, clamped in ((1.2, 1.2), (1.55, 1.5)):
+        sc = _one((math.sin(angle), 0.0, math.cos(angle)), scale=(0.002, 0.002, 0.002), f=f)
+        out = fully_fused_projection_with_ut(**sc, width=W, height=H, camera_model="fisheye", radial_coeffs=rad)
+        assert _drawn(out)
+        assert out[1][0, 0, 0].item() == pytest.approx(W / 2 + f * theta_d(clamped), abs=2e-3), angle
+        ref = ref_ut.project_ut(**sc, width=W, height=H, camera_model="fisheye", radial_coeffs=rad)
+        _compare((*out[:4], None), ref, calc_comp=False)
+
+
 @pytest.mark.parametrize("camera_model", ["pinhole", "fisheye"])
 def test_small_gaussians_tend_to_the_ewa_projection(camera_model):
     # With no distortion the camera models are splatkit's pinhole and equidistant fisheye. For an
