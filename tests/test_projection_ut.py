@@ -242,6 +242,7 @@ def test_radial_flip_rule():
     (-0.3, 0.0, 0.0, 0.0),  # theta_d' = 1 - 0.9 t^2: linear in t^2
     (-0.3, 0.02, 0.0, 0.0),  # quadratic in t^2
     (-0.1, 0.02, -0.05, 0.0),  # cubic, one real root
+    (-0.304, 0.03, -0.00116, 0.0),  # cubic, one real root, from a negative cube root
     (0.1, -0.2, 0.02, 0.0),  # cubic, three real roots
     (-0.3, 0.0, 0.0, 0.001),  # k4 != 0: Newton's search
 ])
