@@ -64,8 +64,9 @@ def time_call(fn, device: str, repeats: int, warmup: int = 2) -> tuple[float, fl
     return statistics.median(ts), min(ts)
 
 
-def make_calls(impl: str, scene: dict, channel_chunk: int = 32):
-    """(forward, forward+backward) closures rendering ``scene`` with ``impl`` (splatkit or gsplat), RGB+ED."""
+def make_calls(impl: str, scene: dict, channel_chunk: int = 32, extra: dict | None = None):
+    """(forward, forward+backward) closures rendering ``scene`` with ``impl`` (splatkit or gsplat), RGB+ED;
+    ``extra``: more keyword arguments of rasterization (the same for every impl)."""
     if impl == "splatkit":
         raster = splatkit.rasterization
     elif impl == "gsplat":
@@ -81,7 +82,7 @@ def make_calls(impl: str, scene: dict, channel_chunk: int = 32):
         from gsplat.rendering import _rasterization as raster
     else:
         raise ValueError(impl)
-    kwargs = dict(render_mode="RGB+ED", channel_chunk=channel_chunk)
+    kwargs = dict(render_mode="RGB+ED", channel_chunk=channel_chunk, **(extra or {}))
 
     def fwd():
         with torch.no_grad():
@@ -98,8 +99,8 @@ def make_calls(impl: str, scene: dict, channel_chunk: int = 32):
 
 
 def bench_one(impl: str, scene: dict, device: str, repeats: int, backward: bool, channel_chunk: int = 32,
-              warmup: int = 2) -> dict:
-    fwd, fwd_bwd = make_calls(impl, scene, channel_chunk)
+              warmup: int = 2, extra: dict | None = None) -> dict:
+    fwd, fwd_bwd = make_calls(impl, scene, channel_chunk, extra)
     out = {"impl": impl}
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
@@ -152,6 +153,9 @@ def main() -> None:
     ap.add_argument("--min-blocks", nargs="*", default=[], metavar="CH:FWD,BWD",
                     help="CUDA blocks per SM asked of splatkit's compositing kernels, e.g. 32:3,2")
     ap.add_argument("--channels", type=int, nargs="*", default=None, help="only these D of the suite")
+    ap.add_argument("--ut", default="none", choices=["none", "plain", "distorted"],
+                    help="project with the unscented transform (with_ut=True, packed=False); 'distorted' adds OpenCV "
+                         "radial (k1 0.05, k2 -0.01) and tangential (1e-3, -1e-3) coefficients per camera")
     ap.add_argument("--out", default=None, help="write results as JSON here")
     args = ap.parse_args()
     from splatkit import _warp, compositing
@@ -171,9 +175,15 @@ def main() -> None:
         if args.channels and cfg["channels"] not in args.channels:
             continue
         scene = tabletop_scene(device=args.device, **cfg)
+        extra = {} if args.ut == "none" else {"with_ut": True, "packed": False}
+        if args.ut == "distorted":
+            C = scene["viewmats"].shape[0]
+            extra["radial_coeffs"] = torch.tensor([0.05, -0.01, 0, 0, 0, 0], device=args.device).expand(C, 6).contiguous()
+            extra["tangential_coeffs"] = torch.tensor([1e-3, -1e-3], device=args.device).expand(C, 2).contiguous()
         for impl in impls:
-            r = bench_one(impl, scene, args.device, args.repeats, not args.no_backward, args.channel_chunk, args.warmup)
-            r.update(cfg, channel_chunk=args.channel_chunk)
+            r = bench_one(impl, scene, args.device, args.repeats, not args.no_backward, args.channel_chunk, args.warmup,
+                          extra)
+            r.update(cfg, channel_chunk=args.channel_chunk, ut=args.ut)
             if impl == "splatkit":
                 r.update(lean_launch=getattr(_warp, "lean_launch_ok", bool)() if args.device.startswith("cuda") else False,
                          block_warps=compositing.BLOCK_WARPS,
