@@ -95,11 +95,12 @@ def opencv_fisheye(p: Tensor, K: Tensor, radial: Tensor, max_angle: Tensor, widt
     """p [..., 3]; K [..., 3, 3], radial [..., 4], max_angle [...] broadcast. Returns (pixels, valid)."""
     z = p[..., 2]
     rho = torch.sqrt(p[..., 0] ** 2 + p[..., 1] ** 2)
+    rho = torch.where(rho > 0, rho, torch.full_like(rho, 1.1920928955078125e-07))  # on the axis: epsilon, as gsplat
     theta = torch.minimum(torch.atan2(rho, z), max_angle)
     t2 = theta * theta
     k = radial
     theta_d = theta * (1 + k[..., 0] * t2 + k[..., 1] * t2 ** 2 + k[..., 2] * t2 ** 3 + k[..., 3] * t2 ** 4)
-    delta = theta_d / torch.clamp_min(rho, 1.1920928955078125e-07)
+    delta = theta_d / rho
     ok = (z > 0) & (delta > 0)
     pt = torch.stack([K[..., 0, 0] * delta * p[..., 0] + K[..., 0, 2], K[..., 1, 1] * delta * p[..., 1] + K[..., 1, 2]],
                      dim=-1)

@@ -268,6 +268,31 @@ def test_fisheye_max_angle_clamp(k):
     assert out[1][0, 0, 0].item() < W / 2 + r_px - 0.05
 
 
+def test_fisheye_point_on_the_axis_is_valid():
+    # gsplat replaces |(x, y)| = 0 by float32's epsilon before theta = atan2(|(x, y)|, z), so a
+    # point on the optical axis has theta_d / |(x, y)| = 1 / z > 0: valid, at the principal point.
+    # The +-z sigma points of a Gaussian centred on the axis lie on it too.
+    rad = torch.tensor([[-0.04, 0.008, -0.002, 0.0004]])
+    for mean, scale in (((0.0, 0.0, 2.0), (0.05, 0.05, 0.05)), ((0.0, 0.0, 0.5), (0.05, 0.05, 4.0))):
+        sc = _one(mean, scale)
+        for require_all in (True, False):
+            if require_all and scale[2] > 1.0:
+                continue  # its -z sigma point is behind the camera
+            up = UnscentedTransformParameters(require_all_sigma_points_valid=require_all)
+            out = fully_fused_projection_with_ut(**sc, width=W, height=H, camera_model="fisheye", radial_coeffs=rad,
+                                                 ut_params=up)
+            assert _drawn(out), (mean, require_all)
+            ref = ref_ut.project_ut(**sc, width=W, height=H, camera_model="fisheye", radial_coeffs=rad,
+                                    require_all=require_all)
+            _compare((*out[:4], None), ref, calc_comp=False)
+            if scale[2] < 1.0:  # symmetric about the axis: the mean is the principal point
+                assert out[1][0, 0].tolist() == pytest.approx([W / 2, H / 2], abs=2e-3)
+            else:  # the -z sigma point, behind the camera, counts at (0, 0) with weight 1 / (2 (3 + lambda))
+                w0, wi = -2.97 / 0.03, 1 / 0.06
+                assert out[1][0, 0].tolist() == pytest.approx([(w0 + 5 * wi) * W / 2, (w0 + 5 * wi) * H / 2],
+                                                              rel=1e-3)
+
+
 def test_fisheye_max_angle_with_k4_is_the_root_newton_reaches_from_1_57():
     # d theta_d / d theta = (1 - x / 0.81) (1 - x / 2.25) (1 + 0.1 x^2), x = theta^2: theta_d peaks
     # at 0.9 and has a minimum at 1.5. gsplat's Newton search from 1.57 (k4 != 0) settles on 1.5,
