@@ -47,12 +47,14 @@ VARIANTS: dict[str, list[str]] = {
     # ... with input colours at every decoder level / at the finest one
     "generated_24_standardized_full_skips": [*GEN24, "--vae-standardize", "--skip-levels", "99"],
     "generated_24_standardized_skip1": [*GEN24, "--vae-standardize", "--skip-levels", "1"],
+    "generated_24_standardized_3000": [*GEN24, "--vae-standardize", "--steps", "3000"],
+    "generated_24_standardized_full_skips_3000": [*GEN24, "--vae-standardize", "--skip-levels", "99", "--steps", "3000"],
 }
 
 COLUMNS = [("latent_active_units_f", "active mu_f", "{:d}"), ("latent_active_units_p", "active mu_p", "{:d}"),
            ("latent_kl_f", "KL f [nats/pt]", "{:.3f}"), ("latent_kl_p", "KL p [nats/pt]", "{:.3f}"),
            ("latent_reliance", "reliance", "{:.1%}"), ("latent_points", "M", "{:.0f}"),
-           ("depth_l1_m", "depth L1 [cm]", "{:.2f}"), ("rgb_l1_all", "RGB L1", "{:.4f}"),
+           ("depth_l1_m", "depth L1 [cm]", "{:.2f}"), ("rgb_l1_all", "RGB L1", "{:.4f}"), ("rgb_l1", "RGB L1 workspace", "{:.4f}"),
            ("rgb_l1_mean_color_all", "mean-colour L1", "{:.4f}"), ("train_seconds", "train [s]", "{:.0f}")]
 
 
