@@ -98,7 +98,7 @@ def main() -> None:
     images = blob.pop("images_u8").float() / 255.0
     data = ts.MultiViewScene(images=images, **blob)
     ts.load_data = lambda cfg: data
-    if "plyfile" in stubbed or importlib.util.find_spec("plyfile") is None:
+    if importlib.util.find_spec("plyfile") is None:
         ts.export_splats = lambda *a, **k: None
     own = {"render": ts.render, "DefaultStrategy": ts.DefaultStrategy, "MCMCStrategy": ts.MCMCStrategy}
     results = []

@@ -8,7 +8,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Literal, Optional
 
-import torch
 import warp as wp
 from torch import Tensor
 
@@ -16,6 +15,7 @@ from splatkit import _checks, _ops
 from splatkit._warp import dummy, launch_scope, launch_split
 from splatkit.cameras import RollingShutterType
 from splatkit.kernels import projection_ut as K
+from splatkit.projection import _projection_buffers
 
 #: camera models of the UT projection, by their kernel code (as splatkit._checks.CAMERA_MODELS)
 _UT_CAMERAS = {"pinhole": 0, "fisheye": 2}
@@ -85,13 +85,6 @@ def check_ut_options(camera_model: Any, lead: tuple, C: int, radial_coeffs: Any,
     return _UT_CAMERAS[camera_model]
 
 
-def _ut_buffers(lead: tuple, C: int, N: int, calc_comp: bool, tile_size: int, like: Tensor) -> tuple[Tensor, ...]:
-    f, i32, f32, e = like.new_empty, torch.int32, torch.float32, (*lead, C, N)
-    return (f((*e, 2), dtype=i32), f((*e, 2), dtype=f32), f(e, dtype=f32), f((*e, 3), dtype=f32),
-            f(e if calc_comp else (0,), dtype=f32), f(e if tile_size > 0 else (0,), dtype=i32),
-            f(e if tile_size > 0 else (0,), dtype=i32))
-
-
 def _ut_impl(
     means: Tensor, quats: Tensor, scales: Tensor, opacities: Optional[Tensor], viewmats: Tensor, Ks: Tensor,
     radial_coeffs: Optional[Tensor], tangential_coeffs: Optional[Tensor], thin_prism_coeffs: Optional[Tensor],
@@ -103,7 +96,7 @@ def _ut_impl(
     the tiles each entry touches and its visibility ([0] else), each [..., C, N, *]; inputs
     validated and contiguous."""
     lead, C, N = means.shape[:-2], viewmats.shape[-3], means.shape[-2]
-    out = _ut_buffers(lead, C, N, calc_compensations, tile_size, means)
+    out = _projection_buffers(lead, C, N, calc_compensations, tile_size, means)
     radii, means2d, depths, conics, comps, tiles, vis = out
     if radii.numel():
         with launch_scope(means) as dev:
@@ -126,7 +119,8 @@ def _ut_impl(
 def _ut_fake(means, quats, scales, opacities, viewmats, Ks, radial_coeffs, tangential_coeffs, thin_prism_coeffs,
              width, height, eps2d, near_plane, far_plane, radius_clip, calc_compensations, camera, alpha, beta, kappa,
              margin, require_all, tile_size, tile_width, tile_height):
-    return _ut_buffers(means.shape[:-2], viewmats.shape[-3], means.shape[-2], calc_compensations, tile_size, means)
+    return _projection_buffers(means.shape[:-2], viewmats.shape[-3], means.shape[-2], calc_compensations, tile_size,
+                               means)
 
 
 _ut_op = _ops.define_plain("splatkit::projection_ut", _ut_impl, _ut_fake)
