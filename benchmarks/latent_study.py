@@ -47,6 +47,10 @@ VARIANTS: dict[str, list[str]] = {
     # ... with input colours at every decoder level / at the finest one
     "generated_24_standardized_full_skips": [*GEN24, "--vae-standardize", "--skip-levels", "99"],
     "generated_24_standardized_skip1": [*GEN24, "--vae-standardize", "--skip-levels", "1"],
+    # L_vae and L_KL train the PL-VAE only: the encoder learns from what the decoder restores through z
+    "routed": ["--no-vae-grad-to-encoder"],
+    "standardized_routed": ["--vae-standardize", "--no-vae-grad-to-encoder"],
+    "generated_24_standardized_routed": [*GEN24, "--vae-standardize", "--no-vae-grad-to-encoder"],
     "generated_24_standardized_3000": [*GEN24, "--vae-standardize", "--steps", "3000"],
     "generated_24_standardized_full_skips_3000": [*GEN24, "--vae-standardize", "--skip-levels", "99", "--steps", "3000"],
 }

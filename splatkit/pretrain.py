@@ -89,6 +89,7 @@ class PretrainConfig:
     # 0 routes everything but the points' positions through the latent
     skip_levels: int = 0
     vae_standardize: bool = False  # the PL-VAE sees P_sparse standardised per channel (ModelConfig)
+    vae_grad_to_encoder: bool = True  # L_vae and L_KL train the encoder too (ModelConfig)
     detach_vae_target: bool = True  # L_vae reconstructs P_sparse as a fixed target
     kl_weight: float = 1.0  # the paper's L_KL weight
     kl_warmup_steps: int = 0  # the KL weight ramps linearly from 0 over these steps
@@ -146,7 +147,7 @@ PRECISIONS = ("float32", "bfloat16")
 
 #: settings that define the network or the samples it trains on: a resume must use the checkpoint's
 MODEL_DATA_FIELDS = ("scenes", "frames", "views", "width", "height", "model", "semantic_dim", "teacher", "plvae", "reasoned_geometry", "splat_color", "seed", "batch_size",
-                     "voxel_size", "max_points", "render_scale", "light_jitter", "color_jitter", "yaw_jitter", "skip_levels", "vae_standardize", "detach_vae_target", "kl_free_bits")
+                     "voxel_size", "max_points", "render_scale", "light_jitter", "color_jitter", "yaw_jitter", "skip_levels", "vae_standardize", "vae_grad_to_encoder", "detach_vae_target", "kl_free_bits")
 #: settings of the lr and loss-weight schedules: a resume that changes them follows the new values
 #: from the checkpoint's step on
 SCHEDULE_FIELDS = ("steps", "lr", "weight_decay", "warmup_steps", "w_start", "w_end", "w_steps", "w_kind",
@@ -166,7 +167,8 @@ class Pretrainer(nn.Module):
         self.cfg = cfg
         self.model = build_model(cfg.model, plvae=cfg.plvae, splat_color=cfg.splat_color,
                                  reasoned_geometry=cfg.reasoned_geometry, semantic_dim=cfg.semantic_dim,
-                                 skip_levels=cfg.skip_levels, vae_standardize=cfg.vae_standardize)
+                                 skip_levels=cfg.skip_levels, vae_standardize=cfg.vae_standardize,
+                                 vae_grad_to_encoder=cfg.vae_grad_to_encoder)
         self.reasoning = self.model.build_reasoning()
         self.teacher = make_teacher(cfg.teacher, cfg.semantic_dim, cfg.seed)
 

@@ -66,6 +66,47 @@ def test_the_pl_vae_sees_p_sparse_standardised_per_channel(standardize):
     assert torch.allclose(losses["vae"], recon)
 
 
+@pytest.mark.parametrize("standardize", [False, True])
+def test_routed_pl_vae_losses_train_the_pl_vae_only(standardize):
+    # vae_grad_to_encoder=False: the same forward values, the same gradient of every parameter
+    # outside the encoder, and encoder gradients equal to those of L_recon (here the losses that
+    # reach P_dense) alone in the end-to-end model: L_vae and L_KL no longer reach the encoder.
+    cloud = {k: v.double() for k, v in _cloud(3).items()}  # float64: the sums agree to rounding
+    grads, outs = {}, {}
+    for routed in (False, True):
+        torch.manual_seed(0)
+        model = build_model("tiny", vae_standardize=standardize, vae_grad_to_encoder=not routed).double().train()
+        torch.manual_seed(1)
+        out = model(cloud)
+        losses = total_loss(out, None, {}, w=1.0)
+        params = dict(model.named_parameters())
+        g_all = torch.autograd.grad(losses["total"], list(params.values()), allow_unused=True, retain_graph=True)
+        g_rec = torch.autograd.grad(losses["recon"], list(params.values()), allow_unused=True)
+        zero = [torch.zeros_like(p) for p in params.values()]
+        grads[routed] = {n: (a if a is not None else z, r if r is not None else z)
+                         for n, a, r, z in zip(params, g_all, g_rec, zero)}
+        outs[routed] = out
+    for key in ("feat", "z_f", "z_p", "mu_f", "sparse_feat_hat", "sparse_coord_hat"):
+        assert torch.equal(outs[False][key], outs[True][key]), key
+    assert torch.equal(outs[True]["decoder_feat"], outs[True]["sparse_feat_hat"])
+    enc_diff = 0.0
+    for name, (g_end, g_rec_end) in grads[False].items():
+        g_routed = grads[True][name][0]
+        if name.startswith("encoder."):
+            assert torch.allclose(g_routed, g_rec_end, rtol=1e-9, atol=1e-12), name
+            enc_diff += float((g_end - g_rec_end).abs().sum())
+        else:
+            assert torch.allclose(g_routed, g_end, rtol=1e-9, atol=1e-12), name
+    assert enc_diff > 1e-3  # end to end, L_vae and L_KL do move the encoder
+
+
+def test_routed_pl_vae_noise_is_checked():
+    model = build_model("tiny").plvae
+    feat, coord = torch.randn(5, model.feat_channels), torch.randn(5, 3)
+    with pytest.raises(ValueError, match="noise"):
+        model(feat, coord, torch.zeros(5, dtype=torch.long), noise=(torch.randn(4, model.latent_dim), torch.randn(5, 3)))
+
+
 def test_detached_vae_target_sends_no_gradient_into_the_encoder():
     # With z drawn from the prior, P^_sparse does not depend on the encoder: L_vae reaches the
     # encoder only through its target, P_sparse, which the default detaches.

@@ -52,6 +52,10 @@ class ModelConfig:
     # than their variation across points, which the VAE's MLP then flattens into a constant mu
     # (seen on generated scenes; docs/pretraining.md has both settings measured).
     vae_standardize: bool = False
+    # L_vae and L_KL train the encoder too (the paper's end-to-end sum). False: they train the
+    # PL-VAE only, and the encoder learns from what the decoder restores through z: the PL-VAE runs
+    # once on detached P_sparse for those losses and once, with the same noise, for the decoder.
+    vae_grad_to_encoder: bool = True
     semantic_dim: int = 64
     head_hidden: int = 64
     splat_color: bool = False
@@ -126,9 +130,19 @@ class StructuralLatentModel(nn.Module):
                "sparse_coord": sparse.coord, "sparse_feat": sparse.feat, "sparse_batch": sparse.batch}
         if self.plvae is not None:
             out["vae_feat"] = sparse.feat if self.vae_norm is None else self.vae_norm(sparse.feat)
-            vae = self.plvae(out["vae_feat"], sparse.coord, sparse.batch, latent)
+            routed = not self.cfg.vae_grad_to_encoder and torch.is_grad_enabled() and out["vae_feat"].requires_grad
+            noise = None
+            if routed:
+                m = out["vae_feat"].shape[0]
+                noise = (torch.randn(m, self.plvae.latent_dim, device=sparse.feat.device, dtype=sparse.feat.dtype),
+                         torch.randn(m, 3, device=sparse.feat.device, dtype=sparse.feat.dtype))
+            vae_in = out["vae_feat"].detach() if routed else out["vae_feat"]
+            vae = self.plvae(vae_in, sparse.coord, sparse.batch, latent, noise)
             out.update({k: vae[k] for k in ("mu_f", "logvar_f", "mu_p", "logvar_p", "z_f", "z_p")})
             out["sparse_coord_hat"], out["sparse_feat_hat"] = vae["coord_hat"], vae["feat_hat"]
+            # what the decoder reads: the same values, with the gradient path into the encoder
+            out["decoder_feat"] = (self.plvae(out["vae_feat"], sparse.coord, sparse.batch, latent, noise)["feat_hat"]
+                                   if routed else vae["feat_hat"])
         return out, sparse, inverse
 
     def forward(self, points: dict[str, Tensor], latent: str = "posterior") -> dict[str, Tensor]:
@@ -146,11 +160,12 @@ class StructuralLatentModel(nn.Module):
             voxel_inverse [N]; P_sparse as sparse_coord [M, 3], sparse_feat [M, C], sparse_batch [M];
             with the PL-VAE also vae_feat [M, C] (what it encodes and reconstructs: P_sparse's
             features, standardised per channel with ``vae_standardize``), mu_f, logvar_f, z_f [M, L],
-            mu_p, logvar_p, z_p [M, 3], sparse_coord_hat [M, 3], sparse_feat_hat [M, C]; with colour splatting color_splat [N, 3].
+            mu_p, logvar_p, z_p [M, 3], sparse_coord_hat [M, 3], sparse_feat_hat [M, C], decoder_feat [M, C]
+            (P^_sparse as the decoder reads it: sparse_feat_hat's values); with colour splatting color_splat [N, 3].
         """
         out, sparse, inverse = self._encode(points, latent)
         if self.plvae is not None:
-            sparse = sparse.with_feat(out["sparse_feat_hat"])
+            sparse = sparse.with_feat(out["decoder_feat"])
         dense = self.decoder(sparse).feat.index_select(0, inverse)
         out["feat"] = dense
         out["recon_xyz"], out["recon_rgb"] = self.recon_head(dense)

@@ -106,28 +106,36 @@ class PLVAE(nn.Module):
         coord_hat = self.dec_coord(d) + (z_p if self.coord_residual else 0.0)
         return coord_hat, self.dec_feat(d)
 
-    def forward(self, feat: Tensor, coord: Tensor, batch: Tensor, latent: str = "posterior") -> dict[str, Tensor]:
+    def forward(self, feat: Tensor, coord: Tensor, batch: Tensor, latent: str = "posterior",
+                noise: tuple[Tensor, Tensor] | None = None) -> dict[str, Tensor]:
         """Encode, sample (mu in eval mode) and decode.
 
         ``latent="prior"`` decodes draws from the prior N(0, I) instead of the posterior (torch's
-        RNG): what the decoder makes of a latent that carries nothing of the input.
+        RNG): what the decoder makes of a latent that carries nothing of the input. ``noise``
+        (eps_f [M, L], eps_p [M, 3]) replaces the standard normal draws of either, so that two
+        passes can share one sample.
 
         Returns mu_f, logvar_f, z_f [M, L]; mu_p, logvar_p, z_p [M, 3]; coord_hat [M, 3]; feat_hat [M, C].
         """
         if latent not in ("posterior", "prior"):
             raise ValueError(f"latent: expected 'posterior' or 'prior', got {latent!r}")
         out = self.posterior(feat, coord, batch)
+        if noise is not None and (noise[0].shape != out["mu_f"].shape or noise[1].shape != out["mu_p"].shape):
+            raise ValueError(f"noise: expected [{feat.shape[0]}, {self.latent_dim}] and [{feat.shape[0]}, 3], "
+                             f"got {list(noise[0].shape)} and {list(noise[1].shape)}")
+        eps_f, eps_p = noise if noise is not None else (None, None)
         if latent == "prior":
-            out["z_f"], out["z_p"] = torch.randn_like(out["mu_f"]), torch.randn_like(out["mu_p"])
+            out["z_f"] = torch.randn_like(out["mu_f"]) if eps_f is None else eps_f
+            out["z_p"] = torch.randn_like(out["mu_p"]) if eps_p is None else eps_p
         else:
-            out["z_f"] = reparameterize(out["mu_f"], out["logvar_f"], self.training)
-            out["z_p"] = reparameterize(out["mu_p"], out["logvar_p"], self.training)
+            out["z_f"] = reparameterize(out["mu_f"], out["logvar_f"], self.training, eps_f)
+            out["z_p"] = reparameterize(out["mu_p"], out["logvar_p"], self.training, eps_p)
         out["coord_hat"], out["feat_hat"] = self.decode(out["z_f"], out["z_p"])
         return out
 
 
-def reparameterize(mu: Tensor, logvar: Tensor, sample: bool = True) -> Tensor:
-    """mu + exp(logvar / 2) * eps with eps ~ N(0, I) from torch's RNG when `sample`, else mu."""
+def reparameterize(mu: Tensor, logvar: Tensor, sample: bool = True, eps: Tensor | None = None) -> Tensor:
+    """mu + exp(logvar / 2) * eps when `sample`, else mu; eps ~ N(0, I) from torch's RNG unless given."""
     if not sample:
         return mu
-    return mu + torch.exp(0.5 * logvar) * torch.randn_like(mu)
+    return mu + torch.exp(0.5 * logvar) * (torch.randn_like(mu) if eps is None else eps)
