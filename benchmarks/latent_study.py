@@ -51,6 +51,15 @@ VARIANTS: dict[str, list[str]] = {
     "routed": ["--no-vae-grad-to-encoder"],
     "standardized_routed": ["--vae-standardize", "--no-vae-grad-to-encoder"],
     "generated_24_standardized_routed": [*GEN24, "--vae-standardize", "--no-vae-grad-to-encoder"],
+    "generated_24_standardized_routed_free_bits_2": [*GEN24, "--vae-standardize", "--no-vae-grad-to-encoder",
+                                                     "--kl-free-bits", "2.0"],
+    # L_vae's feature term as a mean over P_sparse's 128 channels instead of their sum (0.1 / 128)
+    "generated_24_vae_feat_mean": [*GEN24, "--vae-feat-weight", "0.00078125"],
+    "generated_24_standardized_routed_vae_feat_mean": [*GEN24, "--vae-standardize", "--no-vae-grad-to-encoder",
+                                                       "--vae-feat-weight", "0.00078125"],
+    # no PL-VAE: the decoder reads P_sparse as it is (positions-only skips): what a deterministic
+    # bottleneck of the same points passes to the render
+    "generated_24_no_plvae": [*GEN24, "--no-plvae"],
     "generated_24_standardized_3000": [*GEN24, "--vae-standardize", "--steps", "3000"],
     "generated_24_standardized_full_skips_3000": [*GEN24, "--vae-standardize", "--skip-levels", "99", "--steps", "3000"],
 }

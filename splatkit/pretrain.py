@@ -40,6 +40,7 @@ from torch import Tensor, nn
 
 from splatkit.cameras import backproject
 from splatkit.models import AnnealSchedule, build_model, kl_per_dim, total_loss
+from splatkit.models.losses import VAE_OMEGA
 from splatkit.models.teacher import load_teacher
 from splatkit.rendering import rasterization
 
@@ -92,6 +93,7 @@ class PretrainConfig:
     vae_grad_to_encoder: bool = True  # L_vae and L_KL train the encoder too (ModelConfig)
     detach_vae_target: bool = True  # L_vae reconstructs P_sparse as a fixed target
     kl_weight: float = 1.0  # the paper's L_KL weight
+    vae_feat_weight: float = 0.1  # omega_2, the paper's weight of L_vae's feature term (omega_1 = 1)
     kl_warmup_steps: int = 0  # the KL weight ramps linearly from 0 over these steps
     kl_free_bits: float = 0.5  # nats per latent dimension the KL leaves free (0: none)
     reasoned_geometry: bool = True  # ablation: False uses opacity 1, scale 0.001, identity rotation
@@ -120,7 +122,7 @@ class PretrainConfig:
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"{name}: expected an int >= {lo}, got {v!r}")
         for name in ("lr", "weight_decay", "render_scale", "w_start", "w_end", "kl_weight", "kl_free_bits",
-                     "light_jitter", "color_jitter", "yaw_jitter"):
+                     "vae_feat_weight", "light_jitter", "color_jitter", "yaw_jitter"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f"{name}: expected a finite number, got {v!r}")
@@ -130,7 +132,7 @@ class PretrainConfig:
         for name in ("light_jitter", "color_jitter", "yaw_jitter"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name}: expected a value in [0, 1], got {getattr(self, name)!r}")
-        for name in ("weight_decay", "kl_weight", "kl_free_bits"):
+        for name in ("weight_decay", "kl_weight", "kl_free_bits", "vae_feat_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)!r}")
         if self.precision not in PRECISIONS:
@@ -151,7 +153,7 @@ MODEL_DATA_FIELDS = ("scenes", "frames", "views", "width", "height", "model", "s
 #: settings of the lr and loss-weight schedules: a resume that changes them follows the new values
 #: from the checkpoint's step on
 SCHEDULE_FIELDS = ("steps", "lr", "weight_decay", "warmup_steps", "w_start", "w_end", "w_steps", "w_kind",
-                   "kl_weight", "kl_warmup_steps")
+                   "kl_weight", "kl_warmup_steps", "vae_feat_weight")
 
 
 def _float(d: dict) -> dict:
@@ -197,7 +199,8 @@ class Pretrainer(nn.Module):
                           "feat": feats[..., :-1], "alpha": alphas[..., 0]})
         targets = self.targets(sample, views, (h, w_px), Ks, viewmats)
         losses = total_loss(out, renders, targets, w, kl_weight=self.cfg.kl_weight if kl_weight is None else kl_weight,
-                            kl_free_bits=self.cfg.kl_free_bits, detach_vae_target=self.cfg.detach_vae_target)
+                            kl_free_bits=self.cfg.kl_free_bits, detach_vae_target=self.cfg.detach_vae_target,
+                            omega=(VAE_OMEGA[0], self.cfg.vae_feat_weight))
         return losses, {**renders, **{f"gt_{k}": v for k, v in targets.items()}, "latent": out}
 
     def targets(self, sample: dict[str, Tensor], views: Tensor, size: tuple[int, int], Ks: Tensor,

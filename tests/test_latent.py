@@ -154,6 +154,27 @@ def test_kl_warmup_ramps_the_weight():
         PretrainConfig(kl_weight=-1.0).check()
 
 
+def test_vae_feat_weight_is_omega_2_of_l_vae(pretrain_dataset):
+    # The pipeline's L_vae with vae_feat_weight = a: coordinates at weight 1, features at a.
+    sample = pretrain_dataset[0]
+    vae = {}
+    for a in (0.1, 0.0):
+        torch.manual_seed(0)
+        module = Pretrainer(PretrainConfig(semantic_dim=8, max_points=500, vae_feat_weight=a)).eval()
+        with torch.no_grad():
+            losses, r = module(sample, 0.5)
+        z = r["latent"]
+        coord = (z["sparse_coord"] - z["sparse_coord_hat"]).abs().sum(1).mean()
+        feat = (z["vae_feat"] - z["sparse_feat_hat"]).abs().sum(1).mean()
+        assert torch.allclose(losses["vae"], coord + a * feat, rtol=1e-5), a
+        vae[a] = float(losses["vae"])
+    assert vae[0.1] > vae[0.0]
+    with pytest.raises(ValueError, match="vae_feat_weight"):
+        PretrainConfig(vae_feat_weight=-0.1).check()
+    with pytest.raises(ValueError, match="vae_feat_weight"):
+        PretrainConfig(vae_feat_weight=float("nan")).check()
+
+
 def _tiny_run(tmp_path, dataset, **kw):
     cfg = PretrainConfig(out_dir=str(tmp_path / "run"), steps=120, lr=3e-3, warmup_steps=4, max_points=800,
                          semantic_dim=8, log_every=10, image_every=0, ckpt_every=100, progress=False, seed=3, **kw)
