@@ -57,6 +57,16 @@ VARIANTS: dict[str, list[str]] = {
     "generated_24_vae_feat_mean": [*GEN24, "--vae-feat-weight", "0.00078125"],
     "generated_24_standardized_routed_vae_feat_mean": [*GEN24, "--vae-standardize", "--no-vae-grad-to-encoder",
                                                        "--vae-feat-weight", "0.00078125"],
+    # P_sparse's coordinates decoded from z^p alone: z^f is not needed to place the points
+    "coord_from_position": ["--vae-coord-from-position"],
+    "generated_24_standardized_routed_coord_from_position": [*GEN24, "--vae-standardize", "--no-vae-grad-to-encoder",
+                                                             "--vae-coord-from-position"],
+    "generated_24_coord_from_position": [*GEN24, "--vae-coord-from-position"],
+    # ... and nothing but the render trains z^f (beyond the KL over its free bits)
+    "render_trained_z": ["--vae-standardize", "--no-vae-grad-to-encoder", "--vae-coord-from-position",
+                         "--vae-feat-weight", "0.00078125"],
+    "generated_24_render_trained_z": [*GEN24, "--vae-standardize", "--no-vae-grad-to-encoder",
+                                      "--vae-coord-from-position", "--vae-feat-weight", "0.00078125"],
     # no PL-VAE: the decoder reads P_sparse as it is (positions-only skips): what a deterministic
     # bottleneck of the same points passes to the render
     "generated_24_no_plvae": [*GEN24, "--no-plvae"],

@@ -91,6 +91,7 @@ class PretrainConfig:
     skip_levels: int = 0
     vae_standardize: bool = False  # the PL-VAE sees P_sparse standardised per channel (ModelConfig)
     vae_grad_to_encoder: bool = True  # L_vae and L_KL train the encoder too (ModelConfig)
+    vae_coord_from_position: bool = False  # the PL-VAE decodes P_sparse's coordinates from z^p alone
     detach_vae_target: bool = True  # L_vae reconstructs P_sparse as a fixed target
     kl_weight: float = 1.0  # the paper's L_KL weight
     vae_feat_weight: float = 0.1  # omega_2, the paper's weight of L_vae's feature term (omega_1 = 1)
@@ -149,7 +150,7 @@ PRECISIONS = ("float32", "bfloat16")
 
 #: settings that define the network or the samples it trains on: a resume must use the checkpoint's
 MODEL_DATA_FIELDS = ("scenes", "frames", "views", "width", "height", "model", "semantic_dim", "teacher", "plvae", "reasoned_geometry", "splat_color", "seed", "batch_size",
-                     "voxel_size", "max_points", "render_scale", "light_jitter", "color_jitter", "yaw_jitter", "skip_levels", "vae_standardize", "vae_grad_to_encoder", "detach_vae_target", "kl_free_bits")
+                     "voxel_size", "max_points", "render_scale", "light_jitter", "color_jitter", "yaw_jitter", "skip_levels", "vae_standardize", "vae_grad_to_encoder", "vae_coord_from_position", "detach_vae_target", "kl_free_bits")
 #: settings of the lr and loss-weight schedules: a resume that changes them follows the new values
 #: from the checkpoint's step on
 SCHEDULE_FIELDS = ("steps", "lr", "weight_decay", "warmup_steps", "w_start", "w_end", "w_steps", "w_kind",
@@ -170,7 +171,8 @@ class Pretrainer(nn.Module):
         self.model = build_model(cfg.model, plvae=cfg.plvae, splat_color=cfg.splat_color,
                                  reasoned_geometry=cfg.reasoned_geometry, semantic_dim=cfg.semantic_dim,
                                  skip_levels=cfg.skip_levels, vae_standardize=cfg.vae_standardize,
-                                 vae_grad_to_encoder=cfg.vae_grad_to_encoder)
+                                 vae_grad_to_encoder=cfg.vae_grad_to_encoder,
+                                 vae_coord_from_position=cfg.vae_coord_from_position)
         self.reasoning = self.model.build_reasoning()
         self.teacher = make_teacher(cfg.teacher, cfg.semantic_dim, cfg.seed)
 

@@ -100,6 +100,22 @@ def test_routed_pl_vae_losses_train_the_pl_vae_only(standardize):
     assert enc_diff > 1e-3  # end to end, L_vae and L_KL do move the encoder
 
 
+@pytest.mark.parametrize("residual", [True, False])
+def test_coordinates_decoded_from_z_p_alone(residual):
+    # vae_coord_from_position: p^ = MLP(z^p) (+ z^p), whatever z^f holds; f^ still reads both.
+    from splatkit.models.plvae import PLVAE
+
+    torch.manual_seed(0)
+    vae = PLVAE(16, latent_dim=8, coord_residual=residual, coord_from_position=True).eval()
+    z_f, z_p = torch.randn(20, 8), torch.randn(20, 3)
+    coord, feat = vae.decode(z_f, z_p)
+    coord2, feat2 = vae.decode(torch.randn(20, 8), z_p)
+    assert torch.equal(coord, coord2) and (feat - feat2).abs().max() > 1e-3
+    assert torch.allclose(coord, vae.dec_coord(z_p) + (z_p if residual else 0.0))
+    joint = PLVAE(16, latent_dim=8, coord_residual=residual).eval()
+    assert (joint.decode(z_f, z_p)[0] - joint.decode(torch.randn(20, 8), z_p)[0]).abs().max() > 1e-4
+
+
 def test_routed_pl_vae_noise_is_checked():
     model = build_model("tiny").plvae
     feat, coord = torch.randn(5, model.feat_channels), torch.randn(5, 3)

@@ -47,6 +47,7 @@ class ModelConfig:
     vae_hidden: int | None = None
     vae_pool_heads: int = 4
     coord_residual: bool = True
+    vae_coord_from_position: bool = False  # PLVAE(coord_from_position=...): p^ from z^p alone
     # The PL-VAE encodes and reconstructs P_sparse standardised per channel over its points
     # (BatchNorm without affine): the encoder's features can carry a common offset much larger
     # than their variation across points, which the VAE's MLP then flattens into a constant mu
@@ -94,7 +95,8 @@ class StructuralLatentModel(nn.Module):
         self.cfg = cfg
         self.encoder = PTv3Encoder(cfg.backbone)
         c = self.encoder.out_channels
-        self.plvae = (PLVAE(c, cfg.latent_dim, cfg.vae_hidden, cfg.vae_pool_heads, cfg.coord_residual)
+        self.plvae = (PLVAE(c, cfg.latent_dim, cfg.vae_hidden, cfg.vae_pool_heads, cfg.coord_residual,
+                            cfg.vae_coord_from_position)
                       if cfg.plvae else None)
         self.vae_norm = nn.BatchNorm1d(c, affine=False) if cfg.plvae and cfg.vae_standardize else None
         self.decoder = PTv3Decoder(cfg.backbone)

@@ -9,6 +9,9 @@ For the M sparse points of P_sparse (features f_i, normalised coordinates p_i):
     (mu^f, sigma^f), (mu^p, sigma^p) = phi_f(h_i), phi_p(h_i)
     z^f, z^p   = mu + sigma * eps  (training) or mu (eval)
     (p^_i, f^_i) = Psi_dec([z^f_i, z^p_i])            reconstructs P_sparse
+With `coord_from_position`, p^_i is decoded from z^p_i alone (f^_i still from both): otherwise L_vae's
+coordinate term makes z^f a redundant copy of the position, which the reconstruction averages
+against z^p's noise, and z^f keeps nothing else (docs/pretraining.md measures both).
 Variances are returned as log-variances. With `coord_residual` (default) phi_p predicts mu^p as an
 offset from p_i and Psi_dec predicts p^ as an offset from z^p, so z^p stays a point-like,
 Gaussian-smoothed position as the paper describes.
@@ -68,13 +71,15 @@ class PLVAE(nn.Module):
         hidden: width of Psi, the descriptors and the decoder (default C).
         pool_heads: heads of the attention pooling.
         coord_residual: predict mu^p and p^ as offsets (see module docstring).
+        coord_from_position: decode p^ from z^p only (see module docstring).
     """
 
     def __init__(self, feat_channels: int, latent_dim: int = 32, hidden: int | None = None,
-                 pool_heads: int = 4, coord_residual: bool = True):
+                 pool_heads: int = 4, coord_residual: bool = True, coord_from_position: bool = False):
         super().__init__()
         h = hidden or feat_channels
         self.feat_channels, self.latent_dim, self.coord_residual = feat_channels, latent_dim, coord_residual
+        self.coord_from_position = coord_from_position
         self.psi = _mlp([feat_channels + 3, h, h], final_act=True)
         self.agg = AttentionPooling(h, pool_heads)
         self.local = _mlp([h, h, h])
@@ -82,7 +87,7 @@ class PLVAE(nn.Module):
         self.phi_p = _mlp([2 * h, h, 6])
         self.psi_dec = _mlp([latent_dim + 3, h, h], final_act=True)
         self.dec_feat = nn.Linear(h, feat_channels)
-        self.dec_coord = nn.Linear(h, 3)
+        self.dec_coord = _mlp([3, h, 3]) if coord_from_position else nn.Linear(h, 3)
 
     def posterior(self, feat: Tensor, coord: Tensor, batch: Tensor) -> dict[str, Tensor]:
         """feat [M, C], coord [M, 3] (normalised), batch [M] -> mu_f/logvar_f [M, L], mu_p/logvar_p [M, 3]."""
@@ -103,7 +108,7 @@ class PLVAE(nn.Module):
     def decode(self, z_f: Tensor, z_p: Tensor) -> tuple[Tensor, Tensor]:
         """Psi_dec: z_f [M, L], z_p [M, 3] -> (coord_hat [M, 3], feat_hat [M, C])."""
         d = self.psi_dec(torch.cat([z_f, z_p], dim=1))
-        coord_hat = self.dec_coord(d) + (z_p if self.coord_residual else 0.0)
+        coord_hat = self.dec_coord(z_p if self.coord_from_position else d) + (z_p if self.coord_residual else 0.0)
         return coord_hat, self.dec_feat(d)
 
     def forward(self, feat: Tensor, coord: Tensor, batch: Tensor, latent: str = "posterior",
