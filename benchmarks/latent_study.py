@@ -67,6 +67,9 @@ VARIANTS: dict[str, list[str]] = {
                          "--vae-feat-weight", "0.00078125"],
     "generated_24_render_trained_z": [*GEN24, "--vae-standardize", "--no-vae-grad-to-encoder",
                                       "--vae-coord-from-position", "--vae-feat-weight", "0.00078125"],
+    # about 4x the latent points (one pooling stage fewer)
+    "fine": ["--model", "tiny_fine"],
+    "generated_24_standardized_fine": [*GEN24, "--vae-standardize", "--model", "tiny_fine"],
     # no PL-VAE: the decoder reads P_sparse as it is (positions-only skips): what a deterministic
     # bottleneck of the same points passes to the render
     "generated_24_no_plvae": [*GEN24, "--no-plvae"],

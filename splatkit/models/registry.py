@@ -1,6 +1,7 @@
 """Named model configs (Pointcept-style registry) and `build_model`.
 
     build_model("tiny")                               CPU-sized, for tests and laptops
+    build_model("tiny_fine")                          tiny with one pooling stage fewer: ~4x the latent points
     build_model("small")                              a few minutes per epoch on a GPU
     build_model("base")                               Pointcept's PT-v3m1 base backbone
     build_model("tiny", plvae=False)                  ablation: no PL-VAE
@@ -71,6 +72,12 @@ def _backbone(width: int, stages: int, enc_depth: int, dec_depth: int, patch: in
 @register_config("tiny")
 def _tiny() -> ModelConfig:
     backbone = _backbone(16, 4, 1, 1, 128, mlp_ratio=2.0, drop_path=0.0, stem_kernel=3, grid_size=0.02)
+    return ModelConfig(backbone=backbone, latent_dim=32, semantic_dim=64, head_hidden=32)
+
+
+@register_config("tiny_fine")
+def _tiny_fine() -> ModelConfig:
+    backbone = _backbone(16, 3, 1, 1, 128, mlp_ratio=2.0, drop_path=0.0, stem_kernel=3, grid_size=0.02)
     return ModelConfig(backbone=backbone, latent_dim=32, semantic_dim=64, head_hidden=32)
 
 
