@@ -62,6 +62,8 @@ VARIANTS: dict[str, list[str]] = {
     "generated_24_standardized_routed_coord_from_position": [*GEN24, "--vae-standardize", "--no-vae-grad-to-encoder",
                                                              "--vae-coord-from-position"],
     "generated_24_coord_from_position": [*GEN24, "--vae-coord-from-position"],
+    "generated_24_standardized_routed_coord_from_position_3000": [
+        *GEN24, "--vae-standardize", "--no-vae-grad-to-encoder", "--vae-coord-from-position", "--steps", "3000"],
     # ... and nothing but the render trains z^f (beyond the KL over its free bits)
     "render_trained_z": ["--vae-standardize", "--no-vae-grad-to-encoder", "--vae-coord-from-position",
                          "--vae-feat-weight", "0.00078125"],
