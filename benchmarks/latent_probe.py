@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from splatkit.data import TabletopDataset
+from splatkit.downstream import sine_embedding
 from splatkit.pretrain import load_pretrained, subsample
 
 RIDGE = 1e-2
@@ -35,9 +36,9 @@ def ridge_r2(x_train: Tensor, y_train: Tensor, x_test: Tensor, y_test: Tensor, l
     return float(1.0 - ((b @ w - y_test) ** 2).sum() / ((y_test - y_train.mean(0)) ** 2).sum())
 
 
-def fourier(x: Tensor, octaves: int = 4) -> Tensor:
-    """[n, 3] -> [n, 3 + 6 * octaves]: x, sin and cos of 2^j pi x."""
-    return torch.cat([x] + [f(x * (2.0**j) * torch.pi) for j in range(octaves) for f in (torch.sin, torch.cos)], 1)
+def fourier(x: Tensor) -> Tensor:
+    """Normalised positions [n, 3] -> [n, 27]: x and the sines and cosines of 2^j pi x, j = 0..3."""
+    return torch.cat([x, sine_embedding(x, num_freqs=4, max_wavelength=2.0)], 1)
 
 
 def main() -> None:

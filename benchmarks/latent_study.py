@@ -49,7 +49,6 @@ VARIANTS: dict[str, list[str]] = {
     "generated_24_standardized_skip1": [*GEN24, "--vae-standardize", "--skip-levels", "1"],
     # L_vae and L_KL train the PL-VAE only: the encoder learns from what the decoder restores through z
     "routed": ["--no-vae-grad-to-encoder"],
-    "standardized_routed": ["--vae-standardize", "--no-vae-grad-to-encoder"],
     "generated_24_standardized_routed": [*GEN24, "--vae-standardize", "--no-vae-grad-to-encoder"],
     "generated_24_standardized_routed_free_bits_2": [*GEN24, "--vae-standardize", "--no-vae-grad-to-encoder",
                                                      "--kl-free-bits", "2.0"],

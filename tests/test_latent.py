@@ -116,6 +116,18 @@ def test_coordinates_decoded_from_z_p_alone(residual):
     assert (joint.decode(z_f, z_p)[0] - joint.decode(torch.randn(20, 8), z_p)[0]).abs().max() > 1e-4
 
 
+def test_routed_pl_vae_in_eval_mode_uses_mu_and_draws_nothing():
+    cloud = _cloud(4)
+    torch.manual_seed(0)
+    model = build_model("tiny", vae_grad_to_encoder=False).eval()
+    torch.manual_seed(5)
+    before = torch.get_rng_state()
+    out = model(cloud)  # gradients recorded: the routed path runs
+    assert torch.equal(torch.get_rng_state(), before)
+    assert torch.equal(out["z_f"], out["mu_f"]) and torch.equal(out["decoder_feat"], out["sparse_feat_hat"])
+    assert out["decoder_feat"].requires_grad
+
+
 def test_routed_pl_vae_noise_is_checked():
     model = build_model("tiny").plvae
     feat, coord = torch.randn(5, model.feat_channels), torch.randn(5, 3)

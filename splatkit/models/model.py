@@ -134,7 +134,7 @@ class StructuralLatentModel(nn.Module):
             out["vae_feat"] = sparse.feat if self.vae_norm is None else self.vae_norm(sparse.feat)
             routed = not self.cfg.vae_grad_to_encoder and torch.is_grad_enabled() and out["vae_feat"].requires_grad
             noise = None
-            if routed:
+            if routed and (self.plvae.training or latent == "prior"):  # (no draws where z = mu)
                 m = out["vae_feat"].shape[0]
                 noise = (torch.randn(m, self.plvae.latent_dim, device=sparse.feat.device, dtype=sparse.feat.dtype),
                          torch.randn(m, 3, device=sparse.feat.device, dtype=sparse.feat.dtype))
