@@ -9,6 +9,7 @@ from splatkit.ply import export_splats
 from splatkit.projection import fully_fused_projection, quat_scale_to_covar_preci
 from splatkit.projection_ut import UnscentedTransformParameters, fully_fused_projection_with_ut
 from splatkit.rendering import rasterization
+from splatkit.rendering_eval3d import camera_rays, rasterize_to_pixels_eval3d
 from splatkit.rendering_2dgs import (accumulate_2dgs, fully_fused_projection_2dgs, rasterization_2dgs,
                                      rasterize_to_indices_in_range_2dgs, rasterize_to_pixels_2dgs)
 from splatkit.sh import spherical_harmonics
@@ -28,6 +29,8 @@ __all__ = [
     "isect_tiles",
     "isect_offset_encode",
     "rasterize_to_pixels",
+    "rasterize_to_pixels_eval3d",
+    "camera_rays",
     "spherical_harmonics",
     "rasterize_to_indices_in_range",
     "accumulate",

@@ -17,6 +17,7 @@ from splatkit import compositing
 from splatkit.compositing import composite
 from splatkit.projection import _TRIU, _projection_op, packed_pairs, visibility
 from splatkit.projection_ut import UnscentedTransformParameters, check_ut_options, project_ut
+from splatkit.rendering_eval3d import camera_rays, eval3d_composite
 from splatkit.sh import MAX_DEGREE, spherical_harmonics
 from splatkit.tiles import check_total, fill_and_sort, isect_offset_encode, offsets_and_order, tile_scan
 
@@ -142,7 +143,12 @@ def rasterization(
         radial_coeffs: [..., C, 6] (pinhole k1..k6) or [..., C, 4] (fisheye k1..k4),
             tangential_coeffs: [..., C, 2], thin_prism_coeffs: [..., C, 4] (pinhole only): OpenCV
             lens distortion, with ``with_ut=True`` only.
-        with_eval3d, ftheta_coeffs, rolling_shutter, viewmats_rs: only their defaults (False, None,
+        with_eval3d: composite each Gaussian's maximum response along the pixel's camera ray
+            (gsplat's ``rasterize_to_pixels_eval3d``; with ``with_ut`` gsplat's 3DGUT): "pinhole" or
+            "fisheye", with the lens distortion above; packed=False, quats and scales; depth is
+            composited as one more channel. Differentiable to means, quats, scales, colours and
+            opacities through the compositing (means2d gets no gradient, so absgrad is refused).
+        ftheta_coeffs, rolling_shutter, viewmats_rs: only their defaults (None,
             ``RollingShutterType.GLOBAL``, None) are accepted.
         _lanes: not gsplat's: the compositing loop variant (see ``compositing.composite``); tests
             run CUDA's lane-batched loops on the CPU with it.
@@ -159,22 +165,30 @@ def rasterization(
     """
     if unsupported:
         raise ValueError(f"{next(iter(unsupported))}: not supported by splatkit.rasterization")
-    for name, flag in (("distributed", distributed), ("with_eval3d", with_eval3d)):
-        if flag:
-            raise ValueError(f"{name}: not supported by splatkit.rasterization (pass False)")
+    if distributed:
+        raise ValueError("distributed: not supported by splatkit.rasterization (pass False)")
     for name, value in (("ftheta_coeffs", ftheta_coeffs), ("viewmats_rs", viewmats_rs)):
         if value is not None:
             raise ValueError(f"{name}: the ftheta camera and rolling shutter are not supported by "
                              "splatkit.rasterization (pass None)")
     if getattr(rolling_shutter, "name", rolling_shutter) != "GLOBAL":
         raise ValueError(f"rolling_shutter: only RollingShutterType.GLOBAL is supported, got {rolling_shutter!r}")
-    if with_ut:  # gsplat's UT projection: dense, from quats and scales, not differentiable
+    for mode, on in (("with_ut", with_ut), ("with_eval3d", with_eval3d)):
+        if not on:
+            continue
+        # gsplat's UT projection (dense, from quats and scales, not differentiable) and its
+        # 3D-evaluated compositing (dense entries, differentiable to the 3D parameters)
         for name, flag in (("packed", packed), ("sparse_grad", sparse_grad)):
             if flag:
-                raise ValueError(f"with_ut: not supported with {name}=True (pass {name}=False)")
+                raise ValueError(f"{mode}: not supported with {name}=True (pass {name}=False)")
         if covars is not None or quats is None or scales is None:
-            raise ValueError("with_ut: needs quats and scales (covars cannot be used)")
-    else:
+            raise ValueError(f"{mode}: needs quats and scales (covars cannot be used)")
+    if with_eval3d:
+        if camera_model not in ("pinhole", "fisheye"):
+            raise ValueError(f"camera_model: with_eval3d supports 'pinhole' and 'fisheye', got {camera_model!r}")
+        if absgrad:
+            raise ValueError("absgrad: the 3D-evaluated compositing gives means2d no gradient (pass False)")
+    if not with_ut:
         for name, value in (("radial_coeffs", radial_coeffs), ("tangential_coeffs", tangential_coeffs),
                             ("thin_prism_coeffs", thin_prism_coeffs)):
             if value is not None:
@@ -302,6 +316,11 @@ def rasterization(
                     width=width, height=height, tile_size=tile_size, n_batches=B, n_cameras=C)
 
         depth_mode = {"D": "D", "ED": "ED", "RGB+D": "D", "RGB+ED": "ED"}.get(render_mode)
+        if with_eval3d:
+            render, alphas = _eval3d(means, quats, scales, viewmats, Ks, width, height, tile_size, lead, C, N, feats,
+                                     color_rows, color_mod, flat[2], depth_mode, opac_e, backgrounds, isect_offsets,
+                                     flatten_ids, camera_model, radial_coeffs, tangential_coeffs, thin_prism_coeffs)
+            return render, alphas, meta
         render, alphas = composite(
             flat[1], flat[3], opac_e.reshape(-1), feats, isect_offsets, flatten_ids, width, height, tile_size,
             color_rows=color_rows, color_mod=color_mod, depths=flat[2] if depth_mode else None, depth_mode=depth_mode,
@@ -315,3 +334,32 @@ def rasterization(
         if lead:
             render, alphas = render.reshape(*lead, C, *render.shape[-3:]), alphas.reshape(*lead, C, *alphas.shape[-3:])
         return render, alphas, meta
+
+
+def _eval3d(means, quats, scales, viewmats, Ks, width, height, tile_size, lead, C, N, feats, color_rows, color_mod,
+            depths, depth_mode, opacities, backgrounds, isect_offsets, flatten_ids, camera_model, radial_coeffs,
+            tangential_coeffs, thin_prism_coeffs) -> tuple[Tensor, Tensor]:
+    """rasterization's compositing with ``with_eval3d``: features per dense entry, the depth as
+    one more channel (divided by alpha for "ED", as gsplat does), composited along the rays."""
+    E = math.prod(lead) * C * N
+    chans = []
+    if feats is not None:
+        if color_rows is not None:
+            feats = feats[color_rows]
+        elif color_mod:
+            feats = feats[torch.arange(E, device=feats.device) % color_mod]
+        chans.append(feats)
+    if depth_mode:
+        chans.append(depths[:, None])
+    colors = torch.cat(chans, -1).reshape(*lead, C, N, -1)
+    bg = None
+    if backgrounds is not None and feats is not None:
+        bg = torch.cat([backgrounds, backgrounds.new_zeros(*backgrounds.shape[:-1], 1)], -1) if depth_mode \
+            else backgrounds
+    ray_o, ray_d, ok = camera_rays(viewmats, Ks, width, height, camera_model, radial_coeffs, tangential_coeffs,
+                                   thin_prism_coeffs)
+    render, alphas = eval3d_composite(means, quats, scales, colors, opacities.reshape(*lead, C, N), ray_o, ray_d, ok,
+                                      isect_offsets, flatten_ids, width, height, tile_size, bg)
+    if depth_mode == "ED":
+        render = torch.cat([render[..., :-1], render[..., -1:] / torch.clamp(alphas, min=1e-10)], -1)
+    return render, alphas

@@ -177,3 +177,55 @@ def project_ut(means: Tensor, quats: Tensor, scales: Tensor, opacities: Optional
     shapes = {"radii": (2,), "means2d": (2,), "conics": (3,), "radius_raw": (2,), "mean2d_ut": (2,),
               "cov2d_ut": (2, 2)}
     return {k: t.reshape(*lead, C, N, *shapes.get(k, ())) for k, t in out.items()}
+
+
+def eval3d_render(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, colors: Tensor, ray_o: Tensor,
+                  ray_d: Tensor, ray_ok: Tensor, isect_offsets: Tensor, flatten_ids: Tensor, width: int, height: int,
+                  tile_size: int, backgrounds: Optional[Tensor] = None) -> tuple[Tensor, Tensor]:
+    """gsplat's 3D-evaluated compositing in float64, written from the formulas: for one scene
+    (means [N, 3], quats, scales, opacities [C, N], colors [C, N, D], rays [C, H, W, 3], ok
+    [C, H, W]) and the tile lists (entries e = c * N + n, in list order). Each Gaussian's
+    response on a ray is exp(-|d' x o'|^2 / 2) in its whitened frame (o' = S^-1 R^T (o - mean),
+    d' = S^-1 R^T d normalised). Returns (render [C, H, W, D], alphas [C, H, W, 1])."""
+    dt = torch.float64
+    C, N, D = colors.shape
+    Minv = rotmat(quats.to(dt)).transpose(-1, -2) / scales.to(dt)[:, :, None]  # [N, 3, 3]
+    th, tw = isect_offsets.shape[-2:]
+    offs = isect_offsets.reshape(-1).tolist() + [flatten_ids.numel()]
+    renders, alphas = [], []
+    for c in range(C):
+        img = torch.zeros(height, width, D, dtype=dt)
+        alpha_img = torch.zeros(height, width, dtype=dt)
+        for t in range(th * tw):
+            ty, tx = divmod(t, tw)
+            ys = torch.arange(ty * tile_size, min((ty + 1) * tile_size, height))
+            xs = torch.arange(tx * tile_size, min((tx + 1) * tile_size, width))
+            if len(ys) == 0 or len(xs) == 0:
+                continue
+            yy, xx = torch.meshgrid(ys, xs, indexing="ij")
+            o = ray_o[c, yy, xx].to(dt).reshape(-1, 3)
+            d = ray_d[c, yy, xx].to(dt).reshape(-1, 3)
+            ok = ray_ok[c, yy, xx].reshape(-1)
+            e = flatten_ids[offs[c * th * tw + t]:offs[c * th * tw + t + 1]].long()
+            T_final = torch.ones(len(o), dtype=dt)
+            feats = torch.zeros(len(o), D, dtype=dt)
+            if len(e):
+                n = e % N
+                M = Minv[n]  # [L, 3, 3]
+                gro = torch.einsum("lij,plj->pli", M, o[:, None, :] - means.to(dt)[n][None])
+                grd = torch.nn.functional.normalize(torch.einsum("lij,pj->pli", M, d), dim=-1)
+                gc = torch.linalg.cross(grd, gro, dim=-1)
+                a = torch.clamp(opacities.to(dt).reshape(-1)[e][None] * torch.exp(-0.5 * (gc * gc).sum(-1)), max=0.999)
+                a = torch.where((a >= ALPHA_T) & ok[:, None], a, torch.zeros_like(a))
+                stop = torch.cumprod(1 - a, dim=1) <= 1e-4
+                a = a * (torch.cumsum(stop.to(torch.int64), dim=1) == 0)
+                T_before = torch.cumprod(torch.cat([torch.ones_like(a[:, :1]), 1 - a[:, :-1]], dim=1), dim=1)
+                feats = (a * T_before) @ colors.to(dt).reshape(-1, D)[e]
+                T_final = torch.prod(1 - a, dim=1)
+            if backgrounds is not None:
+                feats = feats + T_final[:, None] * backgrounds[c].to(dt)[None]
+            img[yy, xx] = feats.reshape(len(ys), len(xs), D)
+            alpha_img[yy, xx] = (1 - T_final).reshape(len(ys), len(xs))
+        renders.append(img)
+        alphas.append(alpha_img[..., None])
+    return torch.stack(renders), torch.stack(alphas)

@@ -523,7 +523,8 @@ def _bad_raster(**change):
 
 
 @pytest.mark.parametrize("change, match", [
-    (dict(with_eval3d=True), r"^with_eval3d: not supported"),
+    (dict(with_eval3d=True, absgrad=True), r"^absgrad: the 3D-evaluated compositing gives means2d no gradient"),
+    (dict(with_eval3d=True, camera_model="ortho"), r"^camera_model: with_eval3d supports 'pinhole' and 'fisheye'"),
     (dict(camera_model="ftheta"), r"^camera_model: expected one of"),
     (dict(camera_model="ortho"), r"^camera_model: the UT projection supports \('pinhole', 'fisheye'\)"),
     (dict(ftheta_coeffs=object()), r"^ftheta_coeffs: "),

@@ -1,0 +1,253 @@
+"""gsplat 1.5.3's 3D-evaluated compositing (``rasterize_to_pixels_eval3d``, ``with_eval3d=True``):
+each Gaussian's response on a pixel is its maximum along the pixel's camera ray, so the image is
+exact for any camera model the rays come from (kernels/composite_eval3d.py, kernels/rays.py).
+Differentiable to means, quats, scales, colours, opacities and backgrounds.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Literal, Optional
+
+import torch
+import warp as wp
+from torch import Tensor
+
+from splatkit import _checks
+from splatkit._warp import dummy, launch, launch_scope, launch_split, load_module, run_pieces, split_range
+from splatkit.cameras import RollingShutterType
+from splatkit.compositing import _check_ranges, _masked, check_tile_grid
+from splatkit.kernels import composite_eval3d as K
+from splatkit.kernels import rays as R
+from splatkit.projection_ut import _RADIAL, UnscentedTransformParameters, _ut_settings, check_ut_options
+
+
+def camera_rays(
+    viewmats: Tensor,
+    Ks: Tensor,
+    width: int,
+    height: int,
+    camera_model: Literal["pinhole", "fisheye"] = "pinhole",
+    radial_coeffs: Optional[Tensor] = None,
+    tangential_coeffs: Optional[Tensor] = None,
+    thin_prism_coeffs: Optional[Tensor] = None,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """World rays through the pixel centres (j + 0.5, i + 0.5), as gsplat's camera models cast them.
+
+    Args:
+        viewmats: [..., C, 4, 4] world-to-camera (OpenCV). Ks: [..., C, 3, 3] intrinsics (pixels).
+        width, height: image size (pixels). camera_model: "pinhole" (OpenCV, with the optional
+            radial [..., C, 6], tangential [..., C, 2] and thin-prism [..., C, 4] distortion) or
+            "fisheye" (OpenCV fisheye, radial [..., C, 4]).
+
+    Returns:
+        origins [..., C, H, W, 3] (the camera centres), unit directions [..., C, H, W, 3] and
+        valid [..., C, H, W] (bool: False where the lens model has no ray for the pixel). Not
+        differentiable.
+    """
+    width, height = _checks.image_size(width, height)
+    _checks.tensor("viewmats", viewmats, (..., None, 4, 4))
+    lead, C = tuple(viewmats.shape[:-3]), viewmats.shape[-3]
+    _checks.tensor("Ks", Ks, lead + (C, 3, 3))
+    camera = check_ut_options(camera_model, lead, C, radial_coeffs, tangential_coeffs, thin_prism_coeffs, None,
+                              RollingShutterType.GLOBAL, None)
+    _checks.same_device(viewmats=viewmats, Ks=Ks, radial_coeffs=radial_coeffs, tangential_coeffs=tangential_coeffs,
+                        thin_prism_coeffs=thin_prism_coeffs)
+    I = math.prod(lead) * C
+    dev_t = viewmats.device
+    origins = torch.empty(I * height * width, 3, device=dev_t)
+    dirs = torch.empty_like(origins)
+    valid = torch.empty(I * height * width, dtype=torch.int32, device=dev_t)
+
+    def flat(t: Optional[Tensor], n: int) -> Optional[Tensor]:
+        return None if t is None else t.detach().reshape(I, n).contiguous()
+
+    rad = flat(radial_coeffs, _RADIAL[camera_model])
+    tang, prism = flat(tangential_coeffs, 2), flat(thin_prism_coeffs, 4)
+    with launch_scope(viewmats) as dev:
+        launch_split(R.camera_rays, I * height * width,
+                     [viewmats.detach().reshape(I, 4, 4).contiguous(), Ks.detach().reshape(I, 3, 3).contiguous(),
+                      rad if rad is not None else dummy(float, dev, 2),
+                      tang if tang is not None else dummy(wp.vec2, dev),
+                      prism if prism is not None else dummy(wp.vec4, dev),
+                      width, height, camera, int(rad is not None), int(tang is not None), int(prism is not None)],
+                     [origins, dirs, valid], dev)
+    shape = lead + (C, height, width)
+    return origins.reshape(*shape, 3), dirs.reshape(*shape, 3), valid.reshape(shape).bool()
+
+
+def _iscl_rot(quats: Tensor, scales: Tensor) -> Tensor:
+    """M = diag(1 / scale) R^T [..., 3, 3] of wxyz quats (normalised here) and scales."""
+    w, x, y, z = torch.nn.functional.normalize(quats, dim=-1).unbind(-1)
+    rot = torch.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ], -1).reshape(*quats.shape[:-1], 3, 3)
+    return rot.transpose(-1, -2) / scales[..., :, None]
+
+
+class _Eval3d(torch.autograd.Function):
+    """render [I, H, W, D], alphas [I, H, W, 1] of flat inputs: means [B*N, 3], iscl [B*N, 3, 3],
+    opacities [B*C*N], colours [B*C*N, D], backgrounds [I, D] or None, rays [I*H*W]."""
+
+    @staticmethod
+    def forward(ctx, means, iscl, opacities, colors, backgrounds, ray_o, ray_d, ray_ok, tile_offsets, flatten_ids,
+                width, height, tile_size, C, N):
+        I, th, tw = tile_offsets.shape
+        D = colors.shape[-1]
+        dev_t = means.device
+        render = torch.empty(I * height * width, D, device=dev_t)
+        alphas = torch.empty(I * height * width, device=dev_t)
+        last_ids = torch.empty(I * height * width, dtype=torch.int32, device=dev_t)
+        with launch_scope(means) as dev:
+            args = _args(dev, means, iscl, opacities, colors, backgrounds, ray_o, ray_d, ray_ok, tile_offsets,
+                         flatten_ids, width, height, tile_size, C, N)
+            launch_split(K.eval3d_fwd, I * height * width, args, [render, alphas, last_ids], dev)
+        ctx.save_for_backward(means, iscl, opacities, colors, backgrounds, ray_o, ray_d, ray_ok, tile_offsets,
+                              flatten_ids, alphas, last_ids)
+        ctx.sizes = (width, height, tile_size, C, N)
+        return render.reshape(I, height, width, D), alphas.reshape(I, height, width, 1)
+
+    @staticmethod
+    def backward(ctx, v_render, v_alphas):
+        (means, iscl, opacities, colors, backgrounds, ray_o, ray_d, ray_ok, tile_offsets, flatten_ids, alphas,
+         last_ids) = ctx.saved_tensors
+        width, height, tile_size, C, N = ctx.sizes
+        I = tile_offsets.shape[0]
+        D = colors.shape[-1]
+        v_render = torch.zeros(I * height * width * D, device=means.device) if v_render is None else \
+            v_render.reshape(-1).contiguous()
+        v_alphas = torch.zeros(I * height * width, device=means.device) if v_alphas is None else \
+            v_alphas.reshape(-1).contiguous()
+        buf = torch.empty(I * height * width * D, device=means.device)
+        with launch_scope(means) as dev:
+            args = _args(dev, means, iscl, opacities, colors, backgrounds, ray_o, ray_d, ray_ok, tile_offsets,
+                         flatten_ids, width, height, tile_size, C, N)
+            pieces = split_range(I * height * width, dev)
+            # CPU atomics are plain read-modify-writes: each piece (thread) gets its own buffers
+            grads = [[torch.zeros_like(means), torch.zeros_like(iscl), torch.zeros_like(opacities),
+                      colors.new_zeros(colors.numel())] for _ in pieces]
+            if dev.is_cpu and pieces:
+                load_module(K.eval3d_bwd.module, dev)
+
+            def piece(p: int, offset: int, count: int) -> None:
+                launch(K.eval3d_bwd, dim=count, inputs=args + [offset, alphas, last_ids, v_render, v_alphas, buf],
+                       outputs=grads[p], device=dev)
+
+            run_pieces(piece, pieces)
+        total = grads[0] if grads else [torch.zeros_like(t) for t in (means, iscl, opacities, colors)]
+        for extra in grads[1:]:  # fixed order: deterministic sums
+            for a, b in zip(total, extra):
+                a += b
+        total[3] = total[3].reshape(colors.shape)
+        v_bg = None
+        if backgrounds is not None and ctx.needs_input_grad[4]:
+            T = (1.0 - alphas).reshape(I, height * width, 1)
+            v_bg = (v_render.reshape(I, height * width, D) * T).sum(1)
+        return (*total, v_bg) + (None,) * 10
+
+
+def _args(dev, means, iscl, opacities, colors, backgrounds, ray_o, ray_d, ray_ok, tile_offsets, flatten_ids, width,
+          height, tile_size, C, N) -> list:
+    I, th, tw = tile_offsets.shape
+    return [means, iscl, opacities, colors.reshape(-1), colors.shape[-1],
+            backgrounds.reshape(-1) if backgrounds is not None else dummy(float, dev), int(backgrounds is not None),
+            ray_o, ray_d, ray_ok, tile_offsets.reshape(-1),
+            flatten_ids if flatten_ids.numel() else dummy(wp.int32, dev), flatten_ids.shape[0],
+            width, height, tile_size, tw, th * tw, C, N]
+
+
+def rasterize_to_pixels_eval3d(
+    means: Tensor,
+    quats: Tensor,
+    scales: Tensor,
+    colors: Tensor,
+    opacities: Tensor,
+    viewmats: Tensor,
+    Ks: Tensor,
+    image_width: int,
+    image_height: int,
+    tile_size: int,
+    isect_offsets: Tensor,
+    flatten_ids: Tensor,
+    backgrounds: Optional[Tensor] = None,
+    masks: Optional[Tensor] = None,
+    camera_model: Literal["pinhole", "ortho", "fisheye", "ftheta"] = "pinhole",
+    ut_params: Any = UnscentedTransformParameters(),
+    radial_coeffs: Optional[Tensor] = None,
+    tangential_coeffs: Optional[Tensor] = None,
+    thin_prism_coeffs: Optional[Tensor] = None,
+    ftheta_coeffs: Any = None,
+    rolling_shutter: RollingShutterType = RollingShutterType.GLOBAL,
+    viewmats_rs: Optional[Tensor] = None,
+) -> tuple[Tensor, Tensor]:
+    """Rasterizes Gaussians evaluated in 3D along each pixel's camera ray (gsplat 1.5.3 semantics).
+
+    Args:
+        means: [..., N, 3], quats: [..., N, 4] (wxyz), scales: [..., N, 3] (world units).
+        colors: [..., C, N, D] features per camera (D >= 1). opacities: [..., C, N].
+        viewmats: [..., C, 4, 4] world-to-camera, Ks: [..., C, 3, 3]. image_width, image_height,
+            tile_size: pixels. isect_offsets: int32 [..., C, th, tw] and flatten_ids: int32
+            [n_isects], entries indexing the dense [..., C, N] (from any projection and
+            ``isect_tiles`` / ``isect_offset_encode``). backgrounds: [..., C, D] or None. masks:
+            bool [..., C, th, tw] or None (tiles where False render the background, alpha 0).
+        camera_model, radial_coeffs, tangential_coeffs, thin_prism_coeffs: the rays' lens model
+            ("pinhole" or "fisheye", see :func:`camera_rays`). ut_params: accepted, unused (the
+            rays need none of it, as in gsplat). ftheta_coeffs, rolling_shutter, viewmats_rs:
+            only their defaults.
+
+    Returns:
+        (render_colors [..., C, H, W, D], render_alphas [..., C, H, W, 1]).
+    """
+    _ut_settings(ut_params)
+    image_width, image_height = _checks.image_size(image_width, image_height)
+    tile_size = _checks.integer("tile_size", tile_size, 1, 32)
+    _checks.tensor("means", means, (..., None, 3))
+    lead, N = tuple(means.shape[:-2]), means.shape[-2]
+    _checks.tensor("quats", quats, lead + (N, 4))
+    _checks.tensor("scales", scales, lead + (N, 3))
+    _checks.tensor("viewmats", viewmats, lead + (None, 4, 4))
+    C = viewmats.shape[-3]
+    _checks.tensor("colors", colors, lead + (C, N, None))
+    _checks.tensor("opacities", opacities, lead + (C, N))
+    D = colors.shape[-1]
+    if D < 1:
+        raise ValueError("colors: expected at least one channel, got D = 0")
+    if backgrounds is not None:
+        _checks.tensor("backgrounds", backgrounds, lead + (C, D))
+    check_tile_grid(isect_offsets, flatten_ids, lead + (C,), tile_size, image_width, image_height)
+    _checks.same_device(means=means, quats=quats, scales=scales, colors=colors, opacities=opacities,
+                        viewmats=viewmats, Ks=Ks, isect_offsets=isect_offsets, flatten_ids=flatten_ids,
+                        backgrounds=backgrounds)
+    B = math.prod(lead)
+    _check_ranges(isect_offsets, flatten_ids, B * C * N)
+    if masks is not None:
+        _checks.tensor("masks", masks, tuple(isect_offsets.shape), dtype=torch.bool)
+        isect_offsets, flatten_ids = _masked(isect_offsets, flatten_ids, masks)
+    check_ut_options(camera_model, lead, C, radial_coeffs, tangential_coeffs, thin_prism_coeffs, ftheta_coeffs,
+                     rolling_shutter, viewmats_rs)
+    ray_o, ray_d, ok = camera_rays(viewmats, Ks, image_width, image_height, camera_model, radial_coeffs,
+                                   tangential_coeffs, thin_prism_coeffs)
+    return eval3d_composite(means, quats, scales, colors, opacities, ray_o, ray_d, ok, isect_offsets, flatten_ids,
+                            image_width, image_height, tile_size, backgrounds)
+
+
+def eval3d_composite(means: Tensor, quats: Tensor, scales: Tensor, colors: Tensor, opacities: Tensor, ray_o: Tensor,
+                     ray_d: Tensor, ray_ok: Tensor, isect_offsets: Tensor, flatten_ids: Tensor, width: int, height: int,
+                     tile_size: int, backgrounds: Optional[Tensor] = None) -> tuple[Tensor, Tensor]:
+    """The compositing of validated inputs (as :func:`rasterize_to_pixels_eval3d`'s, rays from
+    :func:`camera_rays`): rasterization's entry point."""
+    lead, N = tuple(means.shape[:-2]), means.shape[-2]
+    C = colors.shape[-3]
+    B, D = math.prod(lead), colors.shape[-1]
+    I = B * C
+    th, tw = isect_offsets.shape[-2:]
+    render, alphas = _Eval3d.apply(
+        means.reshape(B * N, 3).contiguous(), _iscl_rot(quats, scales).reshape(B * N, 3, 3).contiguous(),
+        opacities.reshape(-1).contiguous(), colors.reshape(-1, D).contiguous(),
+        None if backgrounds is None else backgrounds.reshape(I, D).contiguous(),
+        ray_o.reshape(-1, 3).contiguous(), ray_d.reshape(-1, 3).contiguous(),
+        ray_ok.reshape(-1).to(torch.int32).contiguous(), isect_offsets.reshape(I, th, tw).contiguous(), flatten_ids,
+        int(width), int(height), int(tile_size), int(C), int(N))
+    return render.reshape(*lead, C, height, width, D), alphas.reshape(*lead, C, height, width, 1)

@@ -1,0 +1,189 @@
+"""The 3D-evaluated compositing (``rasterize_to_pixels_eval3d``, ``with_eval3d=True``) and its
+camera rays, against a float64 reference written from the formulas, an analytic case and
+OpenCV's own undistortion."""
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from conftest import random_scene
+from reference_ut import eval3d_render
+
+import splatkit
+from splatkit import camera_rays, rasterize_to_pixels_eval3d
+from splatkit.cameras import look_at
+
+
+def _pinhole_rays(viewmats, Ks, width, height):
+    """Rays of the perfect pinhole in float64, written out: (origins, directions) [C, H, W, 3]."""
+    vm, K = viewmats.double(), Ks.double()
+    jj, ii = torch.meshgrid(torch.arange(width, dtype=torch.float64) + 0.5,
+                            torch.arange(height, dtype=torch.float64) + 0.5, indexing="xy")
+    u = (jj[None] - K[:, 0, 2, None, None]) / K[:, 0, 0, None, None]
+    v = (ii[None] - K[:, 1, 2, None, None]) / K[:, 1, 1, None, None]
+    d = torch.nn.functional.normalize(torch.stack([u, v, torch.ones_like(u)], -1), dim=-1)
+    R, t = vm[:, :3, :3], vm[:, :3, 3]
+    dw = torch.einsum("cji,chwj->chwi", R, d)
+    o = (-R.transpose(1, 2) @ t[..., None])[..., 0]
+    return o[:, None, None].expand_as(dw), dw
+
+
+def _lists(sc, tile_size=16):
+    _, _, meta = splatkit.rasterization(**sc, packed=False, tile_size=tile_size)
+    return meta["isect_offsets"], meta["flatten_ids"]
+
+
+def test_camera_rays_of_the_pinhole_match_the_formula():
+    sc = random_scene(300, n=8, cameras=2)
+    o, d, ok = camera_rays(sc["viewmats"], sc["Ks"], 64, 48)
+    o_ref, d_ref = _pinhole_rays(sc["viewmats"], sc["Ks"], 64, 48)
+    assert ok.all()
+    torch.testing.assert_close(o.double(), o_ref, atol=1e-5, rtol=0)
+    torch.testing.assert_close(d.double(), d_ref, atol=1e-6, rtol=0)
+
+
+def test_distorted_and_fisheye_rays_invert_opencv():
+    """OpenCV's undistortPoints (pinhole k1..k6, p1 p2, s1..s4) and fisheye.undistortPoints give
+    the same camera directions for the pixel centres."""
+    W, H = 40, 30
+    K = torch.tensor([[32.0, 0, 20.5], [0, 30.0, 14.0], [0, 0, 1]])
+    vm = torch.eye(4)[None]
+    px = np.stack(np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5), -1).reshape(-1, 1, 2)
+    radial = torch.tensor([[0.08, -0.02, 0.003, 0.01, -0.004, 0.001]])
+    tang, prism = torch.tensor([[0.002, -0.003]]), torch.tensor([[0.001, -0.0005, 0.0008, 0.0002]])
+    _, d, ok = camera_rays(vm, K[None], W, H, "pinhole", radial, tang, prism)
+    dist = np.array([radial[0, 0], radial[0, 1], tang[0, 0], tang[0, 1], radial[0, 2], radial[0, 3], radial[0, 4],
+                     radial[0, 5], *prism[0].tolist()], np.float64)
+    uv = cv2.undistortPoints(px, K.double().numpy(), dist, criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
+                                                                   100, 1e-12)).reshape(H, W, 2)
+    ref = torch.nn.functional.normalize(torch.cat([torch.from_numpy(uv), torch.ones(H, W, 1, dtype=torch.float64)], -1),
+                                        dim=-1)
+    assert ok.all()
+    torch.testing.assert_close(d[0].double(), ref, atol=2e-6, rtol=0)
+
+    kf = torch.tensor([[0.05, -0.01, 0.002, -0.0003]])
+    _, d, ok = camera_rays(vm, K[None], W, H, "fisheye", kf)
+    uv = cv2.fisheye.undistortPoints(px, K.double().numpy(), kf[0].double().numpy(),
+                                     criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12))
+    uv = torch.from_numpy(uv.reshape(H, W, 2))
+    ref = torch.nn.functional.normalize(torch.cat([uv, torch.ones(H, W, 1, dtype=torch.float64)], -1), dim=-1)
+    assert ok.all()
+    torch.testing.assert_close(d[0].double(), ref, atol=2e-6, rtol=0)
+
+
+def test_isotropic_gaussian_on_the_axis_is_its_ray_distance():
+    """An isotropic Gaussian of scale s at distance z on the optical axis: the response on a
+    ray at angle phi off the axis is exp(-(z sin phi)^2 / (2 s^2))."""
+    W = H = 33
+    f = 30.0
+    K = torch.tensor([[[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]]])
+    vm = look_at(torch.tensor([0.0, 0.0, 2.0]), torch.zeros(3), up=(0.0, 1.0, 0.0))[None]
+    s, z, op = 0.15, 2.0, 0.8
+    means, quats = torch.zeros(1, 3), torch.tensor([[0.3, 0.5, -0.2, 0.7]])
+    scales, colors = torch.full((1, 3), s), torch.ones(1, 1, 1)
+    offsets = torch.zeros(1, 3, 3, dtype=torch.int32)  # tile_size 11: every tile holds entry 0
+    offsets.view(-1)[:] = torch.arange(9, dtype=torch.int32)
+    flat = torch.zeros(9, dtype=torch.int32)
+    img, alpha = rasterize_to_pixels_eval3d(means, quats, scales, colors, torch.tensor([[op]]), vm, K, W, H, 11,
+                                            offsets, flat)
+    jj, ii = torch.meshgrid(torch.arange(W, dtype=torch.float64) + 0.5, torch.arange(H, dtype=torch.float64) + 0.5,
+                            indexing="xy")
+    tan2 = ((jj - W / 2) ** 2 + (ii - H / 2) ** 2) / f ** 2
+    sin2 = tan2 / (1 + tan2)
+    a = op * torch.exp(-z * z * sin2 / (2 * s * s))
+    a = torch.where(a >= 1 / 255, a, torch.zeros_like(a))
+    torch.testing.assert_close(alpha[0, ..., 0].double(), a, atol=2e-6, rtol=0)
+    torch.testing.assert_close(img[0, ..., 0].double(), a, atol=2e-6, rtol=0)
+
+
+@pytest.mark.parametrize("seed,background", [(310, False), (311, True)])
+def test_eval3d_matches_float64_reference_forward_and_gradients(seed, background):
+    sc = random_scene(seed, n=60, cameras=2, channels=4)
+    offsets, flat = _lists(sc)
+    C, N, D = 2, 60, 4
+    g = torch.Generator().manual_seed(seed)
+    colors = torch.rand(C, N, D, generator=g)
+    opac = (sc["opacities"][None] * torch.rand(C, N, generator=g).add(0.5).clamp(max=1.0)).contiguous()
+    bg = torch.rand(C, D, generator=g) if background else None
+    leaves = {k: v.clone().requires_grad_(True) for k, v in
+              dict(means=sc["means"], quats=sc["quats"], scales=sc["scales"], colors=colors, opacities=opac).items()}
+    if bg is not None:
+        leaves["backgrounds"] = bg.clone().requires_grad_(True)
+    img, alpha = rasterize_to_pixels_eval3d(leaves["means"], leaves["quats"], leaves["scales"], leaves["colors"],
+                                            leaves["opacities"], sc["viewmats"], sc["Ks"], 64, 48, 16, offsets, flat,
+                                            backgrounds=leaves.get("backgrounds"))
+    o, d = _pinhole_rays(sc["viewmats"], sc["Ks"], 64, 48)
+    ref_leaves = {k: v.detach().double().requires_grad_(True) for k, v in leaves.items()}
+    ref_img, ref_alpha = eval3d_render(ref_leaves["means"], ref_leaves["quats"], ref_leaves["scales"],
+                                       ref_leaves["opacities"], ref_leaves["colors"], o, d,
+                                       torch.ones(C, 48, 64, dtype=torch.bool), offsets, flat, 64, 48, 16,
+                                       ref_leaves.get("backgrounds"))
+    assert ref_alpha.max() > 0.5 and (ref_alpha > 1e-3).double().mean() > 0.2  # a scene that covers the images
+    torch.testing.assert_close(img.double(), ref_img, atol=5e-5, rtol=1e-4)
+    torch.testing.assert_close(alpha.double(), ref_alpha, atol=5e-5, rtol=1e-4)
+    w = torch.rand(img.shape, generator=g)
+    wa = torch.rand(alpha.shape, generator=g)
+    ((img * w).sum() + (alpha * wa).sum()).backward()
+    ((ref_img * w.double()).sum() + (ref_alpha * wa.double()).sum()).backward()
+    for k in leaves:
+        got, want = leaves[k].grad.double(), ref_leaves[k].grad
+        torch.testing.assert_close(got, want, atol=2e-4 * float(want.abs().max()), rtol=2e-3, msg=k)
+
+
+def test_rasterization_with_eval3d_renders_depth_and_matches_the_reference():
+    """``rasterization(with_eval3d=True)`` with the UT projection (gsplat's 3DGUT): features and
+    expected depth as the float64 eval3d reference composites them."""
+    sc = random_scene(312, n=50, cameras=2, channels=3)
+    img, alpha, meta = splatkit.rasterization(**sc, packed=False, with_ut=True, with_eval3d=True,
+                                              render_mode="RGB+ED")
+    o, d = _pinhole_rays(sc["viewmats"], sc["Ks"], 64, 48)
+    C, N = 2, 50
+    feats = torch.cat([sc["colors"][None].expand(C, N, 3), meta["depths"][..., None]], -1)
+    ref, ref_a = eval3d_render(sc["means"], sc["quats"], sc["scales"], meta["opacities"], feats, o, d,
+                               torch.ones(C, 48, 64, dtype=torch.bool), meta["isect_offsets"], meta["flatten_ids"],
+                               64, 48, 16)
+    ref = torch.cat([ref[..., :3], ref[..., 3:] / ref_a.clamp(min=1e-10)], -1)
+    assert ref_a.max() > 0.5
+    torch.testing.assert_close(alpha.double(), ref_a, atol=5e-5, rtol=1e-4)
+    torch.testing.assert_close(img.double(), ref, atol=2e-4, rtol=1e-4)
+
+
+def test_eval3d_arguments_are_checked():
+    sc = random_scene(313, n=10, cameras=1)
+    offsets, flat = _lists(sc)
+    colors = torch.rand(1, 10, 3)
+    opac = sc["opacities"][None]
+    with pytest.raises(ValueError, match="colors"):
+        rasterize_to_pixels_eval3d(sc["means"], sc["quats"], sc["scales"], colors[0], opac, sc["viewmats"], sc["Ks"],
+                                   64, 48, 16, offsets, flat)
+    with pytest.raises(ValueError, match="camera_model"):
+        rasterize_to_pixels_eval3d(sc["means"], sc["quats"], sc["scales"], colors, opac, sc["viewmats"], sc["Ks"],
+                                   64, 48, 16, offsets, flat, camera_model="ortho")
+    with pytest.raises(ValueError, match="packed"):
+        splatkit.rasterization(**sc, with_eval3d=True)
+
+
+def test_eval3d_split_over_threads_is_deterministic(monkeypatch):
+    """On the CPU the pixels run as pieces on threads, each with its own gradient buffers summed
+    in a fixed order: the same images bitwise, the same gradients bitwise at one thread count
+    and to float rounding across counts."""
+    sc = random_scene(314, n=80, cameras=1, channels=3, width=128, height=96)
+    offsets, flat = _lists(sc)
+
+    def run(threads):
+        monkeypatch.setenv("SPLATKIT_CPU_THREADS", str(threads))
+        leaves = [t.clone().requires_grad_(True) for t in (sc["means"], sc["quats"], sc["scales"])]
+        colors = sc["colors"][None].clone().requires_grad_(True)
+        img, alpha = rasterize_to_pixels_eval3d(*leaves, colors, sc["opacities"][None], sc["viewmats"], sc["Ks"],
+                                                128, 96, 16, offsets, flat)
+        (img.square().sum() + alpha.sum()).backward()
+        return [img.detach(), alpha.detach()] + [t.grad for t in leaves + [colors]]
+
+    one, three, again = run(1), run(3), run(3)
+    assert float(one[1].max()) > 0.5
+    for a, b, c in zip(one, three, again):
+        assert torch.equal(b, c)
+    for a, b in zip(one[:2], three[:2]):
+        assert torch.equal(a, b)
+    for a, b in zip(one[2:], three[2:]):  # (float32 sums of up to 12k pixels' terms, grouped otherwise)
+        torch.testing.assert_close(a, b, atol=1e-5 * float(a.abs().max()), rtol=1e-4)
