@@ -187,3 +187,19 @@ def test_eval3d_split_over_threads_is_deterministic(monkeypatch):
         assert torch.equal(a, b)
     for a, b in zip(one[2:], three[2:]):  # (float32 sums of up to 12k pixels' terms, grouped otherwise)
         torch.testing.assert_close(a, b, atol=1e-5 * float(a.abs().max()), rtol=1e-4)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_eval3d_cuda_matches_cpu():
+    """The same loop on CUDA (atomics) as on the CPU: images and gradients to float rounding."""
+    sc = random_scene(315, n=80, cameras=2, channels=3)
+    out = {}
+    for dev in ("cpu", "cuda"):
+        d = {k: (v.to(dev) if isinstance(v, torch.Tensor) else v) for k, v in sc.items()}
+        leaves = {k: d[k].clone().requires_grad_(True) for k in ("means", "quats", "scales", "colors", "opacities")}
+        img, alpha, _ = splatkit.rasterization(**{**d, **leaves}, packed=False, with_ut=True, with_eval3d=True,
+                                               render_mode="RGB+ED")
+        (img.sum() + alpha.sum()).backward()
+        out[dev] = [img.detach().cpu(), alpha.detach().cpu()] + [leaves[k].grad.cpu() for k in sorted(leaves)]
+    for a, b in zip(out["cpu"], out["cuda"]):
+        torch.testing.assert_close(b, a, atol=1e-4 * float(a.abs().max()), rtol=1e-3)
