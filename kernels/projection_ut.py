@@ -1,9 +1,11 @@
 """The unscented-transform (UT) projection of 3D Gaussians through distorting lenses.
 
 One thread per (batch, camera, Gaussian) entry. Semantics follow gsplat 1.5.3
-(``ProjectionUT3DGSFused.cu`` and the camera models of ``Cameras.cuh``), global shutter only:
-the 7 sigma points of the Gaussian go through the camera model, their weighted mean and
-covariance are the 2D Gaussian, then gsplat's blur, culling and radii. Not differentiable.
+(``ProjectionUT3DGSFused.cu`` and the camera models of ``Cameras.cuh``): the 7 sigma points of
+the Gaussian go through the camera model, their weighted mean and covariance are the 2D Gaussian,
+then gsplat's blur, culling and radii. With a rolling shutter each sigma point is projected at
+the pose of the moment its image row (or column) is read, found by gsplat's 10 fixed-point
+steps between the start and end poses. Not differentiable.
 """
 
 import warp as wp
@@ -170,6 +172,80 @@ def camera_point(p: wp.vec3, K: wp.mat33, camera: int, rad_a: wp.vec3, rad_b: wp
     return pt, ok
 
 
+GLOBAL_SHUTTER = wp.constant(4)  # splatkit.cameras.RollingShutterType.GLOBAL
+
+
+@wp.func
+def shutter_time(pt: wp.vec2, rs_type: int, wf: float, hf: float) -> float:
+    """Relative read-out time of image point ``pt`` in [0, 1] across the frame (extrapolated off
+    the image), by gsplat's rolling-shutter types 0-3 (top to bottom, left to right, bottom to
+    top, right to left)."""
+    if rs_type == 0:
+        return wp.floor(pt[1]) / (hf - 1.0)
+    if rs_type == 1:
+        return wp.floor(pt[0]) / (wf - 1.0)
+    if rs_type == 2:
+        return (hf - wp.ceil(pt[1])) / (hf - 1.0)
+    if rs_type == 3:
+        return (wf - wp.ceil(pt[0])) / (wf - 1.0)
+    return 0.0
+
+
+@wp.func
+def slerp(a: wp.quat, b: wp.quat, t: float) -> wp.quat:
+    """Shortest-path spherical interpolation, normalised (glm's ``slerp``: linear within 1e-7 of
+    equal rotations)."""
+    c = wp.dot(a, b)
+    z = b
+    if c < 0.0:
+        z = -b
+        c = -c
+    r = wp.quat()
+    if c > 1.0 - FLT_EPSILON:
+        r = (1.0 - t) * a + t * z
+    else:
+        ang = wp.acos(c)
+        r = (wp.sin((1.0 - t) * ang) * a + wp.sin(t * ang) * z) / wp.sin(ang)
+    return wp.normalize(r)
+
+
+@wp.func
+def pose_quat(vm: wp.mat44) -> wp.quat:
+    rot, t = view_transform(vm)
+    return wp.quat_from_matrix(rot)
+
+
+@wp.func
+def shutter_pose(q0: wp.quat, t0: wp.vec3, q1: wp.quat, t1: wp.vec3, t: float):
+    """World-to-camera (rotation, translation) at relative time t: translation linear, rotation
+    slerped."""
+    return slerp(q0, q1, t), (1.0 - t) * t0 + t * t1
+
+
+@wp.func
+def shutter_point(pw: wp.vec3, q0: wp.quat, t0: wp.vec3, q1: wp.quat, t1: wp.vec3, rs_type: int, K: wp.mat33,
+                  camera: int, rad_a: wp.vec3, rad_b: wp.vec3, tang: wp.vec2, prism: wp.vec4, max_angle: float,
+                  wf: float, hf: float, margin: float):
+    """(image point, valid) of world point pw through a rolling shutter (gsplat's
+    ``world_point_to_image_point_shutter_pose``): start from its start-pose projection (else the
+    end pose's; invalid if neither is valid), then 10 times re-project at the pose of the time
+    of the last image point. Valid once started, as gsplat's."""
+    ps, vs = camera_point(wp.quat_rotate(q0, pw) + t0, K, camera, rad_a, rad_b, tang, prism, max_angle, wf, hf,
+                          margin)
+    pe, ve = camera_point(wp.quat_rotate(q1, pw) + t1, K, camera, rad_a, rad_b, tang, prism, max_angle, wf, hf,
+                          margin)
+    if vs == 0 and ve == 0:
+        return pe, 0
+    prev = pe
+    if vs == 1:
+        prev = ps
+    for _ in range(10):
+        q, t = shutter_pose(q0, t0, q1, t1, shutter_time(prev, rs_type, wf, hf))
+        prev, ok = camera_point(wp.quat_rotate(q, pw) + t, K, camera, rad_a, rad_b, tang, prism, max_angle, wf, hf,
+                                margin)
+    return prev, 1
+
+
 @wp.kernel
 def projection_ut_kernel(
     means: wp.array(dtype=wp.vec3),  # [B*N]
@@ -177,6 +253,8 @@ def projection_ut_kernel(
     scales: wp.array(dtype=wp.vec3),  # [B*N]
     opacities: wp.array(dtype=float),  # [B*N], used when use_opacities
     viewmats: wp.array(dtype=wp.mat44),  # [B*C]
+    viewmats_rs: wp.array(dtype=wp.mat44),  # [B*C] end-of-frame poses, read when rs_type != GLOBAL_SHUTTER
+    rs_type: int,  # splatkit.cameras.RollingShutterType's value
     Ks: wp.array(dtype=wp.mat33),  # [B*C]
     radial: wp.array2d(dtype=float),  # [B*C, 6] (pinhole) or [B*C, 4] (fisheye), used when has_radial
     tangential: wp.array(dtype=wp.vec2),  # [B*C], used when has_tangential
@@ -221,6 +299,15 @@ def projection_ut_kernel(
     K = Ks[cam]
     rot, t = view_transform(viewmats[cam])
     mc = rot * means[gid] + t
+    q0 = wp.quat_identity()
+    q1 = wp.quat_identity()
+    t1 = wp.vec3(0.0, 0.0, 0.0)
+    if rs_type != GLOBAL_SHUTTER:  # the mean's depth at mid-frame, as gsplat's
+        q0 = wp.quat_from_matrix(rot)
+        rot1, t1 = view_transform(viewmats_rs[cam])
+        q1 = wp.quat_from_matrix(rot1)
+        qh, th = shutter_pose(q0, t, q1, t1, 0.5)
+        mc = wp.quat_rotate(qh, means[gid]) + th
 
     valid = int(1)
     uv = wp.vec2(0.0, 0.0)
@@ -266,6 +353,26 @@ def projection_ut_kernel(
         p4, v4 = camera_point(mc - d0, K, camera, rad_a, rad_b, tang, prism, max_angle, wf, hf, margin)
         p5, v5 = camera_point(mc - d1, K, camera, rad_a, rad_b, tang, prism, max_angle, wf, hf, margin)
         p6, v6 = camera_point(mc - d2, K, camera, rad_a, rad_b, tang, prism, max_angle, wf, hf, margin)
+        if rs_type != GLOBAL_SHUTTER:  # the same points in world space, each at its read-out pose
+            Rw = quat_to_rotmat(quats[gid])
+            w0 = gamma * s[0] * wp.vec3(Rw[0, 0], Rw[1, 0], Rw[2, 0])
+            w1 = gamma * s[1] * wp.vec3(Rw[0, 1], Rw[1, 1], Rw[2, 1])
+            w2 = gamma * s[2] * wp.vec3(Rw[0, 2], Rw[1, 2], Rw[2, 2])
+            mw = means[gid]
+            p0, v0 = shutter_point(mw, q0, t, q1, t1, rs_type, K, camera, rad_a, rad_b, tang, prism, max_angle,
+                                   wf, hf, margin)
+            p1, v1 = shutter_point(mw + w0, q0, t, q1, t1, rs_type, K, camera, rad_a, rad_b, tang, prism, max_angle,
+                                   wf, hf, margin)
+            p2, v2 = shutter_point(mw + w1, q0, t, q1, t1, rs_type, K, camera, rad_a, rad_b, tang, prism, max_angle,
+                                   wf, hf, margin)
+            p3, v3 = shutter_point(mw + w2, q0, t, q1, t1, rs_type, K, camera, rad_a, rad_b, tang, prism, max_angle,
+                                   wf, hf, margin)
+            p4, v4 = shutter_point(mw - w0, q0, t, q1, t1, rs_type, K, camera, rad_a, rad_b, tang, prism, max_angle,
+                                   wf, hf, margin)
+            p5, v5 = shutter_point(mw - w1, q0, t, q1, t1, rs_type, K, camera, rad_a, rad_b, tang, prism, max_angle,
+                                   wf, hf, margin)
+            p6, v6 = shutter_point(mw - w2, q0, t, q1, t1, rs_type, K, camera, rad_a, rad_b, tang, prism, max_angle,
+                                   wf, hf, margin)
         n_ok = v0 + v1 + v2 + v3 + v4 + v5 + v6
         if require_all == 1:
             if n_ok < 7:

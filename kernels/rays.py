@@ -1,15 +1,16 @@
-"""Camera rays of pixel centres (gsplat 1.5.3's ``image_point_to_world_ray``, global shutter).
+"""Camera rays of pixel centres (gsplat 1.5.3's ``image_point_to_world_ray_shutter_pose``).
 
 Inverse of the camera models of ``projection_ut``: OpenCV pinhole with rational radial,
 tangential and thin-prism distortion (undistorted by Newton's method, at most 5 steps, as
 gsplat's), and the OpenCV fisheye (theta from the distorted radius by Newton's method from the
 equidistant guess, at most 20 steps). A ray that does not converge, flips the image or leaves the
-fisheye's field of view is invalid: the pixel composites nothing.
+fisheye's field of view is invalid: the pixel composites nothing. With a rolling shutter the ray
+leaves the camera at the pose of the moment its row (or column) is read.
 """
 
 import warp as wp
 
-from .projection_ut import fisheye_max_angle
+from .projection_ut import GLOBAL_SHUTTER, fisheye_max_angle, shutter_pose, shutter_time
 
 
 @wp.func
@@ -85,7 +86,9 @@ def fisheye_ray(u: float, v: float, k: wp.vec4, max_angle: float, max_dist: floa
 
 @wp.kernel(enable_backward=False)
 def camera_rays(
-    viewmats: wp.array(dtype=wp.mat44),  # [I] world-to-camera
+    viewmats: wp.array(dtype=wp.mat44),  # [I] world-to-camera (at the frame's start)
+    viewmats_rs: wp.array(dtype=wp.mat44),  # [I] at its end, read when rs_type != GLOBAL_SHUTTER
+    rs_type: int,
     Ks: wp.array(dtype=wp.mat33),  # [I]
     radial: wp.array2d(dtype=float),  # [I, 6] (pinhole) or [I, 4] (fisheye), read when has_radial
     tangential: wp.array(dtype=wp.vec2),  # [I], read when has_tangential
@@ -140,8 +143,17 @@ def camera_rays(
         d = d / wp.length(d)
     V = viewmats[img]
     # world ray of the camera ray: R^T d from the centre -R^T t
-    Rt = wp.transpose(wp.mat33(V[0, 0], V[0, 1], V[0, 2], V[1, 0], V[1, 1], V[1, 2], V[2, 0], V[2, 1], V[2, 2]))
+    rot = wp.mat33(V[0, 0], V[0, 1], V[0, 2], V[1, 0], V[1, 1], V[1, 2], V[2, 0], V[2, 1], V[2, 2])
     tr = wp.vec3(V[0, 3], V[1, 3], V[2, 3])
-    origins[t] = -(Rt * tr)
-    dirs[t] = Rt * d
+    if rs_type == GLOBAL_SHUTTER:
+        Rt = wp.transpose(rot)
+        origins[t] = -(Rt * tr)
+        dirs[t] = Rt * d
+    else:
+        V1 = viewmats_rs[img]
+        rot1 = wp.mat33(V1[0, 0], V1[0, 1], V1[0, 2], V1[1, 0], V1[1, 1], V1[1, 2], V1[2, 0], V1[2, 1], V1[2, 2])
+        q, tq = shutter_pose(wp.quat_from_matrix(rot), tr, wp.quat_from_matrix(rot1), wp.vec3(V1[0, 3], V1[1, 3], V1[2, 3]),
+                             shutter_time(wp.vec2(px, py), rs_type, float(width), float(height)))
+        origins[t] = -wp.quat_rotate_inv(q, tq)
+        dirs[t] = wp.quat_rotate_inv(q, d)
     valid[t] = wp.int32(ok)

@@ -247,8 +247,9 @@ def sample_hemisphere_viewmats(
 
 
 class RollingShutterType(enum.Enum):
-    """gsplat's rolling-shutter modes (``rasterization(rolling_shutter=...)``). splatkit renders
-    global-shutter images only: ``GLOBAL`` is the one accepted."""
+    """gsplat's rolling-shutter modes (``rasterization(rolling_shutter=..., viewmats_rs=...)``, with
+    ``with_ut=True``): the order in which the sensor reads its rows or columns between the
+    frame's start pose (``viewmats``) and end pose (``viewmats_rs``); ``GLOBAL`` reads all at once."""
 
     ROLLING_TOP_TO_BOTTOM = 0
     ROLLING_LEFT_TO_RIGHT = 1

@@ -59,6 +59,15 @@ def _ut_settings(ut_params: Any) -> tuple[float, float, float, float, bool]:
     return alpha, beta, kappa, margin, bool(require_all)
 
 
+def shutter_code(rolling_shutter: Any) -> int:
+    """The kernels' code of a rolling-shutter type (splatkit's or gsplat's enum, by name)."""
+    name = getattr(rolling_shutter, "name", None)
+    if name not in RollingShutterType.__members__:
+        raise ValueError(f"rolling_shutter: expected a RollingShutterType ({', '.join(RollingShutterType.__members__)}), "
+                         f"got {rolling_shutter!r}")
+    return RollingShutterType[name].value
+
+
 def check_ut_options(camera_model: Any, lead: tuple, C: int, radial_coeffs: Any, tangential_coeffs: Any,
                      thin_prism_coeffs: Any, ftheta_coeffs: Any, rolling_shutter: Any, viewmats_rs: Any,
                      finite: bool = True) -> int:
@@ -66,10 +75,13 @@ def check_ut_options(camera_model: Any, lead: tuple, C: int, radial_coeffs: Any,
     cameras; returns the camera's kernel code."""
     if ftheta_coeffs is not None:
         raise ValueError("ftheta_coeffs: the ftheta camera model is not supported by splatkit (pass None)")
-    if viewmats_rs is not None:
-        raise ValueError("viewmats_rs: rolling shutter is not supported by splatkit (pass None)")
-    if getattr(rolling_shutter, "name", rolling_shutter) != RollingShutterType.GLOBAL.name:
-        raise ValueError(f"rolling_shutter: only RollingShutterType.GLOBAL is supported, got {rolling_shutter!r}")
+    if shutter_code(rolling_shutter) == RollingShutterType.GLOBAL.value:
+        if viewmats_rs is not None:
+            raise ValueError("viewmats_rs: only for a rolling shutter (pass None with RollingShutterType.GLOBAL)")
+    elif viewmats_rs is None:
+        raise ValueError(f"viewmats_rs: a rolling shutter ({rolling_shutter!r}) needs the end-of-frame viewmats")
+    else:
+        _checks.tensor("viewmats_rs", viewmats_rs, lead + (C, 4, 4), finite=finite)
     if camera_model not in _UT_CAMERAS:
         raise ValueError(f"camera_model: the UT projection supports {tuple(_UT_CAMERAS)}, got {camera_model!r}")
     if radial_coeffs is not None:
@@ -86,7 +98,8 @@ def check_ut_options(camera_model: Any, lead: tuple, C: int, radial_coeffs: Any,
 
 
 def _ut_impl(
-    means: Tensor, quats: Tensor, scales: Tensor, opacities: Optional[Tensor], viewmats: Tensor, Ks: Tensor,
+    means: Tensor, quats: Tensor, scales: Tensor, opacities: Optional[Tensor], viewmats: Tensor,
+    viewmats_rs: Optional[Tensor], rs_type: int, Ks: Tensor,
     radial_coeffs: Optional[Tensor], tangential_coeffs: Optional[Tensor], thin_prism_coeffs: Optional[Tensor],
     width: int, height: int, eps2d: float, near_plane: float, far_plane: float, radius_clip: float,
     calc_compensations: bool, camera: int, alpha: float, beta: float, kappa: float, margin: float,
@@ -102,7 +115,8 @@ def _ut_impl(
         with launch_scope(means) as dev:
             launch_split(
                 K.projection_ut_kernel, radii.numel() // 2,
-                [means, quats, scales, opacities if opacities is not None else dummy(float, dev), viewmats, Ks,
+                [means, quats, scales, opacities if opacities is not None else dummy(float, dev), viewmats,
+                 viewmats_rs if viewmats_rs is not None else dummy(wp.mat44, dev), rs_type, Ks,
                  radial_coeffs if radial_coeffs is not None else dummy(float, dev, 2),
                  tangential_coeffs if tangential_coeffs is not None else dummy(wp.vec2, dev),
                  thin_prism_coeffs if thin_prism_coeffs is not None else dummy(wp.vec4, dev),
@@ -116,7 +130,7 @@ def _ut_impl(
     return out
 
 
-def _ut_fake(means, quats, scales, opacities, viewmats, Ks, radial_coeffs, tangential_coeffs, thin_prism_coeffs,
+def _ut_fake(means, quats, scales, opacities, viewmats, viewmats_rs, rs_type, Ks, radial_coeffs, tangential_coeffs, thin_prism_coeffs,
              width, height, eps2d, near_plane, far_plane, radius_clip, calc_compensations, camera, alpha, beta, kappa,
              margin, require_all, tile_size, tile_width, tile_height):
     return _projection_buffers(means.shape[:-2], viewmats.shape[-3], means.shape[-2], calc_compensations, tile_size,
@@ -131,14 +145,16 @@ def project_ut(
     width: int, height: int, eps2d: float, near_plane: float, far_plane: float, radius_clip: float,
     calc_compensations: bool, camera: int, ut_params: Any, radial_coeffs: Optional[Tensor],
     tangential_coeffs: Optional[Tensor], thin_prism_coeffs: Optional[Tensor], tile_size: int = 0,
-    tile_width: int = 0, tile_height: int = 0,
+    tile_width: int = 0, tile_height: int = 0, viewmats_rs: Optional[Tensor] = None,
+    rs_type: int = RollingShutterType.GLOBAL.value,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """The UT projection of validated inputs (rasterization's entry point): as ``_ut_impl``, on
     detached contiguous copies (nothing here is differentiable)."""
     def c(t: Optional[Tensor]) -> Optional[Tensor]:
         return None if t is None else t.detach().contiguous()
 
-    return _ut_op(c(means), c(quats), c(scales), c(opacities), c(viewmats), c(Ks), c(radial_coeffs),
+    return _ut_op(c(means), c(quats), c(scales), c(opacities), c(viewmats), c(viewmats_rs), int(rs_type), c(Ks),
+                  c(radial_coeffs),
                   c(tangential_coeffs), c(thin_prism_coeffs), int(width), int(height), float(eps2d), float(near_plane),
                   float(far_plane), float(radius_clip), bool(calc_compensations), int(camera), *_ut_settings(ut_params),
                   int(tile_size), int(tile_width), int(tile_height))
@@ -192,7 +208,11 @@ def fully_fused_projection_with_ut(
         radial_coeffs: [..., C, 6] (k1..k6) for "pinhole", [..., C, 4] (k1..k4) for "fisheye".
         tangential_coeffs: [..., C, 2] (p1, p2), thin_prism_coeffs: [..., C, 4] (s1..s4):
             "pinhole" only. None means zeros.
-        ftheta_coeffs, rolling_shutter, viewmats_rs: only their defaults (None, GLOBAL, None).
+        rolling_shutter: a :class:`~splatkit.cameras.RollingShutterType` (gsplat's enum works); with
+            any but ``GLOBAL``, viewmats_rs [..., C, 4, 4] are the poses at the end of the frame
+            (viewmats those at its start): a point is projected at the pose (translation linear,
+            rotation slerped) of the moment its row or column is read, and the depth is the mean's
+            at mid-frame, as gsplat's. ftheta_coeffs: only None.
 
     Returns:
         (radii [..., C, N, 2] int32, means2d [..., C, N, 2], depths [..., C, N], conics
@@ -203,10 +223,11 @@ def fully_fused_projection_with_ut(
     camera = check_ut_options(camera_model, lead, C, radial_coeffs, tangential_coeffs, thin_prism_coeffs,
                               ftheta_coeffs, rolling_shutter, viewmats_rs)
     _checks.same_device(means=means, radial_coeffs=radial_coeffs, tangential_coeffs=tangential_coeffs,
-                        thin_prism_coeffs=thin_prism_coeffs)
+                        thin_prism_coeffs=thin_prism_coeffs, viewmats_rs=viewmats_rs)
     width, height = _checks.image_size(width, height)
     near_plane, far_plane, radius_clip, eps2d = _checks.planes(near_plane, far_plane, radius_clip, eps2d)
     radii, means2d, depths, conics, comps, _, _ = project_ut(
         means, quats, scales, opacities, viewmats, Ks, width, height, eps2d, near_plane, far_plane, radius_clip,
-        calc_compensations, camera, ut_params, radial_coeffs, tangential_coeffs, thin_prism_coeffs)
+        calc_compensations, camera, ut_params, radial_coeffs, tangential_coeffs, thin_prism_coeffs,
+        viewmats_rs=viewmats_rs, rs_type=shutter_code(rolling_shutter))
     return radii, means2d, depths, conics, comps if calc_compensations else None

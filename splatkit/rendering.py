@@ -16,7 +16,7 @@ from splatkit._warp import launch_scope
 from splatkit import compositing
 from splatkit.compositing import composite
 from splatkit.projection import _TRIU, _projection_op, packed_pairs, visibility
-from splatkit.projection_ut import UnscentedTransformParameters, check_ut_options, project_ut
+from splatkit.projection_ut import UnscentedTransformParameters, check_ut_options, project_ut, shutter_code
 from splatkit.rendering_eval3d import camera_rays, eval3d_composite
 from splatkit.sh import MAX_DEGREE, spherical_harmonics
 from splatkit.tiles import check_total, fill_and_sort, isect_offset_encode, offsets_and_order, tile_scan
@@ -148,8 +148,11 @@ def rasterization(
             "fisheye", with the lens distortion above; packed=False, quats and scales; depth is
             composited as one more channel. Differentiable to means, quats, scales, colours and
             opacities through the compositing (means2d gets no gradient, so absgrad is refused).
-        ftheta_coeffs, rolling_shutter, viewmats_rs: only their defaults (None,
-            ``RollingShutterType.GLOBAL``, None) are accepted.
+        rolling_shutter, viewmats_rs: with ``with_ut`` (and so packed=False), a rolling shutter
+            (``RollingShutterType``, gsplat's enum works) whose frame starts at ``viewmats`` and ends
+            at ``viewmats_rs`` [..., C, 4, 4]; the UT projection and the eval3d rays use each
+            point's read-out pose (see ``fully_fused_projection_with_ut``).
+        ftheta_coeffs: only None is accepted.
         _lanes: not gsplat's: the compositing loop variant (see ``compositing.composite``); tests
             run CUDA's lane-batched loops on the CPU with it.
 
@@ -167,12 +170,14 @@ def rasterization(
         raise ValueError(f"{next(iter(unsupported))}: not supported by splatkit.rasterization")
     if distributed:
         raise ValueError("distributed: not supported by splatkit.rasterization (pass False)")
-    for name, value in (("ftheta_coeffs", ftheta_coeffs), ("viewmats_rs", viewmats_rs)):
-        if value is not None:
-            raise ValueError(f"{name}: the ftheta camera and rolling shutter are not supported by "
-                             "splatkit.rasterization (pass None)")
-    if getattr(rolling_shutter, "name", rolling_shutter) != "GLOBAL":
-        raise ValueError(f"rolling_shutter: only RollingShutterType.GLOBAL is supported, got {rolling_shutter!r}")
+    if ftheta_coeffs is not None:
+        raise ValueError("ftheta_coeffs: the ftheta camera model is not supported by splatkit (pass None)")
+    rs_type = shutter_code(rolling_shutter)
+    if not with_ut:
+        if rs_type != RollingShutterType.GLOBAL.value:
+            raise ValueError("rolling_shutter: a rolling shutter needs with_ut=True (and packed=False), as in gsplat")
+        if viewmats_rs is not None:
+            raise ValueError("viewmats_rs: only for a rolling shutter, which needs with_ut=True (pass None)")
     for mode, on in (("with_ut", with_ut), ("with_eval3d", with_eval3d)):
         if not on:
             continue
@@ -203,9 +208,9 @@ def rasterization(
                                    backgrounds, render_mode, rasterize_mode, tile_size, channel_chunk)
     if with_ut:
         camera = check_ut_options(camera_model, lead, C, radial_coeffs, tangential_coeffs, thin_prism_coeffs, None,
-                                  rolling_shutter, None, finite=True)
+                                  rolling_shutter, viewmats_rs, finite=True)
         _checks.same_device(means=means, radial_coeffs=radial_coeffs, tangential_coeffs=tangential_coeffs,
-                            thin_prism_coeffs=thin_prism_coeffs)
+                            thin_prism_coeffs=thin_prism_coeffs, viewmats_rs=viewmats_rs)
     B = math.prod(lead)
     # One stream scope for all the ops below (each op's own scope then costs nothing). Not under
     # torch.compile: dynamo cannot break a graph inside it (the ops open their own scopes anyway).
@@ -226,7 +231,7 @@ def rasterization(
             radii, means2d, depths, conics, comps, counts, visible = project_ut(
                 means, quats, scales, opacities, viewmats, Ks, width, height, eps2d, near_plane, far_plane,
                 radius_clip, rasterize_mode == "antialiased", camera, UnscentedTransformParameters(), radial_coeffs,
-                tangential_coeffs, thin_prism_coeffs, int(tile_size), tile_width, tile_height)
+                tangential_coeffs, thin_prism_coeffs, int(tile_size), tile_width, tile_height, viewmats_rs, rs_type)
             counts, slot = counts.reshape(-1), None
         else:
             radii, means2d, depths, conics, comps, counts, visible = _projection_op(
@@ -319,7 +324,8 @@ def rasterization(
         if with_eval3d:
             render, alphas = _eval3d(means, quats, scales, viewmats, Ks, width, height, tile_size, lead, C, N, feats,
                                      color_rows, color_mod, flat[2], depth_mode, opac_e, backgrounds, isect_offsets,
-                                     flatten_ids, camera_model, radial_coeffs, tangential_coeffs, thin_prism_coeffs)
+                                     flatten_ids, camera_model, radial_coeffs, tangential_coeffs, thin_prism_coeffs,
+                                     rolling_shutter, viewmats_rs)
             return render, alphas, meta
         render, alphas = composite(
             flat[1], flat[3], opac_e.reshape(-1), feats, isect_offsets, flatten_ids, width, height, tile_size,
@@ -338,7 +344,7 @@ def rasterization(
 
 def _eval3d(means, quats, scales, viewmats, Ks, width, height, tile_size, lead, C, N, feats, color_rows, color_mod,
             depths, depth_mode, opacities, backgrounds, isect_offsets, flatten_ids, camera_model, radial_coeffs,
-            tangential_coeffs, thin_prism_coeffs) -> tuple[Tensor, Tensor]:
+            tangential_coeffs, thin_prism_coeffs, rolling_shutter, viewmats_rs) -> tuple[Tensor, Tensor]:
     """rasterization's compositing with ``with_eval3d``: features per dense entry, the depth as
     one more channel (divided by alpha for "ED", as gsplat does), composited along the rays."""
     E = math.prod(lead) * C * N
@@ -357,7 +363,7 @@ def _eval3d(means, quats, scales, viewmats, Ks, width, height, tile_size, lead, 
         bg = torch.cat([backgrounds, backgrounds.new_zeros(*backgrounds.shape[:-1], 1)], -1) if depth_mode \
             else backgrounds
     ray_o, ray_d, ok = camera_rays(viewmats, Ks, width, height, camera_model, radial_coeffs, tangential_coeffs,
-                                   thin_prism_coeffs)
+                                   thin_prism_coeffs, rolling_shutter, viewmats_rs)
     render, alphas = eval3d_composite(means, quats, scales, colors, opacities.reshape(*lead, C, N), ray_o, ray_d, ok,
                                       isect_offsets, flatten_ids, width, height, tile_size, bg)
     if depth_mode == "ED":

@@ -19,7 +19,8 @@ from splatkit.cameras import RollingShutterType
 from splatkit.compositing import _check_ranges, _masked, check_tile_grid
 from splatkit.kernels import composite_eval3d as K
 from splatkit.kernels import rays as R
-from splatkit.projection_ut import _RADIAL, UnscentedTransformParameters, _ut_settings, check_ut_options
+from splatkit.projection_ut import (_RADIAL, UnscentedTransformParameters, _ut_settings, check_ut_options,
+                                   shutter_code)
 
 
 def camera_rays(
@@ -31,6 +32,8 @@ def camera_rays(
     radial_coeffs: Optional[Tensor] = None,
     tangential_coeffs: Optional[Tensor] = None,
     thin_prism_coeffs: Optional[Tensor] = None,
+    rolling_shutter: RollingShutterType = RollingShutterType.GLOBAL,
+    viewmats_rs: Optional[Tensor] = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """World rays through the pixel centres (j + 0.5, i + 0.5), as gsplat's camera models cast them.
 
@@ -38,7 +41,10 @@ def camera_rays(
         viewmats: [..., C, 4, 4] world-to-camera (OpenCV). Ks: [..., C, 3, 3] intrinsics (pixels).
         width, height: image size (pixels). camera_model: "pinhole" (OpenCV, with the optional
             radial [..., C, 6], tangential [..., C, 2] and thin-prism [..., C, 4] distortion) or
-            "fisheye" (OpenCV fisheye, radial [..., C, 4]).
+            "fisheye" (OpenCV fisheye, radial [..., C, 4]). rolling_shutter, viewmats_rs: a
+            rolling shutter whose frame starts at ``viewmats`` and ends at ``viewmats_rs``
+            [..., C, 4, 4]: each pixel's ray leaves at the pose (translation linear, rotation
+            slerped) of its row's or column's read-out time.
 
     Returns:
         origins [..., C, H, W, 3] (the camera centres), unit directions [..., C, H, W, 3] and
@@ -50,9 +56,9 @@ def camera_rays(
     lead, C = tuple(viewmats.shape[:-3]), viewmats.shape[-3]
     _checks.tensor("Ks", Ks, lead + (C, 3, 3))
     camera = check_ut_options(camera_model, lead, C, radial_coeffs, tangential_coeffs, thin_prism_coeffs, None,
-                              RollingShutterType.GLOBAL, None)
+                              rolling_shutter, viewmats_rs)
     _checks.same_device(viewmats=viewmats, Ks=Ks, radial_coeffs=radial_coeffs, tangential_coeffs=tangential_coeffs,
-                        thin_prism_coeffs=thin_prism_coeffs)
+                        thin_prism_coeffs=thin_prism_coeffs, viewmats_rs=viewmats_rs)
     I = math.prod(lead) * C
     dev_t = viewmats.device
     origins = torch.empty(I * height * width, 3, device=dev_t)
@@ -66,7 +72,9 @@ def camera_rays(
     tang, prism = flat(tangential_coeffs, 2), flat(thin_prism_coeffs, 4)
     with launch_scope(viewmats) as dev:
         launch_split(R.camera_rays, I * height * width,
-                     [viewmats.detach().reshape(I, 4, 4).contiguous(), Ks.detach().reshape(I, 3, 3).contiguous(),
+                     [viewmats.detach().reshape(I, 4, 4).contiguous(),
+                      viewmats_rs.detach().reshape(I, 4, 4).contiguous() if viewmats_rs is not None
+                      else dummy(wp.mat44, dev), shutter_code(rolling_shutter), Ks.detach().reshape(I, 3, 3).contiguous(),
                       rad if rad is not None else dummy(float, dev, 2),
                       tang if tang is not None else dummy(wp.vec2, dev),
                       prism if prism is not None else dummy(wp.vec4, dev),
@@ -193,9 +201,9 @@ def rasterize_to_pixels_eval3d(
             ``isect_tiles`` / ``isect_offset_encode``). backgrounds: [..., C, D] or None. masks:
             bool [..., C, th, tw] or None (tiles where False render the background, alpha 0).
         camera_model, radial_coeffs, tangential_coeffs, thin_prism_coeffs: the rays' lens model
-            ("pinhole" or "fisheye", see :func:`camera_rays`). ut_params: accepted, unused (the
-            rays need none of it, as in gsplat). ftheta_coeffs, rolling_shutter, viewmats_rs:
-            only their defaults.
+            ("pinhole" or "fisheye", see :func:`camera_rays`). rolling_shutter, viewmats_rs: the
+            rays' rolling shutter (see :func:`camera_rays`). ut_params: accepted, unused (the rays
+            need none of it, as in gsplat). ftheta_coeffs: only None.
 
     Returns:
         (render_colors [..., C, H, W, D], render_alphas [..., C, H, W, 1]).
@@ -228,7 +236,7 @@ def rasterize_to_pixels_eval3d(
     check_ut_options(camera_model, lead, C, radial_coeffs, tangential_coeffs, thin_prism_coeffs, ftheta_coeffs,
                      rolling_shutter, viewmats_rs)
     ray_o, ray_d, ok = camera_rays(viewmats, Ks, image_width, image_height, camera_model, radial_coeffs,
-                                   tangential_coeffs, thin_prism_coeffs)
+                                   tangential_coeffs, thin_prism_coeffs, rolling_shutter, viewmats_rs)
     return eval3d_composite(means, quats, scales, colors, opacities, ray_o, ray_d, ok, isect_offsets, flatten_ids,
                             image_width, image_height, tile_size, backgrounds)
 

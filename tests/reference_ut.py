@@ -108,12 +108,45 @@ def opencv_fisheye(p: Tensor, K: Tensor, radial: Tensor, max_angle: Tensor, widt
     return pt, ok & in_image(pt, width, height, margin)
 
 
+def shutter_time(pt: Tensor, rs_type: int, width: int, height: int) -> Tensor:
+    """gsplat's relative read-out time of image points [..., 2] (types 0-3)."""
+    x, y = pt[..., 0], pt[..., 1]
+    return {0: torch.floor(y) / (height - 1), 1: torch.floor(x) / (width - 1),
+            2: (height - torch.ceil(y)) / (height - 1), 3: (width - torch.ceil(x)) / (width - 1)}[rs_type]
+
+
+def shutter_poses(vm0: Tensor, vm1: Tensor):
+    """A function of relative times t [B, C, ...] giving the world-to-camera rotations [..., 3, 3]
+    and translations [..., 3] between start poses vm0 and end poses vm1 [B, C, 4, 4]: translation
+    linear; rotation exp(t log(R1 R0^T)) R0 by scipy's rotation vectors (slerp on the shortest
+    arc, extrapolated outside [0, 1] on the same arc)."""
+    from scipy.spatial.transform import Rotation
+
+    B, C = vm0.shape[:2]
+
+    def pose(t: Tensor) -> tuple[Tensor, Tensor]:
+        R = torch.empty(*t.shape, 3, 3, dtype=torch.float64)
+        for b in range(B):
+            for c in range(C):
+                r0 = Rotation.from_matrix(vm0[b, c, :3, :3].numpy())
+                rv = (Rotation.from_matrix(vm1[b, c, :3, :3].numpy()) * r0.inv()).as_rotvec()
+                tc = t[b, c].reshape(-1).numpy()
+                R[b, c] = torch.from_numpy((Rotation.from_rotvec(np.outer(tc, rv)) * r0).as_matrix()).reshape(
+                    *t.shape[2:], 3, 3)
+        shape = (B, C) + (1,) * (t.dim() - 2) + (3,)
+        tt = (1 - t)[..., None] * vm0[:, :, :3, 3].reshape(shape) + t[..., None] * vm1[:, :, :3, 3].reshape(shape)
+        return R, tt
+
+    return pose
+
+
 def project_ut(means: Tensor, quats: Tensor, scales: Tensor, opacities: Optional[Tensor], viewmats: Tensor, Ks: Tensor,
                width: int, height: int, eps2d: float = 0.3, near_plane: float = 0.01, far_plane: float = 1e10,
                radius_clip: float = 0.0, camera_model: str = "pinhole", radial_coeffs: Optional[Tensor] = None,
                tangential_coeffs: Optional[Tensor] = None, thin_prism_coeffs: Optional[Tensor] = None,
                alpha: float = 0.1, beta: float = 2.0, kappa: float = 0.0, margin: float = 0.1,
-               require_all: bool = True) -> dict[str, Tensor]:
+               require_all: bool = True, rolling_shutter: int = 4,
+               viewmats_rs: Optional[Tensor] = None) -> dict[str, Tensor]:
     """gsplat's UT projection in float64. Inputs [..., N, *] and [..., C, *] as gsplat's; returns
     radii, means2d, depths, conics, compensations ([..., C, N, *], zeros where culled), valid
     [..., C, N], ut_ok [..., C, N] (the sigma-point rule alone), radius_raw [..., C, N, 2], the
@@ -138,16 +171,33 @@ def project_ut(means: Tensor, quats: Tensor, scales: Tensor, opacities: Optional
         ma = torch.tensor([[fisheye_max_angle(rad[b, c], K[b, c, 0, 0].item(), K[b, c, 1, 1].item(),
                                               K[b, c, 0, 2].item(), K[b, c, 1, 2].item(), width, height)
                             for c in range(C)] for b in range(B)], dtype=d)
-        img, ok = opencv_fisheye(pc, Kb, rad[:, :, None, None], ma[:, :, None, None], width, height, margin)
-    else:
-        img, ok = opencv_pinhole(pc, Kb, rad[:, :, None, None], tan[:, :, None, None], pri[:, :, None, None],
-                                 width, height, margin)
+
+    def image(pc):
+        if fisheye:
+            return opencv_fisheye(pc, Kb, rad[:, :, None, None], ma[:, :, None, None], width, height, margin)
+        return opencv_pinhole(pc, Kb, rad[:, :, None, None], tan[:, :, None, None], pri[:, :, None, None],
+                              width, height, margin)
+
+    img, ok = image(pc)
+    depth = pc[..., 0, 2]
+    if rolling_shutter != 4:
+        vm1 = viewmats_rs.to(d).reshape(B, C, 4, 4)
+        pose = shutter_poses(vm, vm1)
+        img_e, ok_e = image(torch.einsum("bcij,bnkj->bcnki", vm1[..., :3, :3], pts) + vm1[:, :, None, None, :3, 3])
+        prev = torch.where(ok[..., None], img, img_e)
+        started = ok | ok_e
+        wp_ = pts[:, None].expand(B, C, N, 7, 3)
+        for _ in range(10):
+            Rt, tt = pose(shutter_time(prev, rolling_shutter, width, height))
+            prev, _ = image(torch.einsum("bcnkij,bcnkj->bcnki", Rt, wp_) + tt)
+        img, ok = prev, started
+        Rh, th_ = pose(torch.full((B, C, N), 0.5, dtype=d))
+        depth = (torch.einsum("bcnij,bnj->bcni", Rh, m) + th_)[..., 2]
     ut_ok = ok.all(-1) if require_all else ok.any(-1)
     mean2d = (wm[:, None] * img).sum(-2)  # [B, C, N, 2]
     dv = img - mean2d[..., None, :]
     cov = (wc[:, None, None] * dv[..., :, None] * dv[..., None, :]).sum(-3)  # [B, C, N, 2, 2]
 
-    depth = pc[..., 0, 2]
     valid = ut_ok & (depth >= near_plane) & (depth <= far_plane)
     a, b, c = cov[..., 0, 0] + eps2d, cov[..., 0, 1], cov[..., 1, 1] + eps2d
     det = a * c - b * b

@@ -2,6 +2,8 @@
 camera rays, against a float64 reference written from the formulas, an analytic case and
 OpenCV's own undistortion."""
 
+import math
+
 import cv2
 import numpy as np
 import pytest
@@ -11,7 +13,7 @@ from reference_ut import eval3d_render
 
 import splatkit
 from splatkit import camera_rays, rasterize_to_pixels_eval3d
-from splatkit.cameras import look_at
+from splatkit.cameras import RollingShutterType, look_at
 
 
 def _pinhole_rays(viewmats, Ks, width, height):
@@ -203,3 +205,69 @@ def test_eval3d_cuda_matches_cpu():
         out[dev] = [img.detach().cpu(), alpha.detach().cpu()] + [leaves[k].grad.cpu() for k in sorted(leaves)]
     for a, b in zip(out["cpu"], out["cuda"]):
         torch.testing.assert_close(b, a, atol=1e-4 * float(a.abs().max()), rtol=1e-3)
+
+
+@pytest.mark.parametrize("rs", [RollingShutterType.ROLLING_TOP_TO_BOTTOM, RollingShutterType.ROLLING_RIGHT_TO_LEFT])
+def test_rolling_shutter_rays_leave_at_the_read_out_pose(rs):
+    """Each row (column) of rays is the global-shutter rays of the pose at its read-out time,
+    the poses from scipy's rotation vectors (tests/reference_ut.py)."""
+    from reference_ut import shutter_poses, shutter_time
+
+    sc = random_scene(316, n=8, cameras=2)
+    W, H = 64, 48
+    vrs = sc["viewmats"].clone()
+    vrs[:, :3, 3] += torch.tensor([0.05, -0.03, 0.02])
+    c, s = math.cos(0.06), math.sin(0.06)
+    vrs[:, :3, :3] = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ vrs[:, :3, :3]
+    o, d, ok = camera_rays(sc["viewmats"], sc["Ks"], W, H, rolling_shutter=rs, viewmats_rs=vrs)
+    assert ok.all()
+    jj, ii = torch.meshgrid(torch.arange(W, dtype=torch.float64) + 0.5, torch.arange(H, dtype=torch.float64) + 0.5,
+                            indexing="xy")
+    t = shutter_time(torch.stack([jj, ii], -1), rs.value, W, H)  # [H, W]
+    Rt, tt = shutter_poses(sc["viewmats"].double()[None], vrs.double()[None])(t.expand(1, 2, H, W))
+    for cam in range(2):
+        vm = torch.eye(4, dtype=torch.float64).repeat(H, W, 1, 1)
+        vm[..., :3, :3], vm[..., :3, 3] = Rt[0, cam], tt[0, cam]
+        # the global rays of each pixel's own pose
+        u = (jj - sc["Ks"][cam, 0, 2]) / sc["Ks"][cam, 0, 0]
+        v = (ii - sc["Ks"][cam, 1, 2]) / sc["Ks"][cam, 1, 1]
+        dc = torch.nn.functional.normalize(torch.stack([u, v, torch.ones_like(u)], -1), dim=-1)
+        R = vm[..., :3, :3]
+        want_d = (R.transpose(-1, -2) @ dc[..., None])[..., 0]
+        want_o = -(R.transpose(-1, -2) @ vm[..., :3, 3:])[..., 0]
+        torch.testing.assert_close(d[cam].double(), want_d, atol=2e-6, rtol=0)
+        torch.testing.assert_close(o[cam].double(), want_o, atol=2e-5, rtol=0)
+    assert float((o[0, 0, 0] - o[0, -1, -1]).norm()) > 0.03  # the rays really move over the frame
+
+
+def test_rasterization_with_rolling_shutter_eval3d_matches_the_reference():
+    """3DGUT with a rolling shutter: the UT projection bins by read-out poses, the rays leave at
+    them; images as the float64 eval3d reference composites along the same poses' rays."""
+    from reference_ut import shutter_poses, shutter_time
+
+    sc = random_scene(317, n=50, cameras=1, channels=3)
+    W, H = 64, 48
+    vrs = sc["viewmats"].clone()
+    vrs[:, :3, 3] += torch.tensor([0.08, 0.0, 0.0])
+    rs = RollingShutterType.ROLLING_TOP_TO_BOTTOM
+    img, alpha, meta = splatkit.rasterization(**sc, packed=False, with_ut=True, with_eval3d=True, rolling_shutter=rs,
+                                              viewmats_rs=vrs)
+    jj, ii = torch.meshgrid(torch.arange(W, dtype=torch.float64) + 0.5, torch.arange(H, dtype=torch.float64) + 0.5,
+                            indexing="xy")
+    t = shutter_time(torch.stack([jj, ii], -1), rs.value, W, H)
+    Rt, tt = shutter_poses(sc["viewmats"].double()[None], vrs.double()[None])(t.expand(1, 1, H, W))
+    K = sc["Ks"][0].double()
+    dc = torch.nn.functional.normalize(torch.stack([(jj - K[0, 2]) / K[0, 0], (ii - K[1, 2]) / K[1, 1],
+                                                    torch.ones_like(jj)], -1), dim=-1)
+    R = Rt[0, 0]
+    d = (R.transpose(-1, -2) @ dc[..., None])[..., 0]
+    o = -(R.transpose(-1, -2) @ tt[0, 0][..., None])[..., 0]
+    ref, ref_a = eval3d_render(sc["means"], sc["quats"], sc["scales"], meta["opacities"],
+                               sc["colors"][None].expand(1, 50, 3), o[None], d[None],
+                               torch.ones(1, H, W, dtype=torch.bool), meta["isect_offsets"], meta["flatten_ids"], W, H,
+                               16)
+    assert ref_a.max() > 0.5
+    torch.testing.assert_close(alpha.double(), ref_a, atol=5e-5, rtol=1e-4)
+    torch.testing.assert_close(img.double(), ref, atol=5e-5, rtol=1e-4)
+    still, _, _ = splatkit.rasterization(**sc, packed=False, with_ut=True, with_eval3d=True)
+    assert float((still - img).abs().max()) > 0.05  # the motion shows

@@ -147,6 +147,62 @@ def test_matches_reference(name, device):
     assert int(ref["valid"].sum()) > 300
 
 
+def _end_of_frame(viewmats: torch.Tensor, seed: int = 5) -> torch.Tensor:
+    """The poses a moving camera reaches by the end of the frame: a few cm and degrees away."""
+    from scipy.spatial.transform import Rotation
+
+    g = torch.Generator().manual_seed(seed)
+    flat = viewmats.reshape(-1, 4, 4).double()
+    turn = torch.from_numpy(Rotation.from_rotvec(torch.randn(len(flat), 3, generator=g).numpy() * 0.05).as_matrix())
+    out = flat.clone()
+    out[:, :3, :3] = turn @ flat[:, :3, :3]
+    out[:, :3, 3] = flat[:, :3, 3] + torch.randn(len(flat), 3, generator=g, dtype=torch.float64) * 0.05
+    return out.float().reshape(viewmats.shape)
+
+
+@pytest.mark.parametrize("rs,camera_model", [
+    (RollingShutterType.ROLLING_TOP_TO_BOTTOM, "pinhole"), (RollingShutterType.ROLLING_LEFT_TO_RIGHT, "pinhole"),
+    (RollingShutterType.ROLLING_BOTTOM_TO_TOP, "fisheye"), (RollingShutterType.ROLLING_RIGHT_TO_LEFT, "pinhole")])
+def test_rolling_shutter_matches_reference(rs, camera_model, device):
+    """Each sigma point at the pose of its read-out time (gsplat's 10 fixed-point steps), depth
+    at mid-frame: against the float64 reference, whose poses come from scipy's rotation vectors."""
+    lead, C = (2,), 3
+    sc = _scene(lead, C)
+    vrs = _end_of_frame(sc["viewmats"])
+    radial = _per_camera(PINHOLE_RADIAL if camera_model == "pinhole" else [-0.04, 0.008, -0.002, 0.0004], lead, C)
+    out = fully_fused_projection_with_ut(
+        **{k: v.to(device) for k, v in sc.items()}, width=W, height=H, near_plane=0.3, calc_compensations=True,
+        camera_model=camera_model, radial_coeffs=radial.to(device), rolling_shutter=rs, viewmats_rs=vrs.to(device))
+    out = [o.cpu() for o in out]
+    ref = ref_ut.project_ut(**sc, width=W, height=H, near_plane=0.3, camera_model=camera_model, radial_coeffs=radial,
+                            rolling_shutter=rs.value, viewmats_rs=vrs)
+    # A sigma point whose image lands on a row (column) boundary may be read out one row later in
+    # float32 than in float64 (gsplat's floor of the image point): a jump of one row's motion. At
+    # most 1% of the entries, each by less than half a pixel; every other entry as the reference.
+    valid = (out[0] > 0).any(-1) & ref["valid"]
+    jump = valid & ((out[1].double() - ref["means2d"]).abs().amax(-1) > 2e-3)
+    assert int(jump.sum()) <= max(2, int(valid.sum()) // 100)
+    assert _amax((out[1].double() - ref["means2d"]).abs()[jump]) < 0.5
+    for i, k in ((0, "radii"), (1, "means2d"), (3, "conics"), (4, "compensations")):
+        out[i][jump] = ref[k][jump].to(out[i].dtype)
+    _compare(tuple(out), ref)
+    assert int(ref["valid"].sum()) > 300
+    glob = ref_ut.project_ut(**sc, width=W, height=H, near_plane=0.3, camera_model=camera_model, radial_coeffs=radial)
+    both = ref["valid"] & glob["valid"]
+    assert float((ref["means2d"] - glob["means2d"])[both].abs().max()) > 1.0  # the shutter moves the images
+
+
+def test_rolling_shutter_without_motion_is_the_global_shutter():
+    sc = _scene((), 2)
+    glob = fully_fused_projection_with_ut(**sc, width=W, height=H, calc_compensations=True)
+    still = fully_fused_projection_with_ut(**sc, width=W, height=H, calc_compensations=True,
+                                           rolling_shutter=RollingShutterType.ROLLING_TOP_TO_BOTTOM,
+                                           viewmats_rs=sc["viewmats"].clone())
+    assert torch.equal(glob[0], still[0])
+    for a, b in zip(glob[1:], still[1:]):  # (world-space sigma points: float32 rounding, as _compare allows)
+        torch.testing.assert_close(b, a, atol=2e-3, rtol=2e-3)
+
+
 def test_no_batch_dims_no_opacities_and_radius_clip():
     sc = _scene((1,), 2, 150, seed=3)
     sc = {k: v[0] for k, v in sc.items()}
@@ -528,8 +584,13 @@ def _bad_raster(**change):
     (dict(camera_model="ftheta"), r"^camera_model: expected one of"),
     (dict(camera_model="ortho"), r"^camera_model: the UT projection supports \('pinhole', 'fisheye'\)"),
     (dict(ftheta_coeffs=object()), r"^ftheta_coeffs: "),
-    (dict(rolling_shutter=RollingShutterType.ROLLING_TOP_TO_BOTTOM), r"^rolling_shutter: only"),
-    (dict(viewmats_rs=torch.eye(4).repeat(2, 1, 1)), r"^viewmats_rs: "),
+    (dict(rolling_shutter=RollingShutterType.ROLLING_TOP_TO_BOTTOM), r"^viewmats_rs: a rolling shutter"),
+    (dict(rolling_shutter="rolling"), r"^rolling_shutter: expected a RollingShutterType"),
+    (dict(viewmats_rs=torch.eye(4).repeat(2, 1, 1)), r"^viewmats_rs: only for a rolling shutter"),
+    (dict(rolling_shutter=RollingShutterType.ROLLING_TOP_TO_BOTTOM, viewmats_rs=torch.eye(4).repeat(1, 1, 1)),
+     r"^viewmats_rs: expected shape \[2, 4, 4\]"),
+    (dict(with_ut=False, rolling_shutter=RollingShutterType.ROLLING_TOP_TO_BOTTOM,
+          viewmats_rs=torch.eye(4).repeat(2, 1, 1)), r"^rolling_shutter: a rolling shutter needs with_ut=True"),
     (dict(packed=True), r"^with_ut: not supported with packed=True"),
     (dict(sparse_grad=True), r"^with_ut: not supported with sparse_grad=True"),
     (dict(covars=torch.eye(3).repeat(10, 1, 1) * 0.01, quats=None, scales=None), r"^with_ut: needs quats and scales"),
@@ -563,7 +624,7 @@ def test_projection_errors_name_the_argument():
         (dict(camera_model="ftheta"), r"^camera_model: the UT projection supports"),
         (dict(ftheta_coeffs=object()), r"^ftheta_coeffs: "),
         (dict(viewmats_rs=torch.eye(4)[None]), r"^viewmats_rs: "),
-        (dict(rolling_shutter=RollingShutterType.ROLLING_LEFT_TO_RIGHT), r"^rolling_shutter: "),
+        (dict(rolling_shutter=RollingShutterType.ROLLING_LEFT_TO_RIGHT), r"^viewmats_rs: a rolling shutter"),
         (dict(ut_params=UnscentedTransformParameters(alpha=0.0)), r"^ut_params: expected alpha\^2 \(3 \+ kappa\) > 0"),
         (dict(ut_params=UnscentedTransformParameters(kappa=-3.0)), r"^ut_params: expected alpha"),
         (dict(ut_params=UnscentedTransformParameters(beta=float("nan"))), r"^ut_params.beta: expected a finite"),
