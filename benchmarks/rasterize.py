@@ -156,6 +156,8 @@ def main() -> None:
     ap.add_argument("--ut", default="none", choices=["none", "plain", "distorted"],
                     help="project with the unscented transform (with_ut=True, packed=False); 'distorted' adds OpenCV "
                          "radial (k1 0.05, k2 -0.01) and tangential (1e-3, -1e-3) coefficients per camera")
+    ap.add_argument("--eval3d", action="store_true",
+                    help="composite along camera rays (with_eval3d=True, packed=False; with --ut gsplat's 3DGUT)")
     ap.add_argument("--out", default=None, help="write results as JSON here")
     args = ap.parse_args()
     from splatkit import _warp, compositing
@@ -176,6 +178,8 @@ def main() -> None:
             continue
         scene = tabletop_scene(device=args.device, **cfg)
         extra = {} if args.ut == "none" else {"with_ut": True, "packed": False}
+        if args.eval3d:
+            extra.update(with_eval3d=True, packed=False)
         if args.ut == "distorted":
             C = scene["viewmats"].shape[0]
             extra["radial_coeffs"] = torch.tensor([0.05, -0.01, 0, 0, 0, 0], device=args.device).expand(C, 6).contiguous()
@@ -183,7 +187,7 @@ def main() -> None:
         for impl in impls:
             r = bench_one(impl, scene, args.device, args.repeats, not args.no_backward, args.channel_chunk, args.warmup,
                           extra)
-            r.update(cfg, channel_chunk=args.channel_chunk, ut=args.ut)
+            r.update(cfg, channel_chunk=args.channel_chunk, ut=args.ut, eval3d=args.eval3d)
             if impl == "splatkit":
                 r.update(lean_launch=getattr(_warp, "lean_launch_ok", bool)() if args.device.startswith("cuda") else False,
                          block_warps=compositing.BLOCK_WARPS,

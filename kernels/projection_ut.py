@@ -127,6 +127,84 @@ def fisheye_max_angle(k: wp.vec4, K: wp.mat33, wf: float, hf: float) -> float:
 
 
 @wp.func
+def xy_norm(p: wp.vec3) -> float:
+    """|(x, y)| without overflow (gsplat's ``numerically_stable_norm2``), FLT_EPSILON for 0."""
+    ax = wp.abs(p[0])
+    ay = wp.abs(p[1])
+    lo = wp.min(ax, ay)
+    hi = wp.max(ax, ay)
+    norm = float(0.0)
+    if hi > 0.0:
+        ratio = lo / hi
+        norm = hi * wp.sqrt(1.0 + ratio * ratio)
+    if norm <= 0.0:
+        norm = FLT_EPSILON
+    return norm
+
+
+# The ftheta camera's parameters (gsplat's FThetaCameraDistortionParameters, shared by all
+# cameras) as 17 floats: the reference polynomial (0: pixel distance to angle, 1: angle to pixel
+# distance), the 6 coefficients of each polynomial (constant first), max_angle, and c, d, e.
+FT_P2A = wp.constant(1)
+FT_A2P = wp.constant(7)
+FT_MAX_ANGLE = wp.constant(13)
+FT_CDE = wp.constant(14)
+
+
+@wp.func
+def poly6(ft: wp.array(dtype=float), o: int, x: float) -> float:
+    return ft[o] + x * (ft[o + 1] + x * (ft[o + 2] + x * (ft[o + 3] + x * (ft[o + 4] + x * ft[o + 5]))))
+
+
+@wp.func
+def poly6_inverse(ft: wp.array(dtype=float), ref: int, approx: int, y: float):
+    """(x, converged) with poly(ref)(x) = y: 3 Newton steps from poly(approx)(y), converged once a
+    step is below 1e-6 (gsplat's ``eval_poly_inverse_horner_newton`` for the ftheta camera)."""
+    x = poly6(ft, approx, y)
+    converged = int(0)
+    for _ in range(3):
+        df = ft[ref + 1] + x * (2.0 * ft[ref + 2] + x * (3.0 * ft[ref + 3] + x * (4.0 * ft[ref + 4]
+                                                                              + x * 5.0 * ft[ref + 5])))
+        dx = (poly6(ft, ref, x) - y) / df
+        x = x - dx
+        if wp.abs(dx) < 1.0e-6:
+            converged = 1
+            break
+    return x, converged
+
+
+@wp.func
+def ftheta_point(p: wp.vec3, K: wp.mat33, ft: wp.array(dtype=float), wf: float, hf: float, margin: float):
+    """(image point, valid) through the ftheta model: pixel distance delta(theta) by the forward
+    polynomial (or the inverse of the backward one), the affine [c d; e 1], around the principal
+    point + 0.5 (ftheta's pixel origin is the first pixel's centre). Invalid behind the camera,
+    where the inversion does not converge, beyond max_angle (theta is clamped to it) or outside
+    the image with its margin."""
+    if p[2] <= 0.0:
+        return wp.vec2(0.0, 0.0), 0
+    norm = xy_norm(p)
+    theta = wp.atan2(norm, p[2])
+    max_angle = ft[FT_MAX_ANGLE]
+    if not (theta < max_angle):
+        theta = max_angle
+    delta = float(0.0)
+    ok = int(1)
+    if ft[0] == 0.0:
+        delta, ok = poly6_inverse(ft, FT_P2A, FT_A2P, theta)
+    else:
+        delta = poly6(ft, FT_A2P, theta)
+    if ok == 0:
+        return wp.vec2(0.0, 0.0), 0
+    u = delta * p[0] / norm
+    v = delta * p[1] / norm
+    pt = wp.vec2(ft[FT_CDE] * u + ft[FT_CDE + 1] * v + K[0, 2] + 0.5, ft[FT_CDE + 2] * u + v + K[1, 2] + 0.5)
+    valid = in_image_margin(pt, wf, hf, margin)
+    if not (theta <= max_angle):
+        valid = 0
+    return pt, valid
+
+
+@wp.func
 def fisheye_point(p: wp.vec3, K: wp.mat33, k: wp.vec4, max_angle: float, wf: float, hf: float, margin: float):
     """(image point, valid) through the OpenCV fisheye model: r_d = theta (1 + k1 theta^2 + k2
     theta^4 + k3 theta^6 + k4 theta^8), theta = atan2(|(x, y)|, z) clamped to ``max_angle``.
@@ -134,16 +212,7 @@ def fisheye_point(p: wp.vec3, K: wp.mat33, k: wp.vec4, max_angle: float, wf: flo
     with its margin."""
     if p[2] <= 0.0:
         return wp.vec2(0.0, 0.0), 0
-    ax = wp.abs(p[0])
-    ay = wp.abs(p[1])
-    lo = wp.min(ax, ay)
-    hi = wp.max(ax, ay)
-    norm = float(0.0)
-    if hi > 0.0:  # |(x, y)| without overflow
-        ratio = lo / hi
-        norm = hi * wp.sqrt(1.0 + ratio * ratio)
-    if norm <= 0.0:
-        norm = FLT_EPSILON
+    norm = xy_norm(p)
     theta = wp.atan2(norm, p[2])
     if not (theta < max_angle):
         theta = max_angle
@@ -160,13 +229,15 @@ def fisheye_point(p: wp.vec3, K: wp.mat33, k: wp.vec4, max_angle: float, wf: flo
 
 @wp.func
 def camera_point(p: wp.vec3, K: wp.mat33, camera: int, rad_a: wp.vec3, rad_b: wp.vec3, tang: wp.vec2,
-                 prism: wp.vec4, max_angle: float, wf: float, hf: float, margin: float):
+                 prism: wp.vec4, max_angle: float, ft: wp.array(dtype=float), wf: float, hf: float, margin: float):
     """(image point, valid) of a camera point through the entry's model (the fisheye's k1..k4 are
-    rad_a and rad_b[0])."""
+    rad_a and rad_b[0]; ``ft`` the ftheta parameters)."""
     pt = wp.vec2(0.0, 0.0)
     ok = int(0)
     if camera == 2:
         pt, ok = fisheye_point(p, K, wp.vec4(rad_a[0], rad_a[1], rad_a[2], rad_b[0]), max_angle, wf, hf, margin)
+    elif camera == 3:
+        pt, ok = ftheta_point(p, K, ft, wf, hf, margin)
     else:
         pt, ok = opencv_pinhole_point(p, K, rad_a, rad_b, tang, prism, wf, hf, margin)
     return pt, ok
@@ -225,14 +296,14 @@ def shutter_pose(q0: wp.quat, t0: wp.vec3, q1: wp.quat, t1: wp.vec3, t: float):
 @wp.func
 def shutter_point(pw: wp.vec3, q0: wp.quat, t0: wp.vec3, q1: wp.quat, t1: wp.vec3, rs_type: int, K: wp.mat33,
                   camera: int, rad_a: wp.vec3, rad_b: wp.vec3, tang: wp.vec2, prism: wp.vec4, max_angle: float,
-                  wf: float, hf: float, margin: float):
+                  ft: wp.array(dtype=float), wf: float, hf: float, margin: float):
     """(image point, valid) of world point pw through a rolling shutter (gsplat's
     ``world_point_to_image_point_shutter_pose``): start from its start-pose projection (else the
     end pose's; invalid if neither is valid), then 10 times re-project at the pose of the time
     of the last image point. Valid once started, as gsplat's."""
-    ps, vs = camera_point(wp.quat_rotate(q0, pw) + t0, K, camera, rad_a, rad_b, tang, prism, max_angle, wf, hf,
+    ps, vs = camera_point(wp.quat_rotate(q0, pw) + t0, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf,
                           margin)
-    pe, ve = camera_point(wp.quat_rotate(q1, pw) + t1, K, camera, rad_a, rad_b, tang, prism, max_angle, wf, hf,
+    pe, ve = camera_point(wp.quat_rotate(q1, pw) + t1, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf,
                           margin)
     if vs == 0 and ve == 0:
         return pe, 0
@@ -241,7 +312,7 @@ def shutter_point(pw: wp.vec3, q0: wp.quat, t0: wp.vec3, q1: wp.quat, t1: wp.vec
         prev = ps
     for _ in range(10):
         q, t = shutter_pose(q0, t0, q1, t1, shutter_time(prev, rs_type, wf, hf))
-        prev, ok = camera_point(wp.quat_rotate(q, pw) + t, K, camera, rad_a, rad_b, tang, prism, max_angle, wf, hf,
+        prev, ok = camera_point(wp.quat_rotate(q, pw) + t, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf,
                                 margin)
     return prev, 1
 
@@ -259,6 +330,7 @@ def projection_ut_kernel(
     radial: wp.array2d(dtype=float),  # [B*C, 6] (pinhole) or [B*C, 4] (fisheye), used when has_radial
     tangential: wp.array(dtype=wp.vec2),  # [B*C], used when has_tangential
     thin_prism: wp.array(dtype=wp.vec4),  # [B*C], used when has_thin_prism
+    ft: wp.array(dtype=float),  # [17] the ftheta camera's parameters (FT_*), read when camera == 3
     n_gauss: int,
     n_cams: int,  # cameras per batch: image i sees the Gaussians of batch i // n_cams
     width: int,
@@ -269,7 +341,7 @@ def projection_ut_kernel(
     radius_clip: float,
     use_opacities: int,
     calc_compensations: int,
-    camera: int,  # 0 pinhole (OpenCV distortion), 2 fisheye (OpenCV fisheye)
+    camera: int,  # 0 pinhole (OpenCV distortion), 2 fisheye (OpenCV fisheye), 3 ftheta
     has_radial: int,
     has_tangential: int,
     has_thin_prism: int,
@@ -346,32 +418,32 @@ def projection_ut_kernel(
         d1 = gamma * s[1] * wp.vec3(R[0, 1], R[1, 1], R[2, 1])
         d2 = gamma * s[2] * wp.vec3(R[0, 2], R[1, 2], R[2, 2])
 
-        p0, v0 = camera_point(mc, K, camera, rad_a, rad_b, tang, prism, max_angle, wf, hf, margin)
-        p1, v1 = camera_point(mc + d0, K, camera, rad_a, rad_b, tang, prism, max_angle, wf, hf, margin)
-        p2, v2 = camera_point(mc + d1, K, camera, rad_a, rad_b, tang, prism, max_angle, wf, hf, margin)
-        p3, v3 = camera_point(mc + d2, K, camera, rad_a, rad_b, tang, prism, max_angle, wf, hf, margin)
-        p4, v4 = camera_point(mc - d0, K, camera, rad_a, rad_b, tang, prism, max_angle, wf, hf, margin)
-        p5, v5 = camera_point(mc - d1, K, camera, rad_a, rad_b, tang, prism, max_angle, wf, hf, margin)
-        p6, v6 = camera_point(mc - d2, K, camera, rad_a, rad_b, tang, prism, max_angle, wf, hf, margin)
+        p0, v0 = camera_point(mc, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf, margin)
+        p1, v1 = camera_point(mc + d0, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf, margin)
+        p2, v2 = camera_point(mc + d1, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf, margin)
+        p3, v3 = camera_point(mc + d2, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf, margin)
+        p4, v4 = camera_point(mc - d0, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf, margin)
+        p5, v5 = camera_point(mc - d1, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf, margin)
+        p6, v6 = camera_point(mc - d2, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf, margin)
         if rs_type != GLOBAL_SHUTTER:  # the same points in world space, each at its read-out pose
             Rw = quat_to_rotmat(quats[gid])
             w0 = gamma * s[0] * wp.vec3(Rw[0, 0], Rw[1, 0], Rw[2, 0])
             w1 = gamma * s[1] * wp.vec3(Rw[0, 1], Rw[1, 1], Rw[2, 1])
             w2 = gamma * s[2] * wp.vec3(Rw[0, 2], Rw[1, 2], Rw[2, 2])
             mw = means[gid]
-            p0, v0 = shutter_point(mw, q0, t, q1, t1, rs_type, K, camera, rad_a, rad_b, tang, prism, max_angle,
+            p0, v0 = shutter_point(mw, q0, t, q1, t1, rs_type, K, camera, rad_a, rad_b, tang, prism, max_angle, ft,
                                    wf, hf, margin)
-            p1, v1 = shutter_point(mw + w0, q0, t, q1, t1, rs_type, K, camera, rad_a, rad_b, tang, prism, max_angle,
+            p1, v1 = shutter_point(mw + w0, q0, t, q1, t1, rs_type, K, camera, rad_a, rad_b, tang, prism, max_angle, ft,
                                    wf, hf, margin)
-            p2, v2 = shutter_point(mw + w1, q0, t, q1, t1, rs_type, K, camera, rad_a, rad_b, tang, prism, max_angle,
+            p2, v2 = shutter_point(mw + w1, q0, t, q1, t1, rs_type, K, camera, rad_a, rad_b, tang, prism, max_angle, ft,
                                    wf, hf, margin)
-            p3, v3 = shutter_point(mw + w2, q0, t, q1, t1, rs_type, K, camera, rad_a, rad_b, tang, prism, max_angle,
+            p3, v3 = shutter_point(mw + w2, q0, t, q1, t1, rs_type, K, camera, rad_a, rad_b, tang, prism, max_angle, ft,
                                    wf, hf, margin)
-            p4, v4 = shutter_point(mw - w0, q0, t, q1, t1, rs_type, K, camera, rad_a, rad_b, tang, prism, max_angle,
+            p4, v4 = shutter_point(mw - w0, q0, t, q1, t1, rs_type, K, camera, rad_a, rad_b, tang, prism, max_angle, ft,
                                    wf, hf, margin)
-            p5, v5 = shutter_point(mw - w1, q0, t, q1, t1, rs_type, K, camera, rad_a, rad_b, tang, prism, max_angle,
+            p5, v5 = shutter_point(mw - w1, q0, t, q1, t1, rs_type, K, camera, rad_a, rad_b, tang, prism, max_angle, ft,
                                    wf, hf, margin)
-            p6, v6 = shutter_point(mw - w2, q0, t, q1, t1, rs_type, K, camera, rad_a, rad_b, tang, prism, max_angle,
+            p6, v6 = shutter_point(mw - w2, q0, t, q1, t1, rs_type, K, camera, rad_a, rad_b, tang, prism, max_angle, ft,
                                    wf, hf, margin)
         n_ok = v0 + v1 + v2 + v3 + v4 + v5 + v6
         if require_all == 1:

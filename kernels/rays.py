@@ -2,15 +2,17 @@
 
 Inverse of the camera models of ``projection_ut``: OpenCV pinhole with rational radial,
 tangential and thin-prism distortion (undistorted by Newton's method, at most 5 steps, as
-gsplat's), and the OpenCV fisheye (theta from the distorted radius by Newton's method from the
-equidistant guess, at most 20 steps). A ray that does not converge, flips the image or leaves the
+gsplat's), the OpenCV fisheye (theta from the distorted radius by Newton's method from the
+equidistant guess, at most 20 steps) and the ftheta camera (its backward polynomial, or 3
+Newton steps inverting the forward one). A ray that does not converge, flips the image or leaves the
 fisheye's field of view is invalid: the pixel composites nothing. With a rolling shutter the ray
 leaves the camera at the pose of the moment its row (or column) is read.
 """
 
 import warp as wp
 
-from .projection_ut import GLOBAL_SHUTTER, fisheye_max_angle, shutter_pose, shutter_time
+from .projection_ut import (FT_A2P, FT_CDE, FT_P2A, GLOBAL_SHUTTER, fisheye_max_angle, poly6, poly6_inverse,
+                           shutter_pose, shutter_time)
 
 
 @wp.func
@@ -84,6 +86,33 @@ def fisheye_ray(u: float, v: float, k: wp.vec4, max_angle: float, max_dist: floa
     return wp.vec3(0.0, 0.0, 1.0), 1
 
 
+@wp.func
+def ftheta_ray(px: float, py: float, K: wp.mat33, ft: wp.array(dtype=float)):
+    """(camera direction, valid) of pixel point (px, py) through the ftheta model (gsplat's
+    ``FThetaCameraModel::image_point_to_camera_ray``): the affine undone, theta by the backward
+    polynomial (or the inverse of the forward one)."""
+    c = ft[FT_CDE]
+    d = ft[FT_CDE + 1]
+    e = ft[FT_CDE + 2]
+    x = px - (K[0, 2] + 0.5)
+    y = py - (K[1, 2] + 0.5)
+    u = (x - d * y) / (c - e * d)
+    v = (-e * x + c * y) / (c - e * d)
+    delta = wp.sqrt(u * u + v * v)
+    theta = float(0.0)
+    ok = int(1)
+    if ft[0] == 0.0:
+        theta = poly6(ft, FT_P2A, delta)
+    else:
+        theta, ok = poly6_inverse(ft, FT_A2P, FT_P2A, delta)
+    if ok == 0:
+        return wp.vec3(0.0, 0.0, 1.0), 0
+    if delta >= 1.0e-6:
+        s = wp.sin(theta) / delta
+        return wp.vec3(s * u, s * v, wp.cos(theta)), 1
+    return wp.vec3(0.0, 0.0, 1.0), 1
+
+
 @wp.kernel(enable_backward=False)
 def camera_rays(
     viewmats: wp.array(dtype=wp.mat44),  # [I] world-to-camera (at the frame's start)
@@ -93,9 +122,10 @@ def camera_rays(
     radial: wp.array2d(dtype=float),  # [I, 6] (pinhole) or [I, 4] (fisheye), read when has_radial
     tangential: wp.array(dtype=wp.vec2),  # [I], read when has_tangential
     prism: wp.array(dtype=wp.vec4),  # [I], read when has_prism
+    ftheta: wp.array(dtype=float),  # [17] the ftheta parameters (projection_ut's FT_*), read when camera == 3
     width: int,
     height: int,
-    camera: int,  # 0 pinhole (OpenCV distortion), 2 fisheye (OpenCV fisheye)
+    camera: int,  # 0 pinhole (OpenCV distortion), 2 fisheye (OpenCV fisheye), 3 ftheta
     has_radial: int,
     has_tangential: int,
     has_prism: int,
@@ -123,6 +153,8 @@ def camera_rays(
         max_angle = fisheye_max_angle(k, K, wf, hf)
         max_dist = wp.max(wf / 2.0 / K[0, 0], hf / 2.0 / K[1, 1])
         d, ok = fisheye_ray(u, v, k, max_angle, max_dist)
+    elif camera == 3:
+        d, ok = ftheta_ray(px, py, K, ftheta)
     else:
         if has_radial == 1 or has_tangential == 1 or has_prism == 1:
             rad_a = wp.vec3(0.0, 0.0, 0.0)

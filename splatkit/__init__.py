@@ -7,7 +7,8 @@ from splatkit.geometry import (LocalGeometry, curve_codes, knn, local_covariance
                                mean_neighbor_distance, pca_normals, principal_frames, voxel_downsample)
 from splatkit.ply import export_splats
 from splatkit.projection import fully_fused_projection, quat_scale_to_covar_preci
-from splatkit.projection_ut import UnscentedTransformParameters, fully_fused_projection_with_ut
+from splatkit.projection_ut import (FThetaCameraDistortionParameters, FThetaPolynomialType, UnscentedTransformParameters,
+                                   fully_fused_projection_with_ut)
 from splatkit.rendering import rasterization
 from splatkit.rendering_eval3d import camera_rays, rasterize_to_pixels_eval3d
 from splatkit.rendering_2dgs import (accumulate_2dgs, fully_fused_projection_2dgs, rasterization_2dgs,
@@ -26,6 +27,8 @@ __all__ = [
     "fully_fused_projection",
     "fully_fused_projection_with_ut",
     "UnscentedTransformParameters",
+    "FThetaCameraDistortionParameters",
+    "FThetaPolynomialType",
     "isect_tiles",
     "isect_offset_encode",
     "rasterize_to_pixels",

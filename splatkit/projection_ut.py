@@ -5,9 +5,12 @@ fisheye (k1..k4), global shutter. Not differentiable to any input, as gsplat's.
 
 from __future__ import annotations
 
+import enum
+import math
 from dataclasses import dataclass
 from typing import Any, Literal, Optional
 
+import torch
 import warp as wp
 from torch import Tensor
 
@@ -18,7 +21,7 @@ from splatkit.kernels import projection_ut as K
 from splatkit.projection import _projection_buffers
 
 #: camera models of the UT projection, by their kernel code (as splatkit._checks.CAMERA_MODELS)
-_UT_CAMERAS = {"pinhole": 0, "fisheye": 2}
+_UT_CAMERAS = {"pinhole": 0, "fisheye": 2, "ftheta": 3}
 #: radial coefficients per camera, by camera model (gsplat's kernel reads this many)
 _RADIAL = {"pinhole": 6, "fisheye": 4}
 
@@ -38,6 +41,61 @@ class UnscentedTransformParameters:
     kappa: float = 0.0
     in_image_margin_factor: float = 0.1
     require_all_sigma_points_valid: bool = True
+
+
+class FThetaPolynomialType(enum.Enum):
+    """Which of the ftheta camera's two polynomials is the calibrated one (gsplat's enum); the
+    other serves as the starting guess of its Newton inversion."""
+
+    PIXELDIST_TO_ANGLE = 0
+    ANGLE_TO_PIXELDIST = 1
+
+
+@dataclass(frozen=True)
+class FThetaCameraDistortionParameters:
+    """gsplat's ftheta camera (same fields): pixel distance delta from the principal point and
+    angle theta off the axis related by the degree-5 polynomials ``pixeldist_to_angle_poly``
+    (theta(delta)) and ``angle_to_pixeldist_poly`` (delta(theta)), constant term first;
+    ``reference_poly`` names the calibrated one. Angles beyond ``max_angle`` (radians) are
+    clamped and invalid. ``linear_cde`` (c, d, e): the affine [c d; e 1] applied to the distorted
+    offsets. The principal point is Ks' (cx, cy) + 0.5: ftheta's pixel origin is the first
+    pixel's centre. One set for all cameras, as in gsplat."""
+
+    reference_poly: FThetaPolynomialType
+    pixeldist_to_angle_poly: tuple
+    angle_to_pixeldist_poly: tuple
+    max_angle: float
+    linear_cde: tuple
+
+
+def ftheta_table(ftheta_coeffs: Any, device: torch.device) -> Tensor:
+    """The kernels' 17 floats of splatkit's or gsplat's ftheta parameters (kernels.projection_ut's
+    FT_* layout), validated."""
+    try:
+        ref = ftheta_coeffs.reference_poly
+        p2a, a2p = ftheta_coeffs.pixeldist_to_angle_poly, ftheta_coeffs.angle_to_pixeldist_poly
+        max_angle, cde = ftheta_coeffs.max_angle, ftheta_coeffs.linear_cde
+    except AttributeError:
+        raise ValueError("ftheta_coeffs: expected an FThetaCameraDistortionParameters (reference_poly, "
+                         "pixeldist_to_angle_poly, angle_to_pixeldist_poly, max_angle, linear_cde), got "
+                         f"{type(ftheta_coeffs).__name__}") from None
+    name = getattr(ref, "name", None)
+    if name not in FThetaPolynomialType.__members__:
+        raise ValueError(f"ftheta_coeffs.reference_poly: expected an FThetaPolynomialType, got {ref!r}")
+    values = []
+    for field, v, n in (("pixeldist_to_angle_poly", p2a, 6), ("angle_to_pixeldist_poly", a2p, 6),
+                        ("max_angle", [max_angle], 1), ("linear_cde", cde, 3)):
+        try:
+            v = [float(x) for x in v]
+        except (TypeError, ValueError):
+            raise ValueError(f"ftheta_coeffs.{field}: expected {n} numbers, got {v!r}") from None
+        if len(v) != n or not all(math.isfinite(x) for x in v):
+            raise ValueError(f"ftheta_coeffs.{field}: expected {n} finite numbers, got {v!r}")
+        values += v
+    c, d, e = values[-3:]
+    if c - e * d == 0.0:
+        raise ValueError(f"ftheta_coeffs.linear_cde: the affine [c d; e 1] must be invertible, got {tuple(cde)!r}")
+    return torch.tensor([float(FThetaPolynomialType[name].value)] + values, dtype=torch.float32, device=device)
 
 
 def _ut_settings(ut_params: Any) -> tuple[float, float, float, float, bool]:
@@ -73,8 +131,6 @@ def check_ut_options(camera_model: Any, lead: tuple, C: int, radial_coeffs: Any,
                      finite: bool = True) -> int:
     """Validates the UT projection's camera model and distortion for batch dims ``lead`` and C
     cameras; returns the camera's kernel code."""
-    if ftheta_coeffs is not None:
-        raise ValueError("ftheta_coeffs: the ftheta camera model is not supported by splatkit (pass None)")
     if shutter_code(rolling_shutter) == RollingShutterType.GLOBAL.value:
         if viewmats_rs is not None:
             raise ValueError("viewmats_rs: only for a rolling shutter (pass None with RollingShutterType.GLOBAL)")
@@ -84,6 +140,16 @@ def check_ut_options(camera_model: Any, lead: tuple, C: int, radial_coeffs: Any,
         _checks.tensor("viewmats_rs", viewmats_rs, lead + (C, 4, 4), finite=finite)
     if camera_model not in _UT_CAMERAS:
         raise ValueError(f"camera_model: the UT projection supports {tuple(_UT_CAMERAS)}, got {camera_model!r}")
+    if camera_model == "ftheta":
+        if ftheta_coeffs is None:
+            raise ValueError("ftheta_coeffs: the ftheta camera needs its FThetaCameraDistortionParameters")
+        ftheta_table(ftheta_coeffs, torch.device("cpu"))  # (validates)
+        for name, value in (("radial_coeffs", radial_coeffs), ("tangential_coeffs", tangential_coeffs),
+                            ("thin_prism_coeffs", thin_prism_coeffs)):
+            if value is not None:
+                raise ValueError(f"{name}: not used by the ftheta camera model (pass None)")
+    elif ftheta_coeffs is not None:
+        raise ValueError(f"ftheta_coeffs: only for camera_model='ftheta' (got {camera_model!r}; pass None)")
     if radial_coeffs is not None:
         _checks.tensor("radial_coeffs", radial_coeffs, lead + (C, _RADIAL[camera_model]), finite=finite)
     if camera_model == "fisheye":
@@ -101,7 +167,7 @@ def _ut_impl(
     means: Tensor, quats: Tensor, scales: Tensor, opacities: Optional[Tensor], viewmats: Tensor,
     viewmats_rs: Optional[Tensor], rs_type: int, Ks: Tensor,
     radial_coeffs: Optional[Tensor], tangential_coeffs: Optional[Tensor], thin_prism_coeffs: Optional[Tensor],
-    width: int, height: int, eps2d: float, near_plane: float, far_plane: float, radius_clip: float,
+    ftheta: Optional[Tensor], width: int, height: int, eps2d: float, near_plane: float, far_plane: float, radius_clip: float,
     calc_compensations: bool, camera: int, alpha: float, beta: float, kappa: float, margin: float,
     require_all: bool, tile_size: int, tile_width: int, tile_height: int,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
@@ -120,7 +186,7 @@ def _ut_impl(
                  radial_coeffs if radial_coeffs is not None else dummy(float, dev, 2),
                  tangential_coeffs if tangential_coeffs is not None else dummy(wp.vec2, dev),
                  thin_prism_coeffs if thin_prism_coeffs is not None else dummy(wp.vec4, dev),
-                 N, C, width, height, eps2d, near_plane, far_plane, radius_clip, int(opacities is not None),
+                 ftheta if ftheta is not None else dummy(float, dev), N, C, width, height, eps2d, near_plane, far_plane, radius_clip, int(opacities is not None),
                  int(calc_compensations), camera, int(radial_coeffs is not None), int(tangential_coeffs is not None),
                  int(thin_prism_coeffs is not None), alpha, beta, kappa, margin, int(require_all), max(tile_size, 0),
                  tile_width, tile_height],
@@ -131,7 +197,7 @@ def _ut_impl(
 
 
 def _ut_fake(means, quats, scales, opacities, viewmats, viewmats_rs, rs_type, Ks, radial_coeffs, tangential_coeffs, thin_prism_coeffs,
-             width, height, eps2d, near_plane, far_plane, radius_clip, calc_compensations, camera, alpha, beta, kappa,
+             ftheta, width, height, eps2d, near_plane, far_plane, radius_clip, calc_compensations, camera, alpha, beta, kappa,
              margin, require_all, tile_size, tile_width, tile_height):
     return _projection_buffers(means.shape[:-2], viewmats.shape[-3], means.shape[-2], calc_compensations, tile_size,
                                means)
@@ -146,16 +212,16 @@ def project_ut(
     calc_compensations: bool, camera: int, ut_params: Any, radial_coeffs: Optional[Tensor],
     tangential_coeffs: Optional[Tensor], thin_prism_coeffs: Optional[Tensor], tile_size: int = 0,
     tile_width: int = 0, tile_height: int = 0, viewmats_rs: Optional[Tensor] = None,
-    rs_type: int = RollingShutterType.GLOBAL.value,
+    rs_type: int = RollingShutterType.GLOBAL.value, ftheta_coeffs: Any = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """The UT projection of validated inputs (rasterization's entry point): as ``_ut_impl``, on
     detached contiguous copies (nothing here is differentiable)."""
     def c(t: Optional[Tensor]) -> Optional[Tensor]:
         return None if t is None else t.detach().contiguous()
 
+    ft = None if ftheta_coeffs is None else ftheta_table(ftheta_coeffs, means.device)
     return _ut_op(c(means), c(quats), c(scales), c(opacities), c(viewmats), c(viewmats_rs), int(rs_type), c(Ks),
-                  c(radial_coeffs),
-                  c(tangential_coeffs), c(thin_prism_coeffs), int(width), int(height), float(eps2d), float(near_plane),
+                  c(radial_coeffs), c(tangential_coeffs), c(thin_prism_coeffs), ft, int(width), int(height), float(eps2d), float(near_plane),
                   float(far_plane), float(radius_clip), bool(calc_compensations), int(camera), *_ut_settings(ut_params),
                   int(tile_size), int(tile_width), int(tile_height))
 
@@ -174,7 +240,7 @@ def fully_fused_projection_with_ut(
     far_plane: float = 1e10,
     radius_clip: float = 0.0,
     calc_compensations: bool = False,
-    camera_model: Literal["pinhole", "fisheye"] = "pinhole",
+    camera_model: Literal["pinhole", "fisheye", "ftheta"] = "pinhole",
     ut_params: UnscentedTransformParameters = UnscentedTransformParameters(),
     radial_coeffs: Optional[Tensor] = None,
     tangential_coeffs: Optional[Tensor] = None,
@@ -203,7 +269,7 @@ def fully_fused_projection_with_ut(
             icD = (1 + k1 r2 + k2 r2^2 + k3 r2^3) / (1 + k4 r2 + k5 r2^2 + k6 r2^3), dx = 2 p1 x' y'
             + p2 (r2 + 2 x'^2) + s1 r2 + s2 r2^2, and likewise v) or "fisheye" (OpenCV: u = fx
             x theta_d / |(x, y)| + cx, theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 +
-            k4 theta^8), theta = atan2(|(x, y)|, z)).
+            k4 theta^8), theta = atan2(|(x, y)|, z)) or "ftheta" (see ``ftheta_coeffs``).
         ut_params: sigma-point settings (:class:`UnscentedTransformParameters`; gsplat's own works).
         radial_coeffs: [..., C, 6] (k1..k6) for "pinhole", [..., C, 4] (k1..k4) for "fisheye".
         tangential_coeffs: [..., C, 2] (p1, p2), thin_prism_coeffs: [..., C, 4] (s1..s4):
@@ -212,7 +278,9 @@ def fully_fused_projection_with_ut(
             any but ``GLOBAL``, viewmats_rs [..., C, 4, 4] are the poses at the end of the frame
             (viewmats those at its start): a point is projected at the pose (translation linear,
             rotation slerped) of the moment its row or column is read, and the depth is the mean's
-            at mid-frame, as gsplat's. ftheta_coeffs: only None.
+            at mid-frame, as gsplat's.
+        ftheta_coeffs: with camera_model="ftheta" (no other distortion), its
+            :class:`FThetaCameraDistortionParameters` (gsplat's dataclass works).
 
     Returns:
         (radii [..., C, N, 2] int32, means2d [..., C, N, 2], depths [..., C, N], conics
@@ -229,5 +297,5 @@ def fully_fused_projection_with_ut(
     radii, means2d, depths, conics, comps, _, _ = project_ut(
         means, quats, scales, opacities, viewmats, Ks, width, height, eps2d, near_plane, far_plane, radius_clip,
         calc_compensations, camera, ut_params, radial_coeffs, tangential_coeffs, thin_prism_coeffs,
-        viewmats_rs=viewmats_rs, rs_type=shutter_code(rolling_shutter))
+        viewmats_rs=viewmats_rs, rs_type=shutter_code(rolling_shutter), ftheta_coeffs=ftheta_coeffs)
     return radii, means2d, depths, conics, comps if calc_compensations else None

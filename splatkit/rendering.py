@@ -16,7 +16,8 @@ from splatkit._warp import launch_scope
 from splatkit import compositing
 from splatkit.compositing import composite
 from splatkit.projection import _TRIU, _projection_op, packed_pairs, visibility
-from splatkit.projection_ut import UnscentedTransformParameters, check_ut_options, project_ut, shutter_code
+from splatkit.projection_ut import (FThetaCameraDistortionParameters, FThetaPolynomialType,  # noqa: F401 (gsplat.rendering has them)
+                                   UnscentedTransformParameters, check_ut_options, project_ut, shutter_code)
 from splatkit.rendering_eval3d import camera_rays, eval3d_composite
 from splatkit.sh import MAX_DEGREE, spherical_harmonics
 from splatkit.tiles import check_total, fill_and_sort, isect_offset_encode, offsets_and_order, tile_scan
@@ -152,7 +153,8 @@ def rasterization(
             (``RollingShutterType``, gsplat's enum works) whose frame starts at ``viewmats`` and ends
             at ``viewmats_rs`` [..., C, 4, 4]; the UT projection and the eval3d rays use each
             point's read-out pose (see ``fully_fused_projection_with_ut``).
-        ftheta_coeffs: only None is accepted.
+        ftheta_coeffs: with ``with_ut`` and camera_model="ftheta", gsplat's ftheta camera
+            (:class:`~splatkit.projection_ut.FThetaCameraDistortionParameters`; gsplat's works).
         _lanes: not gsplat's: the compositing loop variant (see ``compositing.composite``); tests
             run CUDA's lane-batched loops on the CPU with it.
 
@@ -170,8 +172,8 @@ def rasterization(
         raise ValueError(f"{next(iter(unsupported))}: not supported by splatkit.rasterization")
     if distributed:
         raise ValueError("distributed: not supported by splatkit.rasterization (pass False)")
-    if ftheta_coeffs is not None:
-        raise ValueError("ftheta_coeffs: the ftheta camera model is not supported by splatkit (pass None)")
+    if ftheta_coeffs is not None and not with_ut:
+        raise ValueError("ftheta_coeffs: the ftheta camera needs with_ut=True (and packed=False), as in gsplat")
     rs_type = shutter_code(rolling_shutter)
     if not with_ut:
         if rs_type != RollingShutterType.GLOBAL.value:
@@ -189,8 +191,8 @@ def rasterization(
         if covars is not None or quats is None or scales is None:
             raise ValueError(f"{mode}: needs quats and scales (covars cannot be used)")
     if with_eval3d:
-        if camera_model not in ("pinhole", "fisheye"):
-            raise ValueError(f"camera_model: with_eval3d supports 'pinhole' and 'fisheye', got {camera_model!r}")
+        if camera_model not in ("pinhole", "fisheye", "ftheta"):
+            raise ValueError(f"camera_model: with_eval3d supports 'pinhole', 'fisheye' and 'ftheta', got {camera_model!r}")
         if absgrad:
             raise ValueError("absgrad: the 3D-evaluated compositing gives means2d no gradient (pass False)")
     if not with_ut:
@@ -199,7 +201,7 @@ def rasterization(
             if value is not None:
                 raise ValueError(f"{name}: lens distortion needs with_ut=True (pass None, or with_ut=True and "
                                  "packed=False)")
-    camera = _checks.camera_model(camera_model)
+    camera = _checks.camera_model(camera_model) if not with_ut else None  # (with_ut: check_ut_options's below)
     width, height = _checks.image_size(width, height)
     near_plane, far_plane, radius_clip, eps2d = _checks.planes(near_plane, far_plane, radius_clip, eps2d)
     tile_size = _checks.integer("tile_size", tile_size, 1, 32)
@@ -207,8 +209,8 @@ def rasterization(
     lead, C, N, n_feat = _validate(means, quats, scales, opacities, colors, viewmats, Ks, sh_degree, covars,
                                    backgrounds, render_mode, rasterize_mode, tile_size, channel_chunk)
     if with_ut:
-        camera = check_ut_options(camera_model, lead, C, radial_coeffs, tangential_coeffs, thin_prism_coeffs, None,
-                                  rolling_shutter, viewmats_rs, finite=True)
+        camera = check_ut_options(camera_model, lead, C, radial_coeffs, tangential_coeffs, thin_prism_coeffs,
+                                  ftheta_coeffs, rolling_shutter, viewmats_rs, finite=True)
         _checks.same_device(means=means, radial_coeffs=radial_coeffs, tangential_coeffs=tangential_coeffs,
                             thin_prism_coeffs=thin_prism_coeffs, viewmats_rs=viewmats_rs)
     B = math.prod(lead)
@@ -231,7 +233,8 @@ def rasterization(
             radii, means2d, depths, conics, comps, counts, visible = project_ut(
                 means, quats, scales, opacities, viewmats, Ks, width, height, eps2d, near_plane, far_plane,
                 radius_clip, rasterize_mode == "antialiased", camera, UnscentedTransformParameters(), radial_coeffs,
-                tangential_coeffs, thin_prism_coeffs, int(tile_size), tile_width, tile_height, viewmats_rs, rs_type)
+                tangential_coeffs, thin_prism_coeffs, int(tile_size), tile_width, tile_height, viewmats_rs, rs_type,
+                ftheta_coeffs)
             counts, slot = counts.reshape(-1), None
         else:
             radii, means2d, depths, conics, comps, counts, visible = _projection_op(
@@ -325,7 +328,7 @@ def rasterization(
             render, alphas = _eval3d(means, quats, scales, viewmats, Ks, width, height, tile_size, lead, C, N, feats,
                                      color_rows, color_mod, flat[2], depth_mode, opac_e, backgrounds, isect_offsets,
                                      flatten_ids, camera_model, radial_coeffs, tangential_coeffs, thin_prism_coeffs,
-                                     rolling_shutter, viewmats_rs)
+                                     rolling_shutter, viewmats_rs, ftheta_coeffs)
             return render, alphas, meta
         render, alphas = composite(
             flat[1], flat[3], opac_e.reshape(-1), feats, isect_offsets, flatten_ids, width, height, tile_size,
@@ -344,7 +347,7 @@ def rasterization(
 
 def _eval3d(means, quats, scales, viewmats, Ks, width, height, tile_size, lead, C, N, feats, color_rows, color_mod,
             depths, depth_mode, opacities, backgrounds, isect_offsets, flatten_ids, camera_model, radial_coeffs,
-            tangential_coeffs, thin_prism_coeffs, rolling_shutter, viewmats_rs) -> tuple[Tensor, Tensor]:
+            tangential_coeffs, thin_prism_coeffs, rolling_shutter, viewmats_rs, ftheta_coeffs) -> tuple[Tensor, Tensor]:
     """rasterization's compositing with ``with_eval3d``: features per dense entry, the depth as
     one more channel (divided by alpha for "ED", as gsplat does), composited along the rays."""
     E = math.prod(lead) * C * N
@@ -363,7 +366,7 @@ def _eval3d(means, quats, scales, viewmats, Ks, width, height, tile_size, lead, 
         bg = torch.cat([backgrounds, backgrounds.new_zeros(*backgrounds.shape[:-1], 1)], -1) if depth_mode \
             else backgrounds
     ray_o, ray_d, ok = camera_rays(viewmats, Ks, width, height, camera_model, radial_coeffs, tangential_coeffs,
-                                   thin_prism_coeffs, rolling_shutter, viewmats_rs)
+                                   thin_prism_coeffs, rolling_shutter, viewmats_rs, ftheta_coeffs)
     render, alphas = eval3d_composite(means, quats, scales, colors, opacities.reshape(*lead, C, N), ray_o, ray_d, ok,
                                       isect_offsets, flatten_ids, width, height, tile_size, bg)
     if depth_mode == "ED":

@@ -20,7 +20,7 @@ from splatkit.compositing import _check_ranges, _masked, check_tile_grid
 from splatkit.kernels import composite_eval3d as K
 from splatkit.kernels import rays as R
 from splatkit.projection_ut import (_RADIAL, UnscentedTransformParameters, _ut_settings, check_ut_options,
-                                   shutter_code)
+                                   ftheta_table, shutter_code)
 
 
 def camera_rays(
@@ -28,12 +28,13 @@ def camera_rays(
     Ks: Tensor,
     width: int,
     height: int,
-    camera_model: Literal["pinhole", "fisheye"] = "pinhole",
+    camera_model: Literal["pinhole", "fisheye", "ftheta"] = "pinhole",
     radial_coeffs: Optional[Tensor] = None,
     tangential_coeffs: Optional[Tensor] = None,
     thin_prism_coeffs: Optional[Tensor] = None,
     rolling_shutter: RollingShutterType = RollingShutterType.GLOBAL,
     viewmats_rs: Optional[Tensor] = None,
+    ftheta_coeffs: Any = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """World rays through the pixel centres (j + 0.5, i + 0.5), as gsplat's camera models cast them.
 
@@ -41,7 +42,8 @@ def camera_rays(
         viewmats: [..., C, 4, 4] world-to-camera (OpenCV). Ks: [..., C, 3, 3] intrinsics (pixels).
         width, height: image size (pixels). camera_model: "pinhole" (OpenCV, with the optional
             radial [..., C, 6], tangential [..., C, 2] and thin-prism [..., C, 4] distortion) or
-            "fisheye" (OpenCV fisheye, radial [..., C, 4]). rolling_shutter, viewmats_rs: a
+            "fisheye" (OpenCV fisheye, radial [..., C, 4]) or "ftheta" (``ftheta_coeffs``, see
+            ``fully_fused_projection_with_ut``). rolling_shutter, viewmats_rs: a
             rolling shutter whose frame starts at ``viewmats`` and ends at ``viewmats_rs``
             [..., C, 4, 4]: each pixel's ray leaves at the pose (translation linear, rotation
             slerped) of its row's or column's read-out time.
@@ -55,7 +57,7 @@ def camera_rays(
     _checks.tensor("viewmats", viewmats, (..., None, 4, 4))
     lead, C = tuple(viewmats.shape[:-3]), viewmats.shape[-3]
     _checks.tensor("Ks", Ks, lead + (C, 3, 3))
-    camera = check_ut_options(camera_model, lead, C, radial_coeffs, tangential_coeffs, thin_prism_coeffs, None,
+    camera = check_ut_options(camera_model, lead, C, radial_coeffs, tangential_coeffs, thin_prism_coeffs, ftheta_coeffs,
                               rolling_shutter, viewmats_rs)
     _checks.same_device(viewmats=viewmats, Ks=Ks, radial_coeffs=radial_coeffs, tangential_coeffs=tangential_coeffs,
                         thin_prism_coeffs=thin_prism_coeffs, viewmats_rs=viewmats_rs)
@@ -68,7 +70,7 @@ def camera_rays(
     def flat(t: Optional[Tensor], n: int) -> Optional[Tensor]:
         return None if t is None else t.detach().reshape(I, n).contiguous()
 
-    rad = flat(radial_coeffs, _RADIAL[camera_model])
+    rad = flat(radial_coeffs, _RADIAL.get(camera_model, 0))
     tang, prism = flat(tangential_coeffs, 2), flat(thin_prism_coeffs, 4)
     with launch_scope(viewmats) as dev:
         launch_split(R.camera_rays, I * height * width,
@@ -78,6 +80,7 @@ def camera_rays(
                       rad if rad is not None else dummy(float, dev, 2),
                       tang if tang is not None else dummy(wp.vec2, dev),
                       prism if prism is not None else dummy(wp.vec4, dev),
+                      ftheta_table(ftheta_coeffs, viewmats.device) if ftheta_coeffs is not None else dummy(float, dev),
                       width, height, camera, int(rad is not None), int(tang is not None), int(prism is not None)],
                      [origins, dirs, valid], dev)
     shape = lead + (C, height, width)
@@ -201,9 +204,9 @@ def rasterize_to_pixels_eval3d(
             ``isect_tiles`` / ``isect_offset_encode``). backgrounds: [..., C, D] or None. masks:
             bool [..., C, th, tw] or None (tiles where False render the background, alpha 0).
         camera_model, radial_coeffs, tangential_coeffs, thin_prism_coeffs: the rays' lens model
-            ("pinhole" or "fisheye", see :func:`camera_rays`). rolling_shutter, viewmats_rs: the
-            rays' rolling shutter (see :func:`camera_rays`). ut_params: accepted, unused (the rays
-            need none of it, as in gsplat). ftheta_coeffs: only None.
+            ("pinhole", "fisheye" or "ftheta" with ``ftheta_coeffs``, see :func:`camera_rays`).
+            rolling_shutter, viewmats_rs: the rays' rolling shutter (see :func:`camera_rays`).
+            ut_params: accepted, unused (the rays need none of it, as in gsplat).
 
     Returns:
         (render_colors [..., C, H, W, D], render_alphas [..., C, H, W, 1]).
@@ -236,7 +239,7 @@ def rasterize_to_pixels_eval3d(
     check_ut_options(camera_model, lead, C, radial_coeffs, tangential_coeffs, thin_prism_coeffs, ftheta_coeffs,
                      rolling_shutter, viewmats_rs)
     ray_o, ray_d, ok = camera_rays(viewmats, Ks, image_width, image_height, camera_model, radial_coeffs,
-                                   tangential_coeffs, thin_prism_coeffs, rolling_shutter, viewmats_rs)
+                                   tangential_coeffs, thin_prism_coeffs, rolling_shutter, viewmats_rs, ftheta_coeffs)
     return eval3d_composite(means, quats, scales, colors, opacities, ray_o, ray_d, ok, isect_offsets, flatten_ids,
                             image_width, image_height, tile_size, backgrounds)
 

@@ -108,6 +108,40 @@ def opencv_fisheye(p: Tensor, K: Tensor, radial: Tensor, max_angle: Tensor, widt
     return pt, ok & in_image(pt, width, height, margin)
 
 
+def ftheta_point(p: Tensor, K: Tensor, ft, width: int, height: int, margin: float) -> tuple[Tensor, Tensor]:
+    """The ftheta camera in float64 (gsplat's ``FThetaCameraModel::camera_ray_to_image_point``),
+    ft a splatkit FThetaCameraDistortionParameters; with the backward polynomial as reference its
+    inverse takes gsplat's 3 Newton steps from the forward one (valid only where they converge)."""
+    d = torch.float64
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+    n = torch.sqrt(x * x + y * y)
+    n = torch.where(n > 0, n, torch.full_like(n, 1.1920928955078125e-07))
+    theta = torch.atan2(n, z)
+    theta = torch.where(theta < ft.max_angle, theta, torch.full_like(theta, ft.max_angle))
+    a2p = torch.tensor(ft.angle_to_pixeldist_poly, dtype=d)
+    p2a = torch.tensor(ft.pixeldist_to_angle_poly, dtype=d)
+
+    def poly(c, t):
+        return sum(c[i] * t ** i for i in range(6))
+
+    ok = z > 0
+    if ft.reference_poly.name == "PIXELDIST_TO_ANGLE":
+        delta = poly(a2p, theta)
+        conv = torch.zeros_like(ok)
+        for _ in range(3):
+            step = (poly(p2a, delta) - theta) / sum(i * p2a[i] * delta ** (i - 1) for i in range(1, 6))
+            delta = torch.where(conv, delta, delta - step)
+            conv = conv | (step.abs() < 1e-6)
+        ok = ok & conv
+    else:
+        delta = poly(a2p, theta)
+    c, dd, e = ft.linear_cde
+    u, v = delta * x / n, delta * y / n
+    pt = torch.stack([c * u + dd * v + K[..., 0, 2] + 0.5, e * u + v + K[..., 1, 2] + 0.5], -1)
+    ok = ok & in_image(pt, width, height, margin) & (theta <= ft.max_angle)
+    return torch.where(ok[..., None], pt, torch.zeros_like(pt)), ok
+
+
 def shutter_time(pt: Tensor, rs_type: int, width: int, height: int) -> Tensor:
     """gsplat's relative read-out time of image points [..., 2] (types 0-3)."""
     x, y = pt[..., 0], pt[..., 1]
@@ -146,7 +180,7 @@ def project_ut(means: Tensor, quats: Tensor, scales: Tensor, opacities: Optional
                tangential_coeffs: Optional[Tensor] = None, thin_prism_coeffs: Optional[Tensor] = None,
                alpha: float = 0.1, beta: float = 2.0, kappa: float = 0.0, margin: float = 0.1,
                require_all: bool = True, rolling_shutter: int = 4,
-               viewmats_rs: Optional[Tensor] = None) -> dict[str, Tensor]:
+               viewmats_rs: Optional[Tensor] = None, ftheta=None) -> dict[str, Tensor]:
     """gsplat's UT projection in float64. Inputs [..., N, *] and [..., C, *] as gsplat's; returns
     radii, means2d, depths, conics, compensations ([..., C, N, *], zeros where culled), valid
     [..., C, N], ut_ok [..., C, N] (the sigma-point rule alone), radius_raw [..., C, N, 2], the
@@ -173,6 +207,8 @@ def project_ut(means: Tensor, quats: Tensor, scales: Tensor, opacities: Optional
                             for c in range(C)] for b in range(B)], dtype=d)
 
     def image(pc):
+        if camera_model == "ftheta":
+            return ftheta_point(pc, Kb, ftheta, width, height, margin)
         if fisheye:
             return opencv_fisheye(pc, Kb, rad[:, :, None, None], ma[:, :, None, None], width, height, margin)
         return opencv_pinhole(pc, Kb, rad[:, :, None, None], tan[:, :, None, None], pri[:, :, None, None],

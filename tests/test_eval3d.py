@@ -271,3 +271,30 @@ def test_rasterization_with_rolling_shutter_eval3d_matches_the_reference():
     torch.testing.assert_close(img.double(), ref, atol=5e-5, rtol=1e-4)
     still, _, _ = splatkit.rasterization(**sc, packed=False, with_ut=True, with_eval3d=True)
     assert float((still - img).abs().max()) > 0.05  # the motion shows
+
+
+@pytest.mark.parametrize("reference", ["ANGLE_TO_PIXELDIST", "PIXELDIST_TO_ANGLE"])
+def test_ftheta_rays_project_back_to_their_pixels(reference):
+    """Each ftheta ray, sent through the float64 forward model (tests/reference_ut.py), lands on
+    its pixel centre; gsplat's ftheta render (its tests/test_ftheta.py call) covers the image."""
+    from reference_ut import ftheta_point
+    from test_projection_ut import ftheta_params
+
+    ft = ftheta_params(reference)
+    W, H = 64, 48
+    K = torch.tensor([[[40.0, 0, 31.5], [0, 40.0, 23.0], [0, 0, 1]]])
+    _, d, ok = camera_rays(torch.eye(4)[None], K, W, H, "ftheta", ftheta_coeffs=ft)
+    assert ok.all()
+    fwd = ftheta_params("ANGLE_TO_PIXELDIST")  # the forward polynomial evaluated directly
+    pt, valid = ftheta_point(d[0].double(), K[0].double(), fwd, W, H, 0.1)
+    jj, ii = torch.meshgrid(torch.arange(W, dtype=torch.float64) + 0.5, torch.arange(H, dtype=torch.float64) + 0.5,
+                            indexing="xy")
+    assert valid.all()
+    tol = 2e-3 if reference == "ANGLE_TO_PIXELDIST" else 0.05  # (the backward fit's own error otherwise)
+    torch.testing.assert_close(pt, torch.stack([jj, ii], -1), atol=tol, rtol=0)
+
+    sc = random_scene(318, n=60, cameras=2, channels=3)
+    img, alpha, _ = splatkit.rasterization(**sc, packed=False, with_ut=True, with_eval3d=True, camera_model="ftheta",
+                                           ftheta_coeffs=ft)
+    assert img.shape == (2, 48, 64, 3) and torch.isfinite(img).all()
+    assert float((alpha > 0.1).double().mean()) > 0.1

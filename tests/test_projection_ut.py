@@ -12,6 +12,7 @@ of an integer (counted, at most 1 % of the entries, and then off by at most 1).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -201,6 +202,75 @@ def test_rolling_shutter_without_motion_is_the_global_shutter():
     assert torch.equal(glob[0], still[0])
     for a, b in zip(glob[1:], still[1:]):  # (world-space sigma points: float32 rounding, as _compare allows)
         torch.testing.assert_close(b, a, atol=2e-3, rtol=2e-3)
+
+
+def ftheta_params(reference: str) -> splatkit.FThetaCameraDistortionParameters:
+    """An ftheta camera for the 64 x 48 test images (about 58 px per radian, a little barrel):
+    delta(theta) and theta(delta) each fitted (degree 5, numpy) as the other's inverse."""
+    import numpy as np
+
+    theta = np.linspace(0.0, 1.2, 400)
+    delta = 58.0 * theta - 3.0 * theta ** 3 + 0.4 * theta ** 5
+    a2p = (0.0, 58.0, 0.0, -3.0, 0.0, 0.4)
+    p2a = tuple(float(c) for c in np.polynomial.polynomial.polyfit(delta, theta, 5))
+    return splatkit.FThetaCameraDistortionParameters(
+        reference_poly=splatkit.FThetaPolynomialType[reference], pixeldist_to_angle_poly=p2a,
+        angle_to_pixeldist_poly=a2p, max_angle=1.1, linear_cde=(0.998, 2e-3, -1e-3))
+
+
+@pytest.mark.parametrize("reference", ["ANGLE_TO_PIXELDIST", "PIXELDIST_TO_ANGLE"])
+def test_ftheta_matches_reference(reference, device):
+    lead, C = (2,), 3
+    sc = _scene(lead, C)
+    ft = ftheta_params(reference)
+    out = fully_fused_projection_with_ut(**{k: v.to(device) for k, v in sc.items()}, width=W, height=H, near_plane=0.3,
+                                         calc_compensations=True, camera_model="ftheta", ftheta_coeffs=ft)
+    out = tuple(o.cpu() for o in out)
+    ref = ref_ut.project_ut(**sc, width=W, height=H, near_plane=0.3, camera_model="ftheta", ftheta=ft)
+    assert int(ref["valid"].sum()) > 300
+    if reference == "PIXELDIST_TO_ANGLE":
+        # gsplat's inversion counts as converged only after a step below 1e-6 px, which float32
+        # reaches for small pixel distances only (a float32 ulp is 2e-6 at 30 px): such sigma
+        # points are invalid here and valid in float64. Entries valid here must be valid and
+        # equal there; the rest are culled as the float32 rule says.
+        kept = (out[0] > 0).any(-1)
+        assert not (kept & ~ref["valid"]).any()
+        assert int(kept.sum()) > 200
+        ref = dict(ref, valid=kept)
+        for k in ("radii", "means2d", "depths", "conics", "compensations"):
+            ref[k] = torch.where(kept.reshape(kept.shape + (1,) * (ref[k].dim() - kept.dim())), ref[k],
+                                 torch.zeros_like(ref[k]))
+    _compare(out, ref)
+    # the max_angle clamp and an unconverged inversion are both exercised by a wide-angle scene
+    ewa = fully_fused_projection_with_ut(**sc, width=W, height=H, near_plane=0.3)
+    both = (out[0] > 0).any(-1) & (ewa[0] > 0).any(-1)
+    assert float((out[1] - ewa[1])[both].abs().max()) > 1.0  # not the pinhole
+
+
+def test_ftheta_parameters_are_checked():
+    sc = _scene((), 1, N=10)
+    good = ftheta_params("ANGLE_TO_PIXELDIST")
+    cases = [
+        (dict(camera_model="ftheta"), r"^ftheta_coeffs: the ftheta camera needs"),
+        (dict(camera_model="pinhole", ftheta_coeffs=good), r"^ftheta_coeffs: only for camera_model='ftheta'"),
+        (dict(camera_model="ftheta", ftheta_coeffs=object()), r"^ftheta_coeffs: expected an FThetaCameraDistortion"),
+        (dict(camera_model="ftheta", ftheta_coeffs=dataclasses.replace(good, linear_cde=(1.0, 0.0))),
+         r"^ftheta_coeffs.linear_cde: expected 3 finite numbers"),
+        (dict(camera_model="ftheta", ftheta_coeffs=dataclasses.replace(good, max_angle=float("nan"))),
+         r"^ftheta_coeffs.max_angle: expected 1 finite"),
+        (dict(camera_model="ftheta", ftheta_coeffs=dataclasses.replace(good, reference_poly="forward")),
+         r"^ftheta_coeffs.reference_poly: expected an FThetaPolynomialType"),
+        (dict(camera_model="ftheta", ftheta_coeffs=dataclasses.replace(good, linear_cde=(1.0, 1.0, 1.0))),
+         r"^ftheta_coeffs.linear_cde: the affine"),
+        (dict(camera_model="ftheta", ftheta_coeffs=good, radial_coeffs=torch.zeros(1, 6)),
+         r"^radial_coeffs: not used by the ftheta"),
+    ]
+    for change, match in cases:
+        with pytest.raises(ValueError, match=match):
+            fully_fused_projection_with_ut(**sc, width=W, height=H, **change)
+    with pytest.raises(ValueError, match=r"^ftheta_coeffs: the ftheta camera needs with_ut=True"):
+        splatkit.rasterization(**sc, colors=torch.rand(10, 3), width=W, height=H, camera_model="ftheta",
+                               ftheta_coeffs=good)
 
 
 def test_no_batch_dims_no_opacities_and_radius_clip():
