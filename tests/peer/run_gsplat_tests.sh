@@ -9,7 +9,7 @@ set -euo pipefail
 src=$(cd "$1" && pwd); dev=${2:-cuda}; shift 2 || shift $#
 here=$(cd "$(dirname "$0")" && pwd)
 work=$(mktemp -d); mkdir -p "$work/tests" && cp -r "$src/assets" "$work/assets"
-for f in test_basic.py test_rasterization.py test_2dgs.py; do
+for f in test_basic.py test_rasterization.py test_2dgs.py test_ftheta.py; do
   [ -f "$src/tests/$f" ] && cp "$src/tests/$f" "$work/tests/$f"
 done
 if [ "$dev" = cpu ]; then
