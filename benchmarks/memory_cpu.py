@@ -11,6 +11,10 @@ fresh process (the peak is per process):
 
 ``--spread S`` renders a Gaussian blob of standard deviation S m around the ring's centre instead
 of the tabletop (at S = 3 about a quarter of the (camera, Gaussian) pairs are visible).
+``--2dgs`` renders the scene's Gaussians as surfels with ``rasterization_2dgs`` (packed unless
+``--unpacked``), RGB, its normals and distortion map included in the loss:
+
+    python benchmarks/memory_cpu.py --2dgs --spread 3.0 --n 1000000 --size 128 [--backward] [--unpacked]
 """
 
 from __future__ import annotations
@@ -22,6 +26,26 @@ import resource
 from rasterize import make_calls, tabletop_scene
 
 
+def surfel_calls(scene: dict, packed: bool):
+    """(forward, forward+backward) closures of ``rasterization_2dgs`` on ``scene``."""
+    import torch
+
+    import splatkit
+
+    def fwd():
+        with torch.no_grad():
+            splatkit.rasterization_2dgs(**scene, packed=packed)
+
+    leaves = {k: (v.detach().clone().requires_grad_(True) if k in ("means", "quats", "scales", "opacities", "colors")
+                  else v) for k, v in scene.items()}
+
+    def fwd_bwd():
+        img, alpha, normals, _, distort, _, _ = splatkit.rasterization_2dgs(**leaves, packed=packed)
+        (img.sum() + alpha.sum() + normals.sum() + distort.sum()).backward()
+
+    return fwd, fwd_bwd
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--channels", type=int, default=3)
@@ -30,6 +54,8 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--backward", action="store_true")
     ap.add_argument("--spread", type=float, default=None, help="a blob of this standard deviation (m) instead")
+    ap.add_argument("--2dgs", dest="surfels", action="store_true", help="rasterization_2dgs instead")
+    ap.add_argument("--unpacked", action="store_true", help="with --2dgs: packed=False")
     args = ap.parse_args()
     scene = tabletop_scene(args.n, args.cameras, args.size, args.channels, "cpu")
     if args.spread is not None:
@@ -38,8 +64,10 @@ def main() -> None:
         g = torch.Generator().manual_seed(0)
         scene.update(means=torch.randn(args.n, 3, generator=g) * args.spread,
                      scales=torch.rand(args.n, 3, generator=g) * 0.02 + 0.005)
-    fwd, fwd_bwd = make_calls("splatkit", scene)
-    small_f, small_fb = make_calls("splatkit", tabletop_scene(2000, 1, 64, args.channels, "cpu"))
+    def calls(sc):
+        return surfel_calls(sc, not args.unpacked) if args.surfels else make_calls("splatkit", sc)
+    fwd, fwd_bwd = calls(scene)
+    small_f, small_fb = calls(tabletop_scene(2000, 1, 64, args.channels, "cpu"))
     (small_fb if args.backward else small_f)()  # load the kernels outside the measured call
     gc.collect()
     before = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
@@ -47,7 +75,9 @@ def main() -> None:
     (fwd_bwd if args.backward else fwd)()
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     name = "fwd+bwd" if args.backward else "forward"
-    print(f"N={args.n} C={args.cameras} {args.size}px D={args.channels} {name}: peak +{(peak - before) / 1024:.0f} MiB")
+    kind = ("2DGS unpacked" if args.unpacked else "2DGS packed") if args.surfels else "3DGS"
+    print(f"{kind} N={args.n} C={args.cameras} {args.size}px D={args.channels} {name}: "
+          f"peak +{(peak - before) / 1024:.0f} MiB")
 
 
 if __name__ == "__main__":

@@ -62,6 +62,80 @@ def surfel_entry(mean: wp.vec3, q: wp.vec4, s: wp.vec3, vm: wp.mat44, K: wp.mat3
     return valid, rot, p, r, sign, T, wp.vec2(mx, my), wp.vec2(rx, ry)
 
 
+@wp.func
+def write_entry(k: int, rot: wp.mat33, p: wp.vec3, r: wp.mat33, sign: float, T: wp.mat33, uv: wp.vec2, rxy: wp.vec2,
+                radii: wp.array(dtype=wp.vec2i), means2d: wp.array(dtype=wp.vec2), depths: wp.array(dtype=float),
+                ray_transforms: wp.array(dtype=wp.mat33), normals: wp.array(dtype=wp.vec3)):
+    radii[k] = wp.vec2i(int(rxy[0]), int(rxy[1]))
+    means2d[k] = uv
+    depths[k] = p[2]
+    ray_transforms[k] = T
+    normals[k] = sign * (rot * wp.vec3(r[0, 2], r[1, 2], r[2, 2]))
+
+
+@wp.kernel(enable_backward=False)
+def visibility_2dgs_kernel(
+    means: wp.array(dtype=wp.vec3),
+    quats: wp.array(dtype=wp.vec4),
+    scales: wp.array(dtype=wp.vec3),
+    viewmats: wp.array(dtype=wp.mat44),
+    Ks: wp.array(dtype=wp.mat33),
+    n_gauss: int,
+    n_cams: int,
+    width: int,
+    height: int,
+    near_plane: float,
+    far_plane: float,
+    radius_clip: float,
+    tid_offset: int,
+    visible: wp.array(dtype=wp.int32),  # [B * C * N] 1 where the entry survives the culling
+):
+    """The packed projection's first pass: which entries survive (nothing else is stored)."""
+    idx = wp.tid() + tid_offset
+    cam = idx // n_gauss
+    gid = (cam // n_cams) * n_gauss + idx - cam * n_gauss
+    valid, rot, p, r, sign, T, uv, rxy = surfel_entry(means[gid], quats[gid], scales[gid], viewmats[cam], Ks[cam],
+                                                      float(width), float(height), near_plane, far_plane, radius_clip)
+    visible[idx] = wp.int32(valid)
+
+
+@wp.kernel(enable_backward=False)
+def packed_2dgs_kernel(
+    means: wp.array(dtype=wp.vec3),
+    quats: wp.array(dtype=wp.vec4),
+    scales: wp.array(dtype=wp.vec3),
+    viewmats: wp.array(dtype=wp.mat44),
+    Ks: wp.array(dtype=wp.mat33),
+    n_gauss: int,
+    n_cams: int,
+    width: int,
+    height: int,
+    near_plane: float,
+    far_plane: float,
+    radius_clip: float,
+    slot: wp.array(dtype=wp.int32),  # [B * C * N] inclusive scan of the first pass's visibility
+    tid_offset: int,
+    # outputs, [nnz]: the surviving entries in dense (batch, camera, Gaussian) order
+    dense_ids: wp.array(dtype=wp.int64),
+    radii: wp.array(dtype=wp.vec2i),
+    means2d: wp.array(dtype=wp.vec2),
+    depths: wp.array(dtype=float),
+    ray_transforms: wp.array(dtype=wp.mat33),
+    normals: wp.array(dtype=wp.vec3),
+):
+    """The second pass: each surviving entry written at its place in the scan."""
+    idx = wp.tid() + tid_offset
+    k = int(slot[idx]) - 1
+    if k < 0 or (idx > 0 and int(slot[idx - 1]) == k + 1):
+        return  # culled (the scan did not step here)
+    cam = idx // n_gauss
+    gid = (cam // n_cams) * n_gauss + idx - cam * n_gauss
+    valid, rot, p, r, sign, T, uv, rxy = surfel_entry(means[gid], quats[gid], scales[gid], viewmats[cam], Ks[cam],
+                                                      float(width), float(height), near_plane, far_plane, radius_clip)
+    dense_ids[k] = wp.int64(idx)
+    write_entry(k, rot, p, r, sign, T, uv, rxy, radii, means2d, depths, ray_transforms, normals)
+
+
 @wp.kernel(enable_backward=False)
 def projection_2dgs_kernel(
     means: wp.array(dtype=wp.vec3),  # [B*N]
@@ -89,11 +163,7 @@ def projection_2dgs_kernel(
     valid, rot, p, r, sign, T, uv, rxy = surfel_entry(means[gid], quats[gid], scales[gid], viewmats[cam], Ks[cam],
                                                       float(width), float(height), near_plane, far_plane, radius_clip)
     if valid == 1:
-        radii[idx] = wp.vec2i(int(rxy[0]), int(rxy[1]))
-        means2d[idx] = uv
-        depths[idx] = p[2]
-        ray_transforms[idx] = T
-        normals[idx] = sign * (rot * wp.vec3(r[0, 2], r[1, 2], r[2, 2]))
+        write_entry(idx, rot, p, r, sign, T, uv, rxy, radii, means2d, depths, ray_transforms, normals)
     else:
         radii[idx] = wp.vec2i(0, 0)
         means2d[idx] = wp.vec2()
@@ -117,7 +187,9 @@ def projection_2dgs_bwd_kernel(
     far_plane: float,
     radius_clip: float,
     need_viewmats: int,
-    # incoming gradients, flat over [B, C, N]
+    packed: int,  # 1: the incoming gradients are [nnz], entry e's at slot[e] - 1
+    slot: wp.array(dtype=wp.int32),  # [B * C * N], read when packed
+    # incoming gradients, flat over [B, C, N] (or [nnz] packed)
     v_means2d: wp.array(dtype=wp.vec2),
     v_depths: wp.array(dtype=float),
     v_ray_transforms: wp.array(dtype=wp.mat33),
@@ -150,6 +222,8 @@ def projection_2dgs_bwd_kernel(
         if valid == 0:
             continue
         seen = 1
+        if packed == 1:
+            e = int(slot[e]) - 1
         vT = v_ray_transforms[e]
         # means2d = (row0 . w, row1 . w) / d with w = (T20, T21, -T22), d = T20^2 + T21^2 - T22^2
         g_uv = v_means2d[e]

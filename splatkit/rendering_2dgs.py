@@ -15,7 +15,7 @@ import warp as wp
 from torch import Tensor
 
 from splatkit import _checks, _ops
-from splatkit._warp import dummy, launch, launch_scope, load_module, run_pieces, split_range
+from splatkit._warp import dummy, launch, launch_scope, launch_split, load_module, run_pieces, split_range
 from splatkit.rendering import _validate
 from splatkit.compositing import _check_ranges, _masked, check_tile_grid, deal, use_tile_order
 from splatkit.indices import check_pairs, pair_weights, walk_in_range
@@ -69,23 +69,27 @@ def _proj_backward(ctx, v_radii, v_means2d, v_depths, v_rts, v_normals):
     g_means, g_quats, g_scales, g_viewmats = _proj_bwd_op(
         means, quats, scales, viewmats, Ks, _zeros_if_none(v_means2d, (*e, 2), means),
         _zeros_if_none(v_depths, e, means), _zeros_if_none(v_rts, (*e, 3, 3), means),
-        _zeros_if_none(v_normals, (*e, 3), means), *ctx.scalars, need_vm)
+        _zeros_if_none(v_normals, (*e, 3), means), *ctx.scalars, need_vm, None)
     return g_means, g_quats, g_scales, (g_viewmats if need_vm else None), None, None, None, None, None, None
 
 
 def _proj_bwd_impl(means: Tensor, quats: Tensor, scales: Tensor, viewmats: Tensor, Ks: Tensor, v_means2d: Tensor,
                    v_depths: Tensor, v_rts: Tensor, v_normals: Tensor, width: int, height: int, near_plane: float,
-                   far_plane: float, radius_clip: float, need_viewmats: bool) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+                   far_plane: float, radius_clip: float, need_viewmats: bool,
+                   slot: Optional[Tensor]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Gradients of means, quats, scales (and viewmats) from those of the dense outputs, or with
+    ``slot`` (the packed pass's scan) of the packed [nnz] outputs."""
     g_means, g_quats, g_scales, g_viewmats = _proj_bwd_fake(means, quats, scales, viewmats, Ks, v_means2d, v_depths,
                                                             v_rts, v_normals, width, height, near_plane, far_plane,
-                                                            radius_clip, need_viewmats)
+                                                            radius_clip, need_viewmats, slot)
     if need_viewmats:
         g_viewmats.zero_()
     if means.numel():
         with launch_scope(means) as dev:
             launch(KP.projection_2dgs_bwd_kernel, dim=means.numel() // 3,
                    inputs=[means, quats, scales, viewmats, Ks, means.shape[-2], viewmats.shape[-3], width, height,
-                           near_plane, far_plane, radius_clip, int(need_viewmats), v_means2d, v_depths, v_rts, v_normals],
+                           near_plane, far_plane, radius_clip, int(need_viewmats), int(slot is not None),
+                           slot if slot is not None else dummy(wp.int32, dev), v_means2d, v_depths, v_rts, v_normals],
                    outputs=[g_means, g_quats, g_scales, g_viewmats if need_viewmats else dummy(wp.mat44, dev)],
                    device=dev)
     else:
@@ -95,7 +99,7 @@ def _proj_bwd_impl(means: Tensor, quats: Tensor, scales: Tensor, viewmats: Tenso
 
 
 def _proj_bwd_fake(means, quats, scales, viewmats, Ks, v_means2d, v_depths, v_rts, v_normals, width, height, near_plane,
-                   far_plane, radius_clip, need_viewmats):
+                   far_plane, radius_clip, need_viewmats, slot):
     return (torch.empty_like(means), torch.empty_like(quats), torch.empty_like(scales),
             torch.empty_like(viewmats) if need_viewmats else means.new_empty((0,)))
 
@@ -114,11 +118,55 @@ def _projection_inputs(means, quats, scales, viewmats, Ks, width, height, near_p
     return lead, C, N, width, height, near_plane, far_plane, radius_clip
 
 
-def _pack(radii: Tensor, *dense: Tensor) -> tuple[Tensor, ...]:
-    """The visible entries (radii > 0) of dense [B, C, N, *] outputs: batch, camera and Gaussian
-    ids (int64, ordered by batch, camera, Gaussian), then each output at those entries."""
-    b, c, n = torch.nonzero((radii > 0).all(-1), as_tuple=True)
-    return (b, c, n, radii[b, c, n], *(d[b, c, n] for d in dense))
+class _PackedProjection(torch.autograd.Function):
+    """The packed projection in two passes, as gsplat's: a visibility pass (an int32 flag per
+    (batch, camera, Gaussian) entry, then its scan), then only the nnz surviving entries are
+    computed and stored. Backward: the dense backward kernel reading the [nnz] gradients through
+    the scan."""
+
+    @staticmethod
+    def forward(ctx, means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip):
+        lead, C, N = means.shape[:-2], viewmats.shape[-3], means.shape[-2]
+        total = math.prod(lead) * C * N
+        dev_t = means.device
+        vis = torch.empty(total, dtype=torch.int32, device=dev_t)
+        args = [means, quats, scales, viewmats, Ks, N, C, width, height, near_plane, far_plane, radius_clip]
+        with launch_scope(means) as dev:
+            launch_split(KP.visibility_2dgs_kernel, total, args, [vis], dev)
+            slot = torch.cumsum(vis, 0, dtype=torch.int32)
+            del vis
+            nnz = int(slot[-1]) if total else 0
+            ids = torch.empty(nnz, dtype=torch.int64, device=dev_t)
+            out = (torch.empty(nnz, 2, dtype=torch.int32, device=dev_t), means.new_empty(nnz, 2), means.new_empty(nnz),
+                   means.new_empty(nnz, 3, 3), means.new_empty(nnz, 3))
+            if nnz:
+                launch_split(KP.packed_2dgs_kernel, total, args + [slot], [ids, *out], dev)
+        ctx.save_for_backward(means, quats, scales, viewmats, Ks, slot)
+        ctx.scalars = (width, height, near_plane, far_plane, radius_clip)
+        ctx.mark_non_differentiable(ids, out[0])
+        ctx.set_materialize_grads(False)
+        return (ids, *out)
+
+    @staticmethod
+    def backward(ctx, v_ids, v_radii, v_means2d, v_depths, v_rts, v_normals):
+        means, quats, scales, viewmats, Ks, slot = ctx.saved_tensors
+        nnz = int(slot[-1]) if slot.numel() else 0
+        need_vm = bool(ctx.needs_input_grad[3])
+        g_means, g_quats, g_scales, g_viewmats = _proj_bwd_op(
+            means, quats, scales, viewmats, Ks, _zeros_if_none(v_means2d, (nnz, 2), means),
+            _zeros_if_none(v_depths, (nnz,), means), _zeros_if_none(v_rts, (nnz, 3, 3), means),
+            _zeros_if_none(v_normals, (nnz, 3), means), *ctx.scalars, need_vm, slot)
+        return g_means, g_quats, g_scales, (g_viewmats if need_vm else None), None, None, None, None, None, None
+
+
+def _packed_projection(means: Tensor, quats: Tensor, scales: Tensor, viewmats: Tensor, Ks: Tensor, width: int,
+                       height: int, near_plane: float, far_plane: float, radius_clip: float) -> tuple[Tensor, ...]:
+    """batch, camera and Gaussian ids [nnz] (int64, in that order), then radii, means2d, depths,
+    ray_transforms and normals at the nnz surviving entries (inputs validated, contiguous)."""
+    C, N = viewmats.shape[-3], means.shape[-2]
+    ids, *out = _PackedProjection.apply(means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane,
+                                        radius_clip)
+    return (ids // (C * N), (ids // N) % C, ids % N, *out)
 
 
 def fully_fused_projection_2dgs(
@@ -145,7 +193,9 @@ def fully_fused_projection_2dgs(
         world-to-camera (OpenCV axes). Ks: [..., C, 3, 3] pinhole intrinsics (fx, fy, cx, cy
         read). width, height: image size (pixels). eps2d: accepted, not used (as gsplat's).
         near_plane, far_plane: camera-z range kept, exclusive. radius_clip: drop surfels whose
-        pixel radii are both <= this. packed: return only the visible (camera, surfel) pairs.
+        pixel radii are both <= this. packed: return only the visible (camera, surfel) pairs,
+        computed in two passes as gsplat's (a visibility flag per pair, then only the nnz
+        survivors).
         sparse_grad: accepted; gradients are dense.
 
     Returns:
@@ -157,13 +207,9 @@ def fully_fused_projection_2dgs(
     """
     lead, C, N, width, height, near_plane, far_plane, radius_clip = _projection_inputs(
         means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip, eps2d)
-    out = _proj_op(means.contiguous(), quats.contiguous(), scales.contiguous(), viewmats.contiguous(), Ks.contiguous(),
-                   width, height, near_plane, far_plane, radius_clip)
-    if not packed:
-        return out
-    B = math.prod(lead)
-    radii, *rest = (o.reshape(B, C, N, *o.shape[len(lead) + 2:]) for o in out)
-    return _pack(radii, *rest)
+    args = (means.contiguous(), quats.contiguous(), scales.contiguous(), viewmats.contiguous(), Ks.contiguous(),
+            width, height, near_plane, far_plane, radius_clip)
+    return _packed_projection(*args) if packed else _proj_op(*args)
 
 
 # --------------------------------------------------------------------------------------------
@@ -622,19 +668,17 @@ def rasterization_2dgs(
     B, I = math.prod(lead), math.prod(lead) * C
     dev = means.device
 
-    radii, means2d, depths, rts, normals = _proj_op(
-        means.contiguous(), quats.contiguous(), scales.contiguous(), viewmats.contiguous(), Ks.contiguous(),
-        width, height, near_plane, far_plane, radius_clip)
+    args = (means.contiguous(), quats.contiguous(), scales.contiguous(), viewmats.contiguous(), Ks.contiguous(),
+            width, height, near_plane, far_plane, radius_clip)
     shared = colors.dim() == len(lead) + (2 if sh_degree is None else 3)  # not per camera
     if packed:
-        bc = lambda t: t.reshape(B, C, N, *t.shape[len(lead) + 2:])  # noqa: E731
-        batch_ids, camera_ids, gaussian_ids, radii, means2d, depths, rts, normals = _pack(
-            bc(radii), bc(means2d), bc(depths), bc(rts), bc(normals))
+        batch_ids, camera_ids, gaussian_ids, radii, means2d, depths, rts, normals = _packed_projection(*args)
         opac = opacities.reshape(B, N)[batch_ids, gaussian_ids]
         image_ids = batch_ids * C + camera_ids
         rows = colors.reshape(B, N, *colors.shape[len(lead) + 1:])[batch_ids, gaussian_ids] if shared else \
             colors.reshape(B, C, N, *colors.shape[len(lead) + 2:])[batch_ids, camera_ids, gaussian_ids]
     else:
+        radii, means2d, depths, rts, normals = _proj_op(*args)
         opac = torch.broadcast_to(opacities[..., None, :], (*lead, C, N))
         batch_ids = camera_ids = gaussian_ids = image_ids = None
         rows = torch.broadcast_to(colors[..., None, :, :] if sh_degree is None else colors[..., None, :, :, :],

@@ -121,6 +121,31 @@ def test_projection_packed_and_batched(device):
         assert torch.equal(packed, full[vis])
 
 
+def test_packed_projection_backward_equals_the_dense_one(monkeypatch):
+    """Two-pass packed projection over enough entries for several CPU pieces: the same values
+    as the dense projection's visible entries, and the gradients of the dense projection under
+    the same upstream gradients (zero at culled entries) bitwise: one backward kernel serves both."""
+    monkeypatch.setenv("SPLATKIT_CPU_THREADS", "3")
+    sc = _scene(2, n=6000)
+    args = [a.clone().requires_grad_(a.is_floating_point()) for a in _proj_args(sc)]
+    b, c, g, radii, *outs = fully_fused_projection_2dgs(*args, W, H, packed=True)
+    dense = fully_fused_projection_2dgs(*args, W, H)
+    vis = (dense[0] > 0).all(-1)
+    assert 1000 < int(vis.sum()) < vis.numel()
+    gen = torch.Generator().manual_seed(3)
+    ws = [torch.randn(o.shape, generator=gen) for o in outs]
+    grads_packed = torch.autograd.grad(sum((o * w).sum() for o, w in zip(outs, ws)), args[:4])
+    wd = []
+    for o, w in zip(dense[1:], ws):
+        full = torch.zeros(o.shape)
+        full[vis] = w
+        wd.append(full)
+    grads_dense = torch.autograd.grad(sum((o * w).sum() for o, w in zip(dense[1:], wd)), args[:4])
+    for x, y in zip(grads_packed, grads_dense):
+        assert torch.equal(x, y)
+    assert not b.any() and torch.equal(torch.stack([c, g], -1), torch.nonzero(vis))
+
+
 def to_dev(t, device):
     return t.to(device)
 
