@@ -87,8 +87,16 @@ def camera_rays(
     return origins.reshape(*shape, 3), dirs.reshape(*shape, 3), valid.reshape(shape).bool()
 
 
+# Scales below this (in magnitude) are taken as this: a flat Gaussian (scale 0, as surfels have)
+# then gets its limit response on the ray, the disc's, instead of inf / inf. The squares of the
+# whitened offsets stay finite for offsets up to 1e7 world units.
+MIN_SCALE = 1e-12
+
+
 def _iscl_rot(quats: Tensor, scales: Tensor) -> Tensor:
-    """M = diag(1 / scale) R^T [..., 3, 3] of wxyz quats (normalised here) and scales."""
+    """M = diag(1 / scale) R^T [..., 3, 3] of wxyz quats (normalised here) and scales (those
+    below ``MIN_SCALE`` in magnitude taken as MIN_SCALE)."""
+    scales = torch.where(scales.abs() < MIN_SCALE, torch.full_like(scales, MIN_SCALE), scales)
     w, x, y, z = torch.nn.functional.normalize(quats, dim=-1).unbind(-1)
     rot = torch.stack([
         1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),

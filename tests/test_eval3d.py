@@ -298,3 +298,19 @@ def test_ftheta_rays_project_back_to_their_pixels(reference):
                                            ftheta_coeffs=ft)
     assert img.shape == (2, 48, 64, 3) and torch.isfinite(img).all()
     assert float((alpha > 0.1).double().mean()) > 0.1
+
+
+def test_flat_gaussians_render_their_disc():
+    """A scale of 0 on one axis (a surfel) renders the limit of ever flatter Gaussians, with
+    finite gradients (1 / scale alone would give inf / inf and alpha 0.999 from a NaN)."""
+    sc = random_scene(320, n=40, cameras=1)
+    sc["scales"][:10, 2] = 0.0
+    leaves = {k: sc[k].clone().requires_grad_(True) for k in ("means", "quats", "colors")}
+    img, alpha, _ = splatkit.rasterization(**{**sc, **leaves}, packed=False, with_ut=True, with_eval3d=True)
+    (img.sum() + alpha.sum()).backward()
+    assert all(torch.isfinite(t.grad).all() for t in leaves.values())
+    sc["scales"][:10, 2] = 1e-6
+    thin, thin_alpha, _ = splatkit.rasterization(**sc, packed=False, with_ut=True, with_eval3d=True)
+    assert float(alpha.detach().max()) > 0.5
+    torch.testing.assert_close(img.detach(), thin, atol=2e-5, rtol=0)
+    torch.testing.assert_close(alpha.detach(), thin_alpha, atol=2e-5, rtol=0)
