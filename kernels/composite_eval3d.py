@@ -5,7 +5,8 @@ A Gaussian's response on a ray is its maximum along the ray: with M = diag(1 / s
 o' = M (o - mean) and d' = M d / |M d| in the Gaussian's whitened frame, the squared distance of
 the ray from the centre there is |d' x o'|^2 and the response exp(-|d' x o'|^2 / 2). The blend is
 the 2D compositing's (front to back, alpha = min(0.999, opacity response) from 1/255 on, stop
-before T falls to 1e-4); the backward walks back to front and recovers T by division, as there.
+before T falls to 1e-4, no exp beyond the exponent 5.55 that no opacity <= 1 survives); the
+backward walks back to front and recovers T by division, as there.
 
 One thread per pixel (image-major, row-major) walks its tile's list; features, the depth channel
 included, are D floats per entry. The same loop runs on CUDA and the CPU (there split over
@@ -14,7 +15,7 @@ threads, each with its own gradient buffers).
 
 import warp as wp
 
-from .composite import ALPHA_THRESHOLD, MAX_ALPHA, T_EPS
+from .composite import ALPHA_THRESHOLD, MAX_ALPHA, SIGMA_CUTOFF, T_EPS
 
 
 @wp.func
@@ -87,7 +88,10 @@ def eval3d_fwd(
             gro = M * (o - means[row])
             grd = safe_normalize(M * d)
             gc = wp.cross(grd, gro)
-            alpha = wp.min(MAX_ALPHA, opacities[g] * wp.exp(-0.5 * wp.dot(gc, gc)))
+            sigma = 0.5 * wp.dot(gc, gc)
+            if sigma > SIGMA_CUTOFF:  # (as the 2D loops: no opacity <= 1 reaches the threshold there)
+                continue
+            alpha = wp.min(MAX_ALPHA, opacities[g] * wp.exp(-sigma))
             if alpha < ALPHA_THRESHOLD:
                 continue
             next_T = T * (1.0 - alpha)
@@ -167,7 +171,10 @@ def eval3d_bwd(
         grd = M * d
         grd_n = safe_normalize(grd)
         gc = wp.cross(grd_n, gro)
-        vis = wp.exp(-0.5 * wp.dot(gc, gc))
+        sigma = 0.5 * wp.dot(gc, gc)
+        if sigma > SIGMA_CUTOFF:
+            continue
+        vis = wp.exp(-sigma)
         op = opacities[g]
         alpha = wp.min(MAX_ALPHA, op * vis)
         if alpha < ALPHA_THRESHOLD:
