@@ -177,9 +177,9 @@ def poly6_inverse(ft: wp.array(dtype=float), ref: int, approx: int, y: float):
 def ftheta_point(p: wp.vec3, K: wp.mat33, ft: wp.array(dtype=float), wf: float, hf: float, margin: float):
     """(image point, valid) through the ftheta model: pixel distance delta(theta) by the forward
     polynomial (or the inverse of the backward one), the affine [c d; e 1], around the principal
-    point + 0.5 (ftheta's pixel origin is the first pixel's centre). Invalid behind the camera,
-    where the inversion does not converge, beyond max_angle (theta is clamped to it) or outside
-    the image with its margin."""
+    point + 0.5 (ftheta's pixel origin is the first pixel's centre). theta is clamped to
+    max_angle. Invalid behind the camera, where the inversion does not converge, or outside the
+    image with its margin."""
     if p[2] <= 0.0:
         return wp.vec2(0.0, 0.0), 0
     norm = xy_norm(p)
@@ -278,12 +278,6 @@ def slerp(a: wp.quat, b: wp.quat, t: float) -> wp.quat:
         ang = wp.acos(c)
         r = (wp.sin((1.0 - t) * ang) * a + wp.sin(t * ang) * z) / wp.sin(ang)
     return wp.normalize(r)
-
-
-@wp.func
-def pose_quat(vm: wp.mat44) -> wp.quat:
-    rot, t = view_transform(vm)
-    return wp.quat_from_matrix(rot)
 
 
 @wp.func
@@ -418,14 +412,29 @@ def projection_ut_kernel(
         d1 = gamma * s[1] * wp.vec3(R[0, 1], R[1, 1], R[2, 1])
         d2 = gamma * s[2] * wp.vec3(R[0, 2], R[1, 2], R[2, 2])
 
-        p0, v0 = camera_point(mc, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf, margin)
-        p1, v1 = camera_point(mc + d0, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf, margin)
-        p2, v2 = camera_point(mc + d1, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf, margin)
-        p3, v3 = camera_point(mc + d2, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf, margin)
-        p4, v4 = camera_point(mc - d0, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf, margin)
-        p5, v5 = camera_point(mc - d1, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf, margin)
-        p6, v6 = camera_point(mc - d2, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf, margin)
-        if rs_type != GLOBAL_SHUTTER:  # the same points in world space, each at its read-out pose
+        p0 = wp.vec2(0.0, 0.0)
+        p1 = wp.vec2(0.0, 0.0)
+        p2 = wp.vec2(0.0, 0.0)
+        p3 = wp.vec2(0.0, 0.0)
+        p4 = wp.vec2(0.0, 0.0)
+        p5 = wp.vec2(0.0, 0.0)
+        p6 = wp.vec2(0.0, 0.0)
+        v0 = int(0)
+        v1 = int(0)
+        v2 = int(0)
+        v3 = int(0)
+        v4 = int(0)
+        v5 = int(0)
+        v6 = int(0)
+        if rs_type == GLOBAL_SHUTTER:
+            p0, v0 = camera_point(mc, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf, margin)
+            p1, v1 = camera_point(mc + d0, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf, margin)
+            p2, v2 = camera_point(mc + d1, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf, margin)
+            p3, v3 = camera_point(mc + d2, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf, margin)
+            p4, v4 = camera_point(mc - d0, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf, margin)
+            p5, v5 = camera_point(mc - d1, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf, margin)
+            p6, v6 = camera_point(mc - d2, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf, margin)
+        else:  # the same points in world space, each at its read-out pose
             Rw = quat_to_rotmat(quats[gid])
             w0 = gamma * s[0] * wp.vec3(Rw[0, 0], Rw[1, 0], Rw[2, 0])
             w1 = gamma * s[1] * wp.vec3(Rw[0, 1], Rw[1, 1], Rw[2, 1])

@@ -57,7 +57,7 @@ class FThetaCameraDistortionParameters:
     angle theta off the axis related by the degree-5 polynomials ``pixeldist_to_angle_poly``
     (theta(delta)) and ``angle_to_pixeldist_poly`` (delta(theta)), constant term first;
     ``reference_poly`` names the calibrated one. Angles beyond ``max_angle`` (radians) are
-    clamped and invalid. ``linear_cde`` (c, d, e): the affine [c d; e 1] applied to the distorted
+    clamped to it (as gsplat's code does; its comment says invalid too, its check cannot fire). ``linear_cde`` (c, d, e): the affine [c d; e 1] applied to the distorted
     offsets. The principal point is Ks' (cx, cy) + 0.5: ftheta's pixel origin is the first
     pixel's centre. One set for all cameras, as in gsplat."""
 
@@ -124,6 +124,15 @@ def shutter_code(rolling_shutter: Any) -> int:
         raise ValueError(f"rolling_shutter: expected a RollingShutterType ({', '.join(RollingShutterType.__members__)}), "
                          f"got {rolling_shutter!r}")
     return RollingShutterType[name].value
+
+
+def check_shutter_axis(rolling_shutter: Any, width: int, height: int) -> None:
+    """A rolling shutter reads its rows (columns) over the frame: it needs two of them."""
+    name = getattr(rolling_shutter, "name", "")
+    if name in ("ROLLING_TOP_TO_BOTTOM", "ROLLING_BOTTOM_TO_TOP") and height < 2:
+        raise ValueError(f"height: a rolling shutter reading rows ({name}) needs at least 2, got {height}")
+    if name in ("ROLLING_LEFT_TO_RIGHT", "ROLLING_RIGHT_TO_LEFT") and width < 2:
+        raise ValueError(f"width: a rolling shutter reading columns ({name}) needs at least 2, got {width}")
 
 
 def check_ut_options(camera_model: Any, lead: tuple, C: int, radial_coeffs: Any, tangential_coeffs: Any,
@@ -293,6 +302,7 @@ def fully_fused_projection_with_ut(
     _checks.same_device(means=means, radial_coeffs=radial_coeffs, tangential_coeffs=tangential_coeffs,
                         thin_prism_coeffs=thin_prism_coeffs, viewmats_rs=viewmats_rs)
     width, height = _checks.image_size(width, height)
+    check_shutter_axis(rolling_shutter, width, height)
     near_plane, far_plane, radius_clip, eps2d = _checks.planes(near_plane, far_plane, radius_clip, eps2d)
     radii, means2d, depths, conics, comps, _, _ = project_ut(
         means, quats, scales, opacities, viewmats, Ks, width, height, eps2d, near_plane, far_plane, radius_clip,

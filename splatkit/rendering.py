@@ -17,7 +17,8 @@ from splatkit import compositing
 from splatkit.compositing import composite
 from splatkit.projection import _TRIU, _projection_op, packed_pairs, visibility
 from splatkit.projection_ut import (FThetaCameraDistortionParameters, FThetaPolynomialType,  # noqa: F401 (gsplat.rendering has them)
-                                   UnscentedTransformParameters, check_ut_options, project_ut, shutter_code)
+                                   UnscentedTransformParameters, check_shutter_axis, check_ut_options, project_ut,
+                                   shutter_code)
 from splatkit.rendering_eval3d import camera_rays, eval3d_composite
 from splatkit.sh import MAX_DEGREE, spherical_harmonics
 from splatkit.tiles import check_total, fill_and_sort, isect_offset_encode, offsets_and_order, tile_scan
@@ -145,8 +146,8 @@ def rasterization(
             tangential_coeffs: [..., C, 2], thin_prism_coeffs: [..., C, 4] (pinhole only): OpenCV
             lens distortion, with ``with_ut=True`` only.
         with_eval3d: composite each Gaussian's maximum response along the pixel's camera ray
-            (gsplat's ``rasterize_to_pixels_eval3d``; with ``with_ut`` gsplat's 3DGUT): "pinhole" or
-            "fisheye", with the lens distortion above; packed=False, quats and scales; depth is
+            (gsplat's ``rasterize_to_pixels_eval3d``; with ``with_ut`` gsplat's 3DGUT): "pinhole",
+            "fisheye" or "ftheta", with the lens distortion above; packed=False, quats and scales; depth is
             composited as one more channel. Differentiable to means, quats, scales, colours and
             opacities through the compositing (means2d gets no gradient, so absgrad is refused).
         rolling_shutter, viewmats_rs: with ``with_ut`` (and so packed=False), a rolling shutter
@@ -203,6 +204,7 @@ def rasterization(
                                  "packed=False)")
     camera = _checks.camera_model(camera_model) if not with_ut else None  # (with_ut: check_ut_options's below)
     width, height = _checks.image_size(width, height)
+    check_shutter_axis(rolling_shutter, width, height)
     near_plane, far_plane, radius_clip, eps2d = _checks.planes(near_plane, far_plane, radius_clip, eps2d)
     tile_size = _checks.integer("tile_size", tile_size, 1, 32)
     channel_chunk = _checks.integer("channel_chunk", channel_chunk)
@@ -296,6 +298,8 @@ def rasterization(
                     color_rows = src.long() if packed else None
             else:
                 campos = torch.inverse(viewmats.reshape(B * C, 4, 4))[:, :3, 3]
+                if viewmats_rs is not None:  # a rolling shutter: the frame's mid-point, as gsplat's
+                    campos = 0.5 * (campos + torch.inverse(viewmats_rs.reshape(B * C, 4, 4))[:, :3, 3])
                 if packed:
                     dirs = means.reshape(B * N, 3)[rows] - campos[image_ids]
                     shs = colors.reshape(B * N, *colors.shape[-2:])[rows] if shared else \

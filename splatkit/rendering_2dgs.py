@@ -122,7 +122,8 @@ class _PackedProjection(torch.autograd.Function):
     """The packed projection in two passes, as gsplat's: a visibility pass (an int32 flag per
     (batch, camera, Gaussian) entry, then its scan), then only the nnz surviving entries are
     computed and stored. Backward: the dense backward kernel reading the [nnz] gradients through
-    the scan."""
+    the scan. A plain autograd Function with one host read (nnz): under ``torch.compile`` it
+    breaks the graph."""
 
     @staticmethod
     def forward(ctx, means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip):

@@ -1,7 +1,9 @@
 """gsplat 1.5.3's 3D-evaluated compositing (``rasterize_to_pixels_eval3d``, ``with_eval3d=True``):
 each Gaussian's response on a pixel is its maximum along the pixel's camera ray, so the image is
 exact for any camera model the rays come from (kernels/composite_eval3d.py, kernels/rays.py).
-Differentiable to means, quats, scales, colours, opacities and backgrounds.
+Differentiable to means, quats, scales, colours, opacities and backgrounds. The compositing is a
+plain autograd Function, not a registered custom op: under ``torch.compile`` it breaks the graph
+(the 2D path's ops do not).
 """
 
 from __future__ import annotations
@@ -19,8 +21,8 @@ from splatkit.cameras import RollingShutterType
 from splatkit.compositing import _check_ranges, _masked, check_tile_grid
 from splatkit.kernels import composite_eval3d as K
 from splatkit.kernels import rays as R
-from splatkit.projection_ut import (_RADIAL, UnscentedTransformParameters, _ut_settings, check_ut_options,
-                                   ftheta_table, shutter_code)
+from splatkit.projection_ut import (_RADIAL, UnscentedTransformParameters, _ut_settings, check_shutter_axis,
+                                   check_ut_options, ftheta_table, shutter_code)
 
 
 def camera_rays(
@@ -54,6 +56,7 @@ def camera_rays(
         differentiable.
     """
     width, height = _checks.image_size(width, height)
+    check_shutter_axis(rolling_shutter, width, height)
     _checks.tensor("viewmats", viewmats, (..., None, 4, 4))
     lead, C = tuple(viewmats.shape[:-3]), viewmats.shape[-3]
     _checks.tensor("Ks", Ks, lead + (C, 3, 3))

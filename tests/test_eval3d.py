@@ -314,3 +314,90 @@ def test_flat_gaussians_render_their_disc():
     assert float(alpha.detach().max()) > 0.5
     torch.testing.assert_close(img.detach(), thin, atol=2e-5, rtol=0)
     torch.testing.assert_close(alpha.detach(), thin_alpha, atol=2e-5, rtol=0)
+
+
+def test_eval3d_through_a_lens_with_invalid_rays_masks_and_batches():
+    """A fisheye whose k1 leaves the corners without rays (those pixels show the background, alpha
+    0, and pass no gradient), masked tiles, and two batches: against the float64 reference on the
+    same rays (their directions are checked against OpenCV above) and per-batch renders."""
+    sc = random_scene(321, n=60, cameras=2, channels=3)
+    C, N, D = 2, 60, 3
+    k = torch.tensor([[-0.3, 0.0, 0.0, 0.0], [-0.3, 0.0, 0.0, 0.0]])
+    o, d, ok = camera_rays(sc["viewmats"], sc["Ks"], 64, 48, "fisheye", k)
+    assert 100 < int((~ok).sum()) < ok.numel() // 2
+    offsets, flat = _lists(sc)
+    masks = torch.ones(offsets.shape, dtype=torch.bool)
+    masks[0, 1, 1] = masks[1, 0, 2] = False
+    g = torch.Generator().manual_seed(321)
+    colors = torch.rand(C, N, D, generator=g)
+    opac = sc["opacities"][None].expand(C, N).contiguous()
+    bg = torch.rand(C, D, generator=g)
+    leaves = {k_: v.clone().requires_grad_(True) for k_, v in
+              dict(means=sc["means"], quats=sc["quats"], scales=sc["scales"], colors=colors, opacities=opac).items()}
+    img, alpha = rasterize_to_pixels_eval3d(leaves["means"], leaves["quats"], leaves["scales"], leaves["colors"],
+                                            leaves["opacities"], sc["viewmats"], sc["Ks"], 64, 48, 16, offsets, flat,
+                                            backgrounds=bg, masks=masks, camera_model="fisheye", radial_coeffs=k)
+    # the reference: masked tiles' lists emptied
+    from splatkit.compositing import _masked
+
+    m_off, m_flat = _masked(offsets, flat, masks)
+    ref_leaves = {k_: v.detach().double().requires_grad_(True) for k_, v in leaves.items()}
+    ref, ref_a = eval3d_render(ref_leaves["means"], ref_leaves["quats"], ref_leaves["scales"],
+                               ref_leaves["opacities"], ref_leaves["colors"], o, d, ok, m_off, m_flat, 64, 48, 16, bg)
+    assert float(ref_a.detach().max()) > 0.5
+    torch.testing.assert_close(img.double(), ref, atol=5e-5, rtol=1e-4)
+    torch.testing.assert_close(alpha.double(), ref_a, atol=5e-5, rtol=1e-4)
+    assert not alpha[~ok].any() and torch.equal(img[~ok], bg[:, None].expand(C, 48 * 64, D).reshape(C, 48, 64, D)[~ok])
+    assert not alpha[0, 16:32, 16:32].any()
+    w = torch.rand(img.shape, generator=g)
+    (img * w).sum().backward()
+    (ref * w.double()).sum().backward()
+    for k_ in leaves:
+        want = ref_leaves[k_].grad
+        torch.testing.assert_close(leaves[k_].grad.double(), want, atol=2e-4 * float(want.abs().max()), rtol=2e-3)
+
+    # two batches: each as rendered alone
+    sc2 = random_scene(322, n=60, cameras=2, channels=3)
+    both = {k_: torch.stack([sc[k_], sc2[k_]]) for k_ in ("means", "quats", "scales", "opacities", "colors",
+                                                          "viewmats", "Ks")}
+    img_b, alpha_b, _ = splatkit.rasterization(**both, width=64, height=48, packed=False, with_ut=True,
+                                               with_eval3d=True, render_mode="RGB+D")
+    for b, one in enumerate((sc, sc2)):
+        img_1, alpha_1, _ = splatkit.rasterization(**one, packed=False, with_ut=True, with_eval3d=True,
+                                                   render_mode="RGB+D")
+        assert torch.equal(img_b[b], img_1) and torch.equal(alpha_b[b], alpha_1)
+
+
+def test_sh_colours_under_a_rolling_shutter_face_the_mid_frame_camera():
+    """gsplat evaluates SH from the mean of the start and end camera centres."""
+    from reference import sh_colors
+
+    sc = random_scene(323, n=50, cameras=2, channels=3)
+    g = torch.Generator().manual_seed(323)
+    shs = torch.randn(50, 4, 3, generator=g) * 0.3
+    vrs = sc["viewmats"].clone()
+    vrs[:, :3, 3] += torch.tensor([0.5, 0.0, 0.0])
+    kw = dict(packed=False, with_ut=True, with_eval3d=True, rolling_shutter=RollingShutterType.ROLLING_TOP_TO_BOTTOM,
+              viewmats_rs=vrs)
+    img, _, _ = splatkit.rasterization(**{**sc, "colors": shs}, sh_degree=1, **kw)
+    mid = 0.5 * (torch.linalg.inv(sc["viewmats"].double())[:, :3, 3] + torch.linalg.inv(vrs.double())[:, :3, 3])
+    feats = torch.clamp_min(sh_colors(1, sc["means"].double()[None] - mid[:, None], shs.double()[None]) + 0.5, 0.0)
+    want, _, _ = splatkit.rasterization(**{**sc, "colors": feats.float()}, **kw)
+    torch.testing.assert_close(img, want, atol=1e-5, rtol=0)
+    start = torch.clamp_min(sh_colors(1, sc["means"].double()[None] - torch.linalg.inv(sc["viewmats"].double())[:, None, :3, 3],
+                                      shs.double()[None]) + 0.5, 0.0)
+    other, _, _ = splatkit.rasterization(**{**sc, "colors": start.float()}, **kw)
+    assert float((other - img).abs().max()) > 1e-3  # the start-of-frame centre would differ
+
+
+def test_a_rolling_shutter_needs_two_rows_or_columns():
+    sc = random_scene(324, n=10, cameras=1)
+    kw = dict(packed=False, with_ut=True, viewmats_rs=sc["viewmats"].clone())
+    with pytest.raises(ValueError, match=r"^height: a rolling shutter reading rows"):
+        splatkit.rasterization(**{**sc, "height": 1}, rolling_shutter=RollingShutterType.ROLLING_BOTTOM_TO_TOP, **kw)
+    with pytest.raises(ValueError, match=r"^width: a rolling shutter reading columns"):
+        camera_rays(sc["viewmats"], sc["Ks"], 1, 48, rolling_shutter=RollingShutterType.ROLLING_LEFT_TO_RIGHT,
+                    viewmats_rs=sc["viewmats"].clone())
+    img, _, _ = splatkit.rasterization(**{**sc, "height": 1}, rolling_shutter=RollingShutterType.ROLLING_LEFT_TO_RIGHT,
+                                       **kw)  # (columns read over 64)
+    assert torch.isfinite(img).all()

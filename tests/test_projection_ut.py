@@ -650,9 +650,10 @@ def _bad_raster(**change):
 
 @pytest.mark.parametrize("change, match", [
     (dict(with_eval3d=True, absgrad=True), r"^absgrad: the 3D-evaluated compositing gives means2d no gradient"),
-    (dict(with_eval3d=True, camera_model="ortho"), r"^camera_model: with_eval3d supports 'pinhole' and 'fisheye'"),
-    (dict(camera_model="ftheta"), r"^camera_model: expected one of"),
-    (dict(camera_model="ortho"), r"^camera_model: the UT projection supports \('pinhole', 'fisheye'\)"),
+    (dict(with_eval3d=True, camera_model="ortho"), r"^camera_model: with_eval3d supports 'pinhole', 'fisheye' and 'ftheta'"),
+    (dict(camera_model="ftheta"), r"^ftheta_coeffs: the ftheta camera needs its FThetaCameraDistortionParameters"),
+    (dict(camera_model="ftheta", with_ut=False), r"^camera_model: expected one of"),
+    (dict(camera_model="ortho"), r"^camera_model: the UT projection supports \('pinhole', 'fisheye', 'ftheta'\)"),
     (dict(ftheta_coeffs=object()), r"^ftheta_coeffs: "),
     (dict(rolling_shutter=RollingShutterType.ROLLING_TOP_TO_BOTTOM), r"^viewmats_rs: a rolling shutter"),
     (dict(rolling_shutter="rolling"), r"^rolling_shutter: expected a RollingShutterType"),
@@ -691,7 +692,7 @@ def test_projection_errors_name_the_argument():
         (dict(tangential_coeffs=torch.zeros(2)), r"^tangential_coeffs: expected shape \[1, 2\]"),
         (dict(thin_prism_coeffs=torch.zeros(1, 4, 1)), r"^thin_prism_coeffs: expected shape \[1, 4\]"),
         (dict(camera_model="ortho"), r"^camera_model: the UT projection supports"),
-        (dict(camera_model="ftheta"), r"^camera_model: the UT projection supports"),
+        (dict(camera_model="ftheta"), r"^ftheta_coeffs: the ftheta camera needs"),
         (dict(ftheta_coeffs=object()), r"^ftheta_coeffs: "),
         (dict(viewmats_rs=torch.eye(4)[None]), r"^viewmats_rs: "),
         (dict(rolling_shutter=RollingShutterType.ROLLING_LEFT_TO_RIGHT), r"^viewmats_rs: a rolling shutter"),
