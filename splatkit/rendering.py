@@ -19,7 +19,7 @@ from splatkit.projection import _TRIU, _projection_op, packed_pairs, visibility
 from splatkit.projection_ut import (FThetaCameraDistortionParameters, FThetaPolynomialType,  # noqa: F401 (gsplat.rendering has them)
                                    UnscentedTransformParameters, check_shutter_axis, check_ut_options, project_ut,
                                    shutter_code)
-from splatkit.rendering_eval3d import camera_rays, eval3d_composite
+from splatkit.rendering_eval3d import eval3d_composite, rays
 from splatkit.sh import MAX_DEGREE, spherical_harmonics
 from splatkit.tiles import check_total, fill_and_sort, isect_offset_encode, offsets_and_order, tile_scan
 
@@ -329,8 +329,8 @@ def rasterization(
 
         depth_mode = {"D": "D", "ED": "ED", "RGB+D": "D", "RGB+ED": "ED"}.get(render_mode)
         if with_eval3d:
-            render, alphas = _eval3d(means, quats, scales, viewmats, Ks, width, height, tile_size, lead, C, N, feats,
-                                     color_rows, color_mod, flat[2], depth_mode, opac_e, backgrounds, isect_offsets,
+            render, alphas = _eval3d(means, quats, scales, viewmats, Ks, width, height, tile_size, lead, C, N, camera,
+                                     feats, color_rows, color_mod, flat[2], depth_mode, opac_e, backgrounds, isect_offsets,
                                      flatten_ids, camera_model, radial_coeffs, tangential_coeffs, thin_prism_coeffs,
                                      rolling_shutter, viewmats_rs, ftheta_coeffs)
             return render, alphas, meta
@@ -349,7 +349,7 @@ def rasterization(
         return render, alphas, meta
 
 
-def _eval3d(means, quats, scales, viewmats, Ks, width, height, tile_size, lead, C, N, feats, color_rows, color_mod,
+def _eval3d(means, quats, scales, viewmats, Ks, width, height, tile_size, lead, C, N, camera, feats, color_rows, color_mod,
             depths, depth_mode, opacities, backgrounds, isect_offsets, flatten_ids, camera_model, radial_coeffs,
             tangential_coeffs, thin_prism_coeffs, rolling_shutter, viewmats_rs, ftheta_coeffs) -> tuple[Tensor, Tensor]:
     """rasterization's compositing with ``with_eval3d``: features per dense entry, the depth as
@@ -369,8 +369,8 @@ def _eval3d(means, quats, scales, viewmats, Ks, width, height, tile_size, lead, 
     if backgrounds is not None and feats is not None:
         bg = torch.cat([backgrounds, backgrounds.new_zeros(*backgrounds.shape[:-1], 1)], -1) if depth_mode \
             else backgrounds
-    ray_o, ray_d, ok = camera_rays(viewmats, Ks, width, height, camera_model, radial_coeffs, tangential_coeffs,
-                                   thin_prism_coeffs, rolling_shutter, viewmats_rs, ftheta_coeffs)
+    ray_o, ray_d, ok = rays(viewmats, Ks, width, height, camera_model, camera, radial_coeffs, tangential_coeffs,
+                            thin_prism_coeffs, rolling_shutter, viewmats_rs, ftheta_coeffs)
     render, alphas = eval3d_composite(means, quats, scales, colors, opacities.reshape(*lead, C, N), ray_o, ray_d, ok,
                                       isect_offsets, flatten_ids, width, height, tile_size, bg)
     if depth_mode == "ED":

@@ -1,9 +1,8 @@
 """gsplat 1.5.3's 3D-evaluated compositing (``rasterize_to_pixels_eval3d``, ``with_eval3d=True``):
 each Gaussian's response on a pixel is its maximum along the pixel's camera ray, so the image is
 exact for any camera model the rays come from (kernels/composite_eval3d.py, kernels/rays.py).
-Differentiable to means, quats, scales, colours, opacities and backgrounds. The compositing is a
-plain autograd Function, not a registered custom op: under ``torch.compile`` it breaks the graph
-(the 2D path's ops do not).
+Differentiable to means, quats, scales, colours, opacities and backgrounds. The compositing and
+its backward are registered custom ops (``splatkit::eval3d``), as the 2D path's.
 """
 
 from __future__ import annotations
@@ -15,7 +14,7 @@ import torch
 import warp as wp
 from torch import Tensor
 
-from splatkit import _checks
+from splatkit import _checks, _ops
 from splatkit._warp import dummy, launch, launch_scope, launch_split, load_module, run_pieces, split_range
 from splatkit.cameras import RollingShutterType
 from splatkit.compositing import _check_ranges, _masked, check_tile_grid
@@ -64,30 +63,58 @@ def camera_rays(
                               rolling_shutter, viewmats_rs)
     _checks.same_device(viewmats=viewmats, Ks=Ks, radial_coeffs=radial_coeffs, tangential_coeffs=tangential_coeffs,
                         thin_prism_coeffs=thin_prism_coeffs, viewmats_rs=viewmats_rs)
+    return rays(viewmats, Ks, width, height, camera_model, camera, radial_coeffs, tangential_coeffs, thin_prism_coeffs,
+                rolling_shutter, viewmats_rs, ftheta_coeffs)
+
+
+def rays(viewmats: Tensor, Ks: Tensor, width: int, height: int, camera_model: str, camera: int,
+         radial_coeffs: Optional[Tensor], tangential_coeffs: Optional[Tensor], thin_prism_coeffs: Optional[Tensor],
+         rolling_shutter: Any, viewmats_rs: Optional[Tensor], ftheta_coeffs: Any) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`camera_rays` of validated inputs (``camera``: the camera model's kernel code), no
+    host reads: rasterization's entry point."""
+    lead, C = tuple(viewmats.shape[:-3]), viewmats.shape[-3]
     I = math.prod(lead) * C
-    dev_t = viewmats.device
-    origins = torch.empty(I * height * width, 3, device=dev_t)
-    dirs = torch.empty_like(origins)
-    valid = torch.empty(I * height * width, dtype=torch.int32, device=dev_t)
 
     def flat(t: Optional[Tensor], n: int) -> Optional[Tensor]:
         return None if t is None else t.detach().reshape(I, n).contiguous()
 
-    rad = flat(radial_coeffs, _RADIAL.get(camera_model, 0))
-    tang, prism = flat(tangential_coeffs, 2), flat(thin_prism_coeffs, 4)
-    with launch_scope(viewmats) as dev:
-        launch_split(R.camera_rays, I * height * width,
-                     [viewmats.detach().reshape(I, 4, 4).contiguous(),
-                      viewmats_rs.detach().reshape(I, 4, 4).contiguous() if viewmats_rs is not None
-                      else dummy(wp.mat44, dev), shutter_code(rolling_shutter), Ks.detach().reshape(I, 3, 3).contiguous(),
-                      rad if rad is not None else dummy(float, dev, 2),
-                      tang if tang is not None else dummy(wp.vec2, dev),
-                      prism if prism is not None else dummy(wp.vec4, dev),
-                      ftheta_table(ftheta_coeffs, viewmats.device) if ftheta_coeffs is not None else dummy(float, dev),
-                      width, height, camera, int(rad is not None), int(tang is not None), int(prism is not None)],
-                     [origins, dirs, valid], dev)
+    origins, dirs, valid = _rays_op(
+        viewmats.detach().reshape(I, 4, 4).contiguous(),
+        None if viewmats_rs is None else viewmats_rs.detach().reshape(I, 4, 4).contiguous(),
+        Ks.detach().reshape(I, 3, 3).contiguous(), flat(radial_coeffs, _RADIAL.get(camera_model, 0)),
+        flat(tangential_coeffs, 2), flat(thin_prism_coeffs, 4),
+        None if ftheta_coeffs is None else ftheta_table(ftheta_coeffs, viewmats.device), int(width), int(height),
+        int(camera), shutter_code(rolling_shutter))
     shape = lead + (C, height, width)
     return origins.reshape(*shape, 3), dirs.reshape(*shape, 3), valid.reshape(shape).bool()
+
+
+def _rays_impl(viewmats: Tensor, viewmats_rs: Optional[Tensor], Ks: Tensor, radial: Optional[Tensor],
+               tangential: Optional[Tensor], prism: Optional[Tensor], ftheta: Optional[Tensor], width: int, height: int,
+               camera: int, rs_type: int) -> tuple[Tensor, Tensor, Tensor]:
+    """origins, directions [I*H*W, 3] and int32 validity [I*H*W] of validated flat inputs."""
+    n = viewmats.shape[0] * height * width
+    origins = viewmats.new_empty(n, 3)
+    dirs = viewmats.new_empty(n, 3)
+    valid = viewmats.new_empty(n, dtype=torch.int32)
+    with launch_scope(viewmats) as dev:
+        launch_split(R.camera_rays, n,
+                     [viewmats, viewmats_rs if viewmats_rs is not None else dummy(wp.mat44, dev), rs_type, Ks,
+                      radial if radial is not None else dummy(float, dev, 2),
+                      tangential if tangential is not None else dummy(wp.vec2, dev),
+                      prism if prism is not None else dummy(wp.vec4, dev),
+                      ftheta if ftheta is not None else dummy(float, dev), width, height, camera,
+                      int(radial is not None), int(tangential is not None), int(prism is not None)],
+                     [origins, dirs, valid], dev)
+    return origins, dirs, valid
+
+
+def _rays_fake(viewmats, viewmats_rs, Ks, radial, tangential, prism, ftheta, width, height, camera, rs_type):
+    n = viewmats.shape[0] * height * width
+    return viewmats.new_empty(n, 3), viewmats.new_empty(n, 3), viewmats.new_empty(n, dtype=torch.int32)
+
+
+_rays_op = _ops.define_plain("splatkit::camera_rays", _rays_impl, _rays_fake)
 
 
 # Scales below this (in magnitude) are taken as this: a flat Gaussian (scale 0, as surfels have)
@@ -109,65 +136,91 @@ def _iscl_rot(quats: Tensor, scales: Tensor) -> Tensor:
     return rot.transpose(-1, -2) / scales[..., :, None]
 
 
-class _Eval3d(torch.autograd.Function):
-    """render [I, H, W, D], alphas [I, H, W, 1] of flat inputs: means [B*N, 3], iscl [B*N, 3, 3],
-    opacities [B*C*N], colours [B*C*N, D], backgrounds [I, D] or None, rays [I*H*W]."""
+def _eval3d_impl(
+    means: Tensor, iscl: Tensor, opacities: Tensor, colors: Tensor, backgrounds: Optional[Tensor], ray_o: Tensor,
+    ray_d: Tensor, ray_ok: Tensor, tile_offsets: Tensor, flatten_ids: Tensor, width: int, height: int,
+    tile_size: int, C: int, N: int,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """render [I, H, W, D], alphas [I, H, W, 1] and the last contributors [I, H, W] (int32) of flat
+    inputs: means [B*N, 3], iscl [B*N, 3, 3], opacities [B*C*N], colours [B*C*N, D], backgrounds
+    [I, D] or None, rays [I*H*W, 3] and their int32 validity."""
+    I = tile_offsets.shape[0]
+    D = colors.shape[-1]
+    dev_t = means.device
+    render = torch.empty(I * height * width, D, device=dev_t)
+    alphas = torch.empty(I * height * width, device=dev_t)
+    last_ids = torch.empty(I * height * width, dtype=torch.int32, device=dev_t)
+    with launch_scope(means) as dev:
+        args = _args(dev, means, iscl, opacities, colors, backgrounds, ray_o, ray_d, ray_ok, tile_offsets,
+                     flatten_ids, width, height, tile_size, C, N)
+        launch_split(K.eval3d_fwd, I * height * width, args, [render, alphas, last_ids], dev)
+    return (render.reshape(I, height, width, D), alphas.reshape(I, height, width, 1),
+            last_ids.reshape(I, height, width))
 
-    @staticmethod
-    def forward(ctx, means, iscl, opacities, colors, backgrounds, ray_o, ray_d, ray_ok, tile_offsets, flatten_ids,
-                width, height, tile_size, C, N):
-        I, th, tw = tile_offsets.shape
-        D = colors.shape[-1]
-        dev_t = means.device
-        render = torch.empty(I * height * width, D, device=dev_t)
-        alphas = torch.empty(I * height * width, device=dev_t)
-        last_ids = torch.empty(I * height * width, dtype=torch.int32, device=dev_t)
-        with launch_scope(means) as dev:
-            args = _args(dev, means, iscl, opacities, colors, backgrounds, ray_o, ray_d, ray_ok, tile_offsets,
-                         flatten_ids, width, height, tile_size, C, N)
-            launch_split(K.eval3d_fwd, I * height * width, args, [render, alphas, last_ids], dev)
-        ctx.save_for_backward(means, iscl, opacities, colors, backgrounds, ray_o, ray_d, ray_ok, tile_offsets,
-                              flatten_ids, alphas, last_ids)
-        ctx.sizes = (width, height, tile_size, C, N)
-        return render.reshape(I, height, width, D), alphas.reshape(I, height, width, 1)
 
-    @staticmethod
-    def backward(ctx, v_render, v_alphas):
-        (means, iscl, opacities, colors, backgrounds, ray_o, ray_d, ray_ok, tile_offsets, flatten_ids, alphas,
-         last_ids) = ctx.saved_tensors
-        width, height, tile_size, C, N = ctx.sizes
-        I = tile_offsets.shape[0]
-        D = colors.shape[-1]
-        v_render = torch.zeros(I * height * width * D, device=means.device) if v_render is None else \
-            v_render.reshape(-1).contiguous()
-        v_alphas = torch.zeros(I * height * width, device=means.device) if v_alphas is None else \
-            v_alphas.reshape(-1).contiguous()
-        buf = torch.empty(I * height * width * D, device=means.device)
-        with launch_scope(means) as dev:
-            args = _args(dev, means, iscl, opacities, colors, backgrounds, ray_o, ray_d, ray_ok, tile_offsets,
-                         flatten_ids, width, height, tile_size, C, N)
-            pieces = split_range(I * height * width, dev)
-            # CPU atomics are plain read-modify-writes: each piece (thread) gets its own buffers
-            grads = [[torch.zeros_like(means), torch.zeros_like(iscl), torch.zeros_like(opacities),
-                      colors.new_zeros(colors.numel())] for _ in pieces]
-            if dev.is_cpu and pieces:
-                load_module(K.eval3d_bwd.module, dev)
+def _eval3d_fake(means, iscl, opacities, colors, backgrounds, ray_o, ray_d, ray_ok, tile_offsets, flatten_ids, width,
+                 height, tile_size, C, N):
+    I, D = tile_offsets.shape[0], colors.shape[-1]
+    f = means.new_empty
+    return f((I, height, width, D)), f((I, height, width, 1)), f((I, height, width), dtype=torch.int32)
 
-            def piece(p: int, offset: int, count: int) -> None:
-                launch(K.eval3d_bwd, dim=count, inputs=args + [offset, alphas, last_ids, v_render, v_alphas, buf],
-                       outputs=grads[p], device=dev)
 
-            run_pieces(piece, pieces)
-        total = grads[0] if grads else [torch.zeros_like(t) for t in (means, iscl, opacities, colors)]
-        for extra in grads[1:]:  # fixed order: deterministic sums
-            for a, b in zip(total, extra):
-                a += b
-        total[3] = total[3].reshape(colors.shape)
-        v_bg = None
-        if backgrounds is not None and ctx.needs_input_grad[4]:
-            T = (1.0 - alphas).reshape(I, height * width, 1)
-            v_bg = (v_render.reshape(I, height * width, D) * T).sum(1)
-        return (*total, v_bg) + (None,) * 10
+def _eval3d_bwd_impl(
+    means: Tensor, iscl: Tensor, opacities: Tensor, colors: Tensor, backgrounds: Optional[Tensor], ray_o: Tensor,
+    ray_d: Tensor, ray_ok: Tensor, tile_offsets: Tensor, flatten_ids: Tensor, alphas: Tensor, last_ids: Tensor,
+    v_render: Tensor, v_alphas: Tensor, width: int, height: int, tile_size: int, C: int, N: int,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Gradients of means, iscl, opacities and colours (the compositing's inputs, same shapes)."""
+    I = tile_offsets.shape[0]
+    buf = torch.empty(I * height * width * colors.shape[-1], device=means.device)
+    with launch_scope(means) as dev:
+        args = _args(dev, means, iscl, opacities, colors, backgrounds, ray_o, ray_d, ray_ok, tile_offsets,
+                     flatten_ids, width, height, tile_size, C, N)
+        pieces = split_range(I * height * width, dev)
+        # CPU atomics are plain read-modify-writes: each piece (thread) gets its own buffers
+        grads = [[torch.zeros_like(means), torch.zeros_like(iscl), torch.zeros_like(opacities),
+                  colors.new_zeros(colors.numel())] for _ in pieces]
+        if dev.is_cpu and pieces:
+            load_module(K.eval3d_bwd.module, dev)
+        fixed = [alphas.reshape(-1), last_ids.reshape(-1), v_render.reshape(-1), v_alphas.reshape(-1), buf]
+
+        def piece(p: int, offset: int, count: int) -> None:
+            launch(K.eval3d_bwd, dim=count, inputs=args + [offset] + fixed, outputs=grads[p], device=dev)
+
+        run_pieces(piece, pieces)
+    total = grads[0] if grads else [torch.zeros_like(t) for t in (means, iscl, opacities, colors)]
+    for extra in grads[1:]:  # fixed order: deterministic sums
+        for a, b in zip(total, extra):
+            a += b
+    return total[0], total[1], total[2], total[3].reshape(colors.shape)
+
+
+def _eval3d_bwd_fake(means, iscl, opacities, colors, backgrounds, ray_o, ray_d, ray_ok, tile_offsets, flatten_ids,
+                     alphas, last_ids, v_render, v_alphas, width, height, tile_size, C, N):
+    return (torch.empty_like(means), torch.empty_like(iscl), torch.empty_like(opacities), torch.empty_like(colors))
+
+
+_eval3d_bwd_op = _ops.define_plain("splatkit::eval3d_backward", _eval3d_bwd_impl, _eval3d_bwd_fake)
+
+def _eval3d_setup(ctx, inputs, output):
+    ctx.sizes = tuple(inputs[10:15])
+    ctx.set_materialize_grads(False)  # (no zero tensor for the int last_ids)
+    ctx.save_for_backward(*inputs[:10], output[1], output[2])  # the tensor inputs, alphas, last_ids
+
+
+def _eval3d_backward(ctx, v_render, v_alphas, v_last_ids):
+    *saved, alphas, last_ids = ctx.saved_tensors
+    backgrounds = saved[4]
+    v_render = alphas.new_zeros(alphas.shape[:-1] + saved[3].shape[-1:]) if v_render is None else v_render.contiguous()
+    v_alphas = torch.zeros_like(alphas) if v_alphas is None else v_alphas.contiguous()
+    g_means, g_iscl, g_opac, g_colors = _eval3d_bwd_op(*saved, alphas, last_ids, v_render, v_alphas, *ctx.sizes)
+    v_bg = None
+    if backgrounds is not None and ctx.needs_input_grad[4]:
+        v_bg = (v_render * (1.0 - alphas)).sum(dim=(1, 2))
+    return (g_means, g_iscl, g_opac, g_colors, v_bg) + (None,) * 10
+
+
+_eval3d_op = _ops.define("splatkit::eval3d", _eval3d_impl, _eval3d_fake, _eval3d_setup, _eval3d_backward)
 
 
 def _args(dev, means, iscl, opacities, colors, backgrounds, ray_o, ray_d, ray_ok, tile_offsets, flatten_ids, width,
@@ -265,7 +318,7 @@ def eval3d_composite(means: Tensor, quats: Tensor, scales: Tensor, colors: Tenso
     B, D = math.prod(lead), colors.shape[-1]
     I = B * C
     th, tw = isect_offsets.shape[-2:]
-    render, alphas = _Eval3d.apply(
+    render, alphas, _ = _eval3d_op(
         means.reshape(B * N, 3).contiguous(), _iscl_rot(quats, scales).reshape(B * N, 3, 3).contiguous(),
         opacities.reshape(-1).contiguous(), colors.reshape(-1, D).contiguous(),
         None if backgrounds is None else backgrounds.reshape(I, D).contiguous(),

@@ -401,3 +401,53 @@ def test_a_rolling_shutter_needs_two_rows_or_columns():
     img, _, _ = splatkit.rasterization(**{**sc, "height": 1}, rolling_shutter=RollingShutterType.ROLLING_LEFT_TO_RIGHT,
                                        **kw)  # (columns read over 64)
     assert torch.isfinite(img).all()
+
+
+def test_eval3d_ops_pass_opcheck():
+    """The compositing op and its backward op: schema, autograd registration and fake (meta)
+    implementations that match the real outputs (what torch.compile traces)."""
+    from splatkit.rendering_eval3d import _eval3d_bwd_op, _eval3d_op, _iscl_rot
+
+    sc = random_scene(325, n=30, cameras=2, width=32, height=32)
+    offsets, flat = _lists(sc)
+    o, d, ok = camera_rays(sc["viewmats"], sc["Ks"], 32, 32)
+    utils = ("test_schema", "test_autograd_registration", "test_faketensor")
+    for bg in (None, torch.rand(2, 3)):
+        args = (sc["means"].requires_grad_(), _iscl_rot(sc["quats"], sc["scales"]).detach(),
+                sc["opacities"][None].expand(2, 30).reshape(-1).contiguous(),
+                torch.rand(60, 3).requires_grad_(), bg, o.reshape(-1, 3), d.reshape(-1, 3),
+                ok.reshape(-1).to(torch.int32), offsets, flat, 32, 32, 16, 2, 30)
+        torch.library.opcheck(_eval3d_op.op, args, test_utils=utils)
+        render, alphas, last = _eval3d_op.op(*args)
+        bwd = tuple(a.detach() if isinstance(a, torch.Tensor) else a for a in args[:10]) + (
+            alphas, last, torch.rand_like(render), torch.rand_like(alphas), 32, 32, 16, 2, 30)
+        torch.library.opcheck(_eval3d_bwd_op.op, bwd, test_utils=utils)
+
+
+def test_eval3d_under_torch_compile():
+    """3DGUT under torch.compile: the rays, the UT projection and the eval3d compositing are
+    registered ops, so the only graph break is rasterization's host read; values and gradients
+    equal eager mode's."""
+    import torch._dynamo
+
+    sc = random_scene(326, n=50, cameras=2, width=32, height=24)
+    names = ("means", "quats", "scales", "opacities", "colors")
+
+    def loss_of(*leaves):
+        img, alpha, _ = splatkit.rasterization(**{**sc, **dict(zip(names, leaves))}, packed=False, with_ut=True,
+                                               with_eval3d=True, render_mode="RGB+ED")
+        return img.double().square().sum() + alpha.double().sum()
+
+    results = []
+    torch._dynamo.reset()
+    torch._dynamo.utils.counters.clear()
+    for fn in (loss_of, torch.compile(loss_of, backend="aot_eager")):
+        leaves = [sc[k].detach().clone().requires_grad_(True) for k in names]
+        loss = fn(*leaves)
+        loss.backward()
+        results.append((loss.detach(), [x.grad for x in leaves]))
+    breaks = list(torch._dynamo.utils.counters["graph_break"])
+    assert len(breaks) == 1 and "_local_scalar_dense" in breaks[0], breaks
+    assert torch.equal(results[0][0], results[1][0])
+    for name, a, b in zip(names, results[0][1], results[1][1]):
+        assert torch.equal(a, b), name
