@@ -90,6 +90,17 @@ def image_size(width: Any, height: Any) -> tuple[int, int]:
     return integer("width", width), integer("height", height)
 
 
+#: the kernels index flat arrays with 32-bit integers
+INT32_MAX = 2**31 - 1
+
+
+def int32_extent(name: str, what: str, count: int) -> None:
+    """Refuses a flat buffer of ``count`` elements the kernels' int32 indices cannot reach."""
+    if count > INT32_MAX:
+        raise ValueError(f"{name}: {what} = {count} values exceed the kernels' int32 indexing (2^31 - 1); "
+                         "render fewer images, pixels or channels per call")
+
+
 def planes(near_plane: Any, far_plane: Any, radius_clip: Any, eps2d: Any) -> tuple[float, float, float, float]:
     """The projection's scalar settings as floats: near < far, radius_clip and eps2d >= 0."""
     near = number("near_plane", near_plane)

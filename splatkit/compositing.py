@@ -321,6 +321,12 @@ def composite(
 
     Returns (render [I,H,W,D(+1)], alphas [I,H,W,1]).
     """
+    d_out = (colors.shape[-1] if colors is not None else 0) + (1 if depth_mode else 0)
+    _checks.int32_extent("width, height", f"{tile_offsets.shape[0]} images x {height} x {width} x {d_out} channels",
+                         tile_offsets.shape[0] * height * width * max(d_out, 1))
+    if colors is not None:
+        _checks.int32_extent("colors", f"{colors.shape[0]} rows x {colors.shape[-1]} (+ padding) channels",
+                             colors.shape[0] * (colors.shape[-1] + 63))
     if tile_order is not None:  # (a permutation of the flat tiles is the caller's to ensure)
         _checks.tensor("tile_order", tile_order, (tile_offsets.numel(),), dtype=torch.int32)
         _checks.same_device(tile_offsets=tile_offsets, tile_order=tile_order)

@@ -210,6 +210,9 @@ def rasterization(
     channel_chunk = _checks.integer("channel_chunk", channel_chunk)
     lead, C, N, n_feat = _validate(means, quats, scales, opacities, colors, viewmats, Ks, sh_degree, covars,
                                    backgrounds, render_mode, rasterize_mode, tile_size, channel_chunk)
+    n_out = n_feat + (1 if render_mode in ("D", "ED", "RGB+D", "RGB+ED") else 0)
+    _checks.int32_extent("width, height", f"{math.prod(lead) * C} images x {height} x {width} x {n_out} channels",
+                         math.prod(lead) * C * height * width * n_out)  # (before anything is allocated)
     if with_ut:
         camera = check_ut_options(camera_model, lead, C, radial_coeffs, tangential_coeffs, thin_prism_coeffs,
                                   ftheta_coeffs, rolling_shutter, viewmats_rs, finite=True)

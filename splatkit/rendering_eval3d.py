@@ -289,6 +289,9 @@ def rasterize_to_pixels_eval3d(
     D = colors.shape[-1]
     if D < 1:
         raise ValueError("colors: expected at least one channel, got D = 0")
+    I = math.prod(lead) * C
+    _checks.int32_extent("width, height", f"{I} images x {image_height} x {image_width} x {D} channels",
+                         I * image_height * image_width * D)  # (before the rays are allocated)
     if backgrounds is not None:
         _checks.tensor("backgrounds", backgrounds, lead + (C, D))
     check_tile_grid(isect_offsets, flatten_ids, lead + (C,), tile_size, image_width, image_height)
@@ -317,6 +320,8 @@ def eval3d_composite(means: Tensor, quats: Tensor, scales: Tensor, colors: Tenso
     C = colors.shape[-3]
     B, D = math.prod(lead), colors.shape[-1]
     I = B * C
+    _checks.int32_extent("width, height", f"{I} images x {height} x {width} x {D} channels", I * height * width * D)
+    _checks.int32_extent("colors", f"{B * C * N} entries x {D} channels", B * C * N * D)
     th, tw = isect_offsets.shape[-2:]
     render, alphas, _ = _eval3d_op(
         means.reshape(B * N, 3).contiguous(), _iscl_rot(quats, scales).reshape(B * N, 3, 3).contiguous(),

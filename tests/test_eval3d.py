@@ -451,3 +451,23 @@ def test_eval3d_under_torch_compile():
     assert torch.equal(results[0][0], results[1][0])
     for name, a, b in zip(names, results[0][1], results[1][1]):
         assert torch.equal(a, b), name
+
+
+def test_renders_past_int32_indexing_are_refused():
+    """The kernels index flat buffers with int32: a render whose image or colour buffer would
+    exceed 2^31 - 1 values is refused before anything is allocated, naming the argument."""
+    sc = random_scene(327, n=20, cameras=2)
+    with pytest.raises(ValueError, match=r"^width, height: 2 images x 24000 x 24000 x 4 channels = 4608000000"):
+        splatkit.rasterization(**{**sc, "width": 24000, "height": 24000}, render_mode="RGB+D")
+    with pytest.raises(ValueError, match=r"^width, height: 2 images x 24000 x 24000 x 4 channels"):
+        splatkit.rasterization(**{**sc, "width": 24000, "height": 24000}, packed=False, with_ut=True,
+                               with_eval3d=True, render_mode="RGB+ED")
+    # the low-level functions check the buffers they would write
+    offsets = torch.zeros(2, 1500, 1500, dtype=torch.int32)
+    with pytest.raises(ValueError, match=r"^width, height: 2 images x 24000 x 24000 x 3 channels"):
+        rasterize_to_pixels_eval3d(sc["means"], sc["quats"], sc["scales"], torch.rand(2, 20, 3),
+                                   sc["opacities"][None].expand(2, 20), sc["viewmats"], sc["Ks"], 24000, 24000, 16,
+                                   offsets, torch.zeros(0, dtype=torch.int32))
+    with pytest.raises(ValueError, match=r"^width, height: 2 images x 24000 x 24000 x 3 channels"):
+        splatkit.rasterize_to_pixels(torch.rand(2, 20, 2), torch.rand(2, 20, 3), torch.rand(2, 20, 3),
+                                     torch.rand(2, 20), 24000, 24000, 16, offsets, torch.zeros(0, dtype=torch.int32))
