@@ -124,6 +124,16 @@ def may_touch(xy: wp.vec2, co: wp.vec3, op: float, x0: float, x1: float, y0: flo
 
 
 @wp.func
+def tile_range(tile_offsets: wp.array(dtype=wp.int32), ftile: int, n_isects: int) -> wp.vec2i:
+    """(start, end) of flat tile ``ftile``'s intersections (the last tile's end is n_isects)."""
+    start = int(tile_offsets[ftile])
+    end = n_isects
+    if ftile + 1 < tile_offsets.shape[0]:
+        end = int(tile_offsets[ftile + 1])
+    return wp.vec2i(start, end)
+
+
+@wp.func
 def color_row(g: int, color_mode: int, n_mod: int, color_rows: wp.array(dtype=wp.int64)) -> int:
     """Row of entry g in the colour table: g, g % n_mod (shared by cameras) or color_rows[g]."""
     if color_mode == 1:

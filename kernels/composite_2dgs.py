@@ -18,7 +18,7 @@ import functools
 
 import warp as wp
 
-from .composite import ALPHA_THRESHOLD, MAX_ALPHA, T_EPS, thread_pixel
+from .composite import ALPHA_THRESHOLD, MAX_ALPHA, T_EPS, thread_pixel, tile_range
 
 # gsplat's FILTER_INV_SQUARE_2DGS: the 2D filter's exponent is 2 |d|^2 (a Gaussian of variance 1/2 px^2)
 FILTER_INV_SQUARE = wp.constant(2.0)
@@ -46,15 +46,6 @@ def surfel_hit(M: wp.mat33, xy: wp.vec2, opac: float, px: float, py: float):
     if hit == 1:
         s = wp.vec2(cr[0] / cr[2], cr[1] / cr[2])
     return hit, s[0] * s[0] + s[1] * s[1], w2, s, h_u, h_v, cr
-
-
-@wp.func
-def tile_range(tile_offsets: wp.array(dtype=wp.int32), ftile: int, n_isects: int) -> wp.vec2i:
-    start = int(tile_offsets[ftile])
-    end = n_isects
-    if ftile + 1 < tile_offsets.shape[0]:
-        end = int(tile_offsets[ftile + 1])
-    return wp.vec2i(start, end)
 
 
 #: colour widths with a compiled variant that keeps the pixel's colours in registers (colours

@@ -15,7 +15,7 @@ threads, each with its own gradient buffers).
 
 import warp as wp
 
-from .composite import ALPHA_THRESHOLD, MAX_ALPHA, SIGMA_CUTOFF, T_EPS
+from .composite import ALPHA_THRESHOLD, MAX_ALPHA, SIGMA_CUTOFF, T_EPS, tile_range
 
 
 @wp.func
@@ -33,12 +33,25 @@ def gaussian_row(g: int, C: int, N: int) -> int:
 
 
 @wp.func
-def tile_range(image: int, tile: int, n_tiles: int, tile_offsets: wp.array(dtype=wp.int32), n_isects: int):
-    flat = image * n_tiles + tile
-    end = n_isects
-    if flat + 1 < tile_offsets.shape[0]:
-        end = int(tile_offsets[flat + 1])
-    return int(tile_offsets[flat]), end
+def ray_response(M: wp.mat33, mean: wp.vec3, o: wp.vec3, d: wp.vec3):
+    """(o - mean, o' = M (o - mean), M d, d' = M d / |M d|, d' x o', sigma = |d' x o'|^2 / 2) of
+    one Gaussian on one ray: its response there is exp(-sigma)."""
+    om = o - mean
+    gro = M * om
+    grd = M * d
+    grd_n = safe_normalize(grd)
+    gc = wp.cross(grd_n, gro)
+    return om, gro, grd, grd_n, gc, 0.5 * wp.dot(gc, gc)
+
+
+@wp.func
+def pixel_tile_range(t: int, width: int, height: int, tile_size: int, tile_width: int, n_tiles: int,
+                     tile_offsets: wp.array(dtype=wp.int32), n_isects: int) -> wp.vec2i:
+    """The intersections of the tile of pixel t (image-major, row-major)."""
+    image = t // (width * height)
+    i = (t // width) % height
+    j = t % width
+    return tile_range(tile_offsets, image * n_tiles + (i // tile_size) * tile_width + j // tile_size, n_isects)
 
 
 @wp.kernel(enable_backward=False)
@@ -70,8 +83,6 @@ def eval3d_fwd(
 ):
     t = wp.tid() + tid_offset
     image = t // (width * height)
-    i = (t // width) % height
-    j = t % width
     base = t * D
     for c in range(D):
         render[base + c] = 0.0
@@ -80,15 +91,11 @@ def eval3d_fwd(
     if ray_ok[t] == 1:
         o = ray_o[t]
         d = ray_d[t]
-        start, end = tile_range(image, (i // tile_size) * tile_width + j // tile_size, n_tiles, tile_offsets, n_isects)
-        for k in range(start, end):
+        rng = pixel_tile_range(t, width, height, tile_size, tile_width, n_tiles, tile_offsets, n_isects)
+        for k in range(rng[0], rng[1]):
             g = int(flatten_ids[k])
             row = gaussian_row(g, C, N)
-            M = iscl[row]
-            gro = M * (o - means[row])
-            grd = safe_normalize(M * d)
-            gc = wp.cross(grd, gro)
-            sigma = 0.5 * wp.dot(gc, gc)
+            om, gro, grd, grd_n, gc, sigma = ray_response(iscl[row], means[row], o, d)
             if sigma > SIGMA_CUTOFF:  # (as the 2D loops: no opacity <= 1 reaches the threshold there)
                 continue
             alpha = wp.min(MAX_ALPHA, opacities[g] * wp.exp(-sigma))
@@ -147,8 +154,6 @@ def eval3d_bwd(
     if ray_ok[t] == 0 or last < 0:
         return
     image = t // (width * height)
-    i = (t // width) % height
-    j = t % width
     base = t * D
     o = ray_o[t]
     d = ray_d[t]
@@ -160,18 +165,13 @@ def eval3d_bwd(
         if has_bg == 1:
             bg_dot = bg_dot + backgrounds[image * D + c] * v_render[base + c]
     v_a = v_alphas[t]
-    start, end = tile_range(image, (i // tile_size) * tile_width + j // tile_size, n_tiles, tile_offsets, n_isects)
+    start = pixel_tile_range(t, width, height, tile_size, tile_width, n_tiles, tile_offsets, n_isects)[0]
     for kk in range(last - start + 1):
         k = last - kk
         g = int(flatten_ids[k])
         row = gaussian_row(g, C, N)
         M = iscl[row]
-        om = o - means[row]
-        gro = M * om
-        grd = M * d
-        grd_n = safe_normalize(grd)
-        gc = wp.cross(grd_n, gro)
-        sigma = 0.5 * wp.dot(gc, gc)
+        om, gro, grd, grd_n, gc, sigma = ray_response(M, means[row], o, d)
         if sigma > SIGMA_CUTOFF:
             continue
         vis = wp.exp(-sigma)

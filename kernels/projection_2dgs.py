@@ -63,6 +63,19 @@ def surfel_entry(mean: wp.vec3, q: wp.vec4, s: wp.vec3, vm: wp.mat44, K: wp.mat3
 
 
 @wp.func
+def dense_entry(idx: int, means: wp.array(dtype=wp.vec3), quats: wp.array(dtype=wp.vec4),
+                scales: wp.array(dtype=wp.vec3), viewmats: wp.array(dtype=wp.mat44), Ks: wp.array(dtype=wp.mat33),
+                n_gauss: int, n_cams: int, width: int, height: int, near_plane: float, far_plane: float,
+                radius_clip: float):
+    """:func:`surfel_entry` of dense entry idx = (image, Gaussian) over [B, C, N]: image i sees
+    the Gaussians of batch i // n_cams."""
+    cam = idx // n_gauss
+    gid = (cam // n_cams) * n_gauss + idx - cam * n_gauss
+    return surfel_entry(means[gid], quats[gid], scales[gid], viewmats[cam], Ks[cam], float(width), float(height),
+                        near_plane, far_plane, radius_clip)
+
+
+@wp.func
 def write_entry(k: int, rot: wp.mat33, p: wp.vec3, r: wp.mat33, sign: float, T: wp.mat33, uv: wp.vec2, rxy: wp.vec2,
                 radii: wp.array(dtype=wp.vec2i), means2d: wp.array(dtype=wp.vec2), depths: wp.array(dtype=float),
                 ray_transforms: wp.array(dtype=wp.mat33), normals: wp.array(dtype=wp.vec3)):
@@ -92,10 +105,8 @@ def visibility_2dgs_kernel(
 ):
     """The packed projection's first pass: which entries survive (nothing else is stored)."""
     idx = wp.tid() + tid_offset
-    cam = idx // n_gauss
-    gid = (cam // n_cams) * n_gauss + idx - cam * n_gauss
-    valid, rot, p, r, sign, T, uv, rxy = surfel_entry(means[gid], quats[gid], scales[gid], viewmats[cam], Ks[cam],
-                                                      float(width), float(height), near_plane, far_plane, radius_clip)
+    valid, rot, p, r, sign, T, uv, rxy = dense_entry(idx, means, quats, scales, viewmats, Ks, n_gauss, n_cams, width,
+                                                     height, near_plane, far_plane, radius_clip)
     visible[idx] = wp.int32(valid)
 
 
@@ -128,10 +139,8 @@ def packed_2dgs_kernel(
     k = int(slot[idx]) - 1
     if k < 0 or (idx > 0 and int(slot[idx - 1]) == k + 1):
         return  # culled (the scan did not step here)
-    cam = idx // n_gauss
-    gid = (cam // n_cams) * n_gauss + idx - cam * n_gauss
-    valid, rot, p, r, sign, T, uv, rxy = surfel_entry(means[gid], quats[gid], scales[gid], viewmats[cam], Ks[cam],
-                                                      float(width), float(height), near_plane, far_plane, radius_clip)
+    valid, rot, p, r, sign, T, uv, rxy = dense_entry(idx, means, quats, scales, viewmats, Ks, n_gauss, n_cams, width,
+                                                     height, near_plane, far_plane, radius_clip)
     dense_ids[k] = wp.int64(idx)
     write_entry(k, rot, p, r, sign, T, uv, rxy, radii, means2d, depths, ray_transforms, normals)
 
@@ -158,10 +167,8 @@ def projection_2dgs_kernel(
     normals: wp.array(dtype=wp.vec3),
 ):
     idx = wp.tid()
-    cam = idx // n_gauss
-    gid = (cam // n_cams) * n_gauss + idx - cam * n_gauss
-    valid, rot, p, r, sign, T, uv, rxy = surfel_entry(means[gid], quats[gid], scales[gid], viewmats[cam], Ks[cam],
-                                                      float(width), float(height), near_plane, far_plane, radius_clip)
+    valid, rot, p, r, sign, T, uv, rxy = dense_entry(idx, means, quats, scales, viewmats, Ks, n_gauss, n_cams, width,
+                                                     height, near_plane, far_plane, radius_clip)
     if valid == 1:
         write_entry(idx, rot, p, r, sign, T, uv, rxy, radii, means2d, depths, ray_transforms, normals)
     else:

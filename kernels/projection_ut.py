@@ -29,16 +29,10 @@ def in_image_margin(pt: wp.vec2, wf: float, hf: float, margin: float) -> int:
 
 
 @wp.func
-def opencv_pinhole_point(p: wp.vec3, K: wp.mat33, rad_a: wp.vec3, rad_b: wp.vec3, tang: wp.vec2, prism: wp.vec4,
-                         wf: float, hf: float, margin: float):
-    """(image point, valid) of a camera point through the OpenCV pinhole model: rational radial
-    (k1..k3 over k4..k6), tangential (p1, p2) and thin prism (s1..s4) distortion. Invalid behind
-    the camera (the point is then (0, 0)), where the radial factor is <= 0.8 (near a flip) or
-    outside the image with its margin. Zero coefficients give the perfect pinhole exactly."""
-    if p[2] <= 0.0:
-        return wp.vec2(0.0, 0.0), 0
-    x = p[0] / p[2]
-    y = p[1] / p[2]
+def opencv_distort(x: float, y: float, rad_a: wp.vec3, rad_b: wp.vec3, tang: wp.vec2, prism: wp.vec4):
+    """(icD, xd, yd): OpenCV's distortion of normalised point (x, y), icD = (1 + k1 r2 + k2 r2^2 +
+    k3 r2^3) / (1 + k4 r2 + k5 r2^2 + k6 r2^3), xd = icD x + 2 p1 x y + p2 (r2 + 2 x^2) + s1 r2 +
+    s2 r2^2, yd = icD y + p1 (r2 + 2 y^2) + 2 p2 x y + s3 r2 + s4 r2^2."""
     x2 = x * x
     y2 = y * y
     r2 = x2 + y2
@@ -50,7 +44,20 @@ def opencv_pinhole_point(p: wp.vec3, K: wp.mat33, rad_a: wp.vec3, rad_b: wp.vec3
     icd = num / den
     dx = tang[0] * a1 + tang[1] * a2 + r2 * (prism[0] + r2 * prism[1])
     dy = tang[0] * a3 + tang[1] * a1 + r2 * (prism[2] + r2 * prism[3])
-    pt = wp.vec2((icd * x + dx) * K[0, 0] + K[0, 2], (icd * y + dy) * K[1, 1] + K[1, 2])
+    return icd, icd * x + dx, icd * y + dy
+
+
+@wp.func
+def opencv_pinhole_point(p: wp.vec3, K: wp.mat33, rad_a: wp.vec3, rad_b: wp.vec3, tang: wp.vec2, prism: wp.vec4,
+                         wf: float, hf: float, margin: float):
+    """(image point, valid) of a camera point through the OpenCV pinhole model: rational radial
+    (k1..k3 over k4..k6), tangential (p1, p2) and thin prism (s1..s4) distortion. Invalid behind
+    the camera (the point is then (0, 0)), where the radial factor is <= 0.8 (near a flip) or
+    outside the image with its margin. Zero coefficients give the perfect pinhole exactly."""
+    if p[2] <= 0.0:
+        return wp.vec2(0.0, 0.0), 0
+    icd, xd, yd = opencv_distort(p[0] / p[2], p[1] / p[2], rad_a, rad_b, tang, prism)
+    pt = wp.vec2(xd * K[0, 0] + K[0, 2], yd * K[1, 1] + K[1, 2])
     valid = int(0)
     if icd > 0.8:
         valid = in_image_margin(pt, wf, hf, margin)
@@ -406,7 +413,8 @@ def projection_ut_kernel(
         lam = ut_alpha * ut_alpha * (3.0 + ut_kappa) - 3.0
         gamma = wp.sqrt(3.0 + lam)
         wi = 1.0 / (2.0 * (3.0 + lam))
-        R = rot * quat_to_rotmat(quats[gid])
+        Rw = quat_to_rotmat(quats[gid])  # (world frame; R in the camera's)
+        R = rot * Rw
         s = scales[gid]
         d0 = gamma * s[0] * wp.vec3(R[0, 0], R[1, 0], R[2, 0])
         d1 = gamma * s[1] * wp.vec3(R[0, 1], R[1, 1], R[2, 1])
@@ -435,7 +443,6 @@ def projection_ut_kernel(
             p5, v5 = camera_point(mc - d1, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf, margin)
             p6, v6 = camera_point(mc - d2, K, camera, rad_a, rad_b, tang, prism, max_angle, ft, wf, hf, margin)
         else:  # the same points in world space, each at its read-out pose
-            Rw = quat_to_rotmat(quats[gid])
             w0 = gamma * s[0] * wp.vec3(Rw[0, 0], Rw[1, 0], Rw[2, 0])
             w1 = gamma * s[1] * wp.vec3(Rw[0, 1], Rw[1, 1], Rw[2, 1])
             w2 = gamma * s[2] * wp.vec3(Rw[0, 2], Rw[1, 2], Rw[2, 2])

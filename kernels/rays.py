@@ -11,15 +11,15 @@ leaves the camera at the pose of the moment its row (or column) is read.
 
 import warp as wp
 
-from .projection_ut import (FT_A2P, FT_CDE, FT_P2A, GLOBAL_SHUTTER, fisheye_max_angle, poly6, poly6_inverse,
-                           shutter_pose, shutter_time)
+from .projection_ut import (FT_A2P, FT_CDE, FT_P2A, GLOBAL_SHUTTER, fisheye_max_angle, opencv_distort, poly6,
+                           poly6_inverse, shutter_pose, shutter_time)
 
 
 @wp.func
 def undistort_pinhole(xd: float, yd: float, rad_a: wp.vec3, rad_b: wp.vec3, tang: wp.vec2, prism: wp.vec4):
     """(x, y, converged): the normalised point that the OpenCV pinhole model distorts to (xd, yd)
-    (gsplat's ``compute_undistortion_newton``: residual and Jacobian written out, steps stop below
-    1e-6 in both coordinates)."""
+    (gsplat's ``compute_undistortion_newton``: the residual of the projection's model and its
+    Jacobian written out, steps stop below 1e-6 in both coordinates)."""
     k1 = rad_a[0]
     k2 = rad_a[1]
     k3 = rad_a[2]
@@ -32,15 +32,14 @@ def undistort_pinhole(xd: float, yd: float, rad_a: wp.vec3, rad_b: wp.vec3, tang
     y = yd
     converged = int(0)
     for _ in range(5):
-        r = x * x + y * y
-        r2 = r * r
-        alpha = 1.0 + r * (k1 + r * (k2 + r * k3))
-        beta = 1.0 + r * (k4 + r * (k5 + r * k6))
-        d = alpha / beta
+        d, dist_x, dist_y = opencv_distort(x, y, rad_a, rad_b, tang, prism)  # the projection's model
         if not (d > 0.0):  # a flip no real lens makes
             break
-        fx = d * x + 2.0 * p1 * x * y + p2 * (r + 2.0 * x * x) + prism[0] * r + prism[1] * r2 - xd
-        fy = d * y + 2.0 * p2 * x * y + p1 * (r + 2.0 * y * y) + prism[2] * r + prism[3] * r2 - yd
+        fx = dist_x - xd  # the residual, and below its Jacobian
+        fy = dist_y - yd
+        r = x * x + y * y
+        alpha = 1.0 + r * (k1 + r * (k2 + r * k3))
+        beta = 1.0 + r * (k4 + r * (k5 + r * k6))
         alpha_r = k1 + r * (2.0 * k2 + r * (3.0 * k3))
         beta_r = k4 + r * (2.0 * k5 + r * (3.0 * k6))
         d_r = (alpha_r * beta - alpha * beta_r) / (beta * beta)

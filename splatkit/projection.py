@@ -86,6 +86,16 @@ _covar_preci_op = _ops.define(
 )
 
 
+def quat_to_rotmat(quats: Tensor) -> Tensor:
+    """[..., 3, 3] rotation matrices of unit wxyz quaternions [..., 4] (torch, differentiable)."""
+    w, x, y, z = quats.unbind(-1)
+    return torch.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ], -1).reshape(*quats.shape[:-1], 3, 3)
+
+
 def quat_scale_to_covar_preci(
     quats: Tensor,
     scales: Tensor,

@@ -357,13 +357,12 @@ def _eval3d(means, quats, scales, viewmats, Ks, width, height, tile_size, lead, 
             tangential_coeffs, thin_prism_coeffs, rolling_shutter, viewmats_rs, ftheta_coeffs) -> tuple[Tensor, Tensor]:
     """rasterization's compositing with ``with_eval3d``: features per dense entry, the depth as
     one more channel (divided by alpha for "ED", as gsplat does), composited along the rays."""
-    E = math.prod(lead) * C * N
     chans = []
     if feats is not None:
         if color_rows is not None:
             feats = feats[color_rows]
-        elif color_mod:
-            feats = feats[torch.arange(E, device=feats.device) % color_mod]
+        elif color_mod:  # one batch, colours shared by its C cameras
+            feats = feats.repeat(C, 1)
         chans.append(feats)
     if depth_mode:
         chans.append(depths[:, None])

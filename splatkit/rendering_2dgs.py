@@ -122,8 +122,8 @@ class _PackedProjection(torch.autograd.Function):
     """The packed projection in two passes, as gsplat's: a visibility pass (an int32 flag per
     (batch, camera, Gaussian) entry, then its scan), then only the nnz surviving entries are
     computed and stored. Backward: the dense backward kernel reading the [nnz] gradients through
-    the scan. A plain autograd Function with one host read (nnz): under ``torch.compile`` it
-    breaks the graph."""
+    the scan. A plain autograd Function with one host read (nnz, in the forward): under
+    ``torch.compile`` it breaks the graph."""
 
     @staticmethod
     def forward(ctx, means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip):
@@ -144,6 +144,7 @@ class _PackedProjection(torch.autograd.Function):
                 launch_split(KP.packed_2dgs_kernel, total, args + [slot], [ids, *out], dev)
         ctx.save_for_backward(means, quats, scales, viewmats, Ks, slot)
         ctx.scalars = (width, height, near_plane, far_plane, radius_clip)
+        ctx.nnz = nnz
         ctx.mark_non_differentiable(ids, out[0])
         ctx.set_materialize_grads(False)
         return (ids, *out)
@@ -151,7 +152,7 @@ class _PackedProjection(torch.autograd.Function):
     @staticmethod
     def backward(ctx, v_ids, v_radii, v_means2d, v_depths, v_rts, v_normals):
         means, quats, scales, viewmats, Ks, slot = ctx.saved_tensors
-        nnz = int(slot[-1]) if slot.numel() else 0
+        nnz = ctx.nnz
         need_vm = bool(ctx.needs_input_grad[3])
         g_means, g_quats, g_scales, g_viewmats = _proj_bwd_op(
             means, quats, scales, viewmats, Ks, _zeros_if_none(v_means2d, (nnz, 2), means),

@@ -18,6 +18,7 @@ from splatkit import _checks, _ops
 from splatkit._warp import dummy, launch, launch_scope, launch_split, load_module, run_pieces, split_range
 from splatkit.cameras import RollingShutterType
 from splatkit.compositing import _check_ranges, _masked, check_tile_grid
+from splatkit.projection import quat_to_rotmat
 from splatkit.kernels import composite_eval3d as K
 from splatkit.kernels import rays as R
 from splatkit.projection_ut import (_RADIAL, UnscentedTransformParameters, _ut_settings, check_shutter_axis,
@@ -127,12 +128,7 @@ def _iscl_rot(quats: Tensor, scales: Tensor) -> Tensor:
     """M = diag(1 / scale) R^T [..., 3, 3] of wxyz quats (normalised here) and scales (those
     below ``MIN_SCALE`` in magnitude taken as MIN_SCALE)."""
     scales = torch.where(scales.abs() < MIN_SCALE, torch.full_like(scales, MIN_SCALE), scales)
-    w, x, y, z = torch.nn.functional.normalize(quats, dim=-1).unbind(-1)
-    rot = torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], -1).reshape(*quats.shape[:-1], 3, 3)
+    rot = quat_to_rotmat(torch.nn.functional.normalize(quats, dim=-1))
     return rot.transpose(-1, -2) / scales[..., :, None]
 
 
@@ -284,6 +280,7 @@ def rasterize_to_pixels_eval3d(
     _checks.tensor("scales", scales, lead + (N, 3))
     _checks.tensor("viewmats", viewmats, lead + (None, 4, 4))
     C = viewmats.shape[-3]
+    _checks.tensor("Ks", Ks, lead + (C, 3, 3))
     _checks.tensor("colors", colors, lead + (C, N, None))
     _checks.tensor("opacities", opacities, lead + (C, N))
     D = colors.shape[-1]
@@ -297,16 +294,18 @@ def rasterize_to_pixels_eval3d(
     check_tile_grid(isect_offsets, flatten_ids, lead + (C,), tile_size, image_width, image_height)
     _checks.same_device(means=means, quats=quats, scales=scales, colors=colors, opacities=opacities,
                         viewmats=viewmats, Ks=Ks, isect_offsets=isect_offsets, flatten_ids=flatten_ids,
-                        backgrounds=backgrounds)
+                        backgrounds=backgrounds, radial_coeffs=radial_coeffs, tangential_coeffs=tangential_coeffs,
+                        thin_prism_coeffs=thin_prism_coeffs, viewmats_rs=viewmats_rs)
     B = math.prod(lead)
     _check_ranges(isect_offsets, flatten_ids, B * C * N)
     if masks is not None:
         _checks.tensor("masks", masks, tuple(isect_offsets.shape), dtype=torch.bool)
         isect_offsets, flatten_ids = _masked(isect_offsets, flatten_ids, masks)
-    check_ut_options(camera_model, lead, C, radial_coeffs, tangential_coeffs, thin_prism_coeffs, ftheta_coeffs,
-                     rolling_shutter, viewmats_rs)
-    ray_o, ray_d, ok = camera_rays(viewmats, Ks, image_width, image_height, camera_model, radial_coeffs,
-                                   tangential_coeffs, thin_prism_coeffs, rolling_shutter, viewmats_rs, ftheta_coeffs)
+    check_shutter_axis(rolling_shutter, image_width, image_height)
+    camera = check_ut_options(camera_model, lead, C, radial_coeffs, tangential_coeffs, thin_prism_coeffs, ftheta_coeffs,
+                              rolling_shutter, viewmats_rs)
+    ray_o, ray_d, ok = rays(viewmats, Ks, image_width, image_height, camera_model, camera, radial_coeffs,
+                            tangential_coeffs, thin_prism_coeffs, rolling_shutter, viewmats_rs, ftheta_coeffs)
     return eval3d_composite(means, quats, scales, colors, opacities, ray_o, ray_d, ok, isect_offsets, flatten_ids,
                             image_width, image_height, tile_size, backgrounds)
 
@@ -319,8 +318,7 @@ def eval3d_composite(means: Tensor, quats: Tensor, scales: Tensor, colors: Tenso
     lead, N = tuple(means.shape[:-2]), means.shape[-2]
     C = colors.shape[-3]
     B, D = math.prod(lead), colors.shape[-1]
-    I = B * C
-    _checks.int32_extent("width, height", f"{I} images x {height} x {width} x {D} channels", I * height * width * D)
+    I = B * C  # (the images' size is checked by the callers, before the rays are allocated)
     _checks.int32_extent("colors", f"{B * C * N} entries x {D} channels", B * C * N * D)
     th, tw = isect_offsets.shape[-2:]
     render, alphas, _ = _eval3d_op(

@@ -69,6 +69,24 @@ def front_scene(n: int) -> dict:
                 width=32, height=32)
 
 
+def eager_and_compiled(loss_of, sc: dict, names: tuple) -> tuple[list, list, int]:
+    """``loss_of(*leaves)`` and its gradients in eager mode and under ``torch.compile``
+    (aot_eager), leaves fresh copies of ``sc[name]``: ([(loss, grads)] x 2, the graph breaks'
+    reasons, the number of graphs compiled)."""
+    import torch._dynamo
+
+    results = []
+    torch._dynamo.reset()
+    torch._dynamo.utils.counters.clear()
+    for fn in (loss_of, torch.compile(loss_of, backend="aot_eager")):
+        leaves = [sc[k].detach().clone().requires_grad_(True) for k in names]
+        loss = fn(*leaves)
+        loss.backward()
+        results.append((loss.detach(), [x.grad for x in leaves]))
+    return (results, list(torch._dynamo.utils.counters["graph_break"]),
+            torch._dynamo.utils.counters["stats"]["unique_graphs"])
+
+
 def to(scene: dict, device: str) -> dict:
     return {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in scene.items()}
 

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from conftest import random_scene
+from conftest import eager_and_compiled, random_scene
 from reference_ut import eval3d_render
 
 import splatkit
@@ -428,8 +428,6 @@ def test_eval3d_under_torch_compile():
     """3DGUT under torch.compile: the rays, the UT projection and the eval3d compositing are
     registered ops, so the only graph break is rasterization's host read; values and gradients
     equal eager mode's."""
-    import torch._dynamo
-
     sc = random_scene(326, n=50, cameras=2, width=32, height=24)
     names = ("means", "quats", "scales", "opacities", "colors")
 
@@ -438,15 +436,7 @@ def test_eval3d_under_torch_compile():
                                                with_eval3d=True, render_mode="RGB+ED")
         return img.double().square().sum() + alpha.double().sum()
 
-    results = []
-    torch._dynamo.reset()
-    torch._dynamo.utils.counters.clear()
-    for fn in (loss_of, torch.compile(loss_of, backend="aot_eager")):
-        leaves = [sc[k].detach().clone().requires_grad_(True) for k in names]
-        loss = fn(*leaves)
-        loss.backward()
-        results.append((loss.detach(), [x.grad for x in leaves]))
-    breaks = list(torch._dynamo.utils.counters["graph_break"])
+    results, breaks, _ = eager_and_compiled(loss_of, sc, names)
     assert len(breaks) == 1 and "_local_scalar_dense" in breaks[0], breaks
     assert torch.equal(results[0][0], results[1][0])
     for name, a, b in zip(names, results[0][1], results[1][1]):

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import splatkit
-from conftest import look_at, random_scene, to
+from conftest import eager_and_compiled, look_at, random_scene, to
 import reference as ref
 
 DIFF = ("means", "quats", "scales", "opacities", "colors", "viewmats")
@@ -384,8 +384,6 @@ def test_rasterization_under_torch_compile(mode):
     rasterizer with fake tensors: the only graph break is the one host read that sizes the
     intersection buffers (rasterization is traced on both sides of it: three graphs with the
     loss), and values and gradients equal eager mode's."""
-    import torch._dynamo
-
     sc = random_scene(200, n=60, cameras=2, width=32, height=24)
     names = ("means", "quats", "scales", "opacities", "colors")
     w = _weights((2, 24, 32, {"RGB": 3, "D": 1, "RGB+ED": 4}[mode]), 5)
@@ -394,17 +392,9 @@ def test_rasterization_under_torch_compile(mode):
         img, alpha, _ = splatkit.rasterization(**{**sc, **dict(zip(names, leaves))}, render_mode=mode)
         return (img.double() * w).sum() + alpha.double().sum()
 
-    results = []
-    torch._dynamo.reset()
-    torch._dynamo.utils.counters.clear()
-    for fn in (loss_of, torch.compile(loss_of, backend="aot_eager")):
-        leaves = [sc[k].detach().clone().requires_grad_(True) for k in names]
-        loss = fn(*leaves)
-        loss.backward()
-        results.append((loss.detach(), [x.grad for x in leaves]))
-    breaks = list(torch._dynamo.utils.counters["graph_break"])
+    results, breaks, graphs = eager_and_compiled(loss_of, sc, names)
     assert len(breaks) == 1 and "_local_scalar_dense" in breaks[0] and "context manager" not in breaks[0], breaks
-    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] <= 3
+    assert graphs <= 3
     assert torch.equal(results[0][0], results[1][0])
     for name, a, b in zip(names, results[0][1], results[1][1]):
         if mode == "D" and name == "colors":  # depth only: colours get no gradient

@@ -20,6 +20,7 @@ from torch import Tensor
 
 from splatkit._warp import launch, launch_scope, run_pieces, split_range
 from splatkit.kernels import strategy as K
+from splatkit.projection import quat_to_rotmat
 
 Params = Union[Dict[str, torch.nn.Parameter], torch.nn.ParameterDict]
 
@@ -88,16 +89,6 @@ def _new_rows(v: Tensor, n: int) -> Tensor:
     return v.new_zeros((n, *v.shape[1:]))
 
 
-def _quat_to_rotmat(quats: Tensor) -> Tensor:
-    """[N, 3, 3] rotations of unit wxyz quaternions [N, 4]."""
-    w, x, y, z = quats.unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], -1).reshape(*quats.shape[:-1], 3, 3)
-
-
 def _check_mask(mask: Tensor, n: int) -> None:
     _require(isinstance(mask, Tensor) and mask.dtype == torch.bool and tuple(mask.shape) == (n,),
              f"mask: expected a bool tensor of shape [{n}], got "
@@ -150,7 +141,7 @@ def split(
 
     scales = torch.exp(params["scales"][sel])
     quats = F.normalize(params["quats"][sel], dim=-1)
-    rotmats = _quat_to_rotmat(quats)  # [n, 3, 3]
+    rotmats = quat_to_rotmat(quats)  # [n, 3, 3]
     z = torch.randn(2, len(scales), 3, device=device)
     samples = torch.einsum("nij,nj,bnj->bni", rotmats, scales, z)  # [2, n, 3]
 
