@@ -362,10 +362,19 @@ _comp_bwd_op = _ops.define_plain("splatkit::composite_2dgs_backward", _comp_bwd_
 _comp_op = _ops.define("splatkit::composite_2dgs", _comp_impl, _comp_fake, _comp_setup, _comp_backward)
 
 
+def _check_extents(images: int, height: int, width: int, channels: int, rows: int) -> None:
+    """Refuses renders whose flat buffers the kernels' int32 indices cannot reach: the per-pixel
+    outputs (``channels``, and the 3 of the normals) and the colour rows (padded to a register width)."""
+    _checks.int32_extent("width, height", f"{images} images x {height} x {width} x {max(channels, 3)} channels",
+                         images * height * width * max(channels, 3))
+    _checks.int32_extent("colors", f"{rows} rows x {channels} (+ padding) channels", rows * (channels + 63))
+
+
 def _composite(means2d: Tensor, rts: Tensor, colors: Tensor, opacities: Tensor, normals: Tensor, densify: Tensor,
                backgrounds: Optional[Tensor], tile_offsets: Tensor, flatten_ids: Tensor, width: int, height: int,
                tile_size: int, absgrad_of: Optional[Tensor] = None, tile_order: Optional[Tensor] = None):
     """The compositing op over flat entries ([G, *]; ``tile_offsets`` [I, th, tw])."""
+    _check_extents(tile_offsets.shape[0], height, width, colors.shape[-1], colors.shape[0])
     sink = None
     if absgrad_of is not None and torch.is_grad_enabled():
         # |d loss / d means2d| arrives as the "gradient" of this leaf; the hook moves it onto the
@@ -664,6 +673,8 @@ def rasterization_2dgs(
                                    render_mode, "classic", tile_size, 32)
     _, _, _, width, height, near_plane, far_plane, radius_clip = _projection_inputs(
         means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip, eps2d, opacities)
+    n_out = n_feat + (1 if render_mode != "RGB" else 0)
+    _check_extents(math.prod(lead) * C, height, width, n_out, math.prod(lead) * C * N)  # (before anything is allocated)
     for name, t in (("colors", colors), ("backgrounds", backgrounds)):
         if t is not None and t.numel() and not bool(torch.isfinite(t).all()):
             raise ValueError(f"{name}: contains NaN or infinite values")

@@ -443,3 +443,19 @@ def test_bad_inputs():
     with pytest.raises(ValueError, match="means"):
         fully_fused_projection_2dgs(sc["means"].clone().fill_(float("nan")), sc["quats"], sc["scales"], sc["viewmats"],
                                     sc["Ks"], W, H)
+
+
+def test_renders_past_int32_indexing_are_refused():
+    """The 2DGS kernels index flat buffers with int32 too: a render whose per-pixel outputs (at
+    least the 3 channels of the normals) would exceed 2^31 - 1 values is refused before the
+    projection runs, naming the argument; the low-level compositing checks what it would write."""
+    sc = random_scene(41, n=20, cameras=2, width=W, height=H)
+    with pytest.raises(ValueError, match=r"^width, height: 2 images x 24000 x 24000 x 3 channels = 3456000000"):
+        rasterization_2dgs(**{**sc, "width": 24000, "height": 24000, "colors": sc["colors"][..., :1]})
+    with pytest.raises(ValueError, match=r"^width, height: 2 images x 24000 x 24000 x 4 channels"):
+        rasterization_2dgs(**{**sc, "width": 24000, "height": 24000}, render_mode="RGB+D")
+    offsets = torch.zeros(2, 1500, 1500, dtype=torch.int32)
+    with pytest.raises(ValueError, match=r"^width, height: 2 images x 24000 x 24000 x 3 channels"):
+        rasterize_to_pixels_2dgs(torch.rand(2, 20, 2), torch.rand(2, 20, 3, 3), torch.rand(2, 20, 1),
+                                 torch.rand(2, 20), torch.rand(2, 20, 3), torch.zeros(2, 20, 2), 24000, 24000, 16,
+                                 offsets, torch.zeros(0, dtype=torch.int32))
