@@ -118,56 +118,82 @@ def _projection_inputs(means, quats, scales, viewmats, Ks, width, height, near_p
     return lead, C, N, width, height, near_plane, far_plane, radius_clip
 
 
-class _PackedProjection(torch.autograd.Function):
-    """The packed projection in two passes, as gsplat's: a visibility pass (an int32 flag per
-    (batch, camera, Gaussian) entry, then its scan), then only the nnz surviving entries are
-    computed and stored. Backward: the dense backward kernel reading the [nnz] gradients through
-    the scan. A plain autograd Function with one host read (nnz, in the forward): under
-    ``torch.compile`` it breaks the graph."""
+def _visibility_fake(means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip):
+    return means.new_empty((*means.shape[:-2], viewmats.shape[-3], means.shape[-2]), dtype=torch.int32)
 
-    @staticmethod
-    def forward(ctx, means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip):
-        lead, C, N = means.shape[:-2], viewmats.shape[-3], means.shape[-2]
-        total = math.prod(lead) * C * N
-        dev_t = means.device
-        vis = torch.empty(total, dtype=torch.int32, device=dev_t)
-        args = [means, quats, scales, viewmats, Ks, N, C, width, height, near_plane, far_plane, radius_clip]
+
+def _visibility_impl(means: Tensor, quats: Tensor, scales: Tensor, viewmats: Tensor, Ks: Tensor, width: int,
+                     height: int, near_plane: float, far_plane: float, radius_clip: float) -> Tensor:
+    """The packed path's first pass: an int32 visibility flag per (batch, camera, Gaussian) entry."""
+    vis = _visibility_fake(means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip)
+    if vis.numel():
         with launch_scope(means) as dev:
-            launch_split(KP.visibility_2dgs_kernel, total, args, [vis], dev)
-            slot = torch.cumsum(vis, 0, dtype=torch.int32)
-            del vis
-            nnz = int(slot[-1]) if total else 0
-            ids = torch.empty(nnz, dtype=torch.int64, device=dev_t)
-            out = (torch.empty(nnz, 2, dtype=torch.int32, device=dev_t), means.new_empty(nnz, 2), means.new_empty(nnz),
-                   means.new_empty(nnz, 3, 3), means.new_empty(nnz, 3))
-            if nnz:
-                launch_split(KP.packed_2dgs_kernel, total, args + [slot], [ids, *out], dev)
-        ctx.save_for_backward(means, quats, scales, viewmats, Ks, slot)
-        ctx.scalars = (width, height, near_plane, far_plane, radius_clip)
-        ctx.nnz = nnz
-        ctx.mark_non_differentiable(ids, out[0])
-        ctx.set_materialize_grads(False)
-        return (ids, *out)
+            launch_split(KP.visibility_2dgs_kernel, vis.numel(),
+                         [means, quats, scales, viewmats, Ks, means.shape[-2], viewmats.shape[-3], width, height,
+                          near_plane, far_plane, radius_clip], [vis], dev)
+    return vis
 
-    @staticmethod
-    def backward(ctx, v_ids, v_radii, v_means2d, v_depths, v_rts, v_normals):
-        means, quats, scales, viewmats, Ks, slot = ctx.saved_tensors
-        nnz = ctx.nnz
-        need_vm = bool(ctx.needs_input_grad[3])
-        g_means, g_quats, g_scales, g_viewmats = _proj_bwd_op(
-            means, quats, scales, viewmats, Ks, _zeros_if_none(v_means2d, (nnz, 2), means),
-            _zeros_if_none(v_depths, (nnz,), means), _zeros_if_none(v_rts, (nnz, 3, 3), means),
-            _zeros_if_none(v_normals, (nnz, 3), means), *ctx.scalars, need_vm, slot)
-        return g_means, g_quats, g_scales, (g_viewmats if need_vm else None), None, None, None, None, None, None
+
+_visibility_op = _ops.define_plain("splatkit::projection_2dgs_visibility", _visibility_impl, _visibility_fake)
+
+
+def _packed_fake(means, quats, scales, viewmats, Ks, slot, nnz, width, height, near_plane, far_plane, radius_clip):
+    f = means.new_empty
+    return (f(nnz, dtype=torch.int64), f((nnz, 2), dtype=torch.int32), f((nnz, 2)), f(nnz), f((nnz, 3, 3)),
+            f((nnz, 3)))
+
+
+def _packed_impl(means: Tensor, quats: Tensor, scales: Tensor, viewmats: Tensor, Ks: Tensor, slot: Tensor, nnz: int,
+                 width: int, height: int, near_plane: float, far_plane: float,
+                 radius_clip: float) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The second pass: flat entry ids (int64), radii, means2d, depths, ray_transforms and
+    normals of the ``nnz`` entries that ``slot`` (the inclusive scan of the visibility) keeps."""
+    out = _packed_fake(means, quats, scales, viewmats, Ks, slot, nnz, width, height, near_plane, far_plane, radius_clip)
+    if nnz:
+        with launch_scope(means) as dev:
+            launch_split(KP.packed_2dgs_kernel, slot.shape[0],
+                         [means, quats, scales, viewmats, Ks, means.shape[-2], viewmats.shape[-3], width, height,
+                          near_plane, far_plane, radius_clip, slot], list(out), dev)
+    return out
+
+
+def _packed_setup(ctx, inputs, output):
+    means, quats, scales, viewmats, Ks, slot, nnz, *scalars = inputs
+    ctx.scalars, ctx.nnz = tuple(scalars), nnz
+    ctx.set_materialize_grads(False)
+    ctx.save_for_backward(means, quats, scales, viewmats, Ks, slot)  # nothing else of size [..., C, N]
+
+
+def _packed_backward(ctx, v_ids, v_radii, v_means2d, v_depths, v_rts, v_normals):
+    means, quats, scales, viewmats, Ks, slot = ctx.saved_tensors
+    nnz = ctx.nnz
+    need_vm = bool(ctx.needs_input_grad[3])
+    # the dense backward kernel reading the [nnz] gradients through the scan
+    g_means, g_quats, g_scales, g_viewmats = _proj_bwd_op(
+        means, quats, scales, viewmats, Ks, _zeros_if_none(v_means2d, (nnz, 2), means),
+        _zeros_if_none(v_depths, (nnz,), means), _zeros_if_none(v_rts, (nnz, 3, 3), means),
+        _zeros_if_none(v_normals, (nnz, 3), means), *ctx.scalars, need_vm, slot)
+    return (g_means, g_quats, g_scales, (g_viewmats if need_vm else None), None, None, None, None, None, None, None,
+            None)
+
+
+_packed_op = _ops.define("splatkit::packed_projection_2dgs", _packed_impl, _packed_fake, _packed_setup,
+                         _packed_backward)
 
 
 def _packed_projection(means: Tensor, quats: Tensor, scales: Tensor, viewmats: Tensor, Ks: Tensor, width: int,
                        height: int, near_plane: float, far_plane: float, radius_clip: float) -> tuple[Tensor, ...]:
-    """batch, camera and Gaussian ids [nnz] (int64, in that order), then radii, means2d, depths,
-    ray_transforms and normals at the nnz surviving entries (inputs validated, contiguous)."""
+    """The packed projection in two passes, as gsplat's: the visibility of every (batch, camera,
+    Gaussian) entry and its scan, then only the nnz surviving entries are computed and stored (one
+    host read: nnz). Returns batch, camera and Gaussian ids [nnz] (int64, in that order), then
+    radii, means2d, depths, ray_transforms and normals at those entries (inputs validated, contiguous)."""
     C, N = viewmats.shape[-3], means.shape[-2]
-    ids, *out = _PackedProjection.apply(means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane,
-                                        radius_clip)
+    vis = _visibility_op(means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip)
+    slot = torch.cumsum(vis.reshape(-1), 0, dtype=torch.int32)
+    del vis
+    nnz = int(slot[-1]) if slot.numel() else 0
+    ids, *out = _packed_op(means, quats, scales, viewmats, Ks, slot, nnz, width, height, near_plane, far_plane,
+                           radius_clip)
     return (ids // (C * N), (ids // N) % C, ids % N, *out)
 
 
