@@ -74,6 +74,11 @@ VARIANTS: dict[str, list[str]] = {
     # no PL-VAE: the decoder reads P_sparse as it is (positions-only skips): what a deterministic
     # bottleneck of the same points passes to the render
     "generated_24_no_plvae": [*GEN24, "--no-plvae"],
+    # the PL-VAE also reconstructs each latent point's mean input colour; the positional skips
+    # without absolute coordinates (offsets only); both
+    "vae_color": ["--vae-color-weight", "1.0"],
+    "offsets_only": ["--no-skip-coords"],
+    "vae_color_offsets_only": ["--vae-color-weight", "1.0", "--no-skip-coords"],
     "generated_24_standardized_3000": [*GEN24, "--vae-standardize", "--steps", "3000"],
     "generated_24_standardized_full_skips_3000": [*GEN24, "--vae-standardize", "--skip-levels", "99", "--steps", "3000"],
 }

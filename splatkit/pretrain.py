@@ -95,6 +95,10 @@ class PretrainConfig:
     detach_vae_target: bool = True  # L_vae reconstructs P_sparse as a fixed target
     kl_weight: float = 1.0  # the paper's L_KL weight
     vae_feat_weight: float = 0.1  # omega_2, the paper's weight of L_vae's feature term (omega_1 = 1)
+    # > 0: the PL-VAE also reconstructs each latent point's mean input colour, with this weight
+    # (ModelConfig.vae_color; beyond the paper)
+    vae_color_weight: float = 0.0
+    skip_coords: bool = True  # the positional skips carry absolute coordinates (PTv3Config.skip_coords)
     kl_warmup_steps: int = 0  # the KL weight ramps linearly from 0 over these steps
     kl_free_bits: float = 0.5  # nats per latent dimension the KL leaves free (0: none)
     reasoned_geometry: bool = True  # ablation: False uses opacity 1, scale 0.001, identity rotation
@@ -123,7 +127,7 @@ class PretrainConfig:
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"{name}: expected an int >= {lo}, got {v!r}")
         for name in ("lr", "weight_decay", "render_scale", "w_start", "w_end", "kl_weight", "kl_free_bits",
-                     "vae_feat_weight", "light_jitter", "color_jitter", "yaw_jitter"):
+                     "vae_feat_weight", "vae_color_weight", "light_jitter", "color_jitter", "yaw_jitter"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f"{name}: expected a finite number, got {v!r}")
@@ -133,7 +137,7 @@ class PretrainConfig:
         for name in ("light_jitter", "color_jitter", "yaw_jitter"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name}: expected a value in [0, 1], got {getattr(self, name)!r}")
-        for name in ("weight_decay", "kl_weight", "kl_free_bits", "vae_feat_weight"):
+        for name in ("weight_decay", "kl_weight", "kl_free_bits", "vae_feat_weight", "vae_color_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)!r}")
         if self.precision not in PRECISIONS:
@@ -150,7 +154,7 @@ PRECISIONS = ("float32", "bfloat16")
 
 #: settings that define the network or the samples it trains on: a resume must use the checkpoint's
 MODEL_DATA_FIELDS = ("scenes", "frames", "views", "width", "height", "model", "semantic_dim", "teacher", "plvae", "reasoned_geometry", "splat_color", "seed", "batch_size",
-                     "voxel_size", "max_points", "render_scale", "light_jitter", "color_jitter", "yaw_jitter", "skip_levels", "vae_standardize", "vae_grad_to_encoder", "vae_coord_from_position", "detach_vae_target", "kl_free_bits")
+                     "voxel_size", "max_points", "render_scale", "light_jitter", "color_jitter", "yaw_jitter", "skip_levels", "vae_standardize", "vae_grad_to_encoder", "vae_coord_from_position", "detach_vae_target", "kl_free_bits", "vae_color_weight", "skip_coords")
 #: settings of the lr and loss-weight schedules: a resume that changes them follows the new values
 #: from the checkpoint's step on
 SCHEDULE_FIELDS = ("steps", "lr", "weight_decay", "warmup_steps", "w_start", "w_end", "w_steps", "w_kind",
@@ -172,7 +176,8 @@ class Pretrainer(nn.Module):
                                  reasoned_geometry=cfg.reasoned_geometry, semantic_dim=cfg.semantic_dim,
                                  skip_levels=cfg.skip_levels, vae_standardize=cfg.vae_standardize,
                                  vae_grad_to_encoder=cfg.vae_grad_to_encoder,
-                                 vae_coord_from_position=cfg.vae_coord_from_position)
+                                 vae_coord_from_position=cfg.vae_coord_from_position,
+                                 vae_color=cfg.vae_color_weight > 0, skip_coords=cfg.skip_coords)
         self.reasoning = self.model.build_reasoning()
         self.teacher = make_teacher(cfg.teacher, cfg.semantic_dim, cfg.seed)
 
@@ -202,7 +207,7 @@ class Pretrainer(nn.Module):
         targets = self.targets(sample, views, (h, w_px), Ks, viewmats)
         losses = total_loss(out, renders, targets, w, kl_weight=self.cfg.kl_weight if kl_weight is None else kl_weight,
                             kl_free_bits=self.cfg.kl_free_bits, detach_vae_target=self.cfg.detach_vae_target,
-                            omega=(VAE_OMEGA[0], self.cfg.vae_feat_weight))
+                            omega=(VAE_OMEGA[0], self.cfg.vae_feat_weight), vae_color_weight=self.cfg.vae_color_weight)
         return losses, {**renders, **{f"gt_{k}": v for k, v in targets.items()}, "latent": out}
 
     def targets(self, sample: dict[str, Tensor], views: Tensor, size: tuple[int, int], Ks: Tensor,

@@ -297,3 +297,73 @@ def test_yaw_jitter_turns_cloud_and_cameras_together(pretrain_dataset):
     assert torch.equal(m0, m1) and m0.any() and not m0.all()
     with pytest.raises(ValueError, match="yaw_jitter"):
         PretrainConfig(yaw_jitter=-0.1).check()
+
+
+def test_vae_colour_target_is_each_latent_points_mean_input_colour():
+    # vae_color: sparse_color is the mean colour of the input points whose voxel pooled into each
+    # P_sparse point. Brute force: a point belongs to the P_sparse point of its batch element whose
+    # grid cell is its own voxel's grid cell shifted right by the poolings' levels.
+    from splatkit.models.point import normalize_coords, voxelize
+
+    torch.manual_seed(0)
+    model = build_model("tiny", vae_color=True).eval()
+    a, b = _cloud(5, 900), _cloud(6, 700)
+    cloud = {"coord": torch.cat([a["coord"], b["coord"] + 3.0]), "color": torch.cat([a["color"], b["color"]]),
+             "batch": torch.cat([torch.zeros(900, dtype=torch.long), torch.ones(700, dtype=torch.long)])}
+    with torch.no_grad():
+        out = model(cloud)
+    bb = model.cfg.backbone
+    levels = sum((s - 1).bit_length() for s in bb.stride)
+    coord_norm, _, _ = normalize_coords(cloud["coord"], cloud["batch"])
+    grid, _ = voxelize(coord_norm, cloud["batch"], bb.grid_size)
+    # the sparse grid coordinates, recovered from the P_sparse points' own members
+    sparse = model._encode(cloud)[1]
+    keys = {(int(bt), *map(int, g)): j for j, (bt, g) in enumerate(zip(sparse.batch, sparse.grid_coord))}
+    cells = torch.tensor([keys[(int(bt), *map(int, g >> levels))] for bt, g in zip(cloud["batch"], grid)])
+    m = sparse.coord.shape[0]
+    assert torch.equal(torch.bincount(cells, minlength=m) > 0, torch.ones(m, dtype=torch.bool))
+    expect = torch.stack([cloud["color"][cells == j].double().mean(0) for j in range(m)])
+    assert torch.allclose(out["sparse_color"].double(), expect, atol=1e-6)
+    assert out["sparse_color_hat"].shape == (m, 3)
+
+
+def test_vae_colour_term_of_l_vae():
+    # L_vae gains vae_color_weight * |c - c^|_1 (summed over RGB, averaged over latent points), and
+    # that term trains the PL-VAE's colour head; without the weight nothing changes.
+    torch.manual_seed(0)
+    model = build_model("tiny", vae_color=True).train()
+    out = model(_cloud(3))
+    base = total_loss(out, None, {}, 0.5)["vae"]
+    with_c = total_loss(out, None, {}, 0.5, vae_color_weight=2.0)["vae"]
+    term = (out["sparse_color"] - out["sparse_color_hat"]).abs().sum(1).mean()
+    assert torch.allclose(with_c - base, 2.0 * term, rtol=1e-5)
+    with_c.backward()
+    assert model.plvae.dec_color.weight.grad.abs().sum() > 0
+    assert build_model("tiny").plvae.dec_color is None
+
+
+@pytest.mark.parametrize("skip_coords", [True, False])
+def test_positional_skips_without_absolute_coordinates(skip_coords):
+    # skip_coords=False: a positional skip reads only each parent point's offset from its coarse
+    # point, so moving every point of the hierarchy by one shift leaves the unpooled features as
+    # they were; with absolute coordinates they change.
+    from splatkit.models.point import Point
+    from splatkit.models.ptv3 import SerializedUnpooling
+
+    torch.manual_seed(0)
+    up = SerializedUnpooling(8, 4, 6, skip_features=False, skip_coords=skip_coords).eval()
+    parent_coord, inverse = torch.rand(30, 3), torch.randint(0, 10, (30,))
+    coarse_coord, feat = torch.rand(10, 3), torch.randn(10, 8)
+
+    def run(shift: float):
+        zeros = torch.zeros(30, dtype=torch.long)
+        parent = Point(coord=parent_coord + shift, feat=torch.zeros(30, 4), batch=zeros,
+                       grid_coord=torch.zeros(30, 3, dtype=torch.long))
+        coarse = Point(coord=coarse_coord + shift, feat=feat, batch=zeros[:10],
+                       grid_coord=torch.zeros(10, 3, dtype=torch.long), pooling_parent=parent, pooling_inverse=inverse)
+        with torch.no_grad():
+            return up(coarse).feat
+
+    moved = (run(0.0) - run(0.7)).abs().max()
+    assert (moved < 1e-6) if not skip_coords else (moved > 1e-3)
+    assert up.proj_skip[0].in_features == (6 if skip_coords else 3)

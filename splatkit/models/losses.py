@@ -154,7 +154,7 @@ class AnnealSchedule:
 def total_loss(outputs: dict[str, Tensor], renders: dict[str, Tensor] | None, targets: dict[str, Tensor],
                w: float, beta: tuple[float, float, float] = RENDER_BETA,
                omega: tuple[float, float] = VAE_OMEGA, kl_weight: float = 1.0, kl_free_bits: float = 0.0,
-               detach_vae_target: bool = True) -> dict[str, Tensor]:
+               detach_vae_target: bool = True, vae_color_weight: float = 0.0) -> dict[str, Tensor]:
     """L_total = (1 - w) L_render + w L_recon + L_vae + kl_weight * L_KL (paper: kl_weight = 1).
 
     Args:
@@ -172,6 +172,8 @@ def total_loss(outputs: dict[str, Tensor], renders: dict[str, Tensor] | None, ta
         detach_vae_target: L_vae reconstructs P_sparse as a fixed target (the paper's reading:
             the VAE learns P_sparse); False lets L_vae also move the encoder, which can then shrink
             the target towards a constant instead.
+        vae_color_weight: weight of L_vae's colour term, |c - c^| summed over RGB and averaged
+            over the latent points (with a model whose PL-VAE predicts colours, ``vae_color``).
     Returns:
         dict with "total" and every term ("render", "rgb", "depth", "semantic", "recon", "vae", "kl").
     """
@@ -191,6 +193,8 @@ def total_loss(outputs: dict[str, Tensor], renders: dict[str, Tensor] | None, ta
         if detach_vae_target:
             coord, feat = coord.detach(), feat.detach()
         out["vae"] = vae_loss(coord, outputs["sparse_coord_hat"], feat, outputs["sparse_feat_hat"], omega)
+        if "sparse_color_hat" in outputs:
+            out["vae"] = out["vae"] + vae_color_weight * (outputs["sparse_color"] - outputs["sparse_color_hat"]).abs().sum(1).mean()
         out["kl"] = kl_loss(outputs["mu_f"], outputs["logvar_f"], outputs["mu_p"], outputs["logvar_p"], kl_free_bits)
     else:
         out["vae"], out["kl"] = zero, zero

@@ -57,6 +57,9 @@ class ModelConfig:
     # PL-VAE only, and the encoder learns from what the decoder restores through z: the PL-VAE runs
     # once on detached P_sparse for those losses and once, with the same noise, for the decoder.
     vae_grad_to_encoder: bool = True
+    # The PL-VAE also reconstructs each latent point's colour (the mean colour of the input points
+    # it pools): a target beyond the paper's L_vae that asks z^f for the colours the render needs.
+    vae_color: bool = False
     semantic_dim: int = 64
     head_hidden: int = 64
     splat_color: bool = False
@@ -86,6 +89,19 @@ def _points_from_input(points: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tenso
     return coord, color, batch, feat
 
 
+def _latent_cell(sparse: Point, inverse: Tensor) -> Tensor:
+    """For every input point, the index of the P_sparse point its voxel pooled into (int64 [N])."""
+    chain = []
+    p = sparse
+    while p.pooling_parent is not None:
+        chain.append(p.pooling_inverse)
+        p = p.pooling_parent
+    cell = inverse
+    for inv in reversed(chain):  # finest pooling first
+        cell = inv.index_select(0, cell)
+    return cell
+
+
 class StructuralLatentModel(nn.Module):
     """PTv3 U-Net with the PL-VAE in its latent space, the reconstruction head and the render heads."""
 
@@ -96,7 +112,7 @@ class StructuralLatentModel(nn.Module):
         self.encoder = PTv3Encoder(cfg.backbone)
         c = self.encoder.out_channels
         self.plvae = (PLVAE(c, cfg.latent_dim, cfg.vae_hidden, cfg.vae_pool_heads, cfg.coord_residual,
-                            cfg.vae_coord_from_position)
+                            cfg.vae_coord_from_position, cfg.vae_color)
                       if cfg.plvae else None)
         self.vae_norm = nn.BatchNorm1d(c, affine=False) if cfg.plvae and cfg.vae_standardize else None
         self.decoder = PTv3Decoder(cfg.backbone)
@@ -142,6 +158,11 @@ class StructuralLatentModel(nn.Module):
             vae = self.plvae(vae_in, sparse.coord, sparse.batch, latent, noise)
             out.update({k: vae[k] for k in ("mu_f", "logvar_f", "mu_p", "logvar_p", "z_f", "z_p")})
             out["sparse_coord_hat"], out["sparse_feat_hat"] = vae["coord_hat"], vae["feat_hat"]
+            if "color_hat" in vae:
+                cell = _latent_cell(sparse, inverse)
+                total = color.new_zeros(sparse.coord.shape[0], 3).index_add_(0, cell, color)
+                count = torch.bincount(cell, minlength=sparse.coord.shape[0]).clamp_min(1)
+                out["sparse_color"], out["sparse_color_hat"] = total / count[:, None].to(color.dtype), vae["color_hat"]
             # what the decoder reads: the same values, with the gradient path into the encoder
             out["decoder_feat"] = (self.plvae(out["vae_feat"], sparse.coord, sparse.batch, latent, noise)["feat_hat"]
                                    if routed else vae["feat_hat"])
@@ -163,7 +184,9 @@ class StructuralLatentModel(nn.Module):
             with the PL-VAE also vae_feat [M, C] (what it encodes and reconstructs: P_sparse's
             features, standardised per channel with ``vae_standardize``), mu_f, logvar_f, z_f [M, L],
             mu_p, logvar_p, z_p [M, 3], sparse_coord_hat [M, 3], sparse_feat_hat [M, C], decoder_feat [M, C]
-            (P^_sparse as the decoder reads it: sparse_feat_hat's values); with colour splatting color_splat [N, 3].
+            (P^_sparse as the decoder reads it: sparse_feat_hat's values); with ``vae_color``
+            sparse_color (the mean input colour per P_sparse point) and sparse_color_hat [M, 3];
+            with colour splatting color_splat [N, 3].
         """
         out, sparse, inverse = self._encode(points, latent)
         if self.plvae is not None:

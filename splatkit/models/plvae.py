@@ -72,10 +72,13 @@ class PLVAE(nn.Module):
         pool_heads: heads of the attention pooling.
         coord_residual: predict mu^p and p^ as offsets (see module docstring).
         coord_from_position: decode p^ from z^p only (see module docstring).
+        color_target: the decoder also predicts each latent point's colour (``color_hat`` [M, 3],
+            the mean colour of the input points it pools; a target beyond the paper's L_vae).
     """
 
     def __init__(self, feat_channels: int, latent_dim: int = 32, hidden: int | None = None,
-                 pool_heads: int = 4, coord_residual: bool = True, coord_from_position: bool = False):
+                 pool_heads: int = 4, coord_residual: bool = True, coord_from_position: bool = False,
+                 color_target: bool = False):
         super().__init__()
         h = hidden or feat_channels
         self.feat_channels, self.latent_dim, self.coord_residual = feat_channels, latent_dim, coord_residual
@@ -88,6 +91,7 @@ class PLVAE(nn.Module):
         self.psi_dec = _mlp([latent_dim + 3, h, h], final_act=True)
         self.dec_feat = nn.Linear(h, feat_channels)
         self.dec_coord = _mlp([3, h, 3]) if coord_from_position else nn.Linear(h, 3)
+        self.dec_color = nn.Linear(h, 3) if color_target else None
 
     def posterior(self, feat: Tensor, coord: Tensor, batch: Tensor) -> dict[str, Tensor]:
         """feat [M, C], coord [M, 3] (normalised), batch [M] -> mu_f/logvar_f [M, L], mu_p/logvar_p [M, 3]."""
@@ -107,9 +111,12 @@ class PLVAE(nn.Module):
 
     def decode(self, z_f: Tensor, z_p: Tensor) -> tuple[Tensor, Tensor]:
         """Psi_dec: z_f [M, L], z_p [M, 3] -> (coord_hat [M, 3], feat_hat [M, C])."""
+        return self._decode(z_f, z_p)[:2]
+
+    def _decode(self, z_f: Tensor, z_p: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
         d = self.psi_dec(torch.cat([z_f, z_p], dim=1))
         coord_hat = self.dec_coord(z_p if self.coord_from_position else d) + (z_p if self.coord_residual else 0.0)
-        return coord_hat, self.dec_feat(d)
+        return coord_hat, self.dec_feat(d), None if self.dec_color is None else self.dec_color(d)
 
     def forward(self, feat: Tensor, coord: Tensor, batch: Tensor, latent: str = "posterior",
                 noise: tuple[Tensor, Tensor] | None = None) -> dict[str, Tensor]:
@@ -120,7 +127,8 @@ class PLVAE(nn.Module):
         (eps_f [M, L], eps_p [M, 3]) replaces the standard normal draws of either, so that two
         passes can share one sample.
 
-        Returns mu_f, logvar_f, z_f [M, L]; mu_p, logvar_p, z_p [M, 3]; coord_hat [M, 3]; feat_hat [M, C].
+        Returns mu_f, logvar_f, z_f [M, L]; mu_p, logvar_p, z_p [M, 3]; coord_hat [M, 3]; feat_hat [M, C];
+        with ``color_target`` color_hat [M, 3].
         """
         if latent not in ("posterior", "prior"):
             raise ValueError(f"latent: expected 'posterior' or 'prior', got {latent!r}")
@@ -135,7 +143,9 @@ class PLVAE(nn.Module):
         else:
             out["z_f"] = reparameterize(out["mu_f"], out["logvar_f"], self.training, eps_f)
             out["z_p"] = reparameterize(out["mu_p"], out["logvar_p"], self.training, eps_p)
-        out["coord_hat"], out["feat_hat"] = self.decode(out["z_f"], out["z_p"])
+        out["coord_hat"], out["feat_hat"], color_hat = self._decode(out["z_f"], out["z_p"])
+        if color_hat is not None:
+            out["color_hat"] = color_hat
         return out
 
 

@@ -54,6 +54,10 @@ class PTv3Config:
     # (positions). None (or the number of levels or more): every level, Pointcept's U-Net. 0:
     # everything the decoder restores beyond the points' positions comes through P^_sparse (the latent).
     skip_levels: int | None = None
+    # The positional skips (the levels without encoder features) carry each parent point's absolute
+    # coordinates and its offset from the coarse point it pooled into; False: the offset only, so
+    # where a point lies in the scene reaches the decoder through the latent alone.
+    skip_coords: bool = True
 
     def validate(self) -> None:
         s = len(self.enc_depths)
@@ -248,11 +252,12 @@ class SerializedUnpooling(nn.Module):
     docs/pretraining.md).
     """
 
-    def __init__(self, in_channels: int, skip_channels: int, out_channels: int, skip_features: bool = True):
+    def __init__(self, in_channels: int, skip_channels: int, out_channels: int, skip_features: bool = True,
+                 skip_coords: bool = True):
         super().__init__()
-        self.skip_features = skip_features
+        self.skip_features, self.skip_coords = skip_features, skip_coords
         self.proj = nn.Sequential(nn.Linear(in_channels, out_channels), _bn(out_channels), nn.GELU())
-        skip_in = skip_channels if skip_features else 6
+        skip_in = skip_channels if skip_features else (6 if skip_coords else 3)
         self.proj_skip = nn.Sequential(nn.Linear(skip_in, out_channels), _bn(out_channels), nn.GELU())
 
     def forward(self, point: Point) -> Point:
@@ -262,7 +267,9 @@ class SerializedUnpooling(nn.Module):
         if self.skip_features:
             skip = parent.feat
         else:
-            skip = torch.cat([parent.coord, parent.coord - point.coord.index_select(0, inverse)], dim=1)
+            skip = parent.coord - point.coord.index_select(0, inverse)
+            if self.skip_coords:
+                skip = torch.cat([parent.coord, skip], dim=1)
         return parent.with_feat(self.proj_skip(skip) + self.proj(point.feat).index_select(0, inverse))
 
 
@@ -337,7 +344,7 @@ class PTv3Decoder(nn.Module):
         for s in reversed(range(len(cfg.dec_depths))):
             start, depth = sum(cfg.dec_depths[:s]), cfg.dec_depths[s]
             self.up.append(SerializedUnpooling(dec_channels[s + 1], cfg.enc_channels[s], dec_channels[s],
-                                               skip_features=s < levels))
+                                               skip_features=s < levels, skip_coords=cfg.skip_coords))
             self.stages.append(_blocks(cfg, dec_channels[s], cfg.dec_num_head[s], cfg.dec_patch_size[s],
                                        depth, dp[start:start + depth][::-1]))
 
