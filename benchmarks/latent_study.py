@@ -79,6 +79,9 @@ VARIANTS: dict[str, list[str]] = {
     "vae_color": ["--vae-color-weight", "1.0"],
     "offsets_only": ["--no-skip-coords"],
     "vae_color_offsets_only": ["--vae-color-weight", "1.0", "--no-skip-coords"],
+    # ... with recoloured objects, so that the colours can come only from the input, through z
+    "vae_color_albedo": ["--vae-color-weight", "1.0", "--color-jitter", "1.0"],
+    "vae_color_10_albedo": ["--vae-color-weight", "10.0", "--color-jitter", "1.0"],
     "generated_24_standardized_3000": [*GEN24, "--vae-standardize", "--steps", "3000"],
     "generated_24_standardized_full_skips_3000": [*GEN24, "--vae-standardize", "--skip-levels", "99", "--steps", "3000"],
 }

@@ -110,9 +110,9 @@ def main() -> None:
 
     data_dir = Path(cfg.data_dir)
     if rank == 0:
-        scenes = generated_scenes(data_dir, cfg.scenes, cfg.seed) if cfg.scenes else None
+        scenes = generated_scenes(data_dir, cfg.scenes, cfg.data_seed) if cfg.scenes else None
         build_dataset(data_dir, scenes=scenes, frames_per_scene=cfg.frames, views=cfg.views, width=cfg.width,
-                      height=cfg.height, seed=cfg.seed, progress=cfg.progress)  # resumes / no-op when complete
+                      height=cfg.height, seed=cfg.data_seed, progress=cfg.progress)  # resumes / no-op when complete
     if world > 1:
         dist.barrier()
     dataset = TabletopDataset(data_dir, voxel_size=cfg.voxel_size)

@@ -103,7 +103,9 @@ class PretrainConfig:
     kl_free_bits: float = 0.5  # nats per latent dimension the KL leaves free (0: none)
     reasoned_geometry: bool = True  # ablation: False uses opacity 1, scale 0.001, identity rotation
     splat_color: bool = False  # ablation: splat colour beside the features
-    seed: int = 0
+    seed: int = 0  # the model's initialisation, the sample order and every training draw
+    # the simulated data (scene drops, generated scenes): one dataset serves every training seed
+    data_seed: int = 0
     device: str = "cpu"
     # "bfloat16": the networks run under bf16 autocast; the rasterizer and the losses stay float32
     precision: str = "float32"
@@ -121,7 +123,7 @@ class PretrainConfig:
     def check(self) -> None:
         """Raise ``ValueError`` naming the first setting out of its range."""
         ints = dict(scenes=0, frames=1, views=2, width=1, height=1, steps=1, batch_size=1, semantic_dim=1, warmup_steps=0, w_steps=0, max_points=0, log_every=1,
-                    image_every=0, ckpt_every=1, skip_levels=0, kl_warmup_steps=0)
+                    image_every=0, ckpt_every=1, skip_levels=0, kl_warmup_steps=0, seed=0, data_seed=0)
         for name, lo in ints.items():
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
@@ -153,7 +155,7 @@ class PretrainConfig:
 PRECISIONS = ("float32", "bfloat16")
 
 #: settings that define the network or the samples it trains on: a resume must use the checkpoint's
-MODEL_DATA_FIELDS = ("scenes", "frames", "views", "width", "height", "model", "semantic_dim", "teacher", "plvae", "reasoned_geometry", "splat_color", "seed", "batch_size",
+MODEL_DATA_FIELDS = ("scenes", "frames", "views", "width", "height", "model", "semantic_dim", "teacher", "plvae", "reasoned_geometry", "splat_color", "seed", "data_seed", "batch_size",
                      "voxel_size", "max_points", "render_scale", "light_jitter", "color_jitter", "yaw_jitter", "skip_levels", "vae_standardize", "vae_grad_to_encoder", "vae_coord_from_position", "detach_vae_target", "kl_free_bits", "vae_color_weight", "skip_coords")
 #: settings of the lr and loss-weight schedules: a resume that changes them follows the new values
 #: from the checkpoint's step on

@@ -182,8 +182,9 @@ def test_serialize_names_non_finite_coordinates():
         serialize(point)
 
 
-def _run_example(monkeypatch, name: str, argv: list[str]) -> None:
-    """Runs examples/<name>.py's main() in this process with ``argv``."""
+def _run_example(monkeypatch, name: str, argv: list[str], builds: list | None = None) -> None:
+    """Runs examples/<name>.py's main() in this process with ``argv`` (the keyword arguments of
+    each dataset build it asks for are appended to ``builds``)."""
     import importlib.util
     import sys
 
@@ -192,7 +193,8 @@ def _run_example(monkeypatch, name: str, argv: list[str]) -> None:
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     if hasattr(mod, "build_dataset"):
-        monkeypatch.setattr(mod, "build_dataset", lambda *a, **k: None)  # the fixture's dataset is complete
+        # the fixture's dataset is complete
+        monkeypatch.setattr(mod, "build_dataset", lambda *a, **k: None if builds is None else builds.append(k))
     monkeypatch.setattr(sys, "argv", [f"{name}.py", *argv])
     mod.main()
 
@@ -226,6 +228,22 @@ def test_pretrain_cli_resume_keeps_what_was_asked_and_never_loses_metrics(datase
         _run_example(monkeypatch, "pretrain", [*common, "--steps", "3", "--no-plvae"])
     err = capsys.readouterr().err
     assert "plvae: checkpoint True, asked False" in err and "--fresh" in err
+
+
+def test_pretrain_cli_training_seeds_share_one_dataset(dataset, tmp_path, monkeypatch):
+    # The study pretrains seeds 0, 1, 2 into one data folder: the simulated data follow --data-seed
+    # (default 0), not the training seed, which config.json records beside it.
+    import json
+
+    common = ["--data-dir", str(dataset.root), "--no-progress", "--image-every", "0", "--max-points", "400",
+              "--semantic-dim", "8", "--voxel-size", "0.02", "--warmup-steps", "1", "--steps", "1"]
+    builds: list = []
+    for argv in (["--seed", "2"], ["--seed", "2", "--data-seed", "5"]):
+        out = tmp_path / "_".join(argv)
+        _run_example(monkeypatch, "pretrain", [*common, *argv, "--out-dir", str(out)], builds)
+        config = json.loads((out / "config.json").read_text())
+        assert config["seed"] == 2 and config["data_seed"] == (5 if "--data-seed" in argv else 0)
+    assert [b["seed"] for b in builds] == [0, 5]
 
 
 def test_encode_cli_names_the_bad_argument(dataset, tmp_path, monkeypatch, capsys):
