@@ -82,6 +82,9 @@ VARIANTS: dict[str, list[str]] = {
     # ... with recoloured objects, so that the colours can come only from the input, through z
     "vae_color_albedo": ["--vae-color-weight", "1.0", "--color-jitter", "1.0"],
     "vae_color_10_albedo": ["--vae-color-weight", "10.0", "--color-jitter", "1.0"],
+    # LayerNorm in the U-Net's stem, poolings and unpoolings (BatchNorm's statistics come from one scene)
+    "layer_norm": ["--point-norm", "layer"],
+    "layer_norm_vae_color": ["--point-norm", "layer", "--vae-color-weight", "1.0"],
     "generated_24_standardized_3000": [*GEN24, "--vae-standardize", "--steps", "3000"],
     "generated_24_standardized_full_skips_3000": [*GEN24, "--vae-standardize", "--skip-levels", "99", "--steps", "3000"],
 }

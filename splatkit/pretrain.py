@@ -99,6 +99,7 @@ class PretrainConfig:
     # (ModelConfig.vae_color; beyond the paper)
     vae_color_weight: float = 0.0
     skip_coords: bool = True  # the positional skips carry absolute coordinates (PTv3Config.skip_coords)
+    point_norm: str = "batch"  # the U-Net's stem / pooling / unpooling normalisation (PTv3Config.point_norm)
     kl_warmup_steps: int = 0  # the KL weight ramps linearly from 0 over these steps
     kl_free_bits: float = 0.5  # nats per latent dimension the KL leaves free (0: none)
     reasoned_geometry: bool = True  # ablation: False uses opacity 1, scale 0.001, identity rotation
@@ -142,6 +143,8 @@ class PretrainConfig:
         for name in ("weight_decay", "kl_weight", "kl_free_bits", "vae_feat_weight", "vae_color_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)!r}")
+        if self.point_norm not in ("batch", "layer"):
+            raise ValueError(f"point_norm: expected 'batch' or 'layer', got {self.point_norm!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision: expected one of {PRECISIONS}, got {self.precision!r}")
 
@@ -156,7 +159,7 @@ PRECISIONS = ("float32", "bfloat16")
 
 #: settings that define the network or the samples it trains on: a resume must use the checkpoint's
 MODEL_DATA_FIELDS = ("scenes", "frames", "views", "width", "height", "model", "semantic_dim", "teacher", "plvae", "reasoned_geometry", "splat_color", "seed", "data_seed", "batch_size",
-                     "voxel_size", "max_points", "render_scale", "light_jitter", "color_jitter", "yaw_jitter", "skip_levels", "vae_standardize", "vae_grad_to_encoder", "vae_coord_from_position", "detach_vae_target", "kl_free_bits", "vae_color_weight", "skip_coords")
+                     "voxel_size", "max_points", "render_scale", "light_jitter", "color_jitter", "yaw_jitter", "skip_levels", "vae_standardize", "vae_grad_to_encoder", "vae_coord_from_position", "detach_vae_target", "kl_free_bits", "vae_color_weight", "skip_coords", "point_norm")
 #: settings of the lr and loss-weight schedules: a resume that changes them follows the new values
 #: from the checkpoint's step on
 SCHEDULE_FIELDS = ("steps", "lr", "weight_decay", "warmup_steps", "w_start", "w_end", "w_steps", "w_kind",
@@ -179,7 +182,8 @@ class Pretrainer(nn.Module):
                                  skip_levels=cfg.skip_levels, vae_standardize=cfg.vae_standardize,
                                  vae_grad_to_encoder=cfg.vae_grad_to_encoder,
                                  vae_coord_from_position=cfg.vae_coord_from_position,
-                                 vae_color=cfg.vae_color_weight > 0, skip_coords=cfg.skip_coords)
+                                 vae_color=cfg.vae_color_weight > 0, skip_coords=cfg.skip_coords,
+                                 point_norm=cfg.point_norm)
         self.reasoning = self.model.build_reasoning()
         self.teacher = make_teacher(cfg.teacher, cfg.semantic_dim, cfg.seed)
 

@@ -367,3 +367,29 @@ def test_positional_skips_without_absolute_coordinates(skip_coords):
     moved = (run(0.0) - run(0.7)).abs().max()
     assert (moved < 1e-6) if not skip_coords else (moved > 1e-3)
     assert up.proj_skip[0].in_features == (6 if skip_coords else 3)
+
+
+@pytest.mark.parametrize("point_norm", ["batch", "layer"])
+def test_point_norm_decides_whether_other_scenes_change_a_scenes_features(point_norm):
+    # point_norm="batch" (Pointcept's BatchNorm) normalises the stem, poolings and unpoolings in
+    # training with the statistics of every point of the step, so a second scene in the batch changes
+    # the first one's P_sparse; "layer" normalises each point on its own: the first scene's features
+    # are the same alone or batched, and the same in training and evaluation.
+    torch.manual_seed(0)
+    model = build_model("tiny", point_norm=point_norm, drop_path=0.0, shuffle_orders=False).train()
+    a, b = _cloud(7, 800), _cloud(8, 600)
+    both = {"coord": torch.cat([a["coord"], b["coord"]]), "color": torch.cat([a["color"], b["color"]]),
+            "batch": torch.cat([torch.zeros(800, dtype=torch.long), torch.ones(600, dtype=torch.long)])}
+    with torch.no_grad():
+        alone = model._encode(a)[1]
+        batched = model._encode(both)[1]
+        first = batched.feat[batched.batch == 0]
+        model.eval()
+        evaluated = model._encode(a)[1].feat
+    assert first.shape == alone.feat.shape
+    if point_norm == "layer":
+        assert torch.allclose(first, alone.feat, atol=1e-5) and torch.allclose(evaluated, alone.feat, atol=1e-5)
+    else:
+        assert (first - alone.feat).abs().max() > 1e-3 and (evaluated - alone.feat).abs().max() > 1e-3
+    with pytest.raises(ValueError, match="point_norm"):
+        build_model("tiny", point_norm="group")

@@ -14,6 +14,7 @@ CPU and is not bitwise reproducible; `index_select`'s backward (`index_add_`) is
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -58,6 +59,11 @@ class PTv3Config:
     # coordinates and its offset from the coarse point it pooled into; False: the offset only, so
     # where a point lies in the scene reaches the decoder through the latent alone.
     skip_coords: bool = True
+    # The normalisation of the stem, the poolings and the unpoolings (the blocks use LayerNorm):
+    # "batch" is Pointcept's BatchNorm, whose statistics in training come from the step's points
+    # (one scene per step here); "layer" normalises each point on its own, alike in training and
+    # evaluation.
+    point_norm: Literal["batch", "layer"] = "batch"
 
     def validate(self) -> None:
         s = len(self.enc_depths)
@@ -76,12 +82,16 @@ class PTv3Config:
         if self.skip_levels is not None and (isinstance(self.skip_levels, bool) or not isinstance(self.skip_levels, int)
                                              or self.skip_levels < 0):
             raise ValueError(f"PTv3Config.skip_levels: expected None or an int >= 0, got {self.skip_levels!r}")
+        if self.point_norm not in ("batch", "layer"):
+            raise ValueError(f"PTv3Config.point_norm: expected 'batch' or 'layer', got {self.point_norm!r}")
         bad = [o for o in self.order if o not in ORDERS]
         if not self.order or bad:
             raise ValueError(f"PTv3Config.order: expected a subset of {ORDERS}, got {self.order}")
 
 
-def _bn(channels: int) -> nn.BatchNorm1d:
+def _bn(channels: int, kind: str = "batch") -> nn.Module:
+    if kind == "layer":
+        return nn.LayerNorm(channels)
     return nn.BatchNorm1d(channels, eps=1e-3, momentum=0.01)  # Pointcept's BN settings
 
 
@@ -206,14 +216,14 @@ class SerializedPooling(nn.Module):
     """Merge the points that share a parent voxel (code >> 3 per level) and remember the parent."""
 
     def __init__(self, in_channels: int, out_channels: int, stride: int = 2, reduce: str = "amax",
-                 shuffle_orders: bool = True):
+                 shuffle_orders: bool = True, norm: str = "batch"):
         super().__init__()
         if reduce not in ("sum", "mean", "amin", "amax"):
             raise ValueError(f"reduce: expected sum, mean, amin or amax, got {reduce!r}")
         self.depth = (stride - 1).bit_length()  # levels merged: stride 2 -> 1, 4 -> 2, 8 -> 3
         self.reduce, self.shuffle_orders = reduce, shuffle_orders
         self.proj = nn.Linear(in_channels, out_channels)
-        self.norm = _bn(out_channels)
+        self.norm = _bn(out_channels, norm)
         self.act = nn.GELU()
 
     def forward(self, point: Point) -> Point:
@@ -253,12 +263,12 @@ class SerializedUnpooling(nn.Module):
     """
 
     def __init__(self, in_channels: int, skip_channels: int, out_channels: int, skip_features: bool = True,
-                 skip_coords: bool = True):
+                 skip_coords: bool = True, norm: str = "batch"):
         super().__init__()
         self.skip_features, self.skip_coords = skip_features, skip_coords
-        self.proj = nn.Sequential(nn.Linear(in_channels, out_channels), _bn(out_channels), nn.GELU())
+        self.proj = nn.Sequential(nn.Linear(in_channels, out_channels), _bn(out_channels, norm), nn.GELU())
         skip_in = skip_channels if skip_features else (6 if skip_coords else 3)
-        self.proj_skip = nn.Sequential(nn.Linear(skip_in, out_channels), _bn(out_channels), nn.GELU())
+        self.proj_skip = nn.Sequential(nn.Linear(skip_in, out_channels), _bn(out_channels, norm), nn.GELU())
 
     def forward(self, point: Point) -> Point:
         parent, inverse = point.pooling_parent, point.pooling_inverse
@@ -276,10 +286,10 @@ class SerializedUnpooling(nn.Module):
 class Embedding(nn.Module):
     """Stem: submanifold conv (Pointcept: kernel 5, no bias) + BN + GELU."""
 
-    def __init__(self, in_channels: int, channels: int, kernel_size: int = 5):
+    def __init__(self, in_channels: int, channels: int, kernel_size: int = 5, norm: str = "batch"):
         super().__init__()
         self.conv = SubMConv3d(in_channels, channels, kernel_size, bias=False)
-        self.norm = _bn(channels)
+        self.norm = _bn(channels, norm)
         self.act = nn.GELU()
 
     def forward(self, point: Point) -> Point:
@@ -301,14 +311,15 @@ class PTv3Encoder(nn.Module):
         super().__init__()
         cfg.validate()
         self.cfg = cfg
-        self.embedding = Embedding(cfg.in_channels, cfg.enc_channels[0], cfg.stem_kernel)
+        self.embedding = Embedding(cfg.in_channels, cfg.enc_channels[0], cfg.stem_kernel, cfg.point_norm)
         dp = torch.linspace(0, cfg.drop_path, sum(cfg.enc_depths)).tolist()
         self.down = nn.ModuleList()
         self.stages = nn.ModuleList()
         for s, depth in enumerate(cfg.enc_depths):
             if s > 0:
                 self.down.append(SerializedPooling(cfg.enc_channels[s - 1], cfg.enc_channels[s],
-                                                   cfg.stride[s - 1], shuffle_orders=cfg.shuffle_orders))
+                                                   cfg.stride[s - 1], shuffle_orders=cfg.shuffle_orders,
+                                                   norm=cfg.point_norm))
             start = sum(cfg.enc_depths[:s])
             self.stages.append(_blocks(cfg, cfg.enc_channels[s], cfg.enc_num_head[s],
                                        cfg.enc_patch_size[s], depth, dp[start:start + depth]))
@@ -344,7 +355,8 @@ class PTv3Decoder(nn.Module):
         for s in reversed(range(len(cfg.dec_depths))):
             start, depth = sum(cfg.dec_depths[:s]), cfg.dec_depths[s]
             self.up.append(SerializedUnpooling(dec_channels[s + 1], cfg.enc_channels[s], dec_channels[s],
-                                               skip_features=s < levels, skip_coords=cfg.skip_coords))
+                                               skip_features=s < levels, skip_coords=cfg.skip_coords,
+                                               norm=cfg.point_norm))
             self.stages.append(_blocks(cfg, dec_channels[s], cfg.dec_num_head[s], cfg.dec_patch_size[s],
                                        depth, dp[start:start + depth][::-1]))
 
