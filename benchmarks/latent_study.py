@@ -21,72 +21,85 @@ ROOT = Path(__file__).resolve().parents[1]
 
 #: the data of the GPU configuration (48 samples of 24 generated scenes)
 GEN24 = ["--data-dir", "data/gpu24", "--scenes", "24", "--frames", "2"]
+#: the defaults before LayerNorm, the standardised P_sparse and the colour target (the rows measured
+#: against them keep their flags relative to these)
+BN = ["--point-norm", "batch", "--no-vae-standardize", "--vae-color-weight", "0"]
 #: variant -> the flags of examples/pretrain.py that make it (the defaults fill in the rest)
 VARIANTS: dict[str, list[str]] = {
     # the U-Net as it was: encoder features at every decoder level, L_vae moving the encoder, KL in full
-    "full_skips": ["--skip-levels", "99", "--no-detach-vae-target", "--kl-free-bits", "0"],
-    "detached": ["--skip-levels", "99", "--kl-free-bits", "0"],  # L_vae target detached
-    "skip0": ["--skip-levels", "0", "--kl-free-bits", "0"],  # positions only below the latent
-    "default": [],  # skip0 with 0.5 free nats per latent dimension
-    "standardized": ["--vae-standardize"],  # ... and the PL-VAE sees P_sparse standardised per channel
-    "skip1": ["--skip-levels", "1"],  # encoder features at the finest level only
+    "full_skips": [*BN, "--skip-levels", "99", "--no-detach-vae-target", "--kl-free-bits", "0"],
+    "detached": [*BN, "--skip-levels", "99", "--kl-free-bits", "0"],  # L_vae target detached
+    "skip0": [*BN, "--skip-levels", "0", "--kl-free-bits", "0"],  # positions only below the latent
+    # the default: LayerNorm in the U-Net, P_sparse standardised for the PL-VAE, its colour target;
+    # positions-only skips and 0.5 free nats per latent dimension; and two more training seeds
+    "default": [],
+    "default_seed1": ["--seed", "1"],
+    "default_seed2": ["--seed", "2"],
+    "batch_norm": BN,  # the earlier default (BatchNorm, P_sparse as it is, no colour target)
+    "batch_norm_seed1": [*BN, "--seed", "1"],
+    "batch_norm_seed2": [*BN, "--seed", "2"],
+    "standardized": [*BN, "--vae-standardize"],  # ... and the PL-VAE sees P_sparse standardised per channel
+    "skip1": [*BN, "--skip-levels", "1"],  # encoder features at the finest level only
     # recoloured light: colours must come through z
-    "default_light": ["--light-jitter", "1.0"],
-    "default_albedo": ["--color-jitter", "1.0"],  # recoloured objects
+    "default_light": [*BN, "--light-jitter", "1.0"],
+    "default_albedo": [*BN, "--color-jitter", "1.0"],  # recoloured objects
     # turned worlds: positions no longer tell the objects apart
-    "default_yaw": ["--yaw-jitter", "1.0"],
+    "default_yaw": [*BN, "--yaw-jitter", "1.0"],
     # a sharper posterior for free: a less noisy z
-    "free_bits_2": ["--kl-free-bits", "2.0"],
+    "free_bits_2": [*BN, "--kl-free-bits", "2.0"],
     # twice the schedule: does the decoder learn to read z later?
-    "steps_1600": ["--steps", "1600"],
+    "steps_1600": [*BN, "--steps", "1600"],
     # 48 samples of 24 generated scenes (random objects and colours: shape no longer tells colour),
     # the GPU configuration's data: python examples/pretrain.py --scenes 24 --frames 2 --data-dir data/gpu24 --steps 1
-    "generated_24": GEN24,
-    "generated_24_kl_0.1": [*GEN24, "--kl-weight", "0.1"],
-    "generated_24_standardized": [*GEN24, "--vae-standardize"],
+    "generated_24": [*BN, *GEN24],
+    "generated_24_kl_0.1": [*BN, *GEN24, "--kl-weight", "0.1"],
+    "generated_24_standardized": [*BN, *GEN24, "--vae-standardize"],
     # ... with input colours at every decoder level / at the finest one
-    "generated_24_standardized_full_skips": [*GEN24, "--vae-standardize", "--skip-levels", "99"],
-    "generated_24_standardized_skip1": [*GEN24, "--vae-standardize", "--skip-levels", "1"],
+    "generated_24_standardized_full_skips": [*BN, *GEN24, "--vae-standardize", "--skip-levels", "99"],
+    "generated_24_standardized_skip1": [*BN, *GEN24, "--vae-standardize", "--skip-levels", "1"],
     # L_vae and L_KL train the PL-VAE only: the encoder learns from what the decoder restores through z
-    "routed": ["--no-vae-grad-to-encoder"],
-    "generated_24_standardized_routed": [*GEN24, "--vae-standardize", "--no-vae-grad-to-encoder"],
-    "generated_24_standardized_routed_free_bits_2": [*GEN24, "--vae-standardize", "--no-vae-grad-to-encoder",
+    "routed": [*BN, "--no-vae-grad-to-encoder"],
+    "generated_24_standardized_routed": [*BN, *GEN24, "--vae-standardize", "--no-vae-grad-to-encoder"],
+    "generated_24_standardized_routed_free_bits_2": [*BN, *GEN24, "--vae-standardize", "--no-vae-grad-to-encoder",
                                                      "--kl-free-bits", "2.0"],
     # L_vae's feature term as a mean over P_sparse's 128 channels instead of their sum (0.1 / 128)
-    "generated_24_vae_feat_mean": [*GEN24, "--vae-feat-weight", "0.00078125"],
-    "generated_24_standardized_routed_vae_feat_mean": [*GEN24, "--vae-standardize", "--no-vae-grad-to-encoder",
+    "generated_24_vae_feat_mean": [*BN, *GEN24, "--vae-feat-weight", "0.00078125"],
+    "generated_24_standardized_routed_vae_feat_mean": [*BN, *GEN24, "--vae-standardize", "--no-vae-grad-to-encoder",
                                                        "--vae-feat-weight", "0.00078125"],
     # P_sparse's coordinates decoded from z^p alone: z^f is not needed to place the points
-    "coord_from_position": ["--vae-coord-from-position"],
-    "generated_24_standardized_routed_coord_from_position": [*GEN24, "--vae-standardize", "--no-vae-grad-to-encoder",
+    "coord_from_position": [*BN, "--vae-coord-from-position"],
+    "generated_24_standardized_routed_coord_from_position": [*BN, *GEN24, "--vae-standardize", "--no-vae-grad-to-encoder",
                                                              "--vae-coord-from-position"],
-    "generated_24_coord_from_position": [*GEN24, "--vae-coord-from-position"],
+    "generated_24_coord_from_position": [*BN, *GEN24, "--vae-coord-from-position"],
     "generated_24_standardized_routed_coord_from_position_3000": [
-        *GEN24, "--vae-standardize", "--no-vae-grad-to-encoder", "--vae-coord-from-position", "--steps", "3000"],
+        *BN, *GEN24, "--vae-standardize", "--no-vae-grad-to-encoder", "--vae-coord-from-position", "--steps", "3000"],
     # ... and nothing but the render trains z^f (beyond the KL over its free bits)
-    "render_trained_z": ["--vae-standardize", "--no-vae-grad-to-encoder", "--vae-coord-from-position",
+    "render_trained_z": [*BN, "--vae-standardize", "--no-vae-grad-to-encoder", "--vae-coord-from-position",
                          "--vae-feat-weight", "0.00078125"],
-    "generated_24_render_trained_z": [*GEN24, "--vae-standardize", "--no-vae-grad-to-encoder",
+    "generated_24_render_trained_z": [*BN, *GEN24, "--vae-standardize", "--no-vae-grad-to-encoder",
                                       "--vae-coord-from-position", "--vae-feat-weight", "0.00078125"],
     # about 4x the latent points (one pooling stage fewer)
-    "fine": ["--model", "tiny_fine"],
-    "generated_24_standardized_fine": [*GEN24, "--vae-standardize", "--model", "tiny_fine"],
+    "fine": [*BN, "--model", "tiny_fine"],
+    "generated_24_standardized_fine": [*BN, *GEN24, "--vae-standardize", "--model", "tiny_fine"],
     # no PL-VAE: the decoder reads P_sparse as it is (positions-only skips): what a deterministic
     # bottleneck of the same points passes to the render
-    "generated_24_no_plvae": [*GEN24, "--no-plvae"],
+    "generated_24_no_plvae": [*BN, *GEN24, "--no-plvae"],
     # the PL-VAE also reconstructs each latent point's mean input colour; the positional skips
     # without absolute coordinates (offsets only); both
-    "vae_color": ["--vae-color-weight", "1.0"],
-    "offsets_only": ["--no-skip-coords"],
-    "vae_color_offsets_only": ["--vae-color-weight", "1.0", "--no-skip-coords"],
+    "vae_color": [*BN, "--vae-color-weight", "1.0"],
+    "offsets_only": [*BN, "--no-skip-coords"],
+    "vae_color_offsets_only": [*BN, "--vae-color-weight", "1.0", "--no-skip-coords"],
     # ... with recoloured objects, so that the colours can come only from the input, through z
-    "vae_color_albedo": ["--vae-color-weight", "1.0", "--color-jitter", "1.0"],
-    "vae_color_10_albedo": ["--vae-color-weight", "10.0", "--color-jitter", "1.0"],
+    "vae_color_albedo": [*BN, "--vae-color-weight", "1.0", "--color-jitter", "1.0"],
+    "vae_color_10_albedo": [*BN, "--vae-color-weight", "10.0", "--color-jitter", "1.0"],
     # LayerNorm in the U-Net's stem, poolings and unpoolings (BatchNorm's statistics come from one scene)
-    "layer_norm": ["--point-norm", "layer"],
-    "layer_norm_vae_color": ["--point-norm", "layer", "--vae-color-weight", "1.0"],
-    "generated_24_standardized_3000": [*GEN24, "--vae-standardize", "--steps", "3000"],
-    "generated_24_standardized_full_skips_3000": [*GEN24, "--vae-standardize", "--skip-levels", "99", "--steps", "3000"],
+    "layer_norm": [*BN, "--point-norm", "layer"],
+    "layer_norm_vae_color": [*BN, "--point-norm", "layer", "--vae-color-weight", "1.0"],
+    "layer_norm_standardized": [*BN, "--point-norm", "layer", "--vae-standardize"],
+    "layer_norm_free_bits_2": [*BN, "--point-norm", "layer", "--kl-free-bits", "2.0"],
+    "layer_norm_standardized_offsets_only": [*BN, "--point-norm", "layer", "--vae-standardize", "--no-skip-coords"],
+    "generated_24_standardized_3000": [*BN, *GEN24, "--vae-standardize", "--steps", "3000"],
+    "generated_24_standardized_full_skips_3000": [*BN, *GEN24, "--vae-standardize", "--skip-levels", "99", "--steps", "3000"],
 }
 
 COLUMNS = [("latent_active_units_f", "active mu_f", "{:d}"), ("latent_active_units_p", "active mu_p", "{:d}"),

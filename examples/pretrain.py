@@ -44,12 +44,9 @@ def parse_args() -> tuple[PretrainConfig, argparse.Namespace]:
     for f in dataclasses.fields(PretrainConfig):
         flag = "--" + f.name.replace("_", "-")
         # SUPPRESS: only the flags the user typed reach the namespace, so a resume knows what was asked
-        if f.type in ("bool", bool):
-            if f.default:
-                ap.add_argument("--no-" + f.name.replace("_", "-"), dest=f.name, action="store_false",
-                                default=argparse.SUPPRESS)
-            else:
-                ap.add_argument(flag, dest=f.name, action="store_true", default=argparse.SUPPRESS)
+        if f.type in ("bool", bool):  # --flag and --no-flag, whichever the default
+            ap.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS,
+                            help=f"default: {f.default}")
         else:
             typ = {"int": int, "float": float, "str": str}.get(str(f.type), str)
             ap.add_argument(flag, dest=f.name, type=typ, default=argparse.SUPPRESS,

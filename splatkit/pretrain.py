@@ -89,7 +89,7 @@ class PretrainConfig:
     # decoder levels whose skips carry encoder features (finest first; see PTv3Config.skip_levels):
     # 0 routes everything but the points' positions through the latent
     skip_levels: int = 0
-    vae_standardize: bool = False  # the PL-VAE sees P_sparse standardised per channel (ModelConfig)
+    vae_standardize: bool = True  # the PL-VAE sees P_sparse standardised per channel (ModelConfig)
     vae_grad_to_encoder: bool = True  # L_vae and L_KL train the encoder too (ModelConfig)
     vae_coord_from_position: bool = False  # the PL-VAE decodes P_sparse's coordinates from z^p alone
     detach_vae_target: bool = True  # L_vae reconstructs P_sparse as a fixed target
@@ -97,9 +97,9 @@ class PretrainConfig:
     vae_feat_weight: float = 0.1  # omega_2, the paper's weight of L_vae's feature term (omega_1 = 1)
     # > 0: the PL-VAE also reconstructs each latent point's mean input colour, with this weight
     # (ModelConfig.vae_color; beyond the paper)
-    vae_color_weight: float = 0.0
+    vae_color_weight: float = 1.0
     skip_coords: bool = True  # the positional skips carry absolute coordinates (PTv3Config.skip_coords)
-    point_norm: str = "batch"  # the U-Net's stem / pooling / unpooling normalisation (PTv3Config.point_norm)
+    point_norm: str = "layer"  # the U-Net's stem / pooling / unpooling normalisation (PTv3Config.point_norm)
     kl_warmup_steps: int = 0  # the KL weight ramps linearly from 0 over these steps
     kl_free_bits: float = 0.5  # nats per latent dimension the KL leaves free (0: none)
     reasoned_geometry: bool = True  # ablation: False uses opacity 1, scale 0.001, identity rotation
