@@ -35,6 +35,8 @@ VARIANTS: dict[str, list[str]] = {
     "default": [],
     "default_seed1": ["--seed", "1"],
     "default_seed2": ["--seed", "2"],
+    "default_seed3": ["--seed", "3"],
+    "default_seed4": ["--seed", "4"],
     "batch_norm": BN,  # the earlier default (BatchNorm, P_sparse as it is, no colour target)
     "batch_norm_seed1": [*BN, "--seed", "1"],
     "batch_norm_seed2": [*BN, "--seed", "2"],
