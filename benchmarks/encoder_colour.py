@@ -22,7 +22,7 @@ from torch import Tensor, nn
 from latent_probe import TRAIN_FRACTION, ridge_r2
 from splatkit.data import TabletopDataset
 from splatkit.models import build_model
-from splatkit.models.model import _latent_cell
+from splatkit.models.model import latent_point_colors
 from splatkit.pretrain import subsample
 
 
@@ -38,10 +38,7 @@ def layer_norms(module: nn.Module) -> None:
 def features_and_colours(model, sample: dict) -> tuple[Tensor, Tensor]:
     """P_sparse [M, C] of ``sample`` and its latent points' mean input colours [M, 3]."""
     out, sparse, inverse = model._encode({"coord": sample["points"], "color": sample["colors"]})
-    cell = _latent_cell(sparse, inverse)
-    m = sparse.coord.shape[0]
-    colour = torch.zeros(m, 3).index_add_(0, cell, sample["colors"].float())
-    return out["sparse_feat"], colour / torch.bincount(cell, minlength=m).clamp_min(1)[:, None]
+    return out["sparse_feat"], latent_point_colors(sparse, inverse, sample["colors"].float())
 
 
 def main() -> None:
@@ -66,7 +63,9 @@ def main() -> None:
     with torch.no_grad():
         model.eval()
         init = [features_and_colours(model, s) for s in samples]
-    cat = lambda rows, k: torch.cat([r[k] for r in rows])  # noqa: E731
+    def cat(rows: list, k: int) -> Tensor:
+        return torch.cat([r[k] for r in rows])
+
     init_r2 = ridge_r2(cat(init[:split], 0), cat(init[:split], 1), cat(init[split:], 0), cat(init[split:], 1))
     head = nn.Linear(model.encoder.out_channels, 3)
     opt = torch.optim.AdamW([*model.encoder.parameters(), *head.parameters()], lr=args.lr)

@@ -30,7 +30,7 @@ import random
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Optional
+from typing import Any, Iterable, Literal, Optional
 
 import numpy as np
 import torch
@@ -41,6 +41,7 @@ from torch import Tensor, nn
 from splatkit.cameras import backproject
 from splatkit.models import AnnealSchedule, build_model, kl_per_dim, total_loss
 from splatkit.models.losses import VAE_OMEGA
+from splatkit.models.ptv3 import POINT_NORMS
 from splatkit.models.teacher import load_teacher
 from splatkit.rendering import rasterization
 
@@ -99,7 +100,7 @@ class PretrainConfig:
     # (ModelConfig.vae_color; beyond the paper)
     vae_color_weight: float = 1.0
     skip_coords: bool = True  # the positional skips carry absolute coordinates (PTv3Config.skip_coords)
-    point_norm: str = "layer"  # the U-Net's stem / pooling / unpooling normalisation (PTv3Config.point_norm)
+    point_norm: Literal["batch", "layer"] = "layer"  # the U-Net's stem / pooling / unpooling normalisation (PTv3Config.point_norm)
     kl_warmup_steps: int = 0  # the KL weight ramps linearly from 0 over these steps
     kl_free_bits: float = 0.5  # nats per latent dimension the KL leaves free (0: none)
     reasoned_geometry: bool = True  # ablation: False uses opacity 1, scale 0.001, identity rotation
@@ -143,8 +144,8 @@ class PretrainConfig:
         for name in ("weight_decay", "kl_weight", "kl_free_bits", "vae_feat_weight", "vae_color_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)!r}")
-        if self.point_norm not in ("batch", "layer"):
-            raise ValueError(f"point_norm: expected 'batch' or 'layer', got {self.point_norm!r}")
+        if self.point_norm not in POINT_NORMS:
+            raise ValueError(f"point_norm: expected one of {POINT_NORMS}, got {self.point_norm!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision: expected one of {PRECISIONS}, got {self.precision!r}")
 

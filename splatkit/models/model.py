@@ -102,6 +102,14 @@ def _latent_cell(sparse: Point, inverse: Tensor) -> Tensor:
     return cell
 
 
+def latent_point_colors(sparse: Point, inverse: Tensor, color: Tensor) -> Tensor:
+    """[M, 3] mean colour of the input points (``color`` [N, 3]) that pooled into each P_sparse point."""
+    cell = _latent_cell(sparse, inverse)
+    m = sparse.coord.shape[0]
+    total = color.new_zeros(m, 3).index_add_(0, cell, color)
+    return total / torch.bincount(cell, minlength=m).clamp_min(1)[:, None].to(color.dtype)
+
+
 class StructuralLatentModel(nn.Module):
     """PTv3 U-Net with the PL-VAE in its latent space, the reconstruction head and the render heads."""
 
@@ -159,10 +167,8 @@ class StructuralLatentModel(nn.Module):
             out.update({k: vae[k] for k in ("mu_f", "logvar_f", "mu_p", "logvar_p", "z_f", "z_p")})
             out["sparse_coord_hat"], out["sparse_feat_hat"] = vae["coord_hat"], vae["feat_hat"]
             if "color_hat" in vae:
-                cell = _latent_cell(sparse, inverse)
-                total = color.new_zeros(sparse.coord.shape[0], 3).index_add_(0, cell, color)
-                count = torch.bincount(cell, minlength=sparse.coord.shape[0]).clamp_min(1)
-                out["sparse_color"], out["sparse_color_hat"] = total / count[:, None].to(color.dtype), vae["color_hat"]
+                out["sparse_color"] = latent_point_colors(sparse, inverse, color)
+                out["sparse_color_hat"] = vae["color_hat"]
             # what the decoder reads: the same values, with the gradient path into the encoder
             out["decoder_feat"] = (self.plvae(out["vae_feat"], sparse.coord, sparse.batch, latent, noise)["feat_hat"]
                                    if routed else vae["feat_hat"])

@@ -82,14 +82,18 @@ class PTv3Config:
         if self.skip_levels is not None and (isinstance(self.skip_levels, bool) or not isinstance(self.skip_levels, int)
                                              or self.skip_levels < 0):
             raise ValueError(f"PTv3Config.skip_levels: expected None or an int >= 0, got {self.skip_levels!r}")
-        if self.point_norm not in ("batch", "layer"):
-            raise ValueError(f"PTv3Config.point_norm: expected 'batch' or 'layer', got {self.point_norm!r}")
+        if self.point_norm not in POINT_NORMS:
+            raise ValueError(f"PTv3Config.point_norm: expected one of {POINT_NORMS}, got {self.point_norm!r}")
         bad = [o for o in self.order if o not in ORDERS]
         if not self.order or bad:
             raise ValueError(f"PTv3Config.order: expected a subset of {ORDERS}, got {self.order}")
 
 
-def _bn(channels: int, kind: str = "batch") -> nn.Module:
+#: the values of PTv3Config.point_norm
+POINT_NORMS = ("batch", "layer")
+
+
+def _point_norm(channels: int, kind: str = "batch") -> nn.Module:
     if kind == "layer":
         return nn.LayerNorm(channels)
     return nn.BatchNorm1d(channels, eps=1e-3, momentum=0.01)  # Pointcept's BN settings
@@ -223,7 +227,7 @@ class SerializedPooling(nn.Module):
         self.depth = (stride - 1).bit_length()  # levels merged: stride 2 -> 1, 4 -> 2, 8 -> 3
         self.reduce, self.shuffle_orders = reduce, shuffle_orders
         self.proj = nn.Linear(in_channels, out_channels)
-        self.norm = _bn(out_channels, norm)
+        self.norm = _point_norm(out_channels, norm)
         self.act = nn.GELU()
 
     def forward(self, point: Point) -> Point:
@@ -266,9 +270,9 @@ class SerializedUnpooling(nn.Module):
                  skip_coords: bool = True, norm: str = "batch"):
         super().__init__()
         self.skip_features, self.skip_coords = skip_features, skip_coords
-        self.proj = nn.Sequential(nn.Linear(in_channels, out_channels), _bn(out_channels, norm), nn.GELU())
+        self.proj = nn.Sequential(nn.Linear(in_channels, out_channels), _point_norm(out_channels, norm), nn.GELU())
         skip_in = skip_channels if skip_features else (6 if skip_coords else 3)
-        self.proj_skip = nn.Sequential(nn.Linear(skip_in, out_channels), _bn(out_channels, norm), nn.GELU())
+        self.proj_skip = nn.Sequential(nn.Linear(skip_in, out_channels), _point_norm(out_channels, norm), nn.GELU())
 
     def forward(self, point: Point) -> Point:
         parent, inverse = point.pooling_parent, point.pooling_inverse
@@ -289,7 +293,7 @@ class Embedding(nn.Module):
     def __init__(self, in_channels: int, channels: int, kernel_size: int = 5, norm: str = "batch"):
         super().__init__()
         self.conv = SubMConv3d(in_channels, channels, kernel_size, bias=False)
-        self.norm = _bn(channels, norm)
+        self.norm = _point_norm(channels, norm)
         self.act = nn.GELU()
 
     def forward(self, point: Point) -> Point:
