@@ -37,6 +37,14 @@ VARIANTS: dict[str, list[str]] = {
     "default_seed2": ["--seed", "2"],
     "default_seed3": ["--seed", "3"],
     "default_seed4": ["--seed", "4"],
+    "default_fine": ["--model", "tiny_fine"],  # ~4x the latent points
+    "default_fine_seed1": ["--model", "tiny_fine", "--seed", "1"],
+    "default_fine_seed2": ["--model", "tiny_fine", "--seed", "2"],
+    "default_offsets_only": ["--no-skip-coords"],  # the skips carry no absolute position
+    "default_offsets_only_seed1": ["--no-skip-coords", "--seed", "1"],
+    "default_offsets_only_seed2": ["--no-skip-coords", "--seed", "2"],
+    "default_recoloured": ["--color-jitter", "1.0"],  # each object recoloured per step
+    "default_turned": ["--yaw-jitter", "1.0"],  # each sample's world turned per step
     "batch_norm": BN,  # the earlier default (BatchNorm, P_sparse as it is, no colour target)
     "batch_norm_seed1": [*BN, "--seed", "1"],
     "batch_norm_seed2": [*BN, "--seed", "2"],
