@@ -43,6 +43,10 @@ VARIANTS: dict[str, list[str]] = {
     "default_offsets_only": ["--no-skip-coords"],  # the skips carry no absolute position
     "default_offsets_only_seed1": ["--no-skip-coords", "--seed", "1"],
     "default_offsets_only_seed2": ["--no-skip-coords", "--seed", "2"],
+    # the skips' absolute coordinates blurred in training by N(0, 0.1^2) (normalised units, about 4 cm on the bundled tables)
+    "default_coord_noise": ["--skip-coord-noise", "0.1"],
+    "default_coord_noise_seed1": ["--skip-coord-noise", "0.1", "--seed", "1"],
+    "default_coord_noise_seed2": ["--skip-coord-noise", "0.1", "--seed", "2"],
     "default_recoloured": ["--color-jitter", "1.0"],  # each object recoloured per step
     "default_turned": ["--yaw-jitter", "1.0"],  # each sample's world turned per step
     "batch_norm": BN,  # the earlier default (BatchNorm, P_sparse as it is, no colour target)

@@ -100,6 +100,8 @@ class PretrainConfig:
     # (ModelConfig.vae_color; beyond the paper)
     vae_color_weight: float = 1.0
     skip_coords: bool = True  # the positional skips carry absolute coordinates (PTv3Config.skip_coords)
+    # > 0: training noise on those absolute coordinates, std in normalised units (PTv3Config.skip_coord_noise)
+    skip_coord_noise: float = 0.0
     point_norm: Literal["batch", "layer"] = "layer"  # the U-Net's stem / pooling / unpooling normalisation (PTv3Config.point_norm)
     kl_warmup_steps: int = 0  # the KL weight ramps linearly from 0 over these steps
     kl_free_bits: float = 0.5  # nats per latent dimension the KL leaves free (0: none)
@@ -131,7 +133,7 @@ class PretrainConfig:
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"{name}: expected an int >= {lo}, got {v!r}")
         for name in ("lr", "weight_decay", "render_scale", "w_start", "w_end", "kl_weight", "kl_free_bits",
-                     "vae_feat_weight", "vae_color_weight", "light_jitter", "color_jitter", "yaw_jitter"):
+                     "vae_feat_weight", "vae_color_weight", "light_jitter", "color_jitter", "yaw_jitter", "skip_coord_noise"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f"{name}: expected a finite number, got {v!r}")
@@ -141,7 +143,7 @@ class PretrainConfig:
         for name in ("light_jitter", "color_jitter", "yaw_jitter"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name}: expected a value in [0, 1], got {getattr(self, name)!r}")
-        for name in ("weight_decay", "kl_weight", "kl_free_bits", "vae_feat_weight", "vae_color_weight"):
+        for name in ("weight_decay", "kl_weight", "kl_free_bits", "vae_feat_weight", "vae_color_weight", "skip_coord_noise"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: expected >= 0, got {getattr(self, name)!r}")
         if self.point_norm not in POINT_NORMS:
@@ -160,7 +162,7 @@ PRECISIONS = ("float32", "bfloat16")
 
 #: settings that define the network or the samples it trains on: a resume must use the checkpoint's
 MODEL_DATA_FIELDS = ("scenes", "frames", "views", "width", "height", "model", "semantic_dim", "teacher", "plvae", "reasoned_geometry", "splat_color", "seed", "data_seed", "batch_size",
-                     "voxel_size", "max_points", "render_scale", "light_jitter", "color_jitter", "yaw_jitter", "skip_levels", "vae_standardize", "vae_grad_to_encoder", "vae_coord_from_position", "detach_vae_target", "kl_free_bits", "vae_color_weight", "skip_coords", "point_norm")
+                     "voxel_size", "max_points", "render_scale", "light_jitter", "color_jitter", "yaw_jitter", "skip_levels", "vae_standardize", "vae_grad_to_encoder", "vae_coord_from_position", "detach_vae_target", "kl_free_bits", "vae_color_weight", "skip_coords", "skip_coord_noise", "point_norm")
 #: settings of the lr and loss-weight schedules: a resume that changes them follows the new values
 #: from the checkpoint's step on
 SCHEDULE_FIELDS = ("steps", "lr", "weight_decay", "warmup_steps", "w_start", "w_end", "w_steps", "w_kind",
@@ -184,7 +186,7 @@ class Pretrainer(nn.Module):
                                  vae_grad_to_encoder=cfg.vae_grad_to_encoder,
                                  vae_coord_from_position=cfg.vae_coord_from_position,
                                  vae_color=cfg.vae_color_weight > 0, skip_coords=cfg.skip_coords,
-                                 point_norm=cfg.point_norm)
+                                 skip_coord_noise=cfg.skip_coord_noise, point_norm=cfg.point_norm)
         self.reasoning = self.model.build_reasoning()
         self.teacher = make_teacher(cfg.teacher, cfg.semantic_dim, cfg.seed)
 

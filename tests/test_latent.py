@@ -377,6 +377,43 @@ def test_positional_skips_without_absolute_coordinates(skip_coords):
     assert up.proj_skip[0].in_features == (6 if skip_coords else 3)
 
 
+def test_skip_coordinate_noise_in_training_only():
+    # skip_coord_noise: in training the positional skip reads coordinates + std * N(0, 1) (one draw
+    # from torch's generator), offsets untouched; in evaluation it reads the coordinates as they are.
+    from splatkit.models.point import Point
+    from splatkit.models.ptv3 import PTv3Config, SerializedUnpooling
+    from splatkit.pretrain import PretrainConfig
+
+    torch.manual_seed(0)
+    up = SerializedUnpooling(8, 4, 6, skip_features=False, norm="layer", skip_coord_noise=0.25)
+    parent_coord, inverse = torch.rand(30, 3), torch.randint(0, 10, (30,))
+    coarse_coord, feat = torch.rand(10, 3), torch.randn(10, 8)
+    zeros = torch.zeros(30, dtype=torch.long)
+    parent = Point(coord=parent_coord, feat=torch.zeros(30, 4), batch=zeros, grid_coord=torch.zeros(30, 3, dtype=torch.long))
+    coarse = Point(coord=coarse_coord, feat=feat, batch=zeros[:10], grid_coord=torch.zeros(10, 3, dtype=torch.long),
+                   pooling_parent=parent, pooling_inverse=inverse)
+    offset = parent_coord - coarse_coord[inverse]
+
+    def by_hand(coord):
+        with torch.no_grad():
+            return up.proj_skip(torch.cat([coord, offset], 1)) + up.proj(feat)[inverse]
+
+    torch.manual_seed(7)
+    with torch.no_grad():
+        trained = up.train()(coarse).feat
+    torch.manual_seed(7)
+    noisy = parent_coord + 0.25 * torch.randn(30, 3)
+    assert torch.allclose(trained, by_hand(noisy), atol=1e-6)
+    assert (trained - by_hand(parent_coord)).abs().max() > 1e-2
+    with torch.no_grad():
+        assert torch.allclose(up.eval()(coarse).feat, by_hand(parent_coord), atol=1e-6)
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="skip_coord_noise"):
+            PTv3Config(skip_coord_noise=bad).validate()
+        with pytest.raises(ValueError, match="skip_coord_noise"):
+            PretrainConfig(skip_coord_noise=bad).check()
+
+
 @pytest.mark.parametrize("point_norm", ["batch", "layer"])
 def test_point_norm_decides_whether_other_scenes_change_a_scenes_features(point_norm):
     # point_norm="batch" (Pointcept's BatchNorm) normalises the stem, poolings and unpoolings in

@@ -13,6 +13,7 @@ CPU and is not bitwise reproducible; `index_select`'s backward (`index_add_`) is
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -59,6 +60,10 @@ class PTv3Config:
     # coordinates and its offset from the coarse point it pooled into; False: the offset only, so
     # where a point lies in the scene reaches the decoder through the latent alone.
     skip_coords: bool = True
+    # > 0: in training, Gaussian noise of this standard deviation (normalised coordinates) is added
+    # to the absolute coordinates of the positional skips, so that the decoder can tell where a
+    # point lies only coarsely and must find the finer scene in the latent. Evaluation adds none.
+    skip_coord_noise: float = 0.0
     # The normalisation of the stem, the poolings and the unpoolings (the blocks use LayerNorm):
     # "batch" is Pointcept's BatchNorm, whose statistics in training come from the step's points
     # (one scene per step here); "layer" normalises each point on its own, alike in training and
@@ -73,6 +78,8 @@ class PTv3Config:
             raise ValueError("PTv3Config: stride and dec_* need one entry fewer than enc_* (stages)")
         if not self.grid_size > 0:
             raise ValueError(f"PTv3Config.grid_size: expected a positive float, got {self.grid_size}")
+        if not (math.isfinite(self.skip_coord_noise) and self.skip_coord_noise >= 0):
+            raise ValueError(f"PTv3Config.skip_coord_noise: expected a finite float >= 0, got {self.skip_coord_noise}")
         for c, h in zip(tuple(self.enc_channels) + tuple(self.dec_channels),
                         tuple(self.enc_num_head) + tuple(self.dec_num_head)):
             if c % h:
@@ -267,9 +274,9 @@ class SerializedUnpooling(nn.Module):
     """
 
     def __init__(self, in_channels: int, skip_channels: int, out_channels: int, skip_features: bool = True,
-                 skip_coords: bool = True, norm: str = "batch"):
+                 skip_coords: bool = True, norm: str = "batch", skip_coord_noise: float = 0.0):
         super().__init__()
-        self.skip_features, self.skip_coords = skip_features, skip_coords
+        self.skip_features, self.skip_coords, self.skip_coord_noise = skip_features, skip_coords, skip_coord_noise
         self.proj = nn.Sequential(nn.Linear(in_channels, out_channels), _point_norm(out_channels, norm), nn.GELU())
         skip_in = skip_channels if skip_features else (6 if skip_coords else 3)
         self.proj_skip = nn.Sequential(nn.Linear(skip_in, out_channels), _point_norm(out_channels, norm), nn.GELU())
@@ -283,7 +290,10 @@ class SerializedUnpooling(nn.Module):
         else:
             skip = parent.coord - point.coord.index_select(0, inverse)
             if self.skip_coords:
-                skip = torch.cat([parent.coord, skip], dim=1)
+                coord = parent.coord
+                if self.training and self.skip_coord_noise > 0:
+                    coord = coord + self.skip_coord_noise * torch.randn_like(coord)
+                skip = torch.cat([coord, skip], dim=1)
         return parent.with_feat(self.proj_skip(skip) + self.proj(point.feat).index_select(0, inverse))
 
 
@@ -360,7 +370,7 @@ class PTv3Decoder(nn.Module):
             start, depth = sum(cfg.dec_depths[:s]), cfg.dec_depths[s]
             self.up.append(SerializedUnpooling(dec_channels[s + 1], cfg.enc_channels[s], dec_channels[s],
                                                skip_features=s < levels, skip_coords=cfg.skip_coords,
-                                               norm=cfg.point_norm))
+                                               norm=cfg.point_norm, skip_coord_noise=cfg.skip_coord_noise))
             self.stages.append(_blocks(cfg, dec_channels[s], cfg.dec_num_head[s], cfg.dec_patch_size[s],
                                        depth, dp[start:start + depth][::-1]))
 
