@@ -269,7 +269,7 @@ class SerializedUnpooling(nn.Module):
 
     The skip is the parent's encoder features, or with ``skip_features=False`` only where the
     parent points lie: their coordinates and their offsets from the coarse point they pooled into
-    (with offsets alone the decoder learned colours worse and leaned on the latent no more:
+    (with offsets alone the decoder leans on the latent more, but renders the whole view worse:
     docs/pretraining.md).
     """
 
