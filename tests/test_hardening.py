@@ -212,7 +212,7 @@ def test_gaussian_covering_the_image_is_rendered_as_the_reference():
     ref_r, ref_a, _ = reference.render(*(t.detach() for t in leaves), vm, K, 64, 64)
     torch.testing.assert_close(alpha.double(), ref_a, atol=1e-5, rtol=0)
     torch.testing.assert_close(render.double(), ref_r, atol=1e-5, rtol=0)
-    assert float(alpha.min()) > 0.5 * float(leaves[3][0].detach())
+    assert float(alpha.detach().min()) > 0.5 * float(leaves[3][0].detach())
 
 
 # ------------------------------------------------------------------------------------------------
