@@ -163,7 +163,7 @@ def test_free_bits_leave_small_dimensions_without_gradient():
     lam = 0.1
     loss = kl_loss(mu, logvar, mp, lp, free_bits=lam)
     expected = float(per_dim.clamp_min(lam).sum()) + 3 * lam  # the coordinate dims carry 0 < lam
-    assert abs(float(loss) - expected) < 1e-5
+    assert abs(float(loss.detach()) - expected) < 1e-5
     loss.backward()
     assert mu.grad[:, 0].abs().sum() > 0 and mu.grad[:, 1:].abs().sum() == 0
     # without free bits every dimension is pulled to the prior
