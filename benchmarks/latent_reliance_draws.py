@@ -24,11 +24,14 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="write the table as JSON here")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    rows = {}
+    rows, datasets = {}, {}
     for ckpt in args.checkpoints:
         module = load_pretrained(ckpt)
         cfg = module.cfg
-        dataset = TabletopDataset(Path(cfg.data_dir), voxel_size=cfg.voxel_size)
+        key = (cfg.data_dir, cfg.voxel_size)  # the checkpoints of one study share their data
+        if key not in datasets:
+            datasets[key] = TabletopDataset(Path(cfg.data_dir), voxel_size=cfg.voxel_size)
+        dataset = datasets[key]
         rel = [latent_diagnostics(module, dataset, seed=s)["latent_reliance"] for s in args.draws]
         rows[ckpt] = {"training_seed": cfg.seed, "draws": args.draws, "reliance": [round(r, 6) for r in rel]}
         print(f"{ckpt} (training seed {cfg.seed}): " + ", ".join(f"{r:.2%}" for r in rel), flush=True)

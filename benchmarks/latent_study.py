@@ -24,34 +24,23 @@ GEN24 = ["--data-dir", "data/gpu24", "--scenes", "24", "--frames", "2"]
 #: the defaults before LayerNorm, the standardised P_sparse and the colour target (the rows measured
 #: against them keep their flags relative to these)
 BN = ["--point-norm", "batch", "--no-vae-standardize", "--vae-color-weight", "0"]
-#: variant -> the flags of examples/pretrain.py that make it (the defaults fill in the rest)
+#: variant -> the flags of examples/pretrain.py that make it (the defaults fill in the rest);
+#: ``<variant>_seed<k>`` is the same run at training seed k (see ``variant_flags``)
 VARIANTS: dict[str, list[str]] = {
     # the U-Net as it was: encoder features at every decoder level, L_vae moving the encoder, KL in full
     "full_skips": [*BN, "--skip-levels", "99", "--no-detach-vae-target", "--kl-free-bits", "0"],
     "detached": [*BN, "--skip-levels", "99", "--kl-free-bits", "0"],  # L_vae target detached
     "skip0": [*BN, "--skip-levels", "0", "--kl-free-bits", "0"],  # positions only below the latent
     # the default: LayerNorm in the U-Net, P_sparse standardised for the PL-VAE, its colour target;
-    # positions-only skips and 0.5 free nats per latent dimension; and two more training seeds
+    # positions-only skips and 0.5 free nats per latent dimension
     "default": [],
-    "default_seed1": ["--seed", "1"],
-    "default_seed2": ["--seed", "2"],
-    "default_seed3": ["--seed", "3"],
-    "default_seed4": ["--seed", "4"],
     "default_fine": ["--model", "tiny_fine"],  # ~4x the latent points
-    "default_fine_seed1": ["--model", "tiny_fine", "--seed", "1"],
-    "default_fine_seed2": ["--model", "tiny_fine", "--seed", "2"],
     "default_offsets_only": ["--no-skip-coords"],  # the skips carry no absolute position
-    "default_offsets_only_seed1": ["--no-skip-coords", "--seed", "1"],
-    "default_offsets_only_seed2": ["--no-skip-coords", "--seed", "2"],
     # the skips' absolute coordinates blurred in training by N(0, 0.1^2) (normalised units, about 4 cm on the bundled tables)
     "default_coord_noise": ["--skip-coord-noise", "0.1"],
-    "default_coord_noise_seed1": ["--skip-coord-noise", "0.1", "--seed", "1"],
-    "default_coord_noise_seed2": ["--skip-coord-noise", "0.1", "--seed", "2"],
     "default_recoloured": ["--color-jitter", "1.0"],  # each object recoloured per step
     "default_turned": ["--yaw-jitter", "1.0"],  # each sample's world turned per step
     "batch_norm": BN,  # the earlier default (BatchNorm, P_sparse as it is, no colour target)
-    "batch_norm_seed1": [*BN, "--seed", "1"],
-    "batch_norm_seed2": [*BN, "--seed", "2"],
     "standardized": [*BN, "--vae-standardize"],  # ... and the PL-VAE sees P_sparse standardised per channel
     "skip1": [*BN, "--skip-levels", "1"],  # encoder features at the finest level only
     # recoloured light: colours must come through z
@@ -123,19 +112,33 @@ COLUMNS = [("latent_active_units_f", "active mu_f", "{:d}"), ("latent_active_uni
            ("rgb_l1_mean_color_all", "mean-colour L1", "{:.4f}"), ("train_seconds", "train [s]", "{:.0f}")]
 
 
+def variant_flags(name: str) -> list[str]:
+    """The flags of variant ``name``: a ``VARIANTS`` key, or one with ``_seed<k>`` appended."""
+    base, sep, seed = name.rpartition("_seed")
+    if name not in VARIANTS and sep and seed.isdigit() and base in VARIANTS:
+        return [*VARIANTS[base], "--seed", seed]
+    if name not in VARIANTS:
+        raise argparse.ArgumentTypeError(f"expected a variant of {list(VARIANTS)}, optionally with _seed<k>, got {name!r}")
+    return VARIANTS[name]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), help="variants, each optionally with _seed<k>")
     ap.add_argument("--steps", type=int, default=800)
     ap.add_argument("--out-dir", default="runs/latent_study")
     ap.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="flags passed to every run")
     args = ap.parse_args()
+    try:
+        flags = {name: variant_flags(name) for name in args.variants}
+    except argparse.ArgumentTypeError as e:
+        ap.error(f"--variants: {e}")
     out = Path(args.out_dir)
     rows = {}
     for name in args.variants:
         run = out / name
         cmd = [sys.executable, str(ROOT / "examples" / "pretrain.py"), "--steps", str(args.steps), "--out-dir", str(run),
-               "--fresh", "--no-progress", *VARIANTS[name], *args.extra]
+               "--fresh", "--no-progress", *flags[name], *args.extra]
         print(" ".join(cmd), flush=True)
         tic = time.perf_counter()
         subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
@@ -152,7 +155,7 @@ def main() -> None:
             else:
                 v = v * 100 if key == "depth_l1_m" else v
                 cells.append(fmt.format(int(v) if "d}" in fmt else v))
-        lines.append(f"| {name} | `{' '.join(VARIANTS[name])}` | " + " | ".join(cells) + " |")
+        lines.append(f"| {name} | `{' '.join(flags[name])}` | " + " | ".join(cells) + " |")
     table = "\n".join(lines)
     (out / "table.md").write_text(table + "\n")
     print(table)
