@@ -40,6 +40,9 @@ VARIANTS: dict[str, list[str]] = {
     "default_coord_noise": ["--skip-coord-noise", "0.1"],
     "default_recoloured": ["--color-jitter", "1.0"],  # each object recoloured per step
     "default_turned": ["--yaw-jitter", "1.0"],  # each sample's world turned per step
+    # the present default on generated scenes, where an object's colour cannot be told from where it lies
+    "default_generated": [*GEN24],
+    "default_generated_full_skips": [*GEN24, "--skip-levels", "99"],  # encoder features around the latent
     "batch_norm": BN,  # the earlier default (BatchNorm, P_sparse as it is, no colour target)
     "standardized": [*BN, "--vae-standardize"],  # ... and the PL-VAE sees P_sparse standardised per channel
     "skip1": [*BN, "--skip-levels", "1"],  # encoder features at the finest level only
