@@ -43,6 +43,8 @@ VARIANTS: dict[str, list[str]] = {
     # the present default on generated scenes, where an object's colour cannot be told from where it lies
     "default_generated": [*GEN24],
     "default_generated_full_skips": [*GEN24, "--skip-levels", "99"],  # encoder features around the latent
+    "default_generated_no_plvae": [*GEN24, "--no-plvae"],  # a deterministic bottleneck: P_sparse to the decoder
+    "default_generated_kl_0.1": [*GEN24, "--kl-weight", "0.1"],  # a less noisy z
     "batch_norm": BN,  # the earlier default (BatchNorm, P_sparse as it is, no colour target)
     "standardized": [*BN, "--vae-standardize"],  # ... and the PL-VAE sees P_sparse standardised per channel
     "skip1": [*BN, "--skip-levels", "1"],  # encoder features at the finest level only
