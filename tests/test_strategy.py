@@ -350,6 +350,43 @@ def test_check_sanity_errors():
         DefaultStrategy().step_post_backward(params, optimizers, DefaultStrategy().initialize_state(), 0, info)
 
 
+@pytest.mark.parametrize("with_ut", [True, False])
+def test_default_strategy_names_the_eval3d_limit(with_ut):
+    """A 3D-evaluated render composites from the 3D Gaussians, so its means2d gets no gradient (as in
+    gsplat 1.5.3; with the UT projection means2d does not even require one): DefaultStrategy says so
+    and points to MCMCStrategy, which trains such a scene."""
+    torch.manual_seed(0)
+    params, optimizers, views, Ks, target = _scene("cpu")
+
+    def render():
+        return rasterization(
+            means=params["means"], quats=params["quats"], scales=torch.exp(params["scales"]),
+            opacities=torch.sigmoid(params["opacities"]), colors=params["sh0"], viewmats=views, Ks=Ks,
+            width=W, height=H, sh_degree=0, packed=False, with_ut=with_ut, with_eval3d=True)
+
+    default = DefaultStrategy(refine_start_iter=0, refine_every=1)
+    renders, _, info = render()
+    if with_ut:
+        with pytest.raises(StrategyError, match="with_ut=True or with_eval3d=True.*MCMCStrategy"):
+            default.step_pre_backward(params, optimizers, default.initialize_state(), 0, info)
+    else:
+        default.step_pre_backward(params, optimizers, default.initialize_state(), 0, info)
+        torch.nn.functional.l1_loss(renders, target).backward()
+        assert info["means2d"].grad is None and params["means"].grad.abs().sum() > 0
+        with pytest.raises(StrategyError, match="with_eval3d=True.*MCMCStrategy"):
+            default.step_post_backward(params, optimizers, default.initialize_state(), 0, info)
+    for opt in optimizers.values():
+        opt.zero_grad(set_to_none=True)
+
+    mcmc = MCMCStrategy(refine_start_iter=0, refine_every=1)
+    state, n = mcmc.initialize_state(), params["means"].shape[0]
+    renders, _, info = render()
+    mcmc.step_pre_backward(params, optimizers, state, 1, info)
+    torch.nn.functional.l1_loss(renders, target).backward()
+    mcmc.step_post_backward(params, optimizers, state, 1, info, lr=1e-3)
+    assert params["means"].shape[0] > n  # relocated and grew
+
+
 # ---------------------------------------------------------------------------------------------
 # MCMC: relocation kernel, relocate / sample_add, noise
 

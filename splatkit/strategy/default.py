@@ -94,6 +94,10 @@ class DefaultStrategy(Strategy):
         """Keeps the gradient of ``info[key_for_gradient]`` (the 2D means) for the post step."""
         _require(self.key_for_gradient in info,
                  f"info: {self.key_for_gradient!r} (the 2D means of the Gaussians) is required but missing")
+        _require(info[self.key_for_gradient].requires_grad,
+                 f"info[{self.key_for_gradient!r}] does not require grad, so DefaultStrategy cannot read its gradient: "
+                 "render trainable Gaussians; a render with with_ut=True or with_eval3d=True gives means2d no "
+                 "gradient (as gsplat's does), use MCMCStrategy there")
         info[self.key_for_gradient].retain_grad()
 
     def step_post_backward(
@@ -148,7 +152,8 @@ class DefaultStrategy(Strategy):
         else:
             grads = means2d.grad
             _require(grads is not None, f"info[{self.key_for_gradient!r}] has no .grad: call step_pre_backward "
-                                        "before loss.backward()")
+                                        "before loss.backward(); a render with with_eval3d=True gives means2d no "
+                                        "gradient (as gsplat's does), use MCMCStrategy there")
         # pixels -> [-1, 1] screen space, summed over the step's cameras
         grads = grads.clone()
         grads[..., 0] *= info["width"] / 2.0 * info["n_cameras"]
