@@ -33,7 +33,7 @@ bootstrap 95 % CI and p, and McNemar's exact test on episode-level majorities (s
 ``splatkit.downstream.compare_arms``).
 
 Jobs run in this process (``--workers 1``) or in worker processes (identical results). Each job's
-result is saved under ``<out-dir>/jobs/`` with a fingerprint of its settings and checkpoint and the
+result is saved under ``<out-dir>/jobs/`` with a fingerprint of its settings and checkpoint weights and the
 sha1 of the code (the sources of splatkit, splatkit.scenes and splatkit.kernels), and reused by a
 later run with the same fingerprint and code (``--fresh``: never; ``--ignore-code-changes``: whatever
 the code), so an interrupted study resumes, and disjoint
@@ -190,7 +190,7 @@ def describe_checkpoints(ckpts: dict[str, list[tuple]]) -> dict[str, list[dict]]
                 bad = {f: d[f] for f in want if d[f] != want[f]}
                 if bad:
                     raise SystemExit(f"{arm}: checkpoint {p} has {bad}; {arm} needs {want}")
-                d["sha1"] = hashlib.sha1(Path(p).read_bytes()).hexdigest()
+                d["sha1"] = ds.weights_sha1(p)
             d["label"] = f"seed{d.get('seed', k if k is not None else '?')}"
             items.append(d)
         labels = [d["label"] for d in items]
@@ -201,7 +201,7 @@ def describe_checkpoints(ckpts: dict[str, list[tuple]]) -> dict[str, list[dict]]
                 d["label"] = f"{i}:{d['label']}"
         shas = [d["sha1"] for d in items if "sha1" in d]
         if len(set(shas)) != len(shas):
-            raise SystemExit(f"{arm}: two checkpoints are the same file content")
+            raise SystemExit(f"{arm}: two checkpoints hold the same weights")
         info[arm] = items
     return info
 

@@ -272,6 +272,24 @@ def checkpoint_flags(checkpoint: str | Path) -> dict:
             "steps": int(cfg.steps), "step": None if step is None else int(step)}
 
 
+def weights_sha1(checkpoint: str | Path) -> str:
+    """SHA-1 of what a frozen encoder reads from a pretraining checkpoint: the model config and the
+    ``model.*`` tensors (name, dtype, shape, bytes). The file's own bytes also hold the wall-clock
+    training time, so two identical CPU runs give different files but the same weights hash."""
+    import hashlib
+
+    from safetensors import safe_open
+
+    h = hashlib.sha1()
+    with safe_open(str(checkpoint), "pt") as f:
+        h.update(((f.metadata() or {}).get("config") or "").encode())
+        for key in sorted(k for k in f.keys() if k.startswith("model.")):
+            t = f.get_tensor(key).contiguous()
+            h.update(f"{key}|{t.dtype}|{tuple(t.shape)}|".encode())
+            h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
 def make_encoder(kind: str, checkpoint: str | Path | None = None, model: str = "tiny", seed: int = 0) -> PointEncoder:
     """Build an encoder of :data:`ENCODER_KINDS`.
 

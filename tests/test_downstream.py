@@ -281,6 +281,28 @@ def checkpoints(tmp_path_factory) -> dict[str, str]:
     return out
 
 
+def test_weights_sha1_ignores_the_training_time(tmp_path):
+    """Two saves of the same weights differ in their bytes (the training time is metadata) but not in
+    ``weights_sha1``; other weights, or another config, change it."""
+    import hashlib
+
+    from splatkit.pretrain import PretrainConfig, Pretrainer, make_optimizer, save_checkpoint
+
+    def save(name, torch_seed, train_seconds, **kw):
+        cfg = PretrainConfig(seed=7, **kw)
+        torch.manual_seed(torch_seed)
+        module = Pretrainer(cfg)
+        opt, sched = make_optimizer(module, cfg)
+        save_checkpoint(tmp_path / name, module, opt, sched, step=0, train_seconds=train_seconds)
+        return tmp_path / name
+
+    a, b, c = save("a", 1, 1.5), save("b", 1, 2.25), save("c", 2, 1.5)
+    d = save("d", 1, 1.5, reasoned_geometry=False)
+    assert hashlib.sha1(a.read_bytes()).digest() != hashlib.sha1(b.read_bytes()).digest()
+    assert ds.weights_sha1(a) == ds.weights_sha1(b)
+    assert ds.weights_sha1(c) != ds.weights_sha1(a) and ds.weights_sha1(d) != ds.weights_sha1(a)
+
+
 def test_checkpoint_arms_are_checked(checkpoints, demos):
     d, _ = demos
     assert ds.checkpoint_flags(checkpoints["no_geometry"]) == {"plvae": True, "reasoned_geometry": False, "seed": 7,
