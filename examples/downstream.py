@@ -199,9 +199,13 @@ def describe_checkpoints(ckpts: dict[str, list[tuple]]) -> dict[str, list[dict]]
                   "pretraining seeds. Labelling them by position.", flush=True)
             for i, d in enumerate(items):
                 d["label"] = f"{i}:{d['label']}"
-        shas = [d["sha1"] for d in items if "sha1" in d]
-        if len(set(shas)) != len(shas):
-            raise SystemExit(f"{arm}: two checkpoints hold the same weights")
+        by_sha: dict[str, list[str]] = {}
+        for d in items:
+            if "sha1" in d:
+                by_sha.setdefault(d["sha1"], []).append(d["path"])
+        same = [paths for paths in by_sha.values() if len(paths) > 1]
+        if same:
+            raise SystemExit(f"{arm}: these checkpoints hold the same weights: {same}")
         info[arm] = items
     return info
 

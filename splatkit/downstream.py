@@ -273,16 +273,22 @@ def checkpoint_flags(checkpoint: str | Path) -> dict:
 
 
 def weights_sha1(checkpoint: str | Path) -> str:
-    """SHA-1 of what a frozen encoder reads from a pretraining checkpoint: the model config and the
-    ``model.*`` tensors (name, dtype, shape, bytes). The file's own bytes also hold the wall-clock
-    training time, so two identical CPU runs give different files but the same weights hash."""
+    """SHA-1 of what a frozen encoder reads from a pretraining checkpoint: the settings that define
+    the network (``splatkit.pretrain.MODEL_DATA_FIELDS``) and the ``model.*`` tensors (name, dtype,
+    shape, bytes). The file also holds the wall-clock training time, the optimiser, the RNG states
+    and run-only settings (output folder, progress bars), so two identical CPU runs give different
+    files but the same weights hash. An unreadable file raises an error naming ``checkpoint``."""
     import hashlib
+    import json
 
     from safetensors import safe_open
 
-    h = hashlib.sha1()
+    from splatkit.pretrain import MODEL_DATA_FIELDS, _read_checkpoint
+
+    meta, _ = _read_checkpoint(checkpoint, tensors=False)
+    cfg = json.loads(meta["config"])
+    h = hashlib.sha1(json.dumps({k: cfg.get(k) for k in MODEL_DATA_FIELDS}, sort_keys=True).encode())
     with safe_open(str(checkpoint), "pt") as f:
-        h.update(((f.metadata() or {}).get("config") or "").encode())
         for key in sorted(k for k in f.keys() if k.startswith("model.")):
             t = f.get_tensor(key).contiguous()
             h.update(f"{key}|{t.dtype}|{tuple(t.shape)}|".encode())

@@ -282,25 +282,34 @@ def checkpoints(tmp_path_factory) -> dict[str, str]:
 
 
 def test_weights_sha1_ignores_the_training_time(tmp_path):
-    """Two saves of the same weights differ in their bytes (the training time is metadata) but not in
-    ``weights_sha1``; other weights, or another config, change it."""
+    """Two saves of the same weights, differing in training time, step, history, RNG state and
+    run-only settings, differ in their bytes but not in ``weights_sha1``; other weights, or another
+    network setting that leaves every tensor as it is, change it."""
     import hashlib
 
     from splatkit.pretrain import PretrainConfig, Pretrainer, make_optimizer, save_checkpoint
 
-    def save(name, torch_seed, train_seconds, **kw):
+    def save(name, torch_seed, train_seconds, step=0, history=None, **kw):
         cfg = PretrainConfig(seed=7, **kw)
         torch.manual_seed(torch_seed)
         module = Pretrainer(cfg)
         opt, sched = make_optimizer(module, cfg)
-        save_checkpoint(tmp_path / name, module, opt, sched, step=0, train_seconds=train_seconds)
+        torch.rand(step + 1)  # another RNG state in the file
+        save_checkpoint(tmp_path / name, module, opt, sched, step=step, history=history, train_seconds=train_seconds)
         return tmp_path / name
 
-    a, b, c = save("a", 1, 1.5), save("b", 1, 2.25), save("c", 2, 1.5)
-    d = save("d", 1, 1.5, reasoned_geometry=False)
+    a = save("a", 1, 1.5)
+    b = save("b", 1, 2.25, step=3, history=[{"loss": 1.0}] * 3, out_dir=str(tmp_path / "elsewhere"), progress=False)
+    c = save("c", 2, 1.5)
+    d = save("d", 1, 1.5, kl_free_bits=1.0)  # a network setting with no tensor of its own
     assert hashlib.sha1(a.read_bytes()).digest() != hashlib.sha1(b.read_bytes()).digest()
     assert ds.weights_sha1(a) == ds.weights_sha1(b)
     assert ds.weights_sha1(c) != ds.weights_sha1(a) and ds.weights_sha1(d) != ds.weights_sha1(a)
+    with pytest.raises(FileNotFoundError, match="no such checkpoint"):
+        ds.weights_sha1(tmp_path / "missing.safetensors")
+    (tmp_path / "junk.safetensors").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="junk.safetensors"):
+        ds.weights_sha1(tmp_path / "junk.safetensors")
 
 
 def test_checkpoint_arms_are_checked(checkpoints, demos):

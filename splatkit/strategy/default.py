@@ -148,7 +148,9 @@ class DefaultStrategy(Strategy):
         if self.absgrad:
             grads = getattr(means2d, "absgrad", None)
             _require(grads is not None, f"info[{self.key_for_gradient!r}] has no .absgrad: absgrad=True needs "
-                                        "rasterization(..., absgrad=True) and a backward pass")
+                                        "rasterization(..., absgrad=True) and a backward pass; a render with "
+                                        "with_eval3d=True gives means2d no gradient (as gsplat's does), use "
+                                        "MCMCStrategy there")
         else:
             grads = means2d.grad
             _require(grads is not None, f"info[{self.key_for_gradient!r}] has no .grad: call step_pre_backward "
