@@ -41,6 +41,8 @@ Everything is seeded and deterministic on CPU (one torch thread is recommended b
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import os
 import time
@@ -278,16 +280,12 @@ def weights_sha1(checkpoint: str | Path) -> str:
     shape, bytes). The file also holds the wall-clock training time, the optimiser, the RNG states
     and run-only settings (output folder, progress bars), so two identical CPU runs give different
     files but the same weights hash. An unreadable file raises an error naming ``checkpoint``."""
-    import hashlib
-    import json
-
     from safetensors import safe_open
 
-    from splatkit.pretrain import MODEL_DATA_FIELDS, _read_checkpoint
+    from splatkit.pretrain import MODEL_DATA_FIELDS, config_from_checkpoint
 
-    meta, _ = _read_checkpoint(checkpoint, tensors=False)
-    cfg = json.loads(meta["config"])
-    h = hashlib.sha1(json.dumps({k: cfg.get(k) for k in MODEL_DATA_FIELDS}, sort_keys=True).encode())
+    cfg = config_from_checkpoint(checkpoint)  # validates the file and its config, naming the path
+    h = hashlib.sha1(json.dumps({k: getattr(cfg, k) for k in MODEL_DATA_FIELDS}, sort_keys=True).encode())
     with safe_open(str(checkpoint), "pt") as f:
         for key in sorted(k for k in f.keys() if k.startswith("model.")):
             t = f.get_tensor(key).contiguous()

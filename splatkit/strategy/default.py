@@ -10,6 +10,10 @@ import torch
 from .base import Strategy
 from .ops import Params, _require, duplicate, remove, reset_opa, split
 
+#: why a 3D-evaluated render cannot be grown by the 2D-gradient criterion
+_EVAL3D_HINT = ("a render with with_ut=True or with_eval3d=True gives means2d no gradient (as gsplat's does), "
+                "use MCMCStrategy there")
+
 
 @dataclass
 class DefaultStrategy(Strategy):
@@ -96,8 +100,7 @@ class DefaultStrategy(Strategy):
                  f"info: {self.key_for_gradient!r} (the 2D means of the Gaussians) is required but missing")
         _require(info[self.key_for_gradient].requires_grad,
                  f"info[{self.key_for_gradient!r}] does not require grad, so DefaultStrategy cannot read its gradient: "
-                 "render trainable Gaussians; a render with with_ut=True or with_eval3d=True gives means2d no "
-                 "gradient (as gsplat's does), use MCMCStrategy there")
+                 f"render trainable Gaussians; {_EVAL3D_HINT}")
         info[self.key_for_gradient].retain_grad()
 
     def step_post_backward(
@@ -148,14 +151,11 @@ class DefaultStrategy(Strategy):
         if self.absgrad:
             grads = getattr(means2d, "absgrad", None)
             _require(grads is not None, f"info[{self.key_for_gradient!r}] has no .absgrad: absgrad=True needs "
-                                        "rasterization(..., absgrad=True) and a backward pass; a render with "
-                                        "with_eval3d=True gives means2d no gradient (as gsplat's does), use "
-                                        "MCMCStrategy there")
+                                        f"rasterization(..., absgrad=True) and a backward pass; {_EVAL3D_HINT}")
         else:
             grads = means2d.grad
             _require(grads is not None, f"info[{self.key_for_gradient!r}] has no .grad: call step_pre_backward "
-                                        "before loss.backward(); a render with with_eval3d=True gives means2d no "
-                                        "gradient (as gsplat's does), use MCMCStrategy there")
+                                        f"before loss.backward(); {_EVAL3D_HINT}")
         # pixels -> [-1, 1] screen space, summed over the step's cameras
         grads = grads.clone()
         grads[..., 0] *= info["width"] / 2.0 * info["n_cameras"]
