@@ -3,7 +3,8 @@ cameras, and the on-disk format that ``splatkit.data`` reads (``docs/dataset.md`
 
 A frame is written into a hidden temporary folder and renamed into place, so a crash never leaves a
 half-written frame; a rerun drops stale temporaries, restores the simulator from the last complete
-frame and continues, giving the same files as an uninterrupted run.
+frame and continues, giving the same files as an uninterrupted run. A scene folder has one writer at
+a time (a file lock): two runs that build the same dataset write each scene once between them.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import json
 import math
 import os
 import shutil
+import sys
 import time
 import zlib
 from collections.abc import Callable, Sequence
@@ -20,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from filelock import FileLock, Timeout
 from torch import Tensor
 
 from splatkit.cameras import sample_hemisphere_viewmats
@@ -27,6 +30,7 @@ from splatkit.data import check_scene_names, complete_frames, frame_name, read_j
 
 FORMAT_VERSION = 1
 TMP_PREFIX = ".tmp-"
+LOCK_NAME = ".writer.lock"  # held by the one process writing a scene folder
 DEFAULT_FOVY = math.radians(55.0)
 #: workspace crop: the table top in x, y; from just below its surface to this height in z [m]
 WORKSPACE_Z = (-0.01, 0.35)
@@ -163,17 +167,34 @@ def write_scene(
     Raises:
         ValueError: if ``scene_dir`` holds frames made with other settings.
     """
-    from splatkit.scenes.render import SceneRenderer
-    from splatkit.scenes.simulate import SimConfig, TabletopSim
+    from splatkit.scenes.simulate import SimConfig
 
     settings = settings or RenderSettings()
     settings.check()
     sim_config = sim_config or SimConfig()
-    usd_path = Path(usd_path)
     scene_dir = Path(scene_dir)
-    name = scene_dir.name
     scene_dir.mkdir(parents=True, exist_ok=True)
-    for p in scene_dir.iterdir():  # stale temporaries of a crashed run (one writer per scene)
+    # One writer per scene: a second process (two runs building one dataset) waits here and then
+    # resumes after the frames the first wrote, instead of racing it for the same frame folders.
+    lock = FileLock(scene_dir / LOCK_NAME)
+    try:
+        lock.acquire(blocking=False)
+    except Timeout:
+        print(f"{scene_dir}: another process is writing this scene; waiting for it", file=sys.stderr, flush=True)
+        lock.acquire()
+    try:
+        return _write_scene_locked(Path(usd_path), scene_dir, int(frames), settings, seed, device, sim_config, on_frame)
+    finally:
+        lock.release()
+
+
+def _write_scene_locked(usd_path: Path, scene_dir: Path, frames: int, settings: RenderSettings, seed: int,
+                        device: str, sim_config, on_frame) -> list[int]:
+    from splatkit.scenes.render import SceneRenderer
+    from splatkit.scenes.simulate import TabletopSim
+
+    name = scene_dir.name
+    for p in scene_dir.iterdir():  # stale temporaries of a crashed run (the lock makes this the only writer)
         if p.name.startswith(TMP_PREFIX):
             shutil.rmtree(p) if p.is_dir() else p.unlink()
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+import threading
 
 import numpy as np
 import pytest
@@ -283,6 +284,39 @@ def test_interrupted_write_resumes_without_corrupt_frames(built, monkeypatch):
     # resuming with other settings is refused
     with pytest.raises(ValueError, match="scene_dir"):
         dataset.write_scene(built["usd"], out, FRAMES + 1, settings=dataset.RenderSettings(views=V, width=32, height=24), seed=4)
+    shutil.rmtree(out.parent)
+
+
+def test_two_writers_of_one_scene_write_it_once(built):
+    """Two writers of one scene folder at once (two runs building one dataset): the second waits for
+    the first's lock, then finds every frame written; the files are those of a single build."""
+    ref = built["root"] / "tiny"
+    out = built["base"] / "two_writers" / "tiny"
+    kw = dict(settings=dataset.RenderSettings(views=V, width=W, height=H), seed=4)
+    start = threading.Barrier(2)
+    written, errors = [None, None], []
+
+    def writer(i):
+        start.wait()
+        try:
+            written[i] = dataset.write_scene(built["usd"], out, FRAMES, **kw)
+        except Exception as e:  # noqa: BLE001 - reported by the assertion below
+            errors.append(e)
+
+    threads = [threading.Thread(target=writer, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    assert sorted(written, key=len) == [[], list(range(FRAMES))]
+    assert data.complete_frames(out) == list(range(FRAMES))
+    for k in range(FRAMES):
+        a, b = ref / f"frame_{k:04d}", out / f"frame_{k:04d}"
+        assert _files(a) == _files(b)
+        for name in _files(a):
+            if name != "meta.json":
+                assert (a / name).read_bytes() == (b / name).read_bytes(), (k, name)
     shutil.rmtree(out.parent)
 
 
