@@ -46,6 +46,7 @@ VARIANTS: dict[str, list[str]] = {
     "default_generated_no_plvae": [*GEN24, "--no-plvae"],  # a deterministic bottleneck: P_sparse to the decoder
     "default_generated_kl_0.1": [*GEN24, "--kl-weight", "0.1"],  # a less noisy z
     "default_generated_3000": [*GEN24, "--steps", "3000"],
+    "default_generated_fine": [*GEN24, "--model", "tiny_fine"],  # ~4x the latent points: finer colour in z
     "batch_norm": BN,  # the earlier default (BatchNorm, P_sparse as it is, no colour target)
     "standardized": [*BN, "--vae-standardize"],  # ... and the PL-VAE sees P_sparse standardised per channel
     "skip1": [*BN, "--skip-levels", "1"],  # encoder features at the finest level only

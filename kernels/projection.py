@@ -210,6 +210,46 @@ def fisheye_jacobian(p: wp.vec3, K: wp.mat33, g: float, q: float, rho2: float) -
 
 
 @wp.func
+def image_projection(p: wp.vec3, K: wp.mat33, lim: wp.vec4, camera: int) -> tuple[wp.vec2, wp.mat33]:
+    """(pixel mean, Jacobian as the top rows of a 3 x 3) of camera point ``p`` under gsplat's model
+    ``camera`` (0 pinhole, its Jacobian at the point clamped to ``lim``; 1 orthographic; 2
+    equidistant fisheye)."""
+    J = wp.mat33(K[0, 0], 0.0, 0.0, 0.0, K[1, 1], 0.0, 0.0, 0.0, 0.0)  # orthographic
+    uv = wp.vec2(K[0, 0] * p[0] + K[0, 2], K[1, 1] * p[1] + K[1, 2])
+    if camera == 2:
+        g, q, w, rho2 = fisheye_terms(p)
+        J = fisheye_jacobian(p, K, g, q, rho2)
+        uv = wp.vec2(K[0, 0] * p[0] * g + K[0, 2], K[1, 1] * p[1] * g + K[1, 2])
+    elif camera == 0:
+        J = ewa_jacobian(p, K, lim)
+        rz = 1.0 / p[2]
+        uv = wp.vec2(K[0, 0] * p[0] * rz + K[0, 2], K[1, 1] * p[1] * rz + K[1, 2])
+    return uv, J
+
+
+@wp.kernel
+def proj_kernel(
+    means: wp.array(dtype=wp.vec3),  # [B * C * N] camera-space means
+    covars: wp.array(dtype=wp.mat33),  # [B * C * N] camera-space covariances
+    Ks: wp.array(dtype=wp.mat33),  # [B * C]
+    n: int,  # Gaussians per camera
+    wf: float,
+    hf: float,
+    camera: int,
+    means2d: wp.array(dtype=wp.vec2),
+    covars2d: wp.array(dtype=wp.mat22),
+):
+    """gsplat's ``proj``: J cov J^T without dilation or culling. Its backward is Warp's generated
+    adjoint (fisheye_terms' one loop has a constant trip count, so it is unrolled)."""
+    i = wp.tid()
+    K = Ks[i // n]
+    uv, J = image_projection(means[i], K, jacobian_limits(K, wf, hf), camera)
+    m = J * covars[i] * wp.transpose(J)
+    means2d[i] = uv
+    covars2d[i] = wp.mat22(m[0, 0], m[0, 1], m[1, 0], m[1, 1])
+
+
+@wp.func
 def project_entry(
     mean: wp.vec3, sigma: wp.mat33, vm: wp.mat44, K: wp.mat33, opacity: float, wf: float, hf: float, eps2d: float,
     near_plane: float, far_plane: float, radius_clip: float, use_opacities: int, calc_compensations: int, camera: int,
@@ -224,20 +264,12 @@ def project_entry(
     p = rot * mean + t
     cov_c = rot * sigma * wp.transpose(rot)
     lim = jacobian_limits(K, wf, hf)
-    J = wp.mat33(K[0, 0], 0.0, 0.0, 0.0, K[1, 1], 0.0, 0.0, 0.0, 0.0)  # orthographic
-    uv = wp.vec2(K[0, 0] * p[0] + K[0, 2], K[1, 1] * p[1] + K[1, 2])
+    uv, J = image_projection(p, K, lim, camera)
     abc = wp.vec3()
     if camera == 2:
-        g, q, w, rho2 = fisheye_terms(p)
-        J = fisheye_jacobian(p, K, g, q, rho2)
-        uv = wp.vec2(K[0, 0] * p[0] * g + K[0, 2], K[1, 1] * p[1] * g + K[1, 2])
         m = J * cov_c * wp.transpose(J)  # (J is full here: no zero pattern to exploit)
         abc = wp.vec3(m[0, 0], m[0, 1], m[1, 1])
     else:
-        if camera == 0:
-            J = ewa_jacobian(p, K, lim)
-            rz = 1.0 / p[2]
-            uv = wp.vec2(K[0, 0] * p[0] * rz + K[0, 2], K[1, 1] * p[1] * rz + K[1, 2])
         abc = ewa_cov2d(J, cov_c)
     valid, det, comp, rxy = footprint(abc, uv[0], uv[1], eps2d, opacity, use_opacities, calc_compensations,
                                       radius_clip, wf, hf)

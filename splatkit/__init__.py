@@ -6,7 +6,7 @@ from splatkit.indices import accumulate, rasterize_to_indices_in_range
 from splatkit.geometry import (LocalGeometry, curve_codes, knn, local_covariance, local_geometry,
                                mean_neighbor_distance, pca_normals, principal_frames, voxel_downsample)
 from splatkit.ply import export_splats
-from splatkit.projection import fully_fused_projection, quat_scale_to_covar_preci
+from splatkit.projection import fully_fused_projection, proj, quat_scale_to_covar_preci, world_to_cam
 from splatkit.projection_ut import (FThetaCameraDistortionParameters, FThetaPolynomialType, UnscentedTransformParameters,
                                    fully_fused_projection_with_ut)
 from splatkit.rendering import rasterization
@@ -24,6 +24,8 @@ __all__ = [
     "rasterization",
     "RollingShutterType",
     "quat_scale_to_covar_preci",
+    "world_to_cam",
+    "proj",
     "fully_fused_projection",
     "fully_fused_projection_with_ut",
     "UnscentedTransformParameters",

@@ -8,7 +8,7 @@ nothing of size [B, C, N] but those counts is allocated.
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Literal, Optional
 
 import torch
 import warp as wp
@@ -126,6 +126,120 @@ def quat_scale_to_covar_preci(
         covars = covars[..., _TRIU[0], _TRIU[1]]
         precis = precis[..., _TRIU[0], _TRIU[1]]
     return (covars if compute_covar else None), (precis if compute_preci else None)
+
+
+# --------------------------------------------------------------------------------------------
+# world_to_cam and proj: the fused projection's two halves on their own (gsplat's helpers)
+# --------------------------------------------------------------------------------------------
+
+
+def world_to_cam(means: Tensor, covars: Tensor, viewmats: Tensor) -> tuple[Tensor, Tensor]:
+    """Gaussians in each camera's frame (gsplat 1.5.3's ``world_to_cam``, plain torch as there).
+
+    Args:
+        means: [..., N, 3] world positions. covars: [..., N, 3, 3] world covariances.
+        viewmats: [..., C, 4, 4] world-to-camera (OpenCV axes); the leading dims are batches.
+
+    Returns:
+        (means [..., C, N, 3], covars [..., C, N, 3, 3]) in camera coordinates: R x + t, R S R^T.
+    """
+    _checks.tensor("means", means, (..., None, 3))
+    lead, n = tuple(means.shape[:-2]), means.shape[-2]
+    _checks.tensor("covars", covars, lead + (n, 3, 3))
+    _checks.tensor("viewmats", viewmats, lead + (None, 4, 4))
+    _checks.same_device(means=means, covars=covars, viewmats=viewmats)
+    R = viewmats[..., :3, :3]  # [..., C, 3, 3]
+    t = viewmats[..., :3, 3]  # [..., C, 3]
+    means_c = torch.einsum("...cij,...nj->...cni", R, means) + t[..., None, :]
+    covars_c = torch.einsum("...cij,...njk,...clk->...cnil", R, covars, R)
+    return means_c, covars_c
+
+
+def _proj_impl(means: Tensor, covars: Tensor, Ks: Tensor, n: int, width: int, height: int,
+               camera: int) -> tuple[Tensor, Tensor]:
+    means2d, covars2d = _proj_fake(means, covars, Ks, n, width, height, camera)
+    if means.shape[0]:
+        with launch_scope(means) as dev:
+            launch(K.proj_kernel, dim=means.shape[0], inputs=[means, covars, Ks, n, float(width), float(height), camera],
+                   outputs=[means2d, covars2d], device=dev)
+    return means2d, covars2d
+
+
+def _proj_fake(means, covars, Ks, n, width, height, camera):
+    return means.new_empty((means.shape[0], 2)), means.new_empty((means.shape[0], 2, 2))
+
+
+def _proj_setup(ctx, inputs, output):
+    ctx.set_materialize_grads(False)
+    ctx.save_for_backward(*inputs[:3])  # the adjoint replays the forward into scratch outputs
+    ctx.scalars = inputs[3:]
+
+
+def _proj_backward(ctx, v_means2d, v_covars2d):
+    means, covars, Ks = ctx.saved_tensors
+    v_means2d = means.new_zeros((means.shape[0], 2)) if v_means2d is None else v_means2d.contiguous()
+    v_covars2d = means.new_zeros((means.shape[0], 2, 2)) if v_covars2d is None else v_covars2d.contiguous()
+    v_means, v_covars = _proj_bwd_op(means, covars, Ks, v_means2d, v_covars2d, *ctx.scalars)
+    return v_means, v_covars, None, None, None, None, None
+
+
+def _proj_bwd_impl(means: Tensor, covars: Tensor, Ks: Tensor, v_means2d: Tensor, v_covars2d: Tensor, n: int,
+                   width: int, height: int, camera: int) -> tuple[Tensor, Tensor]:
+    v_means, v_covars = torch.zeros_like(means), torch.zeros_like(covars)
+    if means.shape[0]:
+        means2d, covars2d = _proj_fake(means, covars, Ks, n, width, height, camera)  # scratch for the replay
+        with launch_scope(means) as dev:
+            launch(K.proj_kernel, dim=means.shape[0], inputs=[means, covars, Ks, n, float(width), float(height), camera],
+                   outputs=[means2d, covars2d],
+                   adj_inputs=[v_means, v_covars, torch.zeros_like(Ks), 0, 0.0, 0.0, 0],  # (Ks get no gradient)
+                   adj_outputs=[v_means2d, v_covars2d], adjoint=True, device=dev)
+    return v_means, v_covars
+
+
+def _proj_bwd_fake(means, covars, Ks, v_means2d, v_covars2d, n, width, height, camera):
+    return torch.empty_like(means), torch.empty_like(covars)
+
+
+_proj_bwd_op = _ops.define_plain("splatkit::proj_backward", _proj_bwd_impl, _proj_bwd_fake)
+_proj_op = _ops.define("splatkit::proj", _proj_impl, _proj_fake, _proj_setup, _proj_backward)
+
+
+def proj(
+    means: Tensor,
+    covars: Tensor,
+    Ks: Tensor,
+    width: int,
+    height: int,
+    camera_model: Literal["pinhole", "ortho", "fisheye"] = "pinhole",
+) -> tuple[Tensor, Tensor]:
+    """Camera-space Gaussians to 2D means and covariances (gsplat 1.5.3's ``proj``): the EWA
+    projection ``J cov J^T`` without dilation, culling or radii; differentiable to means and covars.
+
+    Args:
+        means: [..., C, N, 3] camera-space means (e.g. from :func:`world_to_cam`).
+        covars: [..., C, N, 3, 3] camera-space covariances.
+        Ks: [..., C, 3, 3] intrinsics (pixels). width, height: image size (the pinhole clamps its
+        Jacobian to 1.3x the field of view, as gsplat does).
+        camera_model: "pinhole", "ortho" or "fisheye" (equidistant); "ftheta" projects only through
+        the unscented transform, as in gsplat.
+
+    Returns:
+        (means2d [..., C, N, 2] pixels, covars2d [..., C, N, 2, 2] pixels^2).
+    """
+    if camera_model == "ftheta":
+        raise ValueError("camera_model: 'ftheta' is projected only through the unscented transform "
+                         "(rasterization(..., with_ut=True)), as in gsplat")
+    camera = _checks.camera_model(camera_model)
+    _checks.tensor("means", means, (..., None, None, 3))
+    lead, (C, N) = tuple(means.shape[:-3]), means.shape[-3:-1]
+    _checks.tensor("covars", covars, lead + (C, N, 3, 3))
+    _checks.tensor("Ks", Ks, lead + (C, 3, 3))
+    _checks.same_device(means=means, covars=covars, Ks=Ks)
+    width, height = _checks.image_size(width, height)
+    _checks.int32_extent("means", "Gaussians x cameras", means.numel() // 3)
+    means2d, covars2d = _proj_op(means.reshape(-1, 3).contiguous(), covars.reshape(-1, 3, 3).contiguous(),
+                                 Ks.reshape(-1, 3, 3).contiguous(), max(N, 1), width, height, camera)
+    return means2d.reshape(*lead, C, N, 2), covars2d.reshape(*lead, C, N, 2, 2)
 
 
 # --------------------------------------------------------------------------------------------

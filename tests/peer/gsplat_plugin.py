@@ -28,7 +28,8 @@ import gsplat.rendering as R  # noqa: E402
 
 import splatkit  # noqa: E402
 
-SWAP = ["quat_scale_to_covar_preci", "fully_fused_projection", "isect_tiles", "isect_offset_encode",
+SWAP = ["quat_scale_to_covar_preci", "world_to_cam", "proj", "fully_fused_projection", "fully_fused_projection_with_ut",
+        "rasterize_to_pixels_eval3d", "isect_tiles", "isect_offset_encode",
         "rasterize_to_pixels", "spherical_harmonics", "rasterize_to_indices_in_range",
         "fully_fused_projection_2dgs", "rasterize_to_pixels_2dgs", "rasterize_to_indices_in_range_2dgs"]
 for name in SWAP:
