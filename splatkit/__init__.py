@@ -5,6 +5,7 @@ from splatkit.compositing import rasterize_to_pixels
 from splatkit.indices import accumulate, rasterize_to_indices_in_range
 from splatkit.geometry import (LocalGeometry, curve_codes, knn, local_covariance, local_geometry,
                                mean_neighbor_distance, pca_normals, principal_frames, voxel_downsample)
+from splatkit.optimizers import SelectiveAdam
 from splatkit.ply import export_splats
 from splatkit.projection import fully_fused_projection, proj, quat_scale_to_covar_preci, world_to_cam
 from splatkit.projection_ut import (FThetaCameraDistortionParameters, FThetaPolynomialType, UnscentedTransformParameters,
@@ -49,6 +50,7 @@ __all__ = [
     "DefaultStrategy",
     "MCMCStrategy",
     "export_splats",
+    "SelectiveAdam",
     # geometry
     "knn",
     "curve_codes",
