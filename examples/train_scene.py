@@ -81,6 +81,7 @@ class TrainSceneConfig:
     ssim_lambda: float = 0.2
     opacity_reg: float | None = None  # None: 0 (default) or 0.01 (mcmc)
     scale_reg: float | None = None  # None: 0 (default) or 0.01 (mcmc)
+    visible_adam: bool = False  # simple_trainer's visible_adam: SelectiveAdam, only visible Gaussians step
     means_lr: float = 1.6e-4
     scales_lr: float = 5e-3
     opacities_lr: float = 5e-2
@@ -130,9 +131,12 @@ def init_splats(cfg: TrainSceneConfig, points: torch.Tensor, colors: torch.Tenso
 
 
 def make_optimizers(cfg: TrainSceneConfig, params: dict, scene_scale: float) -> dict[str, torch.optim.Adam]:
+    """Adam per parameter (SelectiveAdam with ``visible_adam``), simple_trainer's rates and eps."""
     lrs = {"means": cfg.means_lr * scene_scale, "scales": cfg.scales_lr, "quats": cfg.quats_lr,
            "opacities": cfg.opacities_lr, "sh0": cfg.sh0_lr, "shN": cfg.shN_lr}
-    return {k: torch.optim.Adam([{"params": [params[k]], "lr": lr, "name": k}], eps=1e-15) for k, lr in lrs.items()}
+    cls = splatkit.SelectiveAdam if cfg.visible_adam else torch.optim.Adam
+    return {k: cls([{"params": [params[k]], "lr": lr, "name": k}], eps=1e-15, betas=(0.9, 0.999))
+            for k, lr in lrs.items()}
 
 
 def render(params: dict, viewmats: torch.Tensor, Ks: torch.Tensor, width: int, height: int, sh_degree: int,
@@ -272,8 +276,9 @@ def train_scene(cfg: TrainSceneConfig) -> dict:
         if scale_reg > 0:
             loss = loss + scale_reg * torch.exp(params["scales"]).mean()
         loss.backward()
+        visible = (info["radii"] > 0).all(-1).any(0) if cfg.visible_adam else None
         for opt in optimizers.values():
-            opt.step()
+            opt.step(visible) if cfg.visible_adam else opt.step()
             opt.zero_grad(set_to_none=True)
         scheduler.step()
         if mcmc:

@@ -83,6 +83,16 @@ def test_mcmc_strategy_fit(tmp_path, data_dir):
     assert (out / "point_cloud.ply").is_file()
 
 
+def test_visible_adam_fit(tmp_path, data_dir):
+    """simple_trainer's --visible-adam: SelectiveAdam steps only the Gaussians each view sees, and
+    the fit still learns."""
+    ts = _load()
+    m = ts.main([*TINY, "--steps", "30", "--visible-adam", "--data-dir", str(data_dir), "--out", str(tmp_path / "va")])
+    losses = m["losses"]
+    assert sum(losses[-10:]) / 10 < 0.8 * sum(losses[:5]) / 5, (losses[:5], losses[-10:])
+    assert m["psnr"] > m["baseline_mean_color_psnr"] + 3.0, (m["psnr"], m["baseline_mean_color_psnr"])
+
+
 def test_bad_settings(tmp_path, data_dir):
     ts = _load()
     with pytest.raises(ValueError, match="--colmap and --images"):
