@@ -139,6 +139,39 @@ def _commit(tmp: Path, final: Path) -> None:
     os.replace(tmp, final)
 
 
+def _identity(usd_path: Path, settings: RenderSettings, seed: int, sim_config) -> dict:
+    """What a scene folder's frames were made from (kept in its scene.json)."""
+    return {
+        "format_version": FORMAT_VERSION,
+        "usd_file": usd_path.name,
+        "usd_crc32": zlib.crc32(usd_path.read_bytes()),
+        "seed": int(seed),
+        "render": asdict(settings),
+        "sim": asdict(sim_config),
+    }
+
+
+def _check_identity(scene_dir: Path, identity: dict) -> None:
+    """Refuses a scene folder whose frames were made from something else."""
+    scene_json = scene_dir / "scene.json"
+    if scene_json.is_file():
+        old = read_json(scene_json)
+        if json.loads(json.dumps(identity)) != {k: old.get(k) for k in identity}:
+            raise ValueError(
+                f"scene_dir: {scene_dir} holds frames made with other settings or another scene; "
+                "use a new output folder"
+            )
+
+
+def _resume_point(scene_dir: Path) -> int:
+    """Frames are simulated in order: a rerun resumes after the contiguous prefix of complete ones."""
+    have = set(complete_frames(scene_dir))
+    done = 0
+    while done in have:
+        done += 1
+    return done
+
+
 def write_scene(
     usd_path: str | Path,
     scene_dir: str | Path,
@@ -198,28 +231,9 @@ def _write_scene_locked(usd_path: Path, scene_dir: Path, frames: int, settings: 
         if p.name.startswith(TMP_PREFIX):
             shutil.rmtree(p) if p.is_dir() else p.unlink()
 
-    identity = {
-        "format_version": FORMAT_VERSION,
-        "usd_file": usd_path.name,
-        "usd_crc32": zlib.crc32(usd_path.read_bytes()),
-        "seed": int(seed),
-        "render": asdict(settings),
-        "sim": asdict(sim_config),
-    }
-    scene_json = scene_dir / "scene.json"
-    if scene_json.is_file():
-        old = read_json(scene_json)
-        old_identity = {k: old.get(k) for k in identity}
-        if json.loads(json.dumps(identity)) != old_identity:
-            raise ValueError(
-                f"scene_dir: {scene_dir} holds frames made with other settings or another scene; "
-                "use a new output folder"
-            )
-
-    have = complete_frames(scene_dir)
-    done = 0
-    while done in have:  # frames are simulated in order: resume after the contiguous prefix
-        done += 1
+    identity = _identity(usd_path, settings, seed, sim_config)
+    _check_identity(scene_dir, identity)
+    done = _resume_point(scene_dir)
     if done >= frames:
         return []
 
@@ -229,6 +243,7 @@ def _write_scene_locked(usd_path: Path, scene_dir: Path, frames: int, settings: 
         # the documented ids (0 = table, 1 = floor) and the workspace crop both assume a table
         raise ValueError(f"usd_path: scene {name!r} ({usd_path}) must hold a table and a floor (instances 0 and 1), "
                          f"got instance classes {[i.cls for i in sim.instances]}")
+    scene_json = scene_dir / "scene.json"
     if not scene_json.is_file():
         _write_json_atomic(
             scene_json,
@@ -400,9 +415,18 @@ def build_dataset(
     total = len(resolved) * int(frames_per_scene)
     already = sum(min(len(complete_frames(out / n)), frames_per_scene) for n, _ in resolved)
     bar = tqdm(total=total, initial=already, desc="frames", unit="frame", disable=not progress)
-    jobs = [(usd, out / name, int(frames_per_scene), settings, int(seed), device, sim_config) for name, usd in resolved]
+    from splatkit.scenes.simulate import SimConfig
+
+    sim_config = sim_config or SimConfig()
+    jobs = []
+    for name, usd in resolved:  # scenes already complete are checked here, not handed to a worker
+        _check_identity(out / name, _identity(Path(usd), settings, seed, sim_config))
+        if _resume_point(out / name) < frames_per_scene:
+            jobs.append((usd, out / name, int(frames_per_scene), settings, int(seed), device, sim_config))
     try:
-        if workers == 1 or len(jobs) == 1:
+        if not jobs:
+            pass
+        elif workers == 1 or len(jobs) == 1:
             from splatkit._warp import init, quiet
 
             init()

@@ -320,6 +320,26 @@ def test_two_writers_of_one_scene_write_it_once(built):
     shutil.rmtree(out.parent)
 
 
+def test_complete_dataset_starts_no_workers(built, monkeypatch):
+    """A rerun over a complete dataset checks each scene's settings in the calling process and
+    starts no worker processes (each would import torch, Warp and Newton to find nothing to do);
+    other settings are still refused."""
+    import multiprocessing
+
+    def no_workers(*a, **k):
+        raise AssertionError("a worker pool was started for a complete dataset")
+
+    monkeypatch.setattr(multiprocessing, "get_context", no_workers)
+    monkeypatch.setattr(dataset, "write_scene", no_workers)  # (one scene runs in this process)
+    before = {p: p.stat().st_mtime_ns for p in built["root"].rglob("*.png")}
+    root = dataset.build_dataset(built["base"] / "ds", scenes=[built["usd"]], frames_per_scene=FRAMES, views=V,
+                                 width=W, height=H, seed=4, workers=2, progress=False)
+    assert {p: p.stat().st_mtime_ns for p in root.rglob("*.png")} == before
+    with pytest.raises(ValueError, match="scene_dir"):
+        dataset.build_dataset(built["base"] / "ds", scenes=[built["usd"]], frames_per_scene=FRAMES, views=V,
+                              width=W, height=H, seed=5, workers=2, progress=False)
+
+
 def test_build_dataset_argument_errors(tmp_path):
     with pytest.raises(ValueError, match="scenes"):
         dataset.build_dataset(tmp_path, scenes=["no_such_scene"], progress=False)
