@@ -41,7 +41,7 @@ for job in "$@"; do
     # From /tmp/pkg: in the repo root, python -m pytest would import the source splatkit/ (no kernels/).
     tests) rm -rf /tmp/pkg/tests && cp -r tests /tmp/pkg/tests && (cd /tmp/pkg && timeout ${JOB_TIMEOUT:-240} python -m pytest -q -p no:cacheprovider --maxfail=20 -k cuda tests/test_rasterize_forward.py tests/test_rasterize_backward.py tests/test_knn.py tests/test_geometry.py tests/test_warp_glue.py \
              tests/test_hardening.py tests/test_batch.py tests/test_masks.py tests/test_camera_models.py tests/test_indices.py \
-             tests/test_2dgs.py tests/test_ssim.py tests/test_strategy.py tests/test_projection_ut.py tests/test_eval3d.py) > "$OUT/tests$sfx.txt" 2>&1; tail -40 "$OUT/tests$sfx.txt" ;;
+             tests/test_2dgs.py tests/test_ssim.py tests/test_strategy.py tests/test_projection_ut.py tests/test_eval3d.py tests/test_proj.py tests/test_optimizers.py) > "$OUT/tests$sfx.txt" 2>&1; tail -40 "$OUT/tests$sfx.txt" ;;
     # gsplat 1.5.3's own tests against splatkit; GSPLAT_SRC: a copy of gsplat's tests/ and assets/ (carried)
     peer) timeout ${JOB_TIMEOUT:-400} bash tests/peer/run_gsplat_tests.sh "${GSPLAT_SRC:-.gpu/g}" cuda > "$OUT/peer$sfx.txt" 2>&1; tail -3 "$OUT/peer$sfx.txt" ;;
     profile) wait_gsplat; timeout ${JOB_TIMEOUT:-240} python benchmarks/profile_rasterize.py --impls ${PROFILE_IMPLS:-splatkit,gsplat} --channels 3 32 128 --out "$OUT/profile$sfx.txt" > "$OUT/$job.log" 2>&1; tail -5 "$OUT/$job.log" ;;

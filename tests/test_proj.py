@@ -7,6 +7,7 @@ import pytest
 import torch
 
 import splatkit
+from conftest import devices
 from gsplat.cuda._torch_impl import _fisheye_proj, _ortho_proj, _persp_proj, _world_to_cam
 
 REFS = {"pinhole": _persp_proj, "ortho": _ortho_proj, "fisheye": _fisheye_proj}
@@ -38,14 +39,16 @@ def test_world_to_cam_matches_gsplat(batch):
     torch.testing.assert_close(c.double(), rc, rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.parametrize("device", devices)
 @pytest.mark.parametrize("batch", [(), (2,)])
 @pytest.mark.parametrize("camera_model", ["pinhole", "ortho", "fisheye"])
-def test_proj_matches_gsplat_forward_and_gradients(camera_model, batch):
+def test_proj_matches_gsplat_forward_and_gradients(camera_model, batch, device):
     means, covars, viewmats, Ks = _scene(batch=batch)
     mc, cc = _world_to_cam(means.double(), covars.double(), viewmats.double())
-    m = mc.float().requires_grad_(True)
-    c = cc.float().requires_grad_(True)
-    m2, c2 = splatkit.proj(m, c, Ks, W, H, camera_model)
+    m = mc.float().to(device).requires_grad_(True)
+    c = cc.float().to(device).requires_grad_(True)
+    m2, c2 = splatkit.proj(m, c, Ks.to(device), W, H, camera_model)
+    m2, c2 = m2.cpu(), c2.cpu()
     assert m2.shape == batch + (3, 300, 2) and c2.shape == batch + (3, 300, 2, 2)
     md, cd = mc.clone().requires_grad_(True), cc.clone().requires_grad_(True)
     r2, rc2 = REFS[camera_model](md, cd, Ks.double(), W, H)
@@ -57,7 +60,7 @@ def test_proj_matches_gsplat_forward_and_gradients(camera_model, batch):
     ((r2 * w1.double()).sum() + (rc2 * w2.double()).sum()).backward()
     for got, want in ((m.grad, md.grad), (c.grad, cd.grad)):
         scale = want.abs().max()
-        assert ((got.double() - want).abs().max() / scale).item() < 1e-5
+        assert ((got.cpu().double() - want).abs().max() / scale).item() < 1e-5
 
 
 def test_proj_gradients_match_finite_differences():
