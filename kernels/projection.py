@@ -190,6 +190,10 @@ def fisheye_terms(p: wp.vec3):
         q = q * iz * iz * iz
         w = w * iz * iz * iz * iz * iz
     else:
+        # On the axis behind the camera (r = 0, z <= 0) the direction has no azimuth: a floor on r
+        # keeps the values finite there, as gsplat's 1e-7 does (such points are culled by the near plane).
+        r2 = wp.max(r2, 1e-14)
+        rho2 = r2 + z * z
         r = wp.sqrt(r2)
         theta = wp.atan2(r, z)
         g = theta / r

@@ -206,17 +206,21 @@ def write_scene(
     settings.check()
     sim_config = sim_config or SimConfig()
     scene_dir = Path(scene_dir)
+    usd_path = Path(usd_path)
+    _check_identity(scene_dir, _identity(usd_path, settings, seed, sim_config))
+    if _resume_point(scene_dir) >= frames:  # complete: nothing to write (a read-only folder is fine)
+        return []
     scene_dir.mkdir(parents=True, exist_ok=True)
     # One writer per scene: a second process (two runs building one dataset) waits here and then
     # resumes after the frames the first wrote, instead of racing it for the same frame folders.
     lock = FileLock(scene_dir / LOCK_NAME)
     try:
-        lock.acquire(blocking=False)
+        lock.acquire(timeout=0)
     except Timeout:
         print(f"{scene_dir}: another process is writing this scene; waiting for it", file=sys.stderr, flush=True)
         lock.acquire()
     try:
-        return _write_scene_locked(Path(usd_path), scene_dir, int(frames), settings, seed, device, sim_config, on_frame)
+        return _write_scene_locked(usd_path, scene_dir, int(frames), settings, seed, device, sim_config, on_frame)
     finally:
         lock.release()
 
@@ -412,9 +416,6 @@ def build_dataset(
     resolved = _resolve_scenes(scenes)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    total = len(resolved) * int(frames_per_scene)
-    already = sum(min(len(complete_frames(out / n)), frames_per_scene) for n, _ in resolved)
-    bar = tqdm(total=total, initial=already, desc="frames", unit="frame", disable=not progress)
     from splatkit.scenes.simulate import SimConfig
 
     sim_config = sim_config or SimConfig()
@@ -423,6 +424,9 @@ def build_dataset(
         _check_identity(out / name, _identity(Path(usd), settings, seed, sim_config))
         if _resume_point(out / name) < frames_per_scene:
             jobs.append((usd, out / name, int(frames_per_scene), settings, int(seed), device, sim_config))
+    total = len(resolved) * int(frames_per_scene)
+    already = sum(min(len(complete_frames(out / n)), frames_per_scene) for n, _ in resolved)
+    bar = tqdm(total=total, initial=already, desc="frames", unit="frame", disable=not progress)
     try:
         if not jobs:
             pass

@@ -27,7 +27,8 @@ def adam(param: Tensor, param_grad: Tensor, exp_avg: Tensor, exp_avg_sq: Tensor,
 
     Args:
         param, param_grad, exp_avg, exp_avg_sq: float32 tensors of one shape [N, ...], contiguous,
-            on one device (``param``, ``exp_avg`` and ``exp_avg_sq`` are updated).
+            on one device (``param``, ``exp_avg`` and ``exp_avg_sq`` are updated). gsplat's CUDA
+            step also takes float64; this one takes float32, what gsplat's trainers use.
         valid: [N] bool, or None.
         lr, b1, b2, eps: the step size and Adam's betas and epsilon.
     """
@@ -70,9 +71,13 @@ class SelectiveAdam(torch.optim.Adam):
 
     @torch.no_grad()
     def step(self, visibility: Tensor) -> None:  # type: ignore[override]
-        """One selective step; ``visibility``: [N] bool (N rows of every parameter)."""
-        if not isinstance(visibility, Tensor):
-            raise ValueError(f"visibility: expected a [N] bool tensor, got {type(visibility).__name__}")
+        """One selective step; ``visibility``: [N] bool (N rows of every parameter). Everything is
+        checked before any group steps."""
+        if not isinstance(visibility, Tensor) or visibility.dtype != torch.bool or visibility.dim() != 1:
+            raise ValueError("visibility: expected a [N] bool tensor, got "
+                             + (f"{visibility.dtype} {tuple(visibility.shape)}" if isinstance(visibility, Tensor)
+                                else type(visibility).__name__))
+        todo = []
         for group in self.param_groups:
             if len(group["params"]) != 1:
                 raise ValueError(f"params: SelectiveAdam takes one tensor per parameter group, "
@@ -82,9 +87,12 @@ class SelectiveAdam(torch.optim.Adam):
                 continue
             if param.grad.is_sparse:
                 raise ValueError("params: SelectiveAdam takes dense gradients (sparse_grad=False)")
-            if visibility.shape != (param.shape[0],):
-                raise ValueError(f"visibility: expected shape ({param.shape[0]},) (the parameter's rows), "
-                                 f"got {tuple(visibility.shape)}")
+            if visibility.shape != (param.shape[0],) or visibility.device != param.device:
+                raise ValueError(f"visibility: expected shape ({param.shape[0]},) on {param.device} (the rows of "
+                                 f"parameter group {group.get('name', len(todo))!r}), got {tuple(visibility.shape)} "
+                                 f"on {visibility.device}")
+            todo.append((group, param))
+        for group, param in todo:
             state = self.state[param]
             if len(state) == 0:
                 state["step"] = torch.tensor(0.0, dtype=torch.float32)

@@ -134,7 +134,8 @@ def quat_scale_to_covar_preci(
 
 
 def world_to_cam(means: Tensor, covars: Tensor, viewmats: Tensor) -> tuple[Tensor, Tensor]:
-    """Gaussians in each camera's frame (gsplat 1.5.3's ``world_to_cam``, plain torch as there).
+    """Gaussians in each camera's frame (gsplat 1.5.3's ``world_to_cam``, plain torch as there, so
+    any floating dtype).
 
     Args:
         means: [..., N, 3] world positions. covars: [..., N, 3, 3] world covariances.
@@ -143,11 +144,14 @@ def world_to_cam(means: Tensor, covars: Tensor, viewmats: Tensor) -> tuple[Tenso
     Returns:
         (means [..., C, N, 3], covars [..., C, N, 3, 3]) in camera coordinates: R x + t, R S R^T.
     """
-    _checks.tensor("means", means, (..., None, 3))
+    _checks.tensor("means", means, (..., None, 3), dtype=None)
     lead, n = tuple(means.shape[:-2]), means.shape[-2]
-    _checks.tensor("covars", covars, lead + (n, 3, 3))
-    _checks.tensor("viewmats", viewmats, lead + (None, 4, 4))
+    _checks.tensor("covars", covars, lead + (n, 3, 3), dtype=None)
+    _checks.tensor("viewmats", viewmats, lead + (None, 4, 4), dtype=None)
     _checks.same_device(means=means, covars=covars, viewmats=viewmats)
+    for name, t in (("means", means), ("covars", covars), ("viewmats", viewmats)):
+        if not t.is_floating_point() or t.dtype != means.dtype:
+            raise ValueError(f"{name}: expected a floating-point tensor of means' dtype {means.dtype}, got {t.dtype}")
     R = viewmats[..., :3, :3]  # [..., C, 3, 3]
     t = viewmats[..., :3, 3]  # [..., C, 3]
     means_c = torch.einsum("...cij,...nj->...cni", R, means) + t[..., None, :]
@@ -221,7 +225,7 @@ def proj(
         Ks: [..., C, 3, 3] intrinsics (pixels). width, height: image size (the pinhole clamps its
         Jacobian to 1.3x the field of view, as gsplat does).
         camera_model: "pinhole", "ortho" or "fisheye" (equidistant); "ftheta" projects only through
-        the unscented transform, as in gsplat.
+        the unscented transform, as in gsplat. float32 (gsplat's CUDA kernel also takes float64).
 
     Returns:
         (means2d [..., C, N, 2] pixels, covars2d [..., C, N, 2, 2] pixels^2).

@@ -152,6 +152,15 @@ def test_optimizer_errors_name_the_argument():
         opt.step(torch.ones(4, dtype=bool))
     with pytest.raises(ValueError, match="visibility"):
         opt.step(None)
+    with pytest.raises(ValueError, match="visibility"):
+        opt.step(torch.ones(5))  # not bool
+    # every group is checked before any steps: a mismatch in the second leaves the first as it was
+    a, b = torch.nn.Parameter(torch.zeros(5, 3)), torch.nn.Parameter(torch.zeros(4, 3))
+    a.grad, b.grad = torch.ones(5, 3), torch.ones(4, 3)
+    both = SelectiveAdam([{"params": [a], "name": "a"}, {"params": [b], "name": "b"}], eps=1e-15, betas=(0.9, 0.999))
+    with pytest.raises(ValueError, match="'b'"):
+        both.step(torch.ones(5, dtype=bool))
+    assert torch.equal(a, torch.zeros(5, 3)) and not both.state
     two = SelectiveAdam([{"params": [torch.nn.Parameter(torch.zeros(2)), torch.nn.Parameter(torch.zeros(2))]}],
                         eps=1e-15, betas=(0.9, 0.999))
     for t in two.param_groups[0]["params"]:

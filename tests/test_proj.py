@@ -37,6 +37,9 @@ def test_world_to_cam_matches_gsplat(batch):
     assert m.shape == batch + (3, 300, 3) and c.shape == batch + (3, 300, 3, 3)
     torch.testing.assert_close(m.double(), rm, rtol=1e-6, atol=1e-6)
     torch.testing.assert_close(c.double(), rc, rtol=1e-6, atol=1e-7)
+    m64, c64 = splatkit.world_to_cam(means.double(), covars.double(), viewmats.double())  # any float dtype, as gsplat's
+    torch.testing.assert_close(m64, rm, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(c64, rc, rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("device", devices)
@@ -58,28 +61,53 @@ def test_proj_matches_gsplat_forward_and_gradients(camera_model, batch, device):
     w1, w2 = torch.randn(m2.shape, generator=g), torch.randn(c2.shape, generator=g)
     ((m2 * w1).sum() + (c2 * w2).sum()).backward()
     ((r2 * w1.double()).sum() + (rc2 * w2.double()).sum()).backward()
-    for got, want in ((m.grad, md.grad), (c.grad, cd.grad)):
-        scale = want.abs().max()
-        assert ((got.cpu().double() - want).abs().max() / scale).item() < 1e-5
+    for got, want in ((m.grad, md.grad), (c.grad, cd.grad)):  # entry by entry (each Gaussian's gradient)
+        got, want = got.cpu().double().flatten(-2 if got.dim() > m.dim() else -1), want.flatten(-2 if want.dim() > m.dim() else -1)
+        err = (got - want).norm(dim=-1)
+        assert (err <= 1e-4 * want.norm(dim=-1) + 1e-6 * want.norm(dim=-1).max()).all(), err.max()
 
 
 def test_proj_gradients_match_finite_differences():
-    """float32 kernels against central differences of the float64 reference, at a few entries,
-    including one whose pinhole Jacobian is clamped (the clamp passes no gradient to x / z)."""
+    """float32 kernels against central differences of the float64 reference, through both outputs,
+    at a few entries, including ones whose pinhole Jacobian is clamped (the clamp passes no gradient
+    to x / z) and one in the fisheye's near-axis series."""
     means, covars, viewmats, Ks = _scene(n=40, cameras=1)
     mc, cc = _world_to_cam(means.double(), covars.double(), viewmats.double())
+    g = torch.Generator().manual_seed(2)
     for camera_model in ("pinhole", "fisheye"):
-        m = mc.float().requires_grad_(True)
-        m2, c2 = splatkit.proj(m, cc.float(), Ks, W, H, camera_model)
-        w = torch.randn(c2.shape, generator=torch.Generator().manual_seed(2)).double()
-        (c2 * w.float()).sum().backward()
-        for idx in (0, 5, 25):  # 0 and 5 lie far off the axis, 25 near it
+        m, c = mc.float().requires_grad_(True), cc.float().requires_grad_(True)
+        m2, c2 = splatkit.proj(m, c, Ks, W, H, camera_model)
+        w1, w2 = torch.randn(m2.shape, generator=g).double(), torch.randn(c2.shape, generator=g).double()
+        ((m2 * w1.float()).sum() + (c2 * w2.float()).sum()).backward()
+
+        def f(x, y):
+            a, b = REFS[camera_model](x, y, Ks.double(), W, H)
+            return (a * w1).sum() + (b * w2).sum()
+
+        for idx in (0, 5, 25):  # 0 and 5 lie far off the axis (clamped), 25 near it
             for k in range(3):
                 d = torch.zeros_like(mc)
                 d[0, idx, k] = 1e-6
-                f = lambda x: (REFS[camera_model](x, cc, Ks.double(), W, H)[1] * w).sum()  # noqa: E731
-                fd = (f(mc + d) - f(mc - d)) / 2e-6
+                fd = (f(mc + d, cc) - f(mc - d, cc)) / 2e-6
                 assert abs(m.grad[0, idx, k].item() - fd.item()) <= 1e-3 * (1 + abs(fd.item())), (camera_model, idx, k)
+            for a, b in ((0, 0), (0, 2), (1, 2), (2, 2)):
+                d = torch.zeros_like(cc)
+                d[0, idx, a, b] = 1e-6
+                fd = (f(mc, cc + d) - f(mc, cc - d)) / 2e-6
+                assert abs(c.grad[0, idx, a, b].item() - fd.item()) <= 1e-3 * (1 + abs(fd.item())), (camera_model, idx, a, b)
+
+
+def test_proj_fisheye_on_the_axis_behind_the_camera_stays_finite():
+    """(0, 0, z <= 0) has no azimuth: the values and gradients stay finite, as gsplat's (whose
+    1e-7 eps does the same), instead of 0 / 0."""
+    m = torch.tensor([[[0.0, 0, -1], [0, 0, 0], [1e-30, 0, -1]]]).requires_grad_(True)
+    c = (torch.eye(3) * 0.01).expand(1, 3, 3, 3).contiguous().requires_grad_(True)
+    Ks = torch.tensor([[[300.0, 0, 160], [0, 300, 120], [0, 0, 1]]])
+    m2, c2 = splatkit.proj(m, c, Ks, W, H, "fisheye")
+    (m2.sum() + c2.sum()).backward()
+    assert torch.isfinite(m2).all() and torch.isfinite(c2).all()
+    assert torch.isfinite(m.grad).all() and torch.isfinite(c.grad).all()
+    torch.testing.assert_close(m2, torch.tensor([[[160.0, 120.0]] * 3]))  # the principal point, as gsplat's
 
 
 def test_proj_agrees_with_the_fused_projection():
@@ -117,5 +145,9 @@ def test_proj_and_world_to_cam_name_bad_arguments():
         splatkit.world_to_cam(means, covars, viewmats[..., :3, :])
     with pytest.raises(ValueError, match="covars"):
         splatkit.world_to_cam(means, covars[:3], viewmats)
+    with pytest.raises(ValueError, match="viewmats"):
+        splatkit.world_to_cam(means, covars, viewmats.double())
+    with pytest.raises(ValueError, match="means"):
+        splatkit.proj(mc.double(), cc, Ks, W, H)
     empty2d, emptycov = splatkit.proj(mc[:, :0], cc[:, :0], Ks, W, H)
     assert empty2d.shape == (2, 0, 2) and emptycov.shape == (2, 0, 2, 2)

@@ -83,11 +83,23 @@ def test_mcmc_strategy_fit(tmp_path, data_dir):
     assert (out / "point_cloud.ply").is_file()
 
 
-def test_visible_adam_fit(tmp_path, data_dir):
+def test_visible_adam_fit(tmp_path, data_dir, monkeypatch):
     """simple_trainer's --visible-adam: SelectiveAdam steps only the Gaussians each view sees, and
     the fit still learns."""
+    import splatkit
+
+    masks = []
+
+    class Recording(splatkit.SelectiveAdam):
+        def step(self, visibility):
+            masks.append(visibility.clone())
+            super().step(visibility)
+
+    monkeypatch.setattr(splatkit, "SelectiveAdam", Recording)
     ts = _load()
     m = ts.main([*TINY, "--steps", "30", "--visible-adam", "--data-dir", str(data_dir), "--out", str(tmp_path / "va")])
+    assert len(masks) == 30 * 6  # every step, every parameter's optimizer
+    assert all(0 < int(v.sum()) < v.numel() for v in masks[::6])  # each view sees some Gaussians, not all
     losses = m["losses"]
     assert sum(losses[-10:]) / 10 < 0.8 * sum(losses[:5]) / 5, (losses[:5], losses[-10:])
     assert m["psnr"] > m["baseline_mean_color_psnr"] + 3.0, (m["psnr"], m["baseline_mean_color_psnr"])
