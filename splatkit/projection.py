@@ -459,7 +459,8 @@ def fully_fused_projection(
         width, height: image size. eps2d: screen-space dilation (pixels^2). near_plane,
         far_plane: z range kept (world units). radius_clip: drop Gaussians whose radii are both
         <= this (pixels). packed: return only the visible (camera, Gaussian) pairs.
-        sparse_grad: accepted for compatibility; gradients are dense. calc_compensations:
+        sparse_grad: with packed (and no batch dims), the gradients of means, covars or quats and
+        scales come back as sparse COO tensors over the visible Gaussians. calc_compensations:
         antialiasing factor sqrt(det(cov2d) / det(cov2d + eps2d I)). opacities: [..., N], if
         given, tighten radii by opacity and cull alpha-invisible Gaussians. camera_model:
         "pinhole", "ortho" or "fisheye" (equidistant), as gsplat's.
@@ -472,9 +473,13 @@ def fully_fused_projection(
         conics [nnz, 3], compensations [nnz] or None), ordered by batch, camera, Gaussian.
     """
     camera = _checks.camera_model(camera_model)
-    _, C, _ = _checks.projection_inputs(means, covars, quats, scales, opacities, viewmats, Ks)
+    lead, C, N = _checks.projection_inputs(means, covars, quats, scales, opacities, viewmats, Ks)
     width, height = _checks.image_size(width, height)
     near_plane, far_plane, radius_clip, eps2d = _checks.planes(near_plane, far_plane, radius_clip, eps2d)
+    check_sparse_grad(sparse_grad, packed, lead)
+    if sparse_grad:
+        rows = SparseRows()
+        means, covars, quats, scales = (rows.wrap(t) for t in (means, covars, quats, scales))
     args = (means.contiguous(), None if covars is None else covars.contiguous(),
             None if covars is not None else quats.contiguous(), None if covars is not None else scales.contiguous(),
             None if opacities is None else opacities.contiguous(), viewmats.contiguous(), Ks.contiguous(),
@@ -482,12 +487,59 @@ def fully_fused_projection(
             bool(calc_compensations))
     if packed:
         _, slot = visibility(*args, camera)
+        if sparse_grad:
+            rows.set_visible(slot, N)
         nnz = int(slot[-1]) if slot.numel() else 0
         image_ids, gaussian_ids, _, radii, means2d, depths, conics, comps, *_ = packed_pairs(*args, camera, slot, nnz)
         return (image_ids // C, image_ids % C, gaussian_ids, radii, means2d, depths, conics,
                 comps if calc_compensations else None)
     radii, means2d, depths, conics, comps, _, _ = _projection_op(*args, 0, 0, 0, camera)
     return radii, means2d, depths, conics, comps if calc_compensations else None
+
+
+# --------------------------------------------------------------------------------------------
+# sparse_grad: gradients of the projection's inputs as sparse COO tensors (packed mode)
+# --------------------------------------------------------------------------------------------
+
+
+class SparseRows:
+    """gsplat's ``sparse_grad``: projection inputs wrapped by :meth:`wrap` get their gradient back
+    as a coalesced sparse COO tensor over the rows of the Gaussians visible in some camera
+    (:meth:`set_visible`, once the visibility pass is done). Its dense form is the dense gradient;
+    gsplat's holds one row per (camera, Gaussian) pair instead, which sums to the same tensor."""
+
+    def __init__(self) -> None:
+        self.ids: Optional[Tensor] = None
+
+    def wrap(self, x: Optional[Tensor]) -> Optional[Tensor]:
+        return _SparseRowsFn.apply(x, self) if x is not None and x.requires_grad else x
+
+    def set_visible(self, slot: Tensor, n: int) -> None:
+        """From :func:`visibility`'s inclusive scan ``slot`` over the flat [C, N] entries."""
+        flat = slot.reshape(-1).to(torch.int64)
+        seen = torch.diff(flat, prepend=flat.new_zeros(1)) > 0
+        self.ids = seen.reshape(-1, n).any(0).nonzero()[:, 0] if n else flat.new_zeros(0)
+
+
+class _SparseRowsFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: Tensor, rows: SparseRows) -> Tensor:
+        ctx.rows = rows
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, g: Tensor):
+        ids = ctx.rows.ids
+        return (torch.sparse_coo_tensor(ids[None], g.index_select(0, ids), g.shape, is_coalesced=True,
+                                        check_invariants=False), None)
+
+
+def check_sparse_grad(sparse_grad: bool, packed: bool, lead: tuple) -> None:
+    """gsplat's rules: sparse gradients only in packed mode and without batch dimensions."""
+    if sparse_grad and not packed:
+        raise ValueError("sparse_grad: needs packed=True, as in gsplat")
+    if sparse_grad and lead:
+        raise ValueError(f"sparse_grad: not supported with batch dimensions {lead}, as in gsplat")
 
 
 # --------------------------------------------------------------------------------------------

@@ -15,7 +15,7 @@ from splatkit._host_read import host_stats, non_finite
 from splatkit._warp import launch_scope
 from splatkit import compositing
 from splatkit.compositing import composite
-from splatkit.projection import _TRIU, _projection_op, packed_pairs, visibility
+from splatkit.projection import _TRIU, SparseRows, _projection_op, check_sparse_grad, packed_pairs, visibility
 from splatkit.projection_ut import (FThetaCameraDistortionParameters, FThetaPolynomialType,  # noqa: F401 (gsplat.rendering has them)
                                    UnscentedTransformParameters, check_shutter_axis, check_ut_options, project_ut,
                                    shutter_code)
@@ -128,7 +128,8 @@ def rasterization(
         tile_size: tile edge in pixels. backgrounds: [..., C, D] colour behind the Gaussians.
         render_mode: "RGB" (features), "D" (accumulated depth), "ED" (expected depth =
             D / alpha), "RGB+D", "RGB+ED" (features then one depth channel).
-        sparse_grad: accepted; gradients are dense. absgrad: also accumulate
+        sparse_grad: with packed=True (no batch dims), the gradients of means, quats and scales
+        (or covars) come back as sparse COO tensors over the visible Gaussians. absgrad: also accumulate
             |d loss / d means2d| per entry into ``meta["means2d"].absgrad``.
         rasterize_mode: "classic" or "antialiased" (opacity times the compensation factor).
         channel_chunk: widest channel chunk composited per thread, up to 64 (performance only).
@@ -218,22 +219,29 @@ def rasterization(
                                   ftheta_coeffs, rolling_shutter, viewmats_rs, finite=True)
         _checks.same_device(means=means, radial_coeffs=radial_coeffs, tangential_coeffs=tangential_coeffs,
                             thin_prism_coeffs=thin_prism_coeffs, viewmats_rs=viewmats_rs)
+    check_sparse_grad(sparse_grad, packed, lead)
     B = math.prod(lead)
     # One stream scope for all the ops below (each op's own scope then costs nothing). Not under
     # torch.compile: dynamo cannot break a graph inside it (the ops open their own scopes anyway).
     with contextlib.nullcontext() if torch.compiler.is_compiling() else launch_scope(means):
         dev = means.device
-        covars6 = covars[..., _TRIU[0], _TRIU[1]].contiguous() if covars is not None else None
+        # sparse_grad: the projection's inputs give back sparse gradients (the other uses of means stay dense)
+        rows = SparseRows() if sparse_grad else None
+        p_means, p_covars, p_quats, p_scales = ((rows.wrap(t) for t in (means, covars, quats, scales)) if rows
+                                                else (means, covars, quats, scales))
+        covars6 = p_covars[..., _TRIU[0], _TRIU[1]].contiguous() if covars is not None else None
 
         tile_width = math.ceil(width / tile_size)
         tile_height = math.ceil(height / tile_size)
-        args = (means.contiguous(), covars6,
-                None if covars is not None else quats.contiguous(), None if covars is not None else scales.contiguous(),
+        args = (p_means.contiguous(), covars6,
+                None if covars is not None else p_quats.contiguous(), None if covars is not None else p_scales.contiguous(),
                 opacities.contiguous(), viewmats.contiguous(), Ks.contiguous(), int(width), int(height), float(eps2d),
                 float(near_plane), float(far_plane), float(radius_clip), rasterize_mode == "antialiased")
         # the projection also counts the tiles each entry touches (one launch fewer than binning apart)
         if packed:  # two passes: only counts and scans are [..., C, N]
             counts, slot = visibility(*args, camera, int(tile_size), tile_width, tile_height)
+            if rows:
+                rows.set_visible(slot, N)
         elif with_ut:
             radii, means2d, depths, conics, comps, counts, visible = project_ut(
                 means, quats, scales, opacities, viewmats, Ks, width, height, eps2d, near_plane, far_plane,

@@ -16,6 +16,7 @@ from torch import Tensor
 
 from splatkit import _checks, _ops
 from splatkit._warp import dummy, launch, launch_scope, launch_split, load_module, run_pieces, split_range
+from splatkit.projection import SparseRows, check_sparse_grad
 from splatkit.rendering import _validate
 from splatkit.compositing import _check_ranges, _masked, check_tile_grid, deal, use_tile_order
 from splatkit.indices import check_pairs, pair_weights, walk_in_range
@@ -182,7 +183,8 @@ _packed_op = _ops.define("splatkit::packed_projection_2dgs", _packed_impl, _pack
 
 
 def _packed_projection(means: Tensor, quats: Tensor, scales: Tensor, viewmats: Tensor, Ks: Tensor, width: int,
-                       height: int, near_plane: float, far_plane: float, radius_clip: float) -> tuple[Tensor, ...]:
+                       height: int, near_plane: float, far_plane: float, radius_clip: float,
+                       sparse_grad: bool = False) -> tuple[Tensor, ...]:
     """The packed projection in two passes, as gsplat's: the visibility of every (batch, camera,
     Gaussian) entry and its scan, then only the nnz surviving entries are computed and stored (one
     host read: nnz). Returns batch, camera and Gaussian ids [nnz] (int64, in that order), then
@@ -192,6 +194,10 @@ def _packed_projection(means: Tensor, quats: Tensor, scales: Tensor, viewmats: T
     slot = torch.cumsum(vis.reshape(-1), 0, dtype=torch.int32)
     del vis
     nnz = int(slot[-1]) if slot.numel() else 0
+    if sparse_grad:  # gsplat's: means, quats and scales get sparse gradients over the visible surfels
+        rows = SparseRows()
+        rows.set_visible(slot, N)
+        means, quats, scales = (rows.wrap(t) for t in (means, quats, scales))
     ids, *out = _packed_op(means, quats, scales, viewmats, Ks, slot, nnz, width, height, near_plane, far_plane,
                            radius_clip)
     return (ids // (C * N), (ids // N) % C, ids % N, *out)
@@ -224,7 +230,8 @@ def fully_fused_projection_2dgs(
         pixel radii are both <= this. packed: return only the visible (camera, surfel) pairs,
         computed in two passes as gsplat's (a visibility flag per pair, then only the nnz
         survivors).
-        sparse_grad: accepted; gradients are dense.
+        sparse_grad: with packed (no batch dims), the gradients of means, quats and scales come
+        back as sparse COO tensors over the visible surfels, as gsplat's.
 
     Returns:
         Unpacked: (radii [..., C, N, 2] int32, means2d [..., C, N, 2], depths [..., C, N] (camera
@@ -235,9 +242,10 @@ def fully_fused_projection_2dgs(
     """
     lead, C, N, width, height, near_plane, far_plane, radius_clip = _projection_inputs(
         means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip, eps2d)
+    check_sparse_grad(sparse_grad, packed, lead)
     args = (means.contiguous(), quats.contiguous(), scales.contiguous(), viewmats.contiguous(), Ks.contiguous(),
             width, height, near_plane, far_plane, radius_clip)
-    return _packed_projection(*args) if packed else _proj_op(*args)
+    return _packed_projection(*args, sparse_grad=sparse_grad) if packed else _proj_op(*args)
 
 
 # --------------------------------------------------------------------------------------------
@@ -700,6 +708,7 @@ def rasterization_2dgs(
     _, _, _, width, height, near_plane, far_plane, radius_clip = _projection_inputs(
         means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip, eps2d, opacities)
     n_out = n_feat + (1 if render_mode != "RGB" else 0)
+    check_sparse_grad(sparse_grad, packed, lead)
     _check_extents(math.prod(lead) * C, height, width, n_out, math.prod(lead) * C * N)  # (before anything is allocated)
     for name, t in (("colors", colors), ("backgrounds", backgrounds)):
         if t is not None and t.numel() and not bool(torch.isfinite(t).all()):
@@ -711,7 +720,8 @@ def rasterization_2dgs(
             width, height, near_plane, far_plane, radius_clip)
     shared = colors.dim() == len(lead) + (2 if sh_degree is None else 3)  # not per camera
     if packed:
-        batch_ids, camera_ids, gaussian_ids, radii, means2d, depths, rts, normals = _packed_projection(*args)
+        batch_ids, camera_ids, gaussian_ids, radii, means2d, depths, rts, normals = _packed_projection(
+            *args, sparse_grad=sparse_grad)
         opac = opacities.reshape(B, N)[batch_ids, gaussian_ids]
         image_ids = batch_ids * C + camera_ids
         rows = colors.reshape(B, N, *colors.shape[len(lead) + 1:])[batch_ids, gaussian_ids] if shared else \

@@ -146,6 +146,36 @@ def test_packed_projection_backward_equals_the_dense_one(monkeypatch):
     assert not b.any() and torch.equal(torch.stack([c, g], -1), torch.nonzero(vis))
 
 
+def test_sparse_grad_2dgs():
+    """gsplat's sparse_grad on the packed 2DGS projection and rasterization: sparse COO gradients
+    of means, quats and scales over the visible surfels, equal to the dense ones."""
+    sc = _scene(4, n=300)
+    args = [a.clone().requires_grad_(a.is_floating_point()) for a in _proj_args(sc)]
+    out = fully_fused_projection_2dgs(*args, W, H, packed=True, sparse_grad=True)
+    loss = sum((o * _weights(o.shape, 9 + i).float()).sum() for i, o in enumerate(out[4:]))
+    loss.backward()
+    visible = torch.unique(out[2])
+    assert 0 < visible.numel() < 300
+    dense_args = [a.detach().clone().requires_grad_(a.is_floating_point()) for a in _proj_args(sc)]
+    out_d = fully_fused_projection_2dgs(*dense_args, W, H, packed=True)
+    sum((o * _weights(o.shape, 9 + i).float()).sum() for i, o in enumerate(out_d[4:])).backward()
+    for a, d in zip(args[:3], dense_args[:3]):
+        assert a.grad.is_sparse and torch.equal(a.grad.coalesce().indices()[0], visible)
+        assert torch.equal(a.grad.to_dense(), d.grad)
+    names = ("means", "quats", "scales", "opacities", "colors")
+    want = _grads(lambda x: rasterization_2dgs(**x, packed=True)[:2], sc, names)
+    leaves = {k: (v.detach().clone().requires_grad_(True) if k in names else v) for k, v in sc.items()}
+    _loss(rasterization_2dgs(**leaves, packed=True, sparse_grad=True)[:2]).backward()
+    for k in names:
+        g = leaves[k].grad
+        assert g.is_sparse == (k in ("means", "quats", "scales")), k
+        assert torch.equal(g.to_dense().double() if g.is_sparse else g.double(), want[k]), k
+    with pytest.raises(ValueError, match="sparse_grad: needs packed=True"):
+        fully_fused_projection_2dgs(*_proj_args(sc), W, H, packed=False, sparse_grad=True)
+    with pytest.raises(ValueError, match="sparse_grad: needs packed=True"):
+        rasterization_2dgs(**sc, packed=False, sparse_grad=True)
+
+
 def to_dev(t, device):
     return t.to(device)
 

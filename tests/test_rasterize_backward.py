@@ -201,18 +201,55 @@ def test_absgrad(device, packed):
     assert (meta["means2d"].absgrad > meta["means2d"].grad.abs() + 1e-6).any()
 
 
-def test_sparse_grad_gives_dense_result(device):
+def test_sparse_grad_gives_sparse_rows_of_the_dense_gradient(device):
+    """gsplat's sparse_grad (packed mode): means, quats and scales get sparse COO gradients over the
+    Gaussians visible in some camera, whose dense form is the dense gradient; the rest stay dense;
+    torch's SparseAdam takes them."""
     sc = random_scene(170, n=100, cameras=2)
     w, wa = _weights((2, 48, 64, 3), 7), _weights((2, 48, 64, 1), 8)
     a = _grads(lambda d: splatkit.rasterization(**d), to(sc, device), DIFF, w, wa)
-    b = _grads(lambda d: splatkit.rasterization(**d, sparse_grad=True), to(sc, device), DIFF, w, wa)
+    leaves = {k: (v.detach().clone().requires_grad_(True) if k in DIFF else v) for k, v in to(sc, device).items()}
+    img, alpha, meta = splatkit.rasterization(**leaves, packed=True, sparse_grad=True)
+    ((img.double() * w.to(img.device)).sum() + (alpha.double() * wa.to(img.device)).sum()).backward()
+    visible = torch.unique(meta["gaussian_ids"]).cpu()
+    assert 0 < visible.numel() < 100  # the awkward scene has Gaussians no camera sees
     for k in DIFF:
+        g = leaves[k].grad
+        if k in ("means", "quats", "scales"):
+            assert g.is_sparse and torch.equal(g.coalesce().indices()[0].cpu(), visible), k
+            assert g._nnz() == visible.numel(), k  # one row per visible Gaussian
+            g = g.to_dense()
+        else:
+            assert not g.is_sparse, k
+        g = g.detach().cpu().double()
         if device == "cpu":
-            assert torch.equal(a[k], b[k])
+            assert torch.equal(g, a[k]), k
         else:  # CUDA float atomics sum in no fixed order: a rounding error that scales with the
             # summed terms, not with the element (one quat gradient of 2.7 differed by 5e-5 once);
             # elements far below the largest are checked loosely, which the CPU's bitwise check covers
-            torch.testing.assert_close(a[k], b[k], atol=1e-5 * float(a[k].abs().max()), rtol=1e-5)
+            torch.testing.assert_close(g, a[k], atol=1e-5 * float(a[k].abs().max()), rtol=1e-5)
+    opt = torch.optim.SparseAdam([leaves["means"]], lr=1e-2)
+    before = leaves["means"].detach().clone()
+    opt.step()
+    moved = (leaves["means"].detach() != before).any(-1).cpu()
+    assert moved[visible].all() and not moved[~torch.isin(torch.arange(100), visible)].any()
+    with pytest.raises(ValueError, match="sparse_grad: needs packed=True"):
+        splatkit.rasterization(**to(sc, device), packed=False, sparse_grad=True)
+    batched = {k: (v[None] if k in ("means", "quats", "scales", "opacities", "colors", "viewmats", "Ks") else v)
+               for k, v in to(sc, device).items()}
+    with pytest.raises(ValueError, match="sparse_grad: not supported with batch"):
+        splatkit.rasterization(**batched, sparse_grad=True)
+    # the low-level projection alike
+    cov, _ = splatkit.quat_scale_to_covar_preci(leaves["quats"].detach(), leaves["scales"].detach(), triu=True)
+    m = leaves["means"].detach().clone().requires_grad_(True)
+    out = splatkit.fully_fused_projection(m, None, leaves["quats"].detach(), leaves["scales"].detach(),
+                                          leaves["viewmats"].detach(), leaves["Ks"], 64, 48, packed=True,
+                                          sparse_grad=True)
+    out[4].sum().backward()
+    assert m.grad.is_sparse and torch.equal(m.grad.coalesce().indices()[0].cpu(), torch.unique(out[2]).cpu())
+    with pytest.raises(ValueError, match="sparse_grad"):
+        splatkit.fully_fused_projection(m, cov, None, None, leaves["viewmats"].detach(), leaves["Ks"], 64, 48,
+                                        packed=False, sparse_grad=True)
 
 
 @pytest.mark.parametrize("mode,channels,packed", [
