@@ -85,3 +85,28 @@ def host_stats(scan0: Tensor, exact0: Optional[Tensor], scan1: Optional[Tensor],
 def non_finite(flags: list[int]) -> list[str]:
     """The names of the flagged inputs, from the read ``host_stats(...)[2:]``."""
     return [k for k, bad in zip(INPUTS, flags) if bad]
+
+
+
+def check_finite(named: dict[str, Optional[Tensor]], scan0: Optional[Tensor] = None,
+                 exact0: Optional[Tensor] = None) -> int:
+    """Raises ValueError naming the first of ``named`` (at most N_INPUTS float32 tensors, None
+    skipped) that holds a NaN or an infinity, after one launch and one read: one host sync (and
+    one torch.compile graph break) for all of them instead of one each. Returns the last value of
+    the int32 scan ``scan0`` (or ``exact0``), read with the flags (0 without one)."""
+    items = [(k, t) for k, t in named.items() if t is not None and t.numel()]
+    if len(items) > K.N_INPUTS:
+        raise AssertionError(f"check_finite takes at most {K.N_INPUTS} tensors")
+    for k, t in items:
+        if t.numel() > MAX_ELEMENTS:
+            raise ValueError(f"{k}: {t.numel()} elements; at most {MAX_ELEMENTS} are supported")
+    if scan0 is None:
+        if not items:
+            return 0
+        scan0 = items[0][1].new_zeros(0, dtype=torch.int32)
+    slots = [t for _, t in items] + [None] * (K.N_INPUTS - len(items))
+    total, _, *flags = _host_stats_op(scan0, exact0, None, *slots, None, GRID, CPU_RUN).tolist()
+    for (k, _), bad in zip(items, flags):
+        if bad:
+            raise ValueError(f"{k}: contains NaN or infinite values")
+    return total

@@ -15,6 +15,7 @@ import warp as wp
 from torch import Tensor
 
 from splatkit import _checks, _ops
+from splatkit._host_read import check_finite
 from splatkit._warp import dummy, launch, launch_scope, launch_split, load_module, run_pieces, split_range
 from splatkit.projection import SparseRows, check_sparse_grad
 from splatkit.rendering import _validate
@@ -23,7 +24,7 @@ from splatkit.indices import check_pairs, pair_weights, walk_in_range
 from splatkit.kernels import composite_2dgs as KC
 from splatkit.kernels import projection_2dgs as KP
 from splatkit.sh import spherical_harmonics
-from splatkit.tiles import isect_offset_encode, isect_tiles, offsets_and_order
+from splatkit.tiles import intersect, isect_offset_encode, offsets_and_order
 
 RENDER_MODES = ("RGB", "D", "ED", "RGB+D", "RGB+ED")
 DEPTH_MODES = ("expected", "median")
@@ -241,7 +242,8 @@ def fully_fused_projection_2dgs(
         camera_ids, gaussian_ids [nnz] int64, then the same five at the visible pairs, [nnz, *]).
     """
     lead, C, N, width, height, near_plane, far_plane, radius_clip = _projection_inputs(
-        means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip, eps2d)
+        means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip, eps2d, finite=False)
+    check_finite({"means": means, "quats": quats, "scales": scales, "viewmats": viewmats, "Ks": Ks})
     check_sparse_grad(sparse_grad, packed, lead)
     args = (means.contiguous(), quats.contiguous(), scales.contiguous(), viewmats.contiguous(), Ks.contiguous(),
             width, height, near_plane, far_plane, radius_clip)
@@ -467,15 +469,15 @@ def rasterize_to_pixels_2dgs(
     tile_size = _checks.integer("tile_size", tile_size)
     th, tw = check_tile_grid(isect_offsets, flatten_ids, None, tile_size, image_width, image_height)
     if packed:
-        _checks.tensor("means2d", means2d, (None, 2))
+        _checks.tensor("means2d", means2d, (None, 2), finite=False)
     else:
-        _checks.tensor("means2d", means2d, (..., None, 2))
+        _checks.tensor("means2d", means2d, (..., None, 2), finite=False)
     lead = tuple(means2d.shape[:-1])
-    _checks.tensor("ray_transforms", ray_transforms, lead + (3, 3))
-    _checks.tensor("colors", colors, lead + (None,))
-    _checks.tensor("opacities", opacities, lead)
-    _checks.tensor("normals", normals, lead + (3,))
-    _checks.tensor("densify", densify, lead + (2,))
+    _checks.tensor("ray_transforms", ray_transforms, lead + (3, 3), finite=False)
+    _checks.tensor("colors", colors, lead + (None,), finite=False)
+    _checks.tensor("opacities", opacities, lead, finite=False)
+    _checks.tensor("normals", normals, lead + (3,), finite=False)
+    _checks.tensor("densify", densify, lead + (2,), finite=False)
     image_dims = tuple(isect_offsets.shape[:-2])
     if not packed and image_dims != lead[:-1]:
         raise ValueError(f"isect_offsets: expected leading shape {list(lead[:-1])} like means2d, got {list(image_dims)}")
@@ -483,10 +485,12 @@ def rasterize_to_pixels_2dgs(
     if d < 1:
         raise ValueError("colors: expected at least one channel, got D = 0")
     if backgrounds is not None:
-        _checks.tensor("backgrounds", backgrounds, image_dims + (d,))
+        _checks.tensor("backgrounds", backgrounds, image_dims + (d,), finite=False)
     _checks.same_device(means2d=means2d, ray_transforms=ray_transforms, colors=colors, opacities=opacities,
                         normals=normals, densify=densify, isect_offsets=isect_offsets, flatten_ids=flatten_ids,
                         backgrounds=backgrounds)
+    check_finite({"means2d": means2d, "ray_transforms": ray_transforms, "colors": colors, "opacities": opacities,
+                  "normals": normals, "densify": densify, "backgrounds": backgrounds})
     _check_ranges(isect_offsets, flatten_ids, math.prod(lead))
     if masks is not None:
         _checks.tensor("masks", masks, tuple(isect_offsets.shape), dtype=torch.bool)
@@ -706,13 +710,11 @@ def rasterization_2dgs(
     lead, C, N, n_feat = _validate(means, quats, scales, opacities, colors, viewmats, Ks, sh_degree, None, backgrounds,
                                    render_mode, "classic", tile_size, 32)
     _, _, _, width, height, near_plane, far_plane, radius_clip = _projection_inputs(
-        means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip, eps2d, opacities)
+        means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip, eps2d, opacities,
+        finite=False)
     n_out = n_feat + (1 if render_mode != "RGB" else 0)
     check_sparse_grad(sparse_grad, packed, lead)
     _check_extents(math.prod(lead) * C, height, width, n_out, math.prod(lead) * C * N)  # (before anything is allocated)
-    for name, t in (("colors", colors), ("backgrounds", backgrounds)):
-        if t is not None and t.numel() and not bool(torch.isfinite(t).all()):
-            raise ValueError(f"{name}: contains NaN or infinite values")
     B, I = math.prod(lead), math.prod(lead) * C
     dev = means.device
 
@@ -735,9 +737,14 @@ def rasterization_2dgs(
     densify = torch.zeros_like(means2d, dtype=means.dtype, requires_grad=True)
 
     tile_width, tile_height = math.ceil(width / tile_size), math.ceil(height / tile_size)
-    tiles_per_gauss, isect_ids, flatten_ids = isect_tiles(
-        means2d, radii, depths, tile_size, tile_width, tile_height, packed=packed, n_images=I, image_ids=image_ids,
-        gaussian_ids=gaussian_ids)
+    # the one host read after the packed size: the intersection count and the inputs' finiteness
+    # (non-finite inputs go through the projection first, as in rasterization)
+    tiles_per_gauss, isect_ids, flatten_ids = intersect(
+        means2d, radii, depths, tile_size, tile_width, tile_height, I, means2d.shape[0] if packed else N,
+        image_ids if packed else None, True,
+        {"means": means, "quats": quats, "scales": scales, "opacities": opacities, "colors": colors,
+         "viewmats": viewmats, "Ks": Ks, "backgrounds": backgrounds})
+    tiles_per_gauss = tiles_per_gauss.reshape(radii.shape[:-1])
     order = None
     if use_tile_order(dev.type, n_feat + (1 if render_mode != "RGB" else 0)):
         isect_offsets, order = offsets_and_order(isect_ids, I, tile_width, tile_height)

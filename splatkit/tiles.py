@@ -10,7 +10,7 @@ import warp as wp
 from torch import Tensor
 
 from splatkit import _checks, _ops
-from splatkit._host_read import host_stats
+from splatkit._host_read import check_finite
 from splatkit._warp import device_of, dummy, launch_scope, launch_split, sort_pairs
 from splatkit.kernels import tiles as K
 
@@ -140,10 +140,10 @@ def isect_tiles(
     tile_width = _checks.integer("tile_width", tile_width)
     tile_height = _checks.integer("tile_height", tile_height)
     if packed:
-        _checks.tensor("means2d", means2d, (None, 2))
+        _checks.tensor("means2d", means2d, (None, 2), finite=False)
         nnz = means2d.shape[0]
         _checks.tensor("radii", radii, (nnz, 2), dtype=torch.int32)
-        _checks.tensor("depths", depths, (nnz,))
+        _checks.tensor("depths", depths, (nnz,), finite=False)
         if n_images is None or image_ids is None:
             raise ValueError("n_images, image_ids: required when packed=True")
         _checks.tensor("image_ids", image_ids, (nnz,), dtype=torch.int64)
@@ -151,22 +151,34 @@ def isect_tiles(
         if nnz and bool(((image_ids < 0) | (image_ids >= I)).any()):
             raise ValueError(f"image_ids: expected values in [0, n_images = {I})")
     else:
-        _checks.tensor("means2d", means2d, (..., None, 2))
+        _checks.tensor("means2d", means2d, (..., None, 2), finite=False)
         lead = means2d.shape[:-1]
         _checks.tensor("radii", radii, tuple(lead) + (2,), dtype=torch.int32)
-        _checks.tensor("depths", depths, tuple(lead))
+        _checks.tensor("depths", depths, tuple(lead), finite=False)
         I, n_per_image = math.prod(lead[:-1]), lead[-1]
     _checks.same_device(means2d=means2d, radii=radii, depths=depths, image_ids=image_ids)
+    counts, isect_ids, flatten_ids = intersect(means2d, radii, depths, tile_size, tile_width, tile_height, I,
+                                               n_per_image, image_ids if packed else None, sort,
+                                               {"means2d": means2d, "depths": depths})
+    return counts.reshape(lead), isect_ids, flatten_ids
+
+
+def intersect(means2d: Tensor, radii: Tensor, depths: Tensor, tile_size: int, tile_width: int, tile_height: int,
+              n_images: int, n_per_image: int, image_ids: Optional[Tensor], sort: bool,
+              finite: dict[str, Optional[Tensor]]) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`isect_tiles` on checked inputs (flat counts, isect_ids, flatten_ids), with one host
+    read for the intersection count and the finiteness of the tensors in ``finite`` (a caller's
+    inputs, named: see :func:`splatkit._host_read.check_finite`)."""
     m2 = means2d.reshape(-1, 2).contiguous()
     r2 = radii.reshape(-1, 2).contiguous()
     counts = count_tiles(m2, r2, tile_size, tile_width, tile_height)
     cum, exact = tile_scan(counts, tile_width * tile_height)
-    n_isects = check_total(int(host_stats(cum, exact, None, {})[0]))
+    n_isects = check_total(check_finite(finite, cum, exact))
     isect_ids, flatten_ids = fill_and_sort(
-        m2, r2, depths.reshape(-1).contiguous(), cum, n_isects, I, n_per_image,
-        image_ids.contiguous() if packed else None, tile_size, tile_width, tile_height, sort,
+        m2, r2, depths.reshape(-1).contiguous(), cum, n_isects, n_images, n_per_image,
+        image_ids.contiguous() if image_ids is not None else None, tile_size, tile_width, tile_height, sort,
     )
-    return counts.reshape(lead), isect_ids, flatten_ids
+    return counts, isect_ids, flatten_ids
 
 
 @torch.no_grad()

@@ -475,6 +475,18 @@ def test_bad_inputs():
                                     sc["Ks"], W, H)
 
 
+@pytest.mark.parametrize("packed", [False, True])
+@pytest.mark.parametrize("name", ["means", "quats", "scales", "opacities", "colors", "viewmats", "Ks", "backgrounds"])
+def test_non_finite_inputs_are_named(name, packed):
+    """One NaN or infinity in any input of rasterization_2dgs gives a ValueError naming it (the
+    check is read back with the intersection count: one host read)."""
+    sc = {**_scene(14, n=30), "backgrounds": torch.rand(2, 3)}
+    bad = sc[name].clone()
+    bad.view(-1)[1] = float("nan") if name != "Ks" else float("inf")
+    with pytest.raises(ValueError, match=f"^{name}: contains NaN or infinite values"):
+        rasterization_2dgs(**{**sc, name: bad}, packed=packed)
+
+
 def test_renders_past_int32_indexing_are_refused():
     """The 2DGS kernels index flat buffers with int32 too: a render whose per-pixel outputs (at
     least the 3 channels of the normals) would exceed 2^31 - 1 values is refused before the
