@@ -15,6 +15,7 @@ import warp as wp
 from torch import Tensor
 
 from splatkit import _checks, _ops
+from splatkit._host_read import check_finite
 from splatkit._warp import dummy, launch_scope, launch_split
 from splatkit.cameras import RollingShutterType
 from splatkit.kernels import projection_ut as K
@@ -146,7 +147,7 @@ def check_ut_options(camera_model: Any, lead: tuple, C: int, radial_coeffs: Any,
     elif viewmats_rs is None:
         raise ValueError(f"viewmats_rs: a rolling shutter ({rolling_shutter!r}) needs the end-of-frame viewmats")
     else:
-        _checks.tensor("viewmats_rs", viewmats_rs, lead + (C, 4, 4), finite=finite)
+        _checks.tensor("viewmats_rs", viewmats_rs, lead + (C, 4, 4), finite=False)
     if camera_model not in _UT_CAMERAS:
         raise ValueError(f"camera_model: the UT projection supports {tuple(_UT_CAMERAS)}, got {camera_model!r}")
     if camera_model == "ftheta":
@@ -160,15 +161,18 @@ def check_ut_options(camera_model: Any, lead: tuple, C: int, radial_coeffs: Any,
     elif ftheta_coeffs is not None:
         raise ValueError(f"ftheta_coeffs: only for camera_model='ftheta' (got {camera_model!r}; pass None)")
     if radial_coeffs is not None:
-        _checks.tensor("radial_coeffs", radial_coeffs, lead + (C, _RADIAL[camera_model]), finite=finite)
+        _checks.tensor("radial_coeffs", radial_coeffs, lead + (C, _RADIAL[camera_model]), finite=False)
     if camera_model == "fisheye":
         for name, value in (("tangential_coeffs", tangential_coeffs), ("thin_prism_coeffs", thin_prism_coeffs)):
             if value is not None:
                 raise ValueError(f"{name}: not used by the fisheye camera model (pass None)")
     if tangential_coeffs is not None:
-        _checks.tensor("tangential_coeffs", tangential_coeffs, lead + (C, 2), finite=finite)
+        _checks.tensor("tangential_coeffs", tangential_coeffs, lead + (C, 2), finite=False)
     if thin_prism_coeffs is not None:
-        _checks.tensor("thin_prism_coeffs", thin_prism_coeffs, lead + (C, 4), finite=finite)
+        _checks.tensor("thin_prism_coeffs", thin_prism_coeffs, lead + (C, 4), finite=False)
+    if finite:  # one host read for all of them
+        check_finite({"viewmats_rs": viewmats_rs, "radial_coeffs": radial_coeffs,
+                      "tangential_coeffs": tangential_coeffs, "thin_prism_coeffs": thin_prism_coeffs})
     return _UT_CAMERAS[camera_model]
 
 
