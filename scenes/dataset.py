@@ -207,7 +207,8 @@ def write_scene(
     sim_config = sim_config or SimConfig()
     scene_dir = Path(scene_dir)
     usd_path = Path(usd_path)
-    _check_identity(scene_dir, _identity(usd_path, settings, seed, sim_config))
+    identity = _identity(usd_path, settings, seed, sim_config)
+    _check_identity(scene_dir, identity)
     if _resume_point(scene_dir) >= frames:  # complete: nothing to write (a read-only folder is fine)
         return []
     scene_dir.mkdir(parents=True, exist_ok=True)
@@ -220,13 +221,14 @@ def write_scene(
         print(f"{scene_dir}: another process is writing this scene; waiting for it", file=sys.stderr, flush=True)
         lock.acquire()
     try:
-        return _write_scene_locked(usd_path, scene_dir, int(frames), settings, seed, device, sim_config, on_frame)
+        return _write_scene_locked(usd_path, scene_dir, int(frames), settings, seed, device, sim_config, identity,
+                                   on_frame)
     finally:
         lock.release()
 
 
 def _write_scene_locked(usd_path: Path, scene_dir: Path, frames: int, settings: RenderSettings, seed: int,
-                        device: str, sim_config, on_frame) -> list[int]:
+                        device: str, sim_config, identity: dict, on_frame) -> list[int]:
     from splatkit.scenes.render import SceneRenderer
     from splatkit.scenes.simulate import TabletopSim
 
@@ -235,8 +237,7 @@ def _write_scene_locked(usd_path: Path, scene_dir: Path, frames: int, settings: 
         if p.name.startswith(TMP_PREFIX):
             shutil.rmtree(p) if p.is_dir() else p.unlink()
 
-    identity = _identity(usd_path, settings, seed, sim_config)
-    _check_identity(scene_dir, identity)
+    _check_identity(scene_dir, identity)  # again under the lock: another writer may have started the folder
     done = _resume_point(scene_dir)
     if done >= frames:
         return []
@@ -428,16 +429,14 @@ def build_dataset(
     already = sum(min(len(complete_frames(out / n)), frames_per_scene) for n, _ in resolved)
     bar = tqdm(total=total, initial=already, desc="frames", unit="frame", disable=not progress)
     try:
-        if not jobs:
-            pass
-        elif workers == 1 or len(jobs) == 1:
+        if jobs and (workers == 1 or len(jobs) == 1):
             from splatkit._warp import init, quiet
 
             init()
             with quiet():  # Warp's one line per module load, for this block only
                 for job in jobs:
                     write_scene(*job, on_frame=lambda n, k: bar.update(1))
-        else:
+        elif jobs:
             import multiprocessing as mp
             import queue as queue_mod
 

@@ -14,9 +14,6 @@ from splatkit import _ops
 from splatkit._warp import dummy, launch, launch_scope, run_pieces, split_range
 from splatkit.kernels import stats as K
 
-# the float32 inputs checked, in the kernel's order
-INPUTS = ("means", "quats", "scales", "covars", "opacities", "colors", "viewmats", "Ks", "backgrounds")
-assert len(INPUTS) == K.N_INPUTS
 GRID = 1 << 18  # CUDA threads at most (about one wave of an H100: 132 SMs x 2048)
 CPU_RUN = 1 << 14  # elements per CPU thread index
 MAX_ELEMENTS = 2**31 - 1  # the kernel's sizes are int32
@@ -32,13 +29,12 @@ def _layout(longest: int, grid: bool, grid_threads: int, cpu_run: int) -> tuple[
     return -(-longest // cpu_run), [cpu_run, cpu_run, 1]
 
 
-def _host_stats_impl(scan0: Tensor, exact0: Optional[Tensor], scan1: Optional[Tensor], means: Optional[Tensor],
-                     quats: Optional[Tensor], scales: Optional[Tensor], covars: Optional[Tensor],
-                     opacities: Optional[Tensor], colors: Optional[Tensor], viewmats: Optional[Tensor],
-                     Ks: Optional[Tensor], backgrounds: Optional[Tensor], grid: Optional[bool] = None,
-                     grid_threads: int = GRID, cpu_run: int = CPU_RUN) -> Tensor:
+def _host_stats_impl(scan0: Tensor, exact0: Optional[Tensor], scan1: Optional[Tensor], a0: Optional[Tensor],
+                     a1: Optional[Tensor], a2: Optional[Tensor], a3: Optional[Tensor], a4: Optional[Tensor],
+                     a5: Optional[Tensor], a6: Optional[Tensor], a7: Optional[Tensor], a8: Optional[Tensor],
+                     grid: Optional[bool] = None, grid_threads: int = GRID, cpu_run: int = CPU_RUN) -> Tensor:
     out = torch.zeros(2 + K.N_INPUTS, dtype=torch.int64, device=scan0.device)
-    arrays = (means, quats, scales, covars, opacities, colors, viewmats, Ks, backgrounds)
+    arrays = (a0, a1, a2, a3, a4, a5, a6, a7, a8)
     with launch_scope(scan0) as dev:
         flat: list = []
         for a in arrays:
@@ -59,8 +55,8 @@ def _host_stats_impl(scan0: Tensor, exact0: Optional[Tensor], scan1: Optional[Te
     return out
 
 
-def _host_stats_fake(scan0, exact0, scan1, means, quats, scales, covars, opacities, colors, viewmats, Ks,
-                     backgrounds, grid=None, grid_threads=GRID, cpu_run=CPU_RUN):
+def _host_stats_fake(scan0, exact0, scan1, a0, a1, a2, a3, a4, a5, a6, a7, a8, grid=None, grid_threads=GRID,
+                     cpu_run=CPU_RUN):
     return scan0.new_empty(2 + K.N_INPUTS, dtype=torch.int64)
 
 
@@ -70,43 +66,39 @@ _host_stats_op = _ops.define_plain("splatkit::host_stats", _host_stats_impl, _ho
 def host_stats(scan0: Tensor, exact0: Optional[Tensor], scan1: Optional[Tensor],
                inputs: dict[str, Optional[Tensor]], grid: Optional[bool] = None, grid_threads: int = GRID,
                cpu_run: int = CPU_RUN) -> Tensor:
-    """int64 [2 + len(INPUTS)], to read with one ``.tolist()``: the last value of the int32 scan
+    """int64 [2 + N_INPUTS], to read with one ``.tolist()``: the last value of the int32 scan
     ``scan0`` (or ``exact0`` [1] int64 where given), the last value of ``scan1`` (0 without one),
-    then 1 for each of ``inputs`` (float32 tensors named as in :data:`INPUTS`, or None) that holds
-    NaN or infinite values, in :data:`INPUTS` order (see :func:`non_finite`). ``grid`` picks the
-    thread layout (None: the device's; True: CUDA's grid-strided walk, on the CPU too), with
+    then 1 for each of ``inputs`` (at most N_INPUTS named float32 tensors, or None), in the dict's
+    order, that holds NaN or infinite values (see :func:`non_finite`). ``grid`` picks the thread
+    layout (None: the device's; True: CUDA's grid-strided walk, on the CPU too), with
     ``grid_threads`` threads at most, or runs of ``cpu_run`` elements per CPU thread."""
+    if len(inputs) > K.N_INPUTS:
+        raise AssertionError(f"host_stats checks at most {K.N_INPUTS} inputs, got {len(inputs)}")
     for k, t in inputs.items():
         if t is not None and t.numel() > MAX_ELEMENTS:
             raise ValueError(f"{k}: {t.numel()} elements; at most {MAX_ELEMENTS} are supported")
-    return _host_stats_op(scan0, exact0, scan1, *(inputs.get(k) for k in INPUTS), grid, grid_threads, cpu_run)
+    slots = [t if t is not None and t.numel() else None for t in inputs.values()]
+    return _host_stats_op(scan0, exact0, scan1, *slots, *[None] * (K.N_INPUTS - len(slots)), grid, grid_threads,
+                          cpu_run)
 
 
-def non_finite(flags: list[int]) -> list[str]:
-    """The names of the flagged inputs, from the read ``host_stats(...)[2:]``."""
-    return [k for k, bad in zip(INPUTS, flags) if bad]
+def non_finite(inputs: dict[str, Optional[Tensor]], flags: list[int]) -> list[str]:
+    """The names of the flagged ``inputs``, from the read ``host_stats(..., inputs)[2:]``."""
+    return [k for k, bad in zip(inputs, flags) if bad]
 
 
-
-def check_finite(named: dict[str, Optional[Tensor]], scan0: Optional[Tensor] = None,
-                 exact0: Optional[Tensor] = None) -> int:
-    """Raises ValueError naming the first of ``named`` (at most N_INPUTS float32 tensors, None
-    skipped) that holds a NaN or an infinity, after one launch and one read: one host sync (and
-    one torch.compile graph break) for all of them instead of one each. Returns the last value of
-    the int32 scan ``scan0`` (or ``exact0``), read with the flags (0 without one)."""
-    items = [(k, t) for k, t in named.items() if t is not None and t.numel()]
-    if len(items) > K.N_INPUTS:
-        raise AssertionError(f"check_finite takes at most {K.N_INPUTS} tensors")
-    for k, t in items:
-        if t.numel() > MAX_ELEMENTS:
-            raise ValueError(f"{k}: {t.numel()} elements; at most {MAX_ELEMENTS} are supported")
+def check_finite(inputs: dict[str, Optional[Tensor]], scan0: Optional[Tensor] = None,
+                 exact0: Optional[Tensor] = None, scan1: Optional[Tensor] = None) -> tuple[int, int]:
+    """One launch and one read (one host sync, one torch.compile graph break) for the totals of
+    :func:`host_stats` and the finiteness of ``inputs``: raises ValueError naming the first input
+    that holds a NaN or an infinity; else returns the two totals (0 for a scan not given)."""
     if scan0 is None:
-        if not items:
-            return 0
-        scan0 = items[0][1].new_zeros(0, dtype=torch.int32)
-    slots = [t for _, t in items] + [None] * (K.N_INPUTS - len(items))
-    total, _, *flags = _host_stats_op(scan0, exact0, None, *slots, None, GRID, CPU_RUN).tolist()
-    for (k, _), bad in zip(items, flags):
-        if bad:
-            raise ValueError(f"{k}: contains NaN or infinite values")
-    return total
+        present = [t for t in inputs.values() if t is not None and t.numel()]
+        if not present:
+            return 0, 0
+        scan0 = present[0].new_zeros(0, dtype=torch.int32)
+    total, total1, *flags = host_stats(scan0, exact0, scan1, inputs).tolist()
+    bad = non_finite(inputs, flags)
+    if bad:
+        raise ValueError(f"{bad[0]}: contains NaN or infinite values")
+    return total, total1

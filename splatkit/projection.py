@@ -159,14 +159,21 @@ def world_to_cam(means: Tensor, covars: Tensor, viewmats: Tensor) -> tuple[Tenso
     return means_c, covars_c
 
 
-def _proj_impl(means: Tensor, covars: Tensor, Ks: Tensor, n: int, width: int, height: int,
-               camera: int) -> tuple[Tensor, Tensor]:
+def _launch_proj(means, covars, Ks, n, width, height, camera, adj_inputs=(), adj_outputs=()) -> tuple[Tensor, Tensor]:
+    """The proj kernel's forward, or with ``adj_*`` its adjoint (replaying the forward into the
+    outputs it returns, then scratch)."""
     means2d, covars2d = _proj_fake(means, covars, Ks, n, width, height, camera)
     if means.shape[0]:
         with launch_scope(means) as dev:
             launch(K.proj_kernel, dim=means.shape[0], inputs=[means, covars, Ks, n, float(width), float(height), camera],
-                   outputs=[means2d, covars2d], device=dev)
+                   outputs=[means2d, covars2d], adj_inputs=adj_inputs, adj_outputs=adj_outputs,
+                   adjoint=bool(adj_outputs), device=dev)
     return means2d, covars2d
+
+
+def _proj_impl(means: Tensor, covars: Tensor, Ks: Tensor, n: int, width: int, height: int,
+               camera: int) -> tuple[Tensor, Tensor]:
+    return _launch_proj(means, covars, Ks, n, width, height, camera)
 
 
 def _proj_fake(means, covars, Ks, n, width, height, camera):
@@ -190,13 +197,9 @@ def _proj_backward(ctx, v_means2d, v_covars2d):
 def _proj_bwd_impl(means: Tensor, covars: Tensor, Ks: Tensor, v_means2d: Tensor, v_covars2d: Tensor, n: int,
                    width: int, height: int, camera: int) -> tuple[Tensor, Tensor]:
     v_means, v_covars = torch.zeros_like(means), torch.zeros_like(covars)
-    if means.shape[0]:
-        means2d, covars2d = _proj_fake(means, covars, Ks, n, width, height, camera)  # scratch for the replay
-        with launch_scope(means) as dev:
-            launch(K.proj_kernel, dim=means.shape[0], inputs=[means, covars, Ks, n, float(width), float(height), camera],
-                   outputs=[means2d, covars2d],
-                   adj_inputs=[v_means, v_covars, torch.zeros_like(Ks), 0, 0.0, 0.0, 0],  # (Ks get no gradient)
-                   adj_outputs=[v_means2d, v_covars2d], adjoint=True, device=dev)
+    _launch_proj(means, covars, Ks, n, width, height, camera,
+                 adj_inputs=[v_means, v_covars, torch.zeros_like(Ks), 0, 0.0, 0.0, 0],  # (Ks get no gradient)
+                 adj_outputs=[v_means2d, v_covars2d])
     return v_means, v_covars
 
 

@@ -263,7 +263,7 @@ def rasterization(
             inputs.update(quats=quats, scales=scales)
         # (the read stays in this frame: torch.compile breaks the graph here, and only here)
         total, nnz, *flags = host_stats(cum, exact, slot, inputs).tolist()
-        bad = non_finite(flags)
+        bad = non_finite(inputs, flags)
         if bad:
             raise ValueError(f"{bad[0]}: contains NaN or infinite values")
         n_isects = check_total(total)

@@ -111,10 +111,11 @@ _proj_op = _ops.define("splatkit::projection_2dgs", _proj_impl, _proj_fake, _pro
 
 
 def _projection_inputs(means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip, eps2d,
-                       opacities=None, finite=True):
+                       opacities=None):
+    """Shapes, dtypes, devices and settings (finiteness: each caller's one host read)."""
     if quats is None or scales is None:
         raise ValueError("quats, scales: both are required for 2D Gaussians")
-    lead, C, N = _checks.projection_inputs(means, None, quats, scales, opacities, viewmats, Ks, finite=finite)
+    lead, C, N = _checks.projection_inputs(means, None, quats, scales, opacities, viewmats, Ks, finite=False)
     width, height = _checks.image_size(width, height)
     near_plane, far_plane, radius_clip, _ = _checks.planes(near_plane, far_plane, radius_clip, eps2d)
     return lead, C, N, width, height, near_plane, far_plane, radius_clip
@@ -242,7 +243,7 @@ def fully_fused_projection_2dgs(
         camera_ids, gaussian_ids [nnz] int64, then the same five at the visible pairs, [nnz, *]).
     """
     lead, C, N, width, height, near_plane, far_plane, radius_clip = _projection_inputs(
-        means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip, eps2d, finite=False)
+        means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip, eps2d)
     check_finite({"means": means, "quats": quats, "scales": scales, "viewmats": viewmats, "Ks": Ks})
     check_sparse_grad(sparse_grad, packed, lead)
     args = (means.contiguous(), quats.contiguous(), scales.contiguous(), viewmats.contiguous(), Ks.contiguous(),
@@ -710,8 +711,7 @@ def rasterization_2dgs(
     lead, C, N, n_feat = _validate(means, quats, scales, opacities, colors, viewmats, Ks, sh_degree, None, backgrounds,
                                    render_mode, "classic", tile_size, 32)
     _, _, _, width, height, near_plane, far_plane, radius_clip = _projection_inputs(
-        means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip, eps2d, opacities,
-        finite=False)
+        means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, radius_clip, eps2d, opacities)
     n_out = n_feat + (1 if render_mode != "RGB" else 0)
     check_sparse_grad(sparse_grad, packed, lead)
     _check_extents(math.prod(lead) * C, height, width, n_out, math.prod(lead) * C * N)  # (before anything is allocated)
@@ -740,8 +740,8 @@ def rasterization_2dgs(
     # the one host read after the packed size: the intersection count and the inputs' finiteness
     # (non-finite inputs go through the projection first, as in rasterization)
     tiles_per_gauss, isect_ids, flatten_ids = intersect(
-        means2d, radii, depths, tile_size, tile_width, tile_height, I, means2d.shape[0] if packed else N,
-        image_ids if packed else None, True,
+        means2d, radii, depths, tile_size, tile_width, tile_height, I, means2d.shape[0] if packed else N, image_ids,
+        True,
         {"means": means, "quats": quats, "scales": scales, "opacities": opacities, "colors": colors,
          "viewmats": viewmats, "Ks": Ks, "backgrounds": backgrounds})
     tiles_per_gauss = tiles_per_gauss.reshape(radii.shape[:-1])

@@ -173,7 +173,7 @@ def intersect(means2d: Tensor, radii: Tensor, depths: Tensor, tile_size: int, ti
     r2 = radii.reshape(-1, 2).contiguous()
     counts = count_tiles(m2, r2, tile_size, tile_width, tile_height)
     cum, exact = tile_scan(counts, tile_width * tile_height)
-    n_isects = check_total(check_finite(finite, cum, exact))
+    n_isects = check_total(check_finite(finite, cum, exact)[0])
     isect_ids, flatten_ids = fill_and_sort(
         m2, r2, depths.reshape(-1).contiguous(), cum, n_isects, n_images, n_per_image,
         image_ids.contiguous() if image_ids is not None else None, tile_size, tile_width, tile_height, sort,

@@ -9,6 +9,8 @@ import torch
 from conftest import devices
 from splatkit import DefaultStrategy, SelectiveAdam, rasterization
 from splatkit.optimizers import adam
+from test_strategy import H, W
+from test_strategy import _scene as strategy_scene
 
 LR, B1, B2, EPS = 1e-2, 0.9, 0.999, 1e-8
 
@@ -78,18 +80,8 @@ def test_selective_adam_matches_gsplats_class(monkeypatch):
 def test_selective_adam_in_a_densifying_loop():
     """gsplat's trainer with ``visible_adam``: DefaultStrategy grows and prunes the Gaussians and
     edits SelectiveAdam's state as Adam's; a Gaussian not visible in a step keeps its values."""
-    W = H = 24
-    g = torch.Generator().manual_seed(3)
-    n = 150
-    means = torch.randn(n, 3, generator=g) * 0.4
-    means[:10, 0] += 40.0  # far outside both views
-    params = torch.nn.ParameterDict({
-        "means": torch.nn.Parameter(means),
-        "scales": torch.nn.Parameter(torch.log(torch.rand(n, 3, generator=g) * 0.04 + 0.01)),
-        "quats": torch.nn.Parameter(torch.rand(n, 4, generator=g)),
-        "opacities": torch.nn.Parameter(torch.logit(torch.rand(n, generator=g) * 0.8 + 0.1)),
-        "sh0": torch.nn.Parameter(torch.rand(n, 1, 3, generator=g) - 0.5),
-    })
+    params, _, views, Ks, target = strategy_scene("cpu", n=150, seed=3)  # (its Adam optimizers replaced)
+    params["means"].data[:10, 0] += 40.0  # far outside both views
     lrs = {"means": 1e-3, "scales": 5e-3, "quats": 1e-3, "opacities": 5e-2, "sh0": 2.5e-3}
     opts = {k: SelectiveAdam([{"params": params[k], "lr": lr, "name": k}], eps=1e-15, betas=(0.9, 0.999))
             for k, lr in lrs.items()}
@@ -97,10 +89,7 @@ def test_selective_adam_in_a_densifying_loop():
                                prune_opa=0.02, verbose=False)
     strategy.check_sanity(params, opts)
     state = strategy.initialize_state(scene_scale=1.0)
-    views = torch.eye(4).repeat(2, 1, 1)
-    views[:, 2, 3] = torch.tensor([3.0, 3.3])
-    Ks = torch.tensor([[30.0, 0, W / 2], [0, 30.0, H / 2], [0, 0, 1]]).expand(2, 3, 3)
-    target = torch.rand(2, H, W, 3, generator=g)
+    g = torch.Generator().manual_seed(4)
     far = params["means"][:10].detach().clone()
     counts, checked = [], 0
     for step in range(12):
@@ -126,7 +115,7 @@ def test_selective_adam_in_a_densifying_loop():
         for k, o in opts.items():
             st = o.state[params[k]]
             assert st["exp_avg"].shape == params[k].shape and st["exp_avg_sq"].shape == params[k].shape
-    assert max(counts) > n  # it grew
+    assert max(counts) > 150  # it grew
     assert checked > 100  # hidden rows with momentum (a refinement that splits a row zeroes its moments)
     assert torch.equal(params["means"][:10], far)  # never seen (kept in front: new Gaussians are appended)
 

@@ -495,17 +495,17 @@ def test_host_read_flags_exactly_the_non_finite_inputs(device, name, grid, monke
     GRID and CPU_RUN make threads walk several elements in both layouts (``grid``: CUDA's
     strided walk, on the CPU too; else contiguous runs, split over 3 CPU threads), and the
     longest input (210,700 elements) does not divide into them."""
-    from splatkit._host_read import INPUTS, host_stats, non_finite
+    from splatkit._host_read import host_stats, non_finite
 
     def host_read(scan0, exact0, scan1, inputs):
         total, nnz, *flags = host_stats(scan0, exact0, scan1, inputs, grid=grid, grid_threads=1000,
                                         cpu_run=1000).tolist()
-        return total, nnz, non_finite(flags)
+        return total, nnz, non_finite(inputs, flags)
 
     monkeypatch.setenv("SPLATKIT_CPU_THREADS", "3")
-    g = torch.Generator().manual_seed(INPUTS.index(name))
     sizes = {"means": (700, 3), "quats": (700, 4), "scales": (700, 3), "covars": (700, 3, 3), "opacities": (700,),
              "colors": (700, 301), "viewmats": (2, 4, 4), "Ks": (2, 3, 3), "backgrounds": (2, 301)}
+    g = torch.Generator().manual_seed(list(sizes).index(name))
     clean = {k: torch.randn(v, generator=g).to(device) for k, v in sizes.items()}
     counts = torch.randint(0, 9, (5000,), generator=g, dtype=torch.int32)
     scan0 = torch.cumsum(counts, 0, dtype=torch.int32).to(device)
