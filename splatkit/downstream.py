@@ -301,8 +301,9 @@ def make_encoder(kind: str, checkpoint: str | Path | None = None, model: str = "
         kind: ``z_vae`` / ``positions_only`` / ``no_plvae`` / ``no_geometry`` (need ``checkpoint``: a
             pretraining checkpoint with the PL-VAE and reasoned geometry / the same / without the
             PL-VAE / with the PL-VAE but without reasoned geometry; see :data:`CHECKPOINT_KINDS`),
-            ``random_frozen`` (the ``model`` config with its PL-VAE, random init from ``seed``, frozen),
-            ``ptv3_scratch`` (the ``model`` config's PTv3 without PL-VAE, random init, trainable),
+            ``random_frozen`` (the network a default pretraining run of ``model`` trains, with its
+            PL-VAE, random init from ``seed``, frozen), ``ptv3_scratch`` (the same without PL-VAE,
+            random init, trainable),
             ``pointnet`` or ``blind``.
         checkpoint: safetensors checkpoint written by :func:`splatkit.pretrain.train`.
         model: model config name for ``ptv3_scratch`` and ``random_frozen``.
@@ -332,11 +333,11 @@ def make_encoder(kind: str, checkpoint: str | Path | None = None, model: str = "
         return BlindEncoder()
     torch.manual_seed(seed)
     if kind in ("ptv3_scratch", "random_frozen"):
-        from splatkit.models import build_model
+        from splatkit.pretrain import PretrainConfig, model_from_config
 
-        if kind == "random_frozen":
-            return LatentPointEncoder(build_model(model, plvae=True), trainable=False)
-        return LatentPointEncoder(build_model(model, plvae=False), trainable=True)
+        # the architecture a default pretraining run of `model` trains (normalisation, PL-VAE options)
+        net = model_from_config(PretrainConfig(model=model, plvae=kind == "random_frozen"))
+        return LatentPointEncoder(net, trainable=kind == "ptv3_scratch")
     return PointNetEncoder()
 
 

@@ -39,7 +39,7 @@ from safetensors.torch import save_file
 from torch import Tensor, nn
 
 from splatkit.cameras import backproject
-from splatkit.models import AnnealSchedule, build_model, kl_per_dim, total_loss
+from splatkit.models import AnnealSchedule, StructuralLatentModel, build_model, kl_per_dim, total_loss
 from splatkit.models.losses import VAE_OMEGA
 from splatkit.models.ptv3 import POINT_NORMS
 from splatkit.models.teacher import load_teacher
@@ -174,19 +174,26 @@ def _float(d: dict) -> dict:
     return {k: (v.float() if isinstance(v, Tensor) and v.is_floating_point() else v) for k, v in d.items()}
 
 
+def model_from_config(cfg: PretrainConfig) -> StructuralLatentModel:
+    """The network a pretraining run with ``cfg`` trains, at its random initialisation (torch's
+    global generator). Downstream arms without pretraining build theirs here too, so that they share
+    the pretrained arms' architecture (normalisation, skips, PL-VAE options)."""
+    return build_model(cfg.model, plvae=cfg.plvae, splat_color=cfg.splat_color,
+                       reasoned_geometry=cfg.reasoned_geometry, semantic_dim=cfg.semantic_dim,
+                       skip_levels=cfg.skip_levels, vae_standardize=cfg.vae_standardize,
+                       vae_grad_to_encoder=cfg.vae_grad_to_encoder,
+                       vae_coord_from_position=cfg.vae_coord_from_position,
+                       vae_color=cfg.vae_color_weight > 0, skip_coords=cfg.skip_coords,
+                       skip_coord_noise=cfg.skip_coord_noise, point_norm=cfg.point_norm)
+
+
 class Pretrainer(nn.Module):
     """The trainable parts of the pipeline in one module (so DDP sees every parameter)."""
 
     def __init__(self, cfg: PretrainConfig):
         super().__init__()
         self.cfg = cfg
-        self.model = build_model(cfg.model, plvae=cfg.plvae, splat_color=cfg.splat_color,
-                                 reasoned_geometry=cfg.reasoned_geometry, semantic_dim=cfg.semantic_dim,
-                                 skip_levels=cfg.skip_levels, vae_standardize=cfg.vae_standardize,
-                                 vae_grad_to_encoder=cfg.vae_grad_to_encoder,
-                                 vae_coord_from_position=cfg.vae_coord_from_position,
-                                 vae_color=cfg.vae_color_weight > 0, skip_coords=cfg.skip_coords,
-                                 skip_coord_noise=cfg.skip_coord_noise, point_norm=cfg.point_norm)
+        self.model = model_from_config(cfg)
         self.reasoning = self.model.build_reasoning()
         self.teacher = make_teacher(cfg.teacher, cfg.semantic_dim, cfg.seed)
 

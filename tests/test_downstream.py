@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from torch import nn
 
 torch.set_num_threads(1)
 
@@ -30,8 +31,11 @@ def demos(task):
 
 @pytest.fixture(scope="module")
 def latent_encoder() -> ds.LatentPointEncoder:
+    from splatkit.pretrain import PretrainConfig, model_from_config
+
     torch.manual_seed(0)
-    return ds.LatentPointEncoder(build_model("tiny"), trainable=False)  # the z_vae code path, random weights
+    # the z_vae code path, random weights
+    return ds.LatentPointEncoder(model_from_config(PretrainConfig()), trainable=False)
 
 
 @pytest.fixture(scope="module")
@@ -279,6 +283,28 @@ def checkpoints(tmp_path_factory) -> dict[str, str]:
         save_checkpoint(root / f"{arm}.safetensors", module, opt, sched, step=0)
         out[arm] = str(root / f"{arm}.safetensors")
     return out
+
+
+def _architecture(module: nn.Module) -> list[tuple[str, str, tuple]]:
+    """(name, module type, shapes of its own parameters and buffers) of every submodule."""
+    return [(name, type(m).__name__, tuple(tuple(t.shape) for t in [*m.parameters(recurse=False), *m.buffers(recurse=False)]))
+            for name, m in module.named_modules()]
+
+
+def test_arms_without_pretraining_share_the_pretrained_architecture(checkpoints):
+    """ptv3_scratch is no_plvae's network and random_frozen z_vae's, at random init: the same
+    modules (normalisation layers included) and tensor shapes as the pretraining checkpoints, not
+    the model registry's defaults."""
+    pairs = (("ptv3_scratch", "no_plvae"), ("random_frozen", "z_vae"))
+    for fresh, pretrained in pairs:
+        a = ds.make_encoder(fresh, seed=0).model
+        b = ds.make_encoder(pretrained, checkpoints[pretrained]).model
+        assert _architecture(a.encoder) == _architecture(b.encoder), fresh
+        assert (a.plvae is None) == (b.plvae is None), fresh
+        if a.plvae is not None:
+            assert _architecture(a.plvae) == _architecture(b.plvae)
+            assert a.cfg.vae_standardize == b.cfg.vae_standardize
+        assert not any(isinstance(m, nn.BatchNorm1d) for m in a.encoder.modules()), fresh  # LayerNorm, the pretraining default
 
 
 def test_weights_sha1_ignores_the_training_time(tmp_path):
