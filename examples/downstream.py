@@ -298,8 +298,9 @@ def statistics(policy_runs: dict[str, list[dict]], tasks: list[str], n_boot: int
                 c = ds.compare_arms(bits[OURS], bits[o], n_boot=n_boot, seed=seed)
                 comps[f"{OURS}_vs_{o}"] = {"family": family, "a": OURS, "b": o, **c}
         names = [k for k, v in comps.items() if v["family"] == family]
-        for k, adj in zip(names, ds.holm([comps[k]["p_value"] for k in names])):
-            comps[k]["p_holm"] = adj  # over the family (primary: the three comparisons named in advance)
+        # over the whole family named in advance, also when --arms left some of its arms out
+        for k, adj in zip(names, ds.holm([comps[k]["p_value"] for k in names], family=len(others))):
+            comps[k]["p_holm"] = adj
     sr = {arm: {t: arms[arm]["task"][i]["rate"] for i, t in enumerate(tasks)} for arm in arms}
     return {"arms": arms, "comparisons": comps, "aggregate": ds.mean_sr_and_rank(sr) if len(sr) else {}}
 
@@ -351,7 +352,8 @@ def markdown(res: dict) -> str:
          f"object class forced per task), the same for every arm. Expert on them: "
          + ", ".join(f"{t} {np.mean(res['expert']['success'][t]):.3f}" for t in tasks) + ".", "",
          "Success per arm: k/n pooled over its runs (units x policy seeds) and episodes; Wilson 95 % interval "
-         "(trials as independent); hierarchical bootstrap 95 % interval (units, policy seeds and episodes resampled).", "",
+         "(trials as independent); hierarchical bootstrap 95 % interval (units, policy seeds and episodes resampled; "
+         "it has width 0 where every trial succeeds or every one fails, where Wilson's does not).", "",
          "| arm | runs | " + " | ".join(f"{t}: k/n, rate [Wilson] [boot]" for t in tasks)
          + " | overall: rate [Wilson] [boot] | Mean Rank | final dist [m] |",
          "|---" * (len(tasks) + 5) + "|"]
@@ -362,19 +364,23 @@ def markdown(res: dict) -> str:
         L.append(f"| {arm} | {P}x{S} | " + " | ".join(cells) + f" | {o['rate']:.3f} {fmt_ci(o['wilson'])} "
                  f"{fmt_ci(o['boot_ci'])} | {st['aggregate'][arm]['mean_rank']:.2f} | {a['final_distance_m']:.4f} |")
     L += ["", "Paired comparisons (rate(A) - rate(B), overall = mean over tasks; paired bootstrap: "
-          f"{res['n_boot']} replicates, seed {res['stats_seed']}; Holm over each family; McNemar: exact, on "
-          "episode-level majorities, conditional on the trained runs, no test of the seeds' variation). "
+          f"{res['n_boot']} replicates, seed {res['stats_seed']}; episodes resampled jointly over the tasks, "
+          "which share their seeds; Holm over each family named in advance; McNemar: exact, on each episode "
+          "seed's majority over runs and tasks (ties left out), per task on its majority over runs, conditional "
+          "on the trained runs, no test of the seeds' variation). "
           "The bootstrap treats units and policy seeds as random; with 3 units per arm its level is approximate "
           "(see splatkit.downstream.compare_arms), so read it with the per-run rates below:", "",
           "| family | A vs B | diff [95 % CI] | p (bootstrap) | p (Holm) | "
-          + " | ".join(f"{t}: diff [CI], p" for t in tasks) + " | McNemar n10/n01, p |",
+          + " | ".join(f"{t}: diff [CI], p, McNemar p" for t in tasks) + " | McNemar n10/n01 (tied), p |",
           "|---" * (len(tasks) + 6) + "|"]
     for name, c in st["comparisons"].items():
         mc = c["mcnemar"]
-        mcs = f"{mc['n10']}/{mc['n01']}, {fmt_p(mc['p_value'])}" if mc["p_value"] is not None else mc.get("note", "n/a")
+        mcs = (f"{mc['n10']}/{mc['n01']} ({mc['n_tied']}), {fmt_p(mc['p_value'])}" if mc["p_value"] is not None
+               else mc.get("note", "n/a"))
         L.append(f"| {c['family']} | {c['a']} vs {c['b']} | {c['diff']:+.3f} {fmt_ci(c['ci'], '+.3f')} | "
                  f"{fmt_p(c['p_value'])} | {fmt_p(c['p_holm'])} | "
-                 + " | ".join(f"{x['diff']:+.3f} {fmt_ci(x['ci'], '+.3f')}, {fmt_p(x['p_value'])}" for x in c["task"])
+                 + " | ".join(f"{x['diff']:+.3f} {fmt_ci(x['ci'], '+.3f')}, {fmt_p(x['p_value'])}, "
+                              f"{fmt_p(x['mcnemar']['p_value'])}" for x in c["task"])
                  + f" | {mcs} |")
     L += ["", "Per-run success rates (rows: units, columns: policy seeds; mean over tasks and episodes):", ""]
     for arm, a in st["arms"].items():

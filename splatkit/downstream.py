@@ -811,23 +811,25 @@ def majority_mcnemar(bits_a: np.ndarray, bits_b: np.ndarray) -> dict:
 
     ``bits_*``: [P, S, T, E] success bits of two arms on the same T x E episodes, with the same
     number of runs P x S (else ``p_value`` is None: a majority of 9 runs and one of 3 differ in
-    distribution even when every run has the same success rate). For every episode an arm's outcome
-    is 1 if more than half of its runs succeed on it and 0 if fewer than half do; episodes where
-    either arm ties (exactly half, possible only with an even number of runs) are left out
-    (``n_tied``). Conditional on the trained runs the episodes are independent draws, so the test
-    is exact for "the two arms' majority-vote ensembles succeed equally often on the episode
-    distribution". It is conditional on the trained runs: when runs vary with their seeds it
-    rejects more often than its level even if the two training procedures are equivalent (a
-    different set of seeds gives different ensembles), so it is no test of the arms; the bootstrap
-    of :func:`compare_arms` is. Pooling the runs' bits as independent pairs would be invalid too
-    (runs of one arm share episodes and seeds), hence the majority.
+    distribution even when every run has the same success rate). The pairs are the E episode seeds:
+    (t, e) and (t', e) are one seed's start, goal and paddle under two tasks, so their outcomes are
+    not independent. For every seed an arm's outcome is 1 if more than half of its P x S x T votes
+    (runs x tasks) succeed and 0 if fewer than half do; seeds where either arm ties (exactly half)
+    are left out (``n_tied``). Call it on ``bits[:, :, t:t + 1]`` for one task. Conditional on the
+    trained runs the seeds are independent draws, so the test is exact for "the two arms'
+    majority-vote ensembles succeed equally often on the episode distribution". It is conditional on
+    the trained runs: when runs vary with their seeds it rejects more often than its level even if
+    the two training procedures are equivalent (a different set of seeds gives different
+    ensembles), so it is no test of the arms; the bootstrap of :func:`compare_arms` is. Pooling the
+    runs' bits as independent pairs would be invalid too (runs of one arm share episodes and seeds),
+    hence the majority.
     """
     a, b = _check_bits([bits_a, bits_b])
     if a.shape[0] * a.shape[1] != b.shape[0] * b.shape[1]:
         return {"n10": None, "n01": None, "n_pairs": None, "p_value": None, "n_tied": None,
                 "note": f"different numbers of runs ({a.shape[0] * a.shape[1]} vs {b.shape[0] * b.shape[1]})"}
-    ma = a.reshape(-1, a.shape[-2] * a.shape[-1]).mean(0)
-    mb = b.reshape(-1, b.shape[-2] * b.shape[-1]).mean(0)
+    ma = a.reshape(-1, a.shape[-1]).mean(0)
+    mb = b.reshape(-1, b.shape[-1]).mean(0)
     keep = (ma != 0.5) & (mb != 0.5)
     out = mcnemar_exact(ma[keep] > 0.5, mb[keep] > 0.5)
     out["n_tied"] = int((~keep).sum())
@@ -866,7 +868,9 @@ def bootstrap_success(bits: Sequence[np.ndarray], n_boot: int = 10000, seed: int
 
     Each replicate resamples, independently per arm, P units with replacement and, within each drawn
     unit, S policy seeds with replacement (a two-stage nested bootstrap: the same policy seed is a
-    different run under every unit), and per task E episode indices with replacement. An arm's
+    different run under every unit), and E episode indices with replacement, the same for every task
+    ((t, e) and (t', e) are one episode seed under two tasks: its start, goal and paddle, so their
+    outcomes go together). An arm's
     replicate rate on task t is the mean of its bits over the drawn runs x drawn episodes (with
     multiplicity); its overall rate is the mean over tasks. Runs and episodes are crossed (every run
     sees every episode), so this is a pigeonhole bootstrap (Owen 2007): conservative when the seeds
@@ -885,10 +889,10 @@ def bootstrap_success(bits: Sequence[np.ndarray], n_boot: int = 10000, seed: int
     out = np.empty((n_boot, len(arrs), T))
     for b0 in range(0, n_boot, block):
         nb = min(block, n_boot - b0)
-        shared = rng.multinomial(E, uniform, size=(nb, T)).astype(np.float64) if paired else None
+        shared = _episode_draws(rng, nb, T, uniform) if paired else None
         for a, x in enumerate(arrs):
             P, S = x.shape[:2]
-            c = shared if paired else rng.multinomial(E, uniform, size=(nb, T)).astype(np.float64)
+            c = shared if paired else _episode_draws(rng, nb, T, uniform)
             units = rng.integers(P, size=(nb, P))
             pols = rng.integers(S, size=(nb, P, S))
             runs = (units[:, :, None] * S + pols).reshape(nb, P * S) + (np.arange(nb) * P * S)[:, None]
@@ -897,6 +901,12 @@ def bootstrap_success(bits: Sequence[np.ndarray], n_boot: int = 10000, seed: int
             out[b0:b0 + nb, a] = np.einsum("br,brt->bt", w, succ) / (P * S * E)
     observed_task = np.stack([x.mean(axis=(0, 1, 3)) for x in arrs])
     return {"task": out, "overall": out.mean(2), "observed_task": observed_task, "observed": observed_task.mean(1)}
+
+
+def _episode_draws(rng: np.random.Generator, nb: int, T: int, uniform: np.ndarray) -> np.ndarray:
+    """[nb, T, E] multiplicities of nb episode resamples, one per replicate shared by the T tasks."""
+    c = rng.multinomial(uniform.size, uniform, size=nb).astype(np.float64)
+    return np.broadcast_to(c[:, None, :], (nb, T, uniform.size))
 
 
 def _bootstrap_p(d: np.ndarray) -> float:
@@ -921,7 +931,8 @@ def compare_arms(bits_a: np.ndarray, bits_b: np.ndarray, n_boot: int = 10000, se
     - ``p_value``: the two-sided bootstrap p of H0 "no difference",
       ``min(1, 2 min(#(d* <= 0) + 1, #(d* >= 0) + 1) / (n_boot + 1))`` (the smallest attainable is
       2 / (n_boot + 1); p < 1 - confidence roughly when 0 lies outside ``ci``);
-    - ``task``: the same per task; ``mcnemar``: :func:`majority_mcnemar` over all tasks' episodes;
+    - ``task``: the same per task, with that task's :func:`majority_mcnemar`; ``mcnemar``: over
+      the episode seeds, each seed's majority over runs and tasks;
     - ``rate_a``, ``rate_b``, ``n_boot``, ``seed``.
 
     How the bootstrap behaves (simulated: 3 units x 3 policy seeds per arm, 2 x 200 shared episodes
@@ -941,21 +952,30 @@ def compare_arms(bits_a: np.ndarray, bits_b: np.ndarray, n_boot: int = 10000, se
         "rate_a": float(obs[0]), "rate_b": float(obs[1]), "diff": float(obs[0] - obs[1]),
         "ci": _percentile_ci(d, confidence), "p_value": _bootstrap_p(d),
         "task": [{"diff": float(obs_t[0, t] - obs_t[1, t]), "ci": _percentile_ci(dt[:, t], confidence),
-                  "p_value": _bootstrap_p(dt[:, t])} for t in range(dt.shape[1])],
+                  "p_value": _bootstrap_p(dt[:, t]),
+                  "mcnemar": majority_mcnemar(bits_a[:, :, t:t + 1], bits_b[:, :, t:t + 1])}
+                 for t in range(dt.shape[1])],
         "mcnemar": majority_mcnemar(bits_a, bits_b), "n_boot": int(n_boot), "seed": int(seed),
         "confidence": float(confidence)}
 
 
-def holm(p_values: Sequence[float]) -> list[float]:
+def holm(p_values: Sequence[float], family: int | None = None) -> list[float]:
     """Holm-Bonferroni adjusted p-values (same order as given): with p_(1) <= ... <= p_(m),
-    ``adj_(i) = max_{j <= i} min(1, (m - j + 1) p_(j))``."""
+    ``adj_(i) = max_{j <= i} min(1, (m - j + 1) p_(j))``. ``family``: the number of hypotheses
+    named in advance when only some were tested (the untested count as p = 1, so the adjustment
+    stays over the whole family); default ``len(p_values)``."""
     p = np.asarray(p_values, dtype=np.float64)
+    n = p.size
+    if family is not None:
+        if family < n:
+            raise ValueError(f"family: expected >= {n} (the p-values given), got {family}")
+        p = np.concatenate([p, np.ones(family - n)])
     m = p.size
     order = np.argsort(p, kind="stable")
     adj = np.minimum(1.0, np.maximum.accumulate((m - np.arange(m)) * p[order]))
     out = np.empty(m)
     out[order] = adj
-    return out.tolist()
+    return out[:n].tolist()
 
 
 def summarize_arm(bits: np.ndarray, n_boot: int = 10000, seed: int = 0, confidence: float = 0.95) -> dict:

@@ -76,6 +76,13 @@ def test_majority_mcnemar_by_hand():
     t = ds.majority_mcnemar(np.array([[[[1, 1, 1]], [[0, 1, 1]]]], float), np.array([[[[0, 1, 0]], [[0, 1, 0]]]], float))
     assert t["n_tied"] == 1 and t["n10"] == 1 and t["n01"] == 0 and t["n_pairs"] == 2
     assert ds.majority_mcnemar(a, b[:, :1])["p_value"] is None
+    # two tasks: the pairs are the episode seeds, each seed's majority over runs x tasks (3 x 2 votes)
+    a2 = np.concatenate([a, np.array([[[[1, 1, 0, 0]], [[1, 1, 0, 0]], [[1, 0, 1, 0]]]], float)], axis=2)
+    b2 = np.concatenate([b, np.array([[[[0, 0, 0, 1]], [[0, 1, 0, 0]], [[0, 1, 0, 1]]]], float)], axis=2)
+    r2 = ds.majority_mcnemar(a2, b2)  # votes of A per seed 5, 4, 2, 2 of 6; of B 1, 4, 1, 3 (a tie)
+    assert (r2["n_pairs"], r2["n_tied"], r2["n10"], r2["n01"]) == (3, 1, 1, 0) and r2["p_value"] == 1.0
+    t1 = ds.compare_arms(a2, b2, n_boot=50, seed=0)["task"][0]["mcnemar"]
+    assert (t1["n10"], t1["n01"], t1["n_tied"]) == (2, 0, 0)  # task 0 alone: the one-task case above
 
 
 def _arm(rng, p_episode: np.ndarray, P: int, S: int, unit_sd: float = 0.0) -> np.ndarray:
@@ -102,9 +109,24 @@ def test_bootstrap_known_variances():
     assert r.mean() == pytest.approx(1 / 3, abs=0.02) and r.std() == pytest.approx(math.sqrt(2 / 27), rel=0.05)
 
 
+def test_bootstrap_resamples_an_episode_seed_for_every_task_at_once():
+    """The tasks share their episode seeds: with the same outcome on both tasks of each seed, the
+    overall rate is the one-task rate and its replicates spread as one task's,
+    sqrt(p (1 - p) / E), not sqrt(2) less as if the 2 E trials were independent."""
+    rng = np.random.default_rng(4)
+    one = (rng.random((1, 1, 1, 300)) < 0.4).astype(float)
+    both = np.concatenate([one, one], axis=2)
+    p = one.mean()
+    rep = ds.bootstrap_success([both], n_boot=4000, seed=1)
+    assert np.array_equal(rep["task"][:, 0, 0], rep["task"][:, 0, 1])
+    assert rep["overall"][:, 0].std() == pytest.approx(math.sqrt(p * (1 - p) / 300), rel=0.08)
+    unpaired = ds.bootstrap_success([both, both], n_boot=2000, seed=1, paired=False)["task"]
+    assert np.array_equal(unpaired[:, 1, 0], unpaired[:, 1, 1])  # within an arm also without pairing
+
+
 def test_bootstrap_is_deterministic_and_paired():
     rng = np.random.default_rng(3)
-    logit = rng.normal(0.0, 2.0, size=(2, 150))  # episodes differ a lot in difficulty, shared by both arms
+    logit = rng.normal(0.0, 5.0, size=(2, 150))  # episodes differ a lot in difficulty, shared by both arms
     a, b = _arm(rng, logit + 0.3, 3, 3), _arm(rng, logit, 1, 3)
     r1 = ds.compare_arms(a, b, n_boot=2000, seed=5)
     r2 = ds.compare_arms(a, b, n_boot=2000, seed=5)
@@ -157,6 +179,11 @@ def test_bootstrap_interval_covers_the_true_difference():
 def test_holm_and_summaries_by_hand():
     assert ds.holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
     assert ds.holm([0.5, 0.001]) == pytest.approx([0.5, 0.002])
+    # a family of three with one comparison missing: the adjustment stays over three
+    assert ds.holm([0.01, 0.04], family=3) == pytest.approx([0.03, 0.08])
+    assert ds.holm([], family=3) == []
+    with pytest.raises(ValueError, match="family"):
+        ds.holm([0.1, 0.2], family=1)
     bits = np.zeros((2, 1, 2, 5))
     bits[0, 0, 0, :3] = 1.0  # unit 0, task 0: 3 of 5
     bits[1, 0, 1, :] = 1.0  # unit 1, task 1: 5 of 5
