@@ -498,8 +498,9 @@ def main(argv=None) -> dict:
         bar.update(1)
         bar.set_postfix_str(job_name(jobs[i]))
         if jobs[i]["job"] == "policy":
-            tqdm.write(f"[{job_name(jobs[i])}] success " + ", ".join(f"{t} {np.mean(b):.3f}" for t, b in res["success"].items())
-                       + f"; bc {res['timing']['bc_s']:.1f} s, rollouts {res['timing']['rollout_s']:.1f} s", file=sys.stdout)
+            # no success rate before the whole design is in (results.md has them): no interim look
+            tqdm.write(f"[{job_name(jobs[i])}] done: bc {res['timing']['bc_s']:.1f} s, "
+                       f"rollouts {res['timing']['rollout_s']:.1f} s", file=sys.stdout)
     bar.close()
     for i, job in enumerate(jobs):  # in job order, whatever order they finished in
         r = done[i]
