@@ -944,6 +944,7 @@ def compare_arms(bits_a: np.ndarray, bits_b: np.ndarray, n_boot: int = 10000, se
     permutation test over pretraining seeds (20 relabellings of 3 + 3 units) cannot go below a
     two-sided p of 0.1. Read the per-run rates (:func:`summarize_arm`) beside the p-values.
     """
+    bits_a, bits_b = _check_bits([bits_a, bits_b])  # arrays: the per-task McNemar slices them
     rep = bootstrap_success([bits_a, bits_b], n_boot=n_boot, seed=seed, paired=True)
     d = rep["overall"][:, 0] - rep["overall"][:, 1]
     dt = rep["task"][:, 0] - rep["task"][:, 1]

@@ -131,6 +131,7 @@ def test_bootstrap_is_deterministic_and_paired():
     r1 = ds.compare_arms(a, b, n_boot=2000, seed=5)
     r2 = ds.compare_arms(a, b, n_boot=2000, seed=5)
     assert r1 == r2
+    assert ds.compare_arms(a.tolist(), b.tolist(), n_boot=2000, seed=5) == r1  # nested lists as arrays
     assert ds.compare_arms(a, b, n_boot=2000, seed=6)["ci"] != r1["ci"]
     assert r1["diff"] == pytest.approx(a.mean() - b.mean())
     assert len(r1["task"]) == 2
