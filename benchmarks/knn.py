@@ -80,6 +80,9 @@ def main() -> None:
                     help="CPU thread counts for splatkit (default: 1 and all available cores)")
     ap.add_argument("--brute-max", type=int, default=None,
                     help="largest N for torch brute force (default 20k on CPU, 200k on CUDA)")
+    ap.add_argument("--algorithms", nargs="+", default=["auto"], choices=["auto", "grid", "brute"],
+                    help="splatkit's knn(algorithm=...) to time; 'auto' gives the splatkit_t*_s keys, "
+                         "the others splatkit_<algorithm>_t*_s")
     ap.add_argument("--no-scipy", action="store_true")
     ap.add_argument("--out", required=True, help="path of the JSON results")
     args = ap.parse_args()
@@ -137,10 +140,10 @@ def main() -> None:
                     row["brute_s"] = t
                     if ref is None:
                         ref = bd[sample.to(dev)].cpu()
-                for th in threads:
+                for alg, th in [(a, th) for a in args.algorithms for th in threads]:
                     os.environ["SPLATKIT_CPU_THREADS"] = str(th)
-                    t, (sd, _) = best_time(lambda: knn(pts, k), dev, args.repeats)
-                    key = f"splatkit_t{th}_s" if not on_cuda else "splatkit_s"
+                    t, (sd, _) = best_time(lambda: knn(pts, k, algorithm=alg), dev, args.repeats)
+                    key = "splatkit" + ("" if alg == "auto" else f"_{alg}") + ("_s" if on_cuda else f"_t{th}_s")
                     row[key] = t
                     if ref is not None:
                         row[key.replace("_s", "_maxerr")] = check(sd[sample.to(dev)], ref)

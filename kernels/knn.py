@@ -183,6 +183,45 @@ def _make_knn_kernel(grouped: bool, multi: bool):
 
 
 @wp.kernel(enable_backward=False)
+def knn_brute_force(
+    points: wp.array(dtype=wp.vec3),
+    cloud_start: wp.array(dtype=wp.int32),
+    cloud_end: wp.array(dtype=wp.int32),
+    queries: wp.array(dtype=wp.vec3),
+    query_batch: wp.array(dtype=wp.int32),
+    grouped: int,
+    k: int,
+    t_start: int,
+    out_d: wp.array2d(dtype=wp.float32),
+    out_i: wp.array2d(dtype=wp.int64),
+):
+    """Exact kNN by scanning every point of the query's cloud (points sorted by cloud: cloud b
+    is ``points[cloud_start[b]:cloud_end[b]]``). Thread t answers query ``t_start + t``.
+
+    The distances are the grid kernel's (same arithmetic) and the scan ascends, so ties keep the
+    lower index and the rows equal the grid search's bit for bit. Fewer than k points: padded
+    with (inf, -1).
+    """
+    t = wp.tid() + t_start
+    q = queries[t]
+    b = int(0)
+    if grouped != 0:
+        b = query_batch[t]
+    count = int(0)
+    worst = float(wp.inf)
+    for j in range(cloud_start[b], cloud_end[b]):
+        d = wp.length_sq(points[j] - q)
+        # a later index at the worst distance loses the tie: only strictly closer points enter
+        if count < k or d < worst:
+            count = _topk_insert(out_d, out_i, t, count, k, d, wp.int64(j))
+            if count == k:
+                worst = out_d[t, k - 1]
+    for s in range(count, k):
+        out_d[t, s] = wp.inf
+        out_i[t, s] = wp.int64(-1)
+
+
+@wp.kernel(enable_backward=False)
 def grid_order(
     grid: wp.uint64,
     points: wp.array(dtype=wp.vec3),

@@ -8,7 +8,7 @@ cumulative end index of cloud ``b`` (so ``offsets[-1] == N``).
 from __future__ import annotations
 
 import operator
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import torch
 from torch import Tensor
@@ -320,8 +320,9 @@ def knn(
     queries: Tensor | None = None,
     offsets: Tensor | None = None,
     query_offsets: Tensor | None = None,
+    algorithm: Literal["auto", "grid", "brute"] = "auto",
 ) -> tuple[Tensor, Tensor]:
-    """Exact k nearest neighbours (Euclidean) on a Warp hash grid, CPU or CUDA.
+    """Exact k nearest neighbours (Euclidean) on a Warp hash grid or by brute force, CPU or CUDA.
 
     Args:
         points: [N, 3] float coordinates (computed in float32).
@@ -334,6 +335,11 @@ def knn(
         query_offsets: [B] int cumulative end indices of the queries per cloud (queries sorted by
             cloud); required when both ``queries`` and ``offsets`` are given. With ``queries=None``
             it is ignored (the queries are the points, batched by ``offsets``).
+        algorithm: ``"grid"`` searches a Warp hash grid; ``"brute"`` scans every point of the
+            query's cloud (one Warp thread per query); ``"auto"`` scans when the candidate pairs
+            (points x queries, per cloud) are few enough that the grid's setup would cost more
+            (``splatkit.knn_search.BRUTE_FORCE_PAIRS``, per device type), else uses the grid.
+            All three return the same rows, bit for bit.
 
     Returns:
         ``(sqdist, idx)``: sqdist [Q, k] float32 squared distances in ascending order, idx [Q, k]
@@ -352,6 +358,8 @@ def knn(
 
     _check_xyz(points, "points")
     k = _check_int(k, "k", 1, MAX_K)
+    if algorithm not in ("auto", "grid", "brute"):
+        raise ValueError(f"algorithm must be 'auto', 'grid' or 'brute', got {algorithm!r}")
     self_query = queries is None
     if not self_query:
         _check_xyz(queries, "queries")
@@ -377,7 +385,7 @@ def knn(
             qb = _batch_from_offsets(qoff, qs.shape[0])
     elif query_offsets is not None:
         raise ValueError("query_offsets needs offsets")
-    return knn_search(pts, qs, k, pb, qb, nb, self_query)
+    return knn_search(pts, qs, k, pb, qb, nb, self_query, algorithm)
 
 
 # --------------------------------------------------------------------------------------------

@@ -19,14 +19,14 @@ underflow; clouds whose squared distances would overflow float32 are refused.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import torch
 import warp as wp
 
-from splatkit._warp import cpu_threads, launch, launch_scope, load_module, run_pieces, warray
+from splatkit._warp import cpu_threads, launch, launch_scope, launch_split, load_module, run_pieces, warray
 from splatkit.kernels.knn import (MODE_GRID_ORDER, MODE_IDENTITY, MODE_SELECTED, cloud_stats_kernel,
-                                  grid_order, knn_kernel)
+                                  grid_order, knn_brute_force, knn_kernel)
 
 # Tuning (measured with benchmarks/knn.py on the CPU): cell width and first radius relative to
 # the median k-th neighbour distance of a pilot sample, and the least growth of a retry.
@@ -44,6 +44,12 @@ MAX_SQDIST = 0.99 * float(torch.finfo(torch.float32).max)
 # Clouds spanning less than this are searched scaled up by a power of two (exact) so that
 # squared distances stay in float32's normal range.
 MIN_SPAN = 2.0**-20
+# ``algorithm="auto"`` scans every point (brute force) when the candidate pairs (points x queries
+# of each cloud, summed) are at most this many: below it the grid's setup (pilot, reorder, hint
+# pass, host reads) costs more than the scan. Per device type; measured with benchmarks/knn.py.
+BRUTE_FORCE_PAIRS = {"cpu": 1.5e6, "cuda": 1.0e8}
+
+KnnAlgorithm = Literal["auto", "grid", "brute"]
 
 def _grid_dims(extent: list[float], cell: float, max_cells: int) -> tuple[int, int, int]:
     dims = [max(1, math.ceil(e / cell) + 1) for e in extent]
@@ -149,6 +155,7 @@ def knn_search(
     query_batch: torch.Tensor | None,
     num_batches: int,
     self_query: bool,
+    algorithm: KnnAlgorithm = "auto",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Exact kNN of float32 ``queries`` [Q, 3] among ``points`` [N, 3] (validated by the caller).
 
@@ -159,8 +166,12 @@ def knn_search(
     Raises ValueError naming ``points`` / ``queries`` for non-finite coordinates, and for clouds
     where a squared distance (the squared diagonal of a cloud's box, with its queries) would
     exceed float32's range.
+
+    ``algorithm``: "grid" (hash grid), "brute" (scan every point of the query's cloud; points
+    sorted by cloud) or "auto" (brute force up to ``BRUTE_FORCE_PAIRS`` candidate pairs for the
+    device type, else the grid). Both give the same rows.
     """
-    return _knn_search(points, queries, k, point_batch, query_batch, num_batches, self_query, None)
+    return _knn_search(points, queries, k, point_batch, query_batch, num_batches, self_query, None, algorithm)
 
 
 def _knn_search(
@@ -172,6 +183,7 @@ def _knn_search(
     num_batches: int,
     self_query: bool,
     groups: _Groups | None,
+    algorithm: KnnAlgorithm = "grid",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`knn_search`; with ``groups`` each point stands for its group of identical points
     and the returned indices are the caller's (``groups.members``)."""
@@ -229,7 +241,12 @@ def _knn_search(
             )
     span = math.sqrt(sq_q)
     if 0.0 < span < MIN_SPAN:
-        return _scaled_search(points, queries, k, point_batch, query_batch, nb, self_query, groups, span)
+        return _scaled_search(points, queries, k, point_batch, query_batch, nb, self_query, groups, span, algorithm)
+    if groups is None and algorithm != "grid":
+        qcount = counts_h if self_query else qcounts_h
+        pairs = sum(counts_h[b] * qcount[b] for b in range(nb))
+        if algorithm == "brute" or pairs <= BRUTE_FORCE_PAIRS.get(dev.type, 0.0):
+            return _brute_force(points, queries, k, qb32, grouped, counts_h, out_d, out_i)
     rv = 0.0
     for b in full:
         # volume-based spacing guess per cloud; flat/linear clouds get their thin axes padded
@@ -377,6 +394,7 @@ def _scaled_search(
     self_query: bool,
     groups: _Groups | None,
     span: float,
+    algorithm: KnnAlgorithm,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`knn_search` with the coordinates scaled by the power of two that brings ``span``
     (the largest box diagonal, > 0) into [1, 2): exact, and keeps squared distances out of
@@ -387,5 +405,28 @@ def _scaled_search(
     # float32's range: clamped, the cloud stays at one position and those rows stay padding.
     ps = (points.double() * 2.0**s).clamp(-lim, lim).float()
     qs = ps if self_query else (queries.double() * 2.0**s).clamp(-lim, lim).float()
-    d, i = _knn_search(ps, qs, k, point_batch, query_batch, nb, self_query, groups)
+    d, i = _knn_search(ps, qs, k, point_batch, query_batch, nb, self_query, groups, algorithm)
     return (d.double() * 2.0 ** (-2 * s)).float(), i
+
+
+def _brute_force(
+    points: torch.Tensor,
+    queries: torch.Tensor,
+    k: int,
+    qb32: torch.Tensor,
+    grouped: bool,
+    counts: list[float],
+    out_d: torch.Tensor,
+    out_i: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Fill ``out_d`` / ``out_i`` [Q, k] by scanning every point of each query's cloud (points
+    sorted by cloud, ``counts`` per cloud); on the CPU the queries split over the threads."""
+    ends = torch.tensor(counts, dtype=torch.float64).cumsum(0)
+    bounds = torch.cat([ends.new_zeros(1), ends]).to(torch.int32).to(points.device)
+    # a thread's piece is worth its start-up from about 1e5 scanned pairs on
+    min_rows = max(16, int(1e5 / max(1.0, max(counts))))
+    with launch_scope(points) as wpdev:
+        launch_split(knn_brute_force, queries.shape[0],
+                     [points, bounds[:-1], bounds[1:], queries, qb32, int(grouped), k], [out_d, out_i],
+                     wpdev, min_rows)
+    return out_d, out_i

@@ -1,6 +1,7 @@
 """Exact kNN on the Warp hash grid against torch brute force (cdist + sort), on the CPU device."""
 
 import math
+from functools import partial
 
 import pytest
 import torch
@@ -51,6 +52,12 @@ def assert_knn_exact(points, queries, k, sqd, idx, pb=None, qb=None, tol=1e-5):
         assert torch.equal(got, want)
 
 
+@pytest.fixture(params=["grid", "brute"])
+def search(request):
+    """knn with each algorithm: the tests below hold for both."""
+    return partial(knn, algorithm=request.param)
+
+
 def _gen(seed):
     return torch.Generator().manual_seed(seed)
 
@@ -64,33 +71,33 @@ def clustered(n, g):
 
 
 @pytest.mark.parametrize("k", [1, 8, 16, 64])
-def test_random_self_and_external_queries(k):
+def test_random_self_and_external_queries(k, search):
     g = _gen(k)
     pts = torch.rand(3000, 3, generator=g)
-    d, i = knn(pts, k)
+    d, i = search(pts, k)
     assert_knn_exact(pts, pts, k, d, i)
     assert torch.all(d[:, 0] == 0)
     assert torch.all(i[:, 0] == torch.arange(3000))  # no duplicates: self comes first
     queries = torch.rand(700, 3, generator=g) * 1.4 - 0.2  # some outside the cloud's box
-    d, i = knn(pts, k, queries)
+    d, i = search(pts, k, queries)
     assert_knn_exact(pts, queries, k, d, i)
 
 
-def test_clustered_with_outliers():
+def test_clustered_with_outliers(search):
     g = _gen(1)
     pts = clustered(4000, g)
-    d, i = knn(pts, 16)
+    d, i = search(pts, 16)
     assert_knn_exact(pts, pts, 16, d, i)
     queries = torch.rand(300, 3, generator=g) * 10.0 - 3.0
-    d, i = knn(pts, 12, queries)
+    d, i = search(pts, 12, queries)
     assert_knn_exact(pts, queries, 12, d, i)
 
 
-def test_duplicate_points_ties_by_index():
+def test_duplicate_points_ties_by_index(search):
     g = _gen(2)
     base = torch.rand(200, 3, generator=g)
     pts = base.repeat(6, 1)  # every position six times
-    d, i = knn(pts, 8)
+    d, i = search(pts, 8)
     assert_knn_exact(pts, pts, 8, d, i)
     # the six copies (distance 0) come first, in increasing index order
     assert torch.all(d[:, :6] == 0)
@@ -99,7 +106,7 @@ def test_duplicate_points_ties_by_index():
 
 
 @pytest.mark.parametrize("shape", ["plane", "line", "tilted_plane", "identical", "single"])
-def test_degenerate_clouds(shape):
+def test_degenerate_clouds(shape, search):
     g = _gen(3)
     n = 1500
     if shape == "plane":
@@ -116,24 +123,24 @@ def test_degenerate_clouds(shape):
     else:
         pts = torch.tensor([[0.3, -0.2, 5.0]])
     k = 10
-    d, i = knn(pts, k)
+    d, i = search(pts, k)
     assert_knn_exact(pts, pts, k, d, i)
     queries = torch.rand(100, 3, generator=g) * 2.0 - 0.5
-    d, i = knn(pts, k, queries)
+    d, i = search(pts, k, queries)
     assert_knn_exact(pts, queries, k, d, i)
     if shape == "single":
         assert torch.all(i[:, 0] == 0) and torch.all(i[:, 1:] == -1)
         assert torch.all(torch.isinf(d[:, 1:]))
 
 
-def test_far_from_origin():
+def test_far_from_origin(search):
     g = _gen(4)
     pts = torch.rand(2000, 3, generator=g) * 0.5 + torch.tensor([1000.0, -2000.0, 500.0])
-    d, i = knn(pts, 8)
+    d, i = search(pts, 8)
     assert_knn_exact(pts, pts, 8, d, i, tol=1e-4)
 
 
-def test_batched_never_cross_clouds_and_pad():
+def test_batched_never_cross_clouds_and_pad(search):
     g = _gen(5)
     sizes = [700, 3, 0, 1200, 1]  # includes a cloud smaller than k, an empty one, a single point
     offsets = torch.cumsum(torch.tensor(sizes), 0)
@@ -141,7 +148,7 @@ def test_batched_never_cross_clouds_and_pad():
     pts = torch.rand(int(offsets[-1]), 3, generator=g)
     pb = torch.repeat_interleave(torch.arange(len(sizes)), torch.tensor(sizes))
     k = 8
-    d, i = knn(pts, k, offsets=offsets)
+    d, i = search(pts, k, offsets=offsets)
     assert_knn_exact(pts, pts, k, d, i, pb, pb)
     valid = i >= 0
     assert torch.all(pb[i.clamp_min(0)][valid] == pb[:, None].expand(-1, k)[valid])
@@ -153,19 +160,19 @@ def test_batched_never_cross_clouds_and_pad():
     qoff = torch.cumsum(torch.tensor(qsizes), 0)
     queries = torch.rand(int(qoff[-1]), 3, generator=g)
     qb = torch.repeat_interleave(torch.arange(len(qsizes)), torch.tensor(qsizes))
-    d, i = knn(pts, k, queries, offsets=offsets, query_offsets=qoff)
+    d, i = search(pts, k, queries, offsets=offsets, query_offsets=qoff)
     assert_knn_exact(pts, queries, k, d, i, pb, qb)
     empty_rows = torch.nonzero(qb == 2).flatten()  # queries of the empty cloud
     assert torch.all(i[empty_rows] == -1)
 
 
-def test_batched_equals_per_cloud_runs():
+def test_batched_equals_per_cloud_runs(search):
     g = _gen(6)
     a, b = torch.rand(900, 3, generator=g), torch.rand(600, 3, generator=g) * 0.5
     pts = torch.cat([a, b])
-    d, i = knn(pts, 16, offsets=torch.tensor([900, 1500]))
-    da, ia = knn(a, 16)
-    db, ib = knn(b, 16)
+    d, i = search(pts, 16, offsets=torch.tensor([900, 1500]))
+    da, ia = search(a, 16)
+    db, ib = search(b, 16)
     assert torch.equal(d, torch.cat([da, db]))
     assert torch.equal(i, torch.cat([ia, ib + 900]))
 
@@ -186,6 +193,22 @@ def test_large_cloud_uses_pilot_and_threads(monkeypatch):
     assert len(pieces) > 1 and sum(n for _, n in pieces) == 20000  # the chunks cover every query once
     sub = torch.arange(0, 20000, 7)
     assert_knn_exact(pts, pts[sub], 16, d[sub], i[sub])
+
+
+def test_brute_force_and_grid_rows_are_identical():
+    # same arithmetic and tie rule: the algorithms agree bit for bit, batched, external queries,
+    # duplicates and clouds smaller than k included, and "auto" returns one of them
+    g = _gen(11)
+    pts = torch.cat([clustered(1500, g), torch.rand(500, 3, generator=g)])
+    pts[100:140] = pts[7]  # a pile of identical points
+    offsets = torch.tensor([1500, 1504, 2000])
+    queries = torch.rand(90, 3, generator=g) * 5.0
+    qoff = torch.tensor([30, 60, 90])
+    for kw in [dict(), dict(offsets=offsets), dict(queries=queries, offsets=offsets, query_offsets=qoff)]:
+        for k in (1, 7, 32):
+            rows = [knn(pts, k, algorithm=a, **kw) for a in ("grid", "brute", "auto")]
+            for d, i in rows[1:]:
+                assert torch.equal(d, rows[0][0]) and torch.equal(i, rows[0][1])
 
 
 def test_float64_input_and_empty():
@@ -214,6 +237,10 @@ def test_bad_input():
         knn(p, 3, offsets=torch.tensor([5, 9]))
     with pytest.raises(ValueError, match="finite"):
         knn(torch.tensor([[0.0, 0.0, float("nan")]]), 1)
+    with pytest.raises(ValueError, match="algorithm"):
+        knn(p, 3, algorithm="kdtree")
+    with pytest.raises(ValueError, match="finite"):  # validated whichever algorithm runs
+        knn(torch.tensor([[0.0, 0.0, float("inf")]]), 1, algorithm="brute")
 
 
 def test_cloud_stats_warp_and_torch_paths_agree():
@@ -244,14 +271,16 @@ def test_cuda_matches_brute_force_batched_and_large():
     pts = clustered(6000, g)
     offsets = torch.tensor([2500, 2503, 6000])
     pb = torch.repeat_interleave(torch.arange(3), torch.tensor([2500, 3, 3497]))
-    d, i = knn(pts.cuda(), 16, offsets=offsets.cuda())
-    assert d.is_cuda and i.is_cuda
-    assert_knn_exact(pts, pts, 16, d.cpu(), i.cpu(), pb, pb)
     queries = torch.rand(500, 3, generator=g) * 4.0
     qoff = torch.tensor([200, 300, 500])
     qb = torch.repeat_interleave(torch.arange(3), torch.tensor([200, 100, 200]))
-    d, i = knn(pts.cuda(), 8, queries.cuda(), offsets=offsets.cuda(), query_offsets=qoff.cuda())
-    assert_knn_exact(pts, queries, 8, d.cpu(), i.cpu(), pb, qb)
+    for algorithm in ("grid", "brute"):
+        d, i = knn(pts.cuda(), 16, offsets=offsets.cuda(), algorithm=algorithm)
+        assert d.is_cuda and i.is_cuda
+        assert_knn_exact(pts, pts, 16, d.cpu(), i.cpu(), pb, pb)
+        d, i = knn(pts.cuda(), 8, queries.cuda(), offsets=offsets.cuda(), query_offsets=qoff.cuda(),
+                   algorithm=algorithm)
+        assert_knn_exact(pts, queries, 8, d.cpu(), i.cpu(), pb, qb)
     big = torch.rand(300_000, 3, generator=g)
     d, i = knn(big.cuda(), 32)
     sub = torch.arange(0, 300_000, 997)
