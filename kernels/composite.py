@@ -35,6 +35,12 @@ SIGMA_CUTOFF = wp.constant(5.55)
 CHUNK_SIZES = (1, 2, 3, 4, 8, 16, 32, 64)
 
 
+# Chunk widths from which the CPU backward does whole-chunk vector arithmetic: 2-core x86-64,
+# 20k Gaussians, backward kernel on one thread, D = 4 / 8 / 16 / 32: 141 / 141 / 161 / 154 ms
+# against 130 / 147 / 173 / 192 ms channel by channel.
+VECTOR_BWD_MIN_CH = 8
+
+
 def chunk_size_for(channels: int, max_chunk: int = 32) -> int:
     """Smallest compiled chunk width that holds ``channels``, capped at ``max_chunk``."""
     for ch in CHUNK_SIZES:
@@ -180,6 +186,29 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
     slab_base = entry_slab(warps) if stage_fwd or stage_bwd else None
     color_staged = stage_colors and CH <= 3  # the caller asks only when a colour is one chunk (chunk 0)
     vec_t = chunk_vector(CH)
+    # The CPU backward of chunks >= VECTOR_BWD_MIN_CH wide reads and writes colours as chunk
+    # vectors (whole-chunk arithmetic, which the compiler vectorises); the others, CUDA's
+    # included, read them channel by channel from the flat table.
+    vector_bwd = not lanes and CH >= VECTOR_BWD_MIN_CH
+    bwd_colors_t = wp.array2d(dtype=vec_t) if vector_bwd else wp.array(dtype=float)
+    n_partial = 4 if CH % 4 == 0 else CH  # partial sums of a chunk's dot product (CPU backward)
+    partial_t = wp.types.vector(length=n_partial, dtype=float)
+
+    @wp.func
+    def chunk_sum(p: vec_t) -> float:
+        """Sum of a chunk's channels as n_partial interleaved partial sums, in a fixed order:
+        one chain of CH dependent adds would bound the CPU backward's loop (2-core x86-64, 20k
+        Gaussians at D = 32: its kernel 116 against 157 ms in a reduced copy)."""
+        acc = partial_t()
+        for c in range(0, CH, n_partial):
+            for u in range(n_partial):
+                acc[u] = acc[u] + p[c + u]
+        if wp.static(n_partial == 4):
+            return (acc[0] + acc[1]) + (acc[2] + acc[3])
+        total = float(0.0)
+        for u in range(n_partial):
+            total = total + acc[u]
+        return total
 
     # The colour table is [rows, n_chunks] chunk vectors in the forward, flat floats in the
     # backward; a staged colour is chunk 0 of its row (the caller stages colours only then).
@@ -471,7 +500,7 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
         means2d: wp.array(dtype=wp.vec2),
         conics: wp.array(dtype=wp.vec3),
         opacities: wp.array(dtype=float),
-        colors: wp.array(dtype=float),  # the same table flat, read one channel at a time
+        colors: bwd_colors_t,  # the table as in the forward (vector_bwd) or flat, read channel by channel
         color_mode: int,
         n_mod: int,
         color_rows: wp.array(dtype=wp.int64),
@@ -504,7 +533,7 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
         v_means2d: wp.array(dtype=wp.vec2),
         v_conics: wp.array(dtype=wp.vec3),
         v_opacities: wp.array(dtype=float),
-        v_colors: wp.array(dtype=float),  # like colors
+        v_colors: bwd_colors_t,  # like colors
         v_depths: wp.array(dtype=float),
         v_means2d_abs: wp.array(dtype=wp.vec2),
         want_abs: int,
@@ -628,15 +657,20 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                     fac = alpha * T
                     v_alpha = float(0.0)
                     if n_feat > 0:
-                        # Channel by channel: no CH-wide temporaries, which made the CH = 32 and 64
-                        # variants spill registers on CUDA.
-                        for c in range(CH):
-                            if wp.static(stage_bwd and color_staged):
-                                cc = c3[c]
-                            else:
-                                cc = colors[cbase + c]
-                            v_alpha = v_alpha + (cc * T - buf[c] * ra) * v_c[c]
-                            buf[c] = buf[c] + fac * cc
+                        if wp.static(not vector_bwd):
+                            # Channel by channel: no CH-wide temporaries, which made the CH = 32
+                            # and 64 variants spill registers on CUDA.
+                            for c in range(CH):
+                                if wp.static(stage_bwd and color_staged):
+                                    cc = c3[c]
+                                else:
+                                    cc = colors[cbase + c]
+                                v_alpha = v_alpha + (cc * T - buf[c] * ra) * v_c[c]
+                                buf[c] = buf[c] + fac * cc
+                        else:
+                            cv = colors[row, chunk]
+                            v_alpha = chunk_sum(wp.cw_mul(cv * T - buf * ra, v_c))
+                            buf = buf + fac * cv
                     v_alpha = v_alpha + T_final * ra * (v_a - bg_dot)
                     if depth_mode > 0 and chunk == 0:
                         if wp.static(stage_bwd):
@@ -655,8 +689,10 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                 if n_feat > 0:
                     if wp.static(lanes):
                         add_channels(fac, v_c, v_colors, cbase, wp.min(CH, n_feat - chunk * CH))
-                    else:  # the CPU's one-lane "warp": plain adds (per-thread buffers), ~10% faster
-                        for c in range(CH):  # than the native call there
+                    elif wp.static(vector_bwd):  # the CPU's one-lane "warp": plain adds (per-thread buffers)
+                        v_colors[row, chunk] = v_colors[row, chunk] + fac * v_c
+                    else:
+                        for c in range(CH):
                             v_colors[cbase + c] = v_colors[cbase + c] + fac * v_c[c]
                 if want_abs == 1:  # uniform across the warp: only when absgrad is asked for
                     v_abs = wp.vec2(warp_sum(wp.abs(v_xy[0])), warp_sum(wp.abs(v_xy[1])))

@@ -83,14 +83,16 @@ class _Layout:
                                                  self.n_chunks == 1)
         self.dev = dev
         self.rows = colors.shape[0] if colors is not None else 0
-        # Colours and backgrounds as zero-padded [rows, n_chunks * ch] tables. The forward loads a
-        # chunk as one vector; the backward reads it channel by channel from the flat view, which
-        # keeps CH-wide temporaries (and register spills on CUDA) out of its loop.
+        # Colours and backgrounds as zero-padded [rows, n_chunks * ch] tables. The forward, and
+        # the plain (CPU) backward, load a chunk as one vector; the lanes (CUDA) backward reads it
+        # channel by channel from the flat view, which keeps CH-wide temporaries (and register
+        # spills) out of its loop.
         chunked = _chunked(colors, self.ch, self.n_chunks) if self.n_feat else None
         vec_t = K.chunk_vector(self.ch)
         self.colors_fwd = (chunked.reshape(-1, self.n_chunks, self.ch) if self.n_feat
                            else dummy(vec_t, dev, 2))
-        self.colors_bwd = chunked if self.n_feat else dummy(float, dev)
+        self.vector_bwd = not lanes and self.ch >= K.VECTOR_BWD_MIN_CH
+        self.colors_bwd = self.colors_fwd if self.vector_bwd else (chunked if self.n_feat else dummy(float, dev))
         bg_w = _chunked(backgrounds, self.ch, self.n_chunks) if backgrounds is not None else dummy(float, dev)
         color_mode = 2 if color_rows is not None else (1 if color_mod > 0 else 0)
         self.args = [
@@ -170,7 +172,8 @@ def _composite_bwd_impl(
         # placeholder the kernel does not write (no allocation or fill)
         shapes = [(G, 2), (G, 3), (G,), (L.rows, pad) if colors is not None else None, (G,) if depth_mode else None,
                   (G, 2) if want_abs else None]
-        unused = [None, None, None, dummy(float, dev), dummy(float, dev), dummy(wp.vec2, dev)]
+        no_colors = dummy(K.chunk_vector(L.ch), dev, 2) if L.vector_bwd else dummy(float, dev)
+        unused = [None, None, None, no_colors, dummy(float, dev), dummy(wp.vec2, dev)]
         grads: list[list[Tensor]] = []
 
         def new_buffers() -> list[Tensor]:
@@ -179,7 +182,10 @@ def _composite_bwd_impl(
         def outputs_for(p: int) -> list:
             # CPU atomics are plain read-modify-writes: each piece (thread) gets its own buffers.
             grads.append(new_buffers())
-            return fixed + [*grads[p], int(want_abs)]
+            bufs = list(grads[p])
+            if colors is not None and L.vector_bwd:  # the plain backward adds whole chunk vectors
+                bufs[3] = bufs[3].view(L.rows, L.n_chunks, L.ch)
+            return fixed + [*bufs, int(want_abs)]
 
         L.run(L.bwd, outputs_for)
     total = grads[0] if grads else new_buffers()  # no pixels: zero gradients

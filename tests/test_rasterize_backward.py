@@ -275,8 +275,17 @@ def test_lanes_variant_matches_plain_loop(mode, channels, packed):
         out[lanes] = (img, alpha, grads)
     torch.testing.assert_close(out[True][0], out[False][0], atol=1e-6, rtol=1e-6)
     torch.testing.assert_close(out[True][1], out[False][1], atol=1e-6, rtol=1e-6)
+    # The plain backward sums a chunk's channel products in four partial sums (chunks of >= 8
+    # channels), the lanes one channel after channel: a float32 reassociation whose rounding
+    # scales with the summed terms, not with the element. Both match float64 autograd through
+    # the reference; between them, elements far below a tensor's largest are checked loosely.
+    want = _grads(lambda d: ref.render(**d, render_mode=mode),
+                  {k: (v.double() if isinstance(v, torch.Tensor) else v) for k, v in sc.items()}, diff, w, wa)
+    for lanes in (False, True):
+        _assert_grads_match(out[lanes][2], want)
     for k in diff:
-        torch.testing.assert_close(out[True][2][k], out[False][2][k], atol=1e-6, rtol=1e-6)
+        scale = float(out[False][2][k].abs().max())
+        torch.testing.assert_close(out[True][2][k], out[False][2][k], atol=1e-5 * scale, rtol=1e-5)
 
 
 @pytest.mark.parametrize("lanes", [False, True])
