@@ -162,6 +162,34 @@ def load_entry(
     return g, means2d[g], conics[g], opacities[g]
 
 
+vec6 = wp.types.vector(length=6, dtype=wp.float32)
+
+
+@wp.kernel(enable_backward=False)
+def pack_entries(
+    flatten_ids: wp.array(dtype=wp.int32),
+    means2d: wp.array(dtype=wp.vec2),
+    conics: wp.array(dtype=wp.vec3),
+    opacities: wp.array(dtype=float),
+    k_start: int,
+    entries: wp.array(dtype=vec6),
+):
+    """entries[k] = (mean x, y, conic a, b, c, opacity) of sorted intersection k: the plain (CPU)
+    loops walk their tile's list in this copy, one sequential load per entry instead of a chain
+    of dependent ones through ``flatten_ids``."""
+    k = wp.tid() + k_start
+    g = flatten_ids[k]
+    xy = means2d[g]
+    co = conics[g]
+    entries[k] = vec6(xy[0], xy[1], co[0], co[1], co[2], opacities[g])
+
+
+@wp.func
+def packed_entry(e: vec6):
+    """(mean, conic, opacity) of a packed entry."""
+    return wp.vec2(e[0], e[1]), wp.vec3(e[2], e[3], e[4]), e[5]
+
+
 @functools.cache
 def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] = (0, 0),
                       stage_fwd: bool = False, warps: int = 8, stage_colors: bool = True):
@@ -318,25 +346,6 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
             d = depth_acc + vis * z
         return a, d, next_T, k, int(0)
 
-    @wp.func
-    def batch_entry(
-        s: int,
-        k: int,
-        gl: int,
-        xyl: wp.vec2,
-        cnl: wp.vec3,
-        opl: float,
-        flatten_ids: wp.array(dtype=wp.int32),
-        means2d: wp.array(dtype=wp.vec2),
-        conics: wp.array(dtype=wp.vec3),
-        opacities: wp.array(dtype=float),
-    ):
-        """Entry s of the current batch, sorted intersection k: from lane s (lanes variant) or
-        loaded (plain)."""
-        if wp.static(lanes):
-            return shfl_entry(gl, xyl, cnl, opl, s)
-        return load_entry(k, flatten_ids, means2d, conics, opacities)
-
     @wp.kernel(module="unique", enable_backward=False, launch_bounds=bounds[0], module_options={"fast_math": lanes})
     def composite_fwd(
         means2d: wp.array(dtype=wp.vec2),  # [G] projected means, flat over images
@@ -353,6 +362,7 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
         tile_order: wp.array(dtype=wp.int32),  # [I * n_tiles] launch order of the tiles, read when use_order
         use_order: int,
         flatten_ids: wp.array(dtype=wp.int32),  # [n_isects]
+        entries: wp.array(dtype=vec6),  # [n_isects] packed geometry (pack_entries), read by the plain loop
         n_isects: int,
         width: int,
         height: int,
@@ -450,10 +460,12 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                 for t in range(nb):
                     s, mask = batch_slot(t, mask)
                     k = b + s
-                    g, xy, co, op = batch_entry(s, k, gl, xyl, cnl, opl, flatten_ids, means2d, conics, opacities)
-                    if wp.static(lanes):  # a finished lane stays in step with its warp
-                        if done == 1:
+                    if wp.static(lanes):
+                        g, xy, co, op = shfl_entry(gl, xyl, cnl, opl, s)
+                        if done == 1:  # a finished lane stays in step with its warp
                             continue
+                    else:
+                        xy, co, op = packed_entry(entries[k])
                     sigma = gauss_exponent(xy, co, px, py)
                     if sigma > SIGMA_CUTOFF:
                         continue
@@ -468,6 +480,8 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                         else:
                             break
                     vis = alpha * T
+                    if wp.static(not lanes):
+                        g = int(flatten_ids[k])
                     if n_feat > 0:
                         acc = acc + vis * colors[color_row(g, color_mode, n_mod, color_rows), chunk]
                     if depth_mode > 0:
@@ -511,6 +525,7 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
         tile_order: wp.array(dtype=wp.int32),
         use_order: int,
         flatten_ids: wp.array(dtype=wp.int32),
+        entries: wp.array(dtype=vec6),
         n_isects: int,
         width: int,
         height: int,
@@ -623,8 +638,8 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                     xy = wp.vec2(e[0], e[1])
                     opac = e[2]
                     co = wp.vec3(e[4], e[5], e[6])
-                else:
-                    g, xy, co, opac = batch_entry(s, k, gl, xyl, cnl, opl, flatten_ids, means2d, conics, opacities)
+                else:  # the plain loop (stage_bwd is lanes)
+                    xy, co, opac = packed_entry(entries[k])
                 dx = xy[0] - px
                 dy = xy[1] - py
                 sigma = gauss_exponent(xy, co, px, py)
@@ -640,6 +655,8 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
                     continue
                 if wp.static(stage_bwd):
                     g = fetch_id(slab, s, gl)
+                else:
+                    g = int(flatten_ids[k])
                 if wp.static(stage_bwd and color_staged):
                     row = fetch_row(slab, s, rl)
                     c3 = fetch_color(slab, s, cl)

@@ -11,7 +11,7 @@ import warp as wp
 from torch import Tensor
 
 from splatkit import _checks, _ops
-from splatkit._warp import dummy, launch, launch_scope, load_module, run_pieces, split_range
+from splatkit._warp import dummy, launch, launch_scope, launch_split, load_module, run_pieces, split_range
 from splatkit.kernels import composite as K
 from splatkit.kernels.staging import MAX_SLAB_BYTES, SLAB_BYTES_PER_WARP
 
@@ -101,6 +101,8 @@ class _Layout:
             depths if depth_mode else dummy(float, dev), bg_w, int(backgrounds is not None),
             tile_offsets, dummy(wp.int32, dev) if tile_order is None else tile_order, int(tile_order is not None),
             flatten_ids if flatten_ids.numel() else dummy(wp.int32, dev),
+            dummy(K.vec6, dev) if lanes or not flatten_ids.numel() else _packed_entries(flatten_ids, means2d, conics,
+                                                                                       opacities, dev),
             flatten_ids.shape[0], width, height, tile_size, tw, th * tw, self.n_chunks, self.n_feat, self.out_stride,
             depth_mode,
         ]
@@ -125,6 +127,14 @@ class _Layout:
                    block_dim=block if dev.is_cuda else None)
 
         run_pieces(piece, pieces)
+
+
+def _packed_entries(flatten_ids: Tensor, means2d: Tensor, conics: Tensor, opacities: Tensor, dev) -> Tensor:
+    """[n_isects, 6] (mean x, y, conic, opacity) of every sorted intersection, for the plain loops."""
+    entries = torch.empty((flatten_ids.shape[0], 6), dtype=torch.float32, device=means2d.device)
+    launch_split(K.pack_entries, flatten_ids.shape[0], [flatten_ids, means2d, conics, opacities], [entries], dev,
+                 min_per_thread=1 << 16)
+    return entries
 
 
 @functools.cache
