@@ -238,8 +238,9 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
             total = total + acc[u]
         return total
 
-    # The colour table is [rows, n_chunks] chunk vectors in the forward, flat floats in the
-    # backward; a staged colour is chunk 0 of its row (the caller stages colours only then).
+    # The colour table is [rows, n_chunks] chunk vectors in the forward (and the vector_bwd
+    # backward), flat floats in the other backwards; a staged colour is chunk 0 of its row (the
+    # caller stages colours only then).
     @wp.func
     def color_channel(colors: wp.array2d(dtype=vec_t), row: int, c: int) -> float:
         return colors[row, 0][c]

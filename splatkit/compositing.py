@@ -84,9 +84,9 @@ class _Layout:
         self.dev = dev
         self.rows = colors.shape[0] if colors is not None else 0
         # Colours and backgrounds as zero-padded [rows, n_chunks * ch] tables. The forward, and
-        # the plain (CPU) backward, load a chunk as one vector; the lanes (CUDA) backward reads it
-        # channel by channel from the flat view, which keeps CH-wide temporaries (and register
-        # spills) out of its loop.
+        # the plain (CPU) backward of chunks >= VECTOR_BWD_MIN_CH wide, load a chunk as one
+        # vector; the other backwards read it channel by channel from the flat view, which keeps
+        # CH-wide temporaries (and register spills on CUDA) out of their loop.
         chunked = _chunked(colors, self.ch, self.n_chunks) if self.n_feat else None
         vec_t = K.chunk_vector(self.ch)
         self.colors_fwd = (chunked.reshape(-1, self.n_chunks, self.ch) if self.n_feat
