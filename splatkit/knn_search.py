@@ -46,10 +46,12 @@ MAX_SQDIST = 0.99 * float(torch.finfo(torch.float32).max)
 MIN_SPAN = 2.0**-20
 # ``algorithm="auto"`` scans every point (brute force) when the candidate pairs (points x queries
 # of each cloud, summed) are at most this many: below it the grid's setup (pilot, reorder, hint
-# pass, host reads) costs more than the scan. Per device type; measured with benchmarks/knn.py.
+# pass, host reads) costs more than the scan. Per device type: the CPU's measured with
+# benchmarks/knn.py (docs/benchmarks.md); CUDA's an estimate (10k points), not yet measured.
 BRUTE_FORCE_PAIRS = {"cpu": 1.5e6, "cuda": 1.0e8}
 
 KnnAlgorithm = Literal["auto", "grid", "brute"]
+
 
 def _grid_dims(extent: list[float], cell: float, max_cells: int) -> tuple[int, int, int]:
     dims = [max(1, math.ceil(e / cell) + 1) for e in extent]
