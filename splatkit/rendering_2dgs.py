@@ -263,6 +263,15 @@ def _padded(x: Tensor, width: int) -> Tensor:
     return F.pad(x, (0, width - x.shape[-1]))
 
 
+def _packed_surfels(flatten_ids: Tensor, rts: Tensor, means2d: Tensor, opacities: Tensor, dev) -> Tensor:
+    """[n_isects, 12] (ray transform, mean, opacity) of every sorted intersection, for the CPU's
+    packed loops (``kernels.composite_2dgs.pack_surfels``)."""
+    entries = torch.empty((flatten_ids.shape[0], 12), dtype=torch.float32, device=means2d.device)
+    launch_split(KC.pack_surfels, flatten_ids.shape[0], [flatten_ids, rts, means2d, opacities], [entries], dev,
+                 min_per_thread=1 << 16)
+    return entries
+
+
 class _Launch:
     """The arguments shared by the forward and backward compositing launches of one call."""
 
@@ -273,7 +282,7 @@ class _Launch:
         # a register variant for narrow colours: rows zero-padded to its width
         self.ch = KC.chunk_for(self.n_feat)
         self.stride = self.ch or self.n_feat
-        self.fwd, self.bwd = KC.composite_2dgs_kernels(self.ch)
+        self.fwd, self.bwd = KC.composite_2dgs_kernels(self.ch, dev.is_cpu)
         colors = _padded(colors, self.stride)
         backgrounds = None if backgrounds is None else _padded(backgrounds, self.stride)
         self.threads = I * th * tw * tile_size * tile_size
@@ -285,7 +294,10 @@ class _Launch:
             means2d, rts, colors, opacities, normals,
             backgrounds if backgrounds is not None else dummy(float, dev), int(backgrounds is not None),
             tile_offsets, order if order is not None else dummy(wp.int32, dev), int(order is not None),
-            flatten_ids if flatten_ids.numel() else dummy(wp.int32, dev), flatten_ids.shape[0],
+            flatten_ids if flatten_ids.numel() else dummy(wp.int32, dev),
+            _packed_surfels(flatten_ids, rts, means2d, opacities, dev) if dev.is_cpu and flatten_ids.numel()
+            else dummy(KC.vec12, dev),
+            flatten_ids.shape[0],
             width, height, tile_size, tw, th * tw, self.n_feat,
         ]
 
