@@ -1,7 +1,8 @@
 """Peak host memory of one rasterization call on the CPU, as a proxy for CUDA peak memory.
 
 The CPU path allocates the same buffers as the CUDA path (plus the CPU compositing loops' packed
-copy of the intersections, 24 B each, 48 B for 2DGS), and glibc returns large blocks to the system, so the rise of the process's peak RSS over one call tracks the live-buffer peak that
+copy of the intersections, 24 B each, 48 B for 2DGS), and glibc returns large blocks to the
+system, so the rise of the process's peak RSS over one call tracks the live-buffer peak that
 ``torch.cuda.max_memory_allocated`` measures on a GPU (once measured: 158 / 206 MiB here against
 155 / 198 MiB on an H100 for the same code, D = 3 forward / forward+backward). Run each case in a
 fresh process (the peak is per process):

@@ -39,6 +39,15 @@ CHUNK_SIZES = (1, 2, 3, 4, 8, 16, 32, 64)
 # 20k Gaussians, backward kernel on one thread, D = 4 / 8 / 16 / 32: 141 / 141 / 161 / 154 ms
 # against 130 / 147 / 173 / 192 ms channel by channel.
 VECTOR_BWD_MIN_CH = 8
+# (every such width is a multiple of the 4 partial sums its dot products are taken in)
+assert all(ch % 4 == 0 for ch in CHUNK_SIZES if ch >= VECTOR_BWD_MIN_CH)
+
+
+def vector_backward(ch: int, lanes: bool) -> bool:
+    """Whether the backward of chunk width ``ch`` reads and writes colours as chunk vectors (the
+    plain loop's, from VECTOR_BWD_MIN_CH channels) rather than channel by channel from the flat
+    table: the caller passes the colour tables accordingly."""
+    return not lanes and ch >= VECTOR_BWD_MIN_CH
 
 
 def chunk_size_for(channels: int, max_chunk: int = 32) -> int:
@@ -217,26 +226,19 @@ def composite_kernels(CH: int, lanes: bool = False, min_blocks: tuple[int, int] 
     # The CPU backward of chunks >= VECTOR_BWD_MIN_CH wide reads and writes colours as chunk
     # vectors (whole-chunk arithmetic, which the compiler vectorises); the others, CUDA's
     # included, read them channel by channel from the flat table.
-    vector_bwd = not lanes and CH >= VECTOR_BWD_MIN_CH
+    vector_bwd = vector_backward(CH, lanes)
     bwd_colors_t = wp.array2d(dtype=vec_t) if vector_bwd else wp.array(dtype=float)
-    n_partial = 4 if CH % 4 == 0 else CH  # partial sums of a chunk's dot product (CPU backward)
-    partial_t = wp.types.vector(length=n_partial, dtype=float)
 
     @wp.func
     def chunk_sum(p: vec_t) -> float:
-        """Sum of a chunk's channels as n_partial interleaved partial sums, in a fixed order:
-        one chain of CH dependent adds would bound the CPU backward's loop (2-core x86-64, 20k
-        Gaussians at D = 32: its kernel 116 against 157 ms in a reduced copy)."""
-        acc = partial_t()
-        for c in range(0, CH, n_partial):
-            for u in range(n_partial):
+        """Sum of a chunk's channels (CH a multiple of 4) as 4 interleaved partial sums, in a
+        fixed order: one chain of CH dependent adds would bound the CPU backward's loop (2-core
+        x86-64, 20k Gaussians at D = 32: its kernel 116 against 157 ms in a reduced copy)."""
+        acc = wp.vec4()
+        for c in range(0, CH, 4):
+            for u in range(4):
                 acc[u] = acc[u] + p[c + u]
-        if wp.static(n_partial == 4):
-            return (acc[0] + acc[1]) + (acc[2] + acc[3])
-        total = float(0.0)
-        for u in range(n_partial):
-            total = total + acc[u]
-        return total
+        return (acc[0] + acc[1]) + (acc[2] + acc[3])
 
     # The colour table is [rows, n_chunks] chunk vectors in the forward (and the vector_bwd
     # backward), flat floats in the other backwards; a staged colour is chunk 0 of its row (the

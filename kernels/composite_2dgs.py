@@ -85,12 +85,6 @@ def pack_surfels(
                        xy[0], xy[1], opacities[g])
 
 
-@wp.func
-def packed_surfel(e: vec12):
-    """(ray transform, mean, opacity) of a packed entry."""
-    return wp.mat33(e[0], e[1], e[2], e[3], e[4], e[5], e[6], e[7], e[8]), wp.vec2(e[9], e[10]), e[11]
-
-
 @functools.cache
 def composite_2dgs_kernels(CH: int, packed: bool = False):
     """(forward, backward) compositing kernels for colours padded to ``CH`` channels per row
@@ -100,6 +94,24 @@ def composite_2dgs_kernels(CH: int, packed: bool = False):
     122-131 against 162-174 ms, backward 150-186 against 182-194 ms; renders and gradients
     bitwise the same."""
     vec_t = wp.types.vector(length=max(CH, 1), dtype=float)
+
+    @wp.func
+    def entry_geometry(
+        k: int,
+        entries: wp.array(dtype=vec12),
+        flatten_ids: wp.array(dtype=wp.int32),
+        ray_transforms: wp.array(dtype=wp.mat33),
+        means2d: wp.array(dtype=wp.vec2),
+        opacities: wp.array(dtype=float),
+    ):
+        """(Gaussian, ray transform, mean, opacity) of sorted intersection k. The packed loops
+        get -1 for the Gaussian and read it from ``flatten_ids`` only where the entry blends."""
+        if wp.static(packed):
+            e = entries[k]
+            M = wp.mat33(e[0], e[1], e[2], e[3], e[4], e[5], e[6], e[7], e[8])
+            return int(-1), M, wp.vec2(e[9], e[10]), e[11]
+        g = int(flatten_ids[k])
+        return g, ray_transforms[g], means2d[g], opacities[g]
 
     @wp.kernel(module="unique", enable_backward=False)
     def composite_2dgs_fwd_kernel(
@@ -159,13 +171,7 @@ def composite_2dgs_kernels(CH: int, packed: bool = False):
         med_id = int(-1)
         cur = int(-1)
         for k in range(rng[0], rng[1]):
-            if wp.static(packed):
-                M, xy, opac = packed_surfel(entries[k])
-            else:
-                g = int(flatten_ids[k])
-                M = ray_transforms[g]
-                xy = means2d[g]
-                opac = opacities[g]
+            g, M, xy, opac = entry_geometry(k, entries, flatten_ids, ray_transforms, means2d, opacities)
             hit, w3, w2, s, h_u, h_v, cr = surfel_hit(M, xy, opac, px, py)
             if hit == 0:
                 continue
@@ -301,13 +307,7 @@ def composite_2dgs_kernels(CH: int, packed: bool = False):
         buf_n = float(0.0)  # the same for normals
         k = last
         while k >= rng[0]:
-            if wp.static(packed):
-                M, xy, opac = packed_surfel(entries[k])
-            else:
-                g = int(flatten_ids[k])
-                M = ray_transforms[g]
-                xy = means2d[g]
-                opac = opacities[g]
+            g, M, xy, opac = entry_geometry(k, entries, flatten_ids, ray_transforms, means2d, opacities)
             hit, w3, w2, s, h_u, h_v, cr = surfel_hit(M, xy, opac, px, py)
             sigma = 0.5 * wp.min(w3, w2)
             vis = float(0.0)

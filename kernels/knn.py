@@ -60,6 +60,38 @@ def _topk_insert(
 
 
 @wp.func
+def _offer(
+    out_d: wp.array2d(dtype=wp.float32),
+    out_i: wp.array2d(dtype=wp.int64),
+    row: int,
+    count: int,
+    k: int,
+    d: float,
+    j: wp.int64,
+    worst: float,
+    worst_j: wp.int64,
+):
+    """Offer candidate (d, j) to the row holding ``count`` of k, whose worst entry is (worst,
+    worst_j) once full: (count, worst, worst_j, 1) after inserting it where it ranks (distance,
+    then lower index) among the best k, else the row unchanged and 0."""
+    if count < k or d < worst or (d == worst and j < worst_j):
+        count = _topk_insert(out_d, out_i, row, count, k, d, j)
+        if count == k:
+            worst = out_d[row, k - 1]
+            worst_j = out_i[row, k - 1]
+        return count, worst, worst_j, int(1)
+    return count, worst, worst_j, int(0)
+
+
+@wp.func
+def _pad_row(out_d: wp.array2d(dtype=wp.float32), out_i: wp.array2d(dtype=wp.int64), row: int, count: int, k: int):
+    """Columns count.. of a row that found fewer than k neighbours: (inf, -1)."""
+    for s in range(count, k):
+        out_d[row, s] = wp.inf
+        out_i[row, s] = wp.int64(-1)
+
+
+@wp.func
 def _cloud_reach(q: wp.vec3, lo: wp.vec3, hi: wp.vec3):
     """Largest distance from q to any point of the box [lo, hi]."""
     dx = wp.max(wp.abs(q[0] - lo[0]), wp.abs(q[0] - hi[0]))
@@ -152,22 +184,14 @@ def _make_knn_kernel(grouped: bool, multi: bool):
                         s0 = grp_start[g]
                         within += c
                         for s in range(wp.min(c, k)):
-                            jj = wp.int64(members[s0 + s])
-                            if count < k or d < worst or (d == worst and jj < worst_j):
-                                count = _topk_insert(out_d, out_i, row, count, k, d, jj)
-                                if count == k:
-                                    worst = out_d[row, k - 1]
-                                    worst_j = out_i[row, k - 1]
-                            else:
+                            count, worst, worst_j, taken = _offer(out_d, out_i, row, count, k, d,
+                                                                  wp.int64(members[s0 + s]), worst, worst_j)
+                            if taken == 0:
                                 break
                     else:
                         within += 1
-                        jj = wp.int64(perm[j])
-                        if count < k or d < worst or (d == worst and jj < worst_j):
-                            count = _topk_insert(out_d, out_i, row, count, k, d, jj)
-                            if count == k:
-                                worst = out_d[row, k - 1]
-                                worst_j = out_i[row, k - 1]
+                        count, worst, worst_j, taken = _offer(out_d, out_i, row, count, k, d, wp.int64(perm[j]),
+                                                              worst, worst_j)
             if within >= k or r >= reach:
                 break
             # grow towards the radius the count predicts (surface-like density, ~ r^2), at
@@ -175,9 +199,7 @@ def _make_knn_kernel(grouped: bool, multi: bool):
             f = wp.sqrt(float(k) / float(wp.max(within, 1))) * 1.1
             r2_prev = r2
             r = wp.min(r * wp.clamp(f, growth, 4.0), wp.max(reach, r * growth))
-        for s in range(count, k):
-            out_d[row, s] = wp.inf
-            out_i[row, s] = wp.int64(-1)
+        _pad_row(out_d, out_i, row, count, k)
 
     return knn_hashgrid
 
@@ -209,16 +231,11 @@ def knn_brute_force(
         b = query_batch[t]
     count = int(0)
     worst = float(wp.inf)
+    worst_j = wp.int64(0)
     for j in range(cloud_start[b], cloud_end[b]):
         d = wp.length_sq(points[j] - q)
-        # a later index at the worst distance loses the tie: only strictly closer points enter
-        if count < k or d < worst:
-            count = _topk_insert(out_d, out_i, t, count, k, d, wp.int64(j))
-            if count == k:
-                worst = out_d[t, k - 1]
-    for s in range(count, k):
-        out_d[t, s] = wp.inf
-        out_i[t, s] = wp.int64(-1)
+        count, worst, worst_j, taken = _offer(out_d, out_i, t, count, k, d, wp.int64(j), worst, worst_j)
+    _pad_row(out_d, out_i, t, count, k)
 
 
 @wp.kernel(enable_backward=False)

@@ -91,7 +91,7 @@ class _Layout:
         vec_t = K.chunk_vector(self.ch)
         self.colors_fwd = (chunked.reshape(-1, self.n_chunks, self.ch) if self.n_feat
                            else dummy(vec_t, dev, 2))
-        self.vector_bwd = not lanes and self.ch >= K.VECTOR_BWD_MIN_CH
+        self.vector_bwd = K.vector_backward(self.ch, lanes)
         self.colors_bwd = self.colors_fwd if self.vector_bwd else (chunked if self.n_feat else dummy(float, dev))
         bg_w = _chunked(backgrounds, self.ch, self.n_chunks) if backgrounds is not None else dummy(float, dev)
         color_mode = 2 if color_rows is not None else (1 if color_mod > 0 else 0)
@@ -101,8 +101,7 @@ class _Layout:
             depths if depth_mode else dummy(float, dev), bg_w, int(backgrounds is not None),
             tile_offsets, dummy(wp.int32, dev) if tile_order is None else tile_order, int(tile_order is not None),
             flatten_ids if flatten_ids.numel() else dummy(wp.int32, dev),
-            dummy(K.vec6, dev) if lanes or not flatten_ids.numel() else _packed_entries(flatten_ids, means2d, conics,
-                                                                                       opacities, dev),
+            pack_intersections(K.pack_entries, flatten_ids, [means2d, conics, opacities], dev, not lanes),
             flatten_ids.shape[0], width, height, tile_size, tw, th * tw, self.n_chunks, self.n_feat, self.out_stride,
             depth_mode,
         ]
@@ -129,11 +128,16 @@ class _Layout:
         run_pieces(piece, pieces)
 
 
-def _packed_entries(flatten_ids: Tensor, means2d: Tensor, conics: Tensor, opacities: Tensor, dev) -> Tensor:
-    """[n_isects, 6] (mean x, y, conic, opacity) of every sorted intersection, for the plain loops."""
-    entries = torch.empty((flatten_ids.shape[0], 6), dtype=torch.float32, device=means2d.device)
-    launch_split(K.pack_entries, flatten_ids.shape[0], [flatten_ids, means2d, conics, opacities], [entries], dev,
-                 min_per_thread=1 << 16)
+def pack_intersections(kernel: wp.Kernel, flatten_ids: Tensor, tables: list[Tensor], dev, pack: bool) -> Tensor:
+    """The per-intersection copy that the CPU compositing loops walk: ``kernel``
+    (``pack_entries`` or ``pack_surfels``; parameters flatten_ids, the Gaussian ``tables``, the
+    first index, the output) gathers each sorted intersection's geometry into one row. Without
+    ``pack`` (or intersections) the placeholder the loops that do not read it are given."""
+    dtype = kernel.adj.args[-1].type.dtype
+    if not pack or not flatten_ids.numel():
+        return dummy(dtype, dev)
+    entries = torch.empty((flatten_ids.shape[0], dtype._length_), dtype=torch.float32, device=flatten_ids.device)
+    launch_split(kernel, flatten_ids.shape[0], [flatten_ids, *tables], [entries], dev, min_per_thread=1 << 16)
     return entries
 
 
@@ -182,8 +186,7 @@ def _composite_bwd_impl(
         # placeholder the kernel does not write (no allocation or fill)
         shapes = [(G, 2), (G, 3), (G,), (L.rows, pad) if colors is not None else None, (G,) if depth_mode else None,
                   (G, 2) if want_abs else None]
-        no_colors = dummy(K.chunk_vector(L.ch), dev, 2) if L.vector_bwd else dummy(float, dev)
-        unused = [None, None, None, no_colors, dummy(float, dev), dummy(wp.vec2, dev)]
+        unused = [None, None, None, dummy(float, dev), dummy(float, dev), dummy(wp.vec2, dev)]  # (no colours: CH = 1)
         grads: list[list[Tensor]] = []
 
         def new_buffers() -> list[Tensor]:
@@ -193,7 +196,7 @@ def _composite_bwd_impl(
             # CPU atomics are plain read-modify-writes: each piece (thread) gets its own buffers.
             grads.append(new_buffers())
             bufs = list(grads[p])
-            if colors is not None and L.vector_bwd:  # the plain backward adds whole chunk vectors
+            if L.vector_bwd:  # the plain backward adds whole chunk vectors
                 bufs[3] = bufs[3].view(L.rows, L.n_chunks, L.ch)
             return fixed + [*bufs, int(want_abs)]
 

@@ -19,7 +19,7 @@ from splatkit._host_read import check_finite
 from splatkit._warp import dummy, launch, launch_scope, launch_split, load_module, run_pieces, split_range
 from splatkit.projection import SparseRows, check_sparse_grad
 from splatkit.rendering import _validate
-from splatkit.compositing import _check_ranges, _masked, check_tile_grid, deal, use_tile_order
+from splatkit.compositing import _check_ranges, _masked, check_tile_grid, deal, pack_intersections, use_tile_order
 from splatkit.indices import check_pairs, pair_weights, walk_in_range
 from splatkit.kernels import composite_2dgs as KC
 from splatkit.kernels import projection_2dgs as KP
@@ -263,15 +263,6 @@ def _padded(x: Tensor, width: int) -> Tensor:
     return F.pad(x, (0, width - x.shape[-1]))
 
 
-def _packed_surfels(flatten_ids: Tensor, rts: Tensor, means2d: Tensor, opacities: Tensor, dev) -> Tensor:
-    """[n_isects, 12] (ray transform, mean, opacity) of every sorted intersection, for the CPU's
-    packed loops (``kernels.composite_2dgs.pack_surfels``)."""
-    entries = torch.empty((flatten_ids.shape[0], 12), dtype=torch.float32, device=means2d.device)
-    launch_split(KC.pack_surfels, flatten_ids.shape[0], [flatten_ids, rts, means2d, opacities], [entries], dev,
-                 min_per_thread=1 << 16)
-    return entries
-
-
 class _Launch:
     """The arguments shared by the forward and backward compositing launches of one call."""
 
@@ -295,8 +286,7 @@ class _Launch:
             backgrounds if backgrounds is not None else dummy(float, dev), int(backgrounds is not None),
             tile_offsets, order if order is not None else dummy(wp.int32, dev), int(order is not None),
             flatten_ids if flatten_ids.numel() else dummy(wp.int32, dev),
-            _packed_surfels(flatten_ids, rts, means2d, opacities, dev) if dev.is_cpu and flatten_ids.numel()
-            else dummy(KC.vec12, dev),
+            pack_intersections(KC.pack_surfels, flatten_ids, [rts, means2d, opacities], dev, dev.is_cpu),
             flatten_ids.shape[0],
             width, height, tile_size, tw, th * tw, self.n_feat,
         ]

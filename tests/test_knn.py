@@ -197,10 +197,13 @@ def test_large_cloud_uses_pilot_and_threads(monkeypatch):
 
 def test_brute_force_and_grid_rows_are_identical():
     # same arithmetic and tie rule: the algorithms agree bit for bit, batched, external queries,
-    # duplicates and clouds smaller than k included, and "auto" returns one of them
+    # duplicates and clouds smaller than k included, and "auto" returns one of them (each
+    # algorithm is checked against the float64 brute force by the tests above)
     g = _gen(11)
     pts = torch.cat([clustered(1500, g), torch.rand(500, 3, generator=g)])
     pts[100:140] = pts[7]  # a pile of identical points
+    sd, si = knn(pts, 7, algorithm="brute")
+    assert_knn_exact(pts, pts, 7, sd, si)  # and against the float64 reference here too
     offsets = torch.tensor([1500, 1504, 2000])
     queries = torch.rand(90, 3, generator=g) * 5.0
     qoff = torch.tensor([30, 60, 90])
