@@ -21,7 +21,6 @@ in ``config.json`` under ``schedule_changes``); ``steps`` below the checkpoint's
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import math
@@ -30,7 +29,7 @@ import random
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Literal, Optional
+from typing import Any, Iterable, Literal, Optional, Sequence
 
 import numpy as np
 import torch
@@ -197,25 +196,53 @@ class Pretrainer(nn.Module):
         self.reasoning = self.model.build_reasoning()
         self.teacher = make_teacher(cfg.teacher, cfg.semantic_dim, cfg.seed)
 
-    def forward(self, sample: dict[str, Tensor], w: float, kl_weight: Optional[float] = None,
-                latent: str = "posterior") -> tuple[dict[str, Tensor], dict[str, Tensor]]:
-        """Losses and renders of one sample (``TabletopDataset`` item, tensors on the device).
+    def forward(self, samples: dict[str, Tensor] | Sequence[dict[str, Tensor]], w: float,
+                kl_weight: Optional[float] = None, latent: str = "posterior") -> tuple[dict[str, Tensor], Any]:
+        """Losses and renders of one sample (a ``TabletopDataset`` item, tensors on the device) or
+        of a list of samples.
 
-        ``kl_weight`` defaults to the config's; ``latent="prior"`` decodes z ~ N(0, I) instead of
-        the posterior (see ``StructuralLatentModel.forward``)."""
-        points, colors = sample["points"], sample["colors"]
+        A list runs the networks (encoder, PL-VAE, decoder, G_theta) once over all its clouds as
+        one batch, then renders each sample's held-out views in one call and scores each sample
+        alone; the losses are the mean of the samples' losses, the renders a list with one dict
+        per sample (a single sample: its dict). ``kl_weight`` defaults to the config's;
+        ``latent="prior"`` decodes z ~ N(0, I) instead of the posterior (see
+        ``StructuralLatentModel.forward``)."""
+        batch = [samples] if isinstance(samples, dict) else list(samples)
+        if not batch or not all(isinstance(s, dict) for s in batch):
+            raise ValueError("samples: expected a sample dict or a non-empty list of them")
+        points = torch.cat([s["points"] for s in batch]) if len(batch) > 1 else batch[0]["points"]
+        colors = torch.cat([s["colors"] for s in batch]) if len(batch) > 1 else batch[0]["colors"]
+        inputs, offsets = {"coord": points, "color": colors}, None
+        if len(batch) > 1:
+            offsets = torch.tensor([s["points"].shape[0] for s in batch], device=points.device).cumsum(0)
+            inputs["offset"] = offsets
         dev = points.device.type
         with torch.autocast(dev, dtype=torch.bfloat16, enabled=self.cfg.precision == "bfloat16"):
-            out = self.model({"coord": points, "color": colors}, latent=latent)
-            g = self.reasoning(points, out["feat"].float())
+            out = self.model(inputs, latent=latent)
+            g = self.reasoning(points, out["feat"].float(), offsets)
         out = _float(out)
+        outs = self.model.split(out) if len(batch) > 1 else [out]
+        bounds = [0] + ([int(v) for v in offsets.tolist()] if offsets is not None else [points.shape[0]])
+        results = []
+        for s, o, lo, hi in zip(batch, outs, bounds[:-1], bounds[1:]):
+            gs = [t[lo:hi].float() for t in g] if len(batch) > 1 else [t.float() for t in g]
+            results.append(self._render_and_score(s, o, gs, w, kl_weight, dev))
+        if len(batch) == 1:
+            return results[0]
+        losses = {k: torch.stack([r[0][k] for r in results]).mean() for k in results[0][0]}
+        return losses, [r[1] for r in results]
+
+    def _render_and_score(self, sample: dict[str, Tensor], out: dict[str, Tensor], gaussians: list[Tensor], w: float,
+                          kl_weight: Optional[float], dev: str) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        """One sample's held-out views rendered from its Gaussians (means, quats, scales,
+        opacities), and its losses."""
         views = sample["target_views"]
         Ks, viewmats = sample["Ks"][views], sample["viewmats"][views]
         H, W = sample["depths"].shape[-2:]
         h, w_px = max(1, round(H * self.cfg.render_scale)), max(1, round(W * self.cfg.render_scale))
         Ks = Ks_at(Ks, (H, W), (h, w_px))
-        feats, alphas, _ = rasterization(g.means.float(), g.quats.float(), g.scales.float(), g.opacities.float(),
-                                         out["splat_feat"], viewmats, Ks, w_px, h, render_mode="RGB+ED", packed=False)
+        feats, alphas, _ = rasterization(*gaussians, out["splat_feat"], viewmats, Ks, w_px, h,
+                                         render_mode="RGB+ED", packed=False)
         with torch.autocast(dev, dtype=torch.bfloat16, enabled=self.cfg.precision == "bfloat16"):
             heads = self.model.render_heads(feats[..., :-1])
         renders = _float({"rgb": heads["rgb"], "semantic": heads["semantic"], "depth": feats[..., -1],
@@ -734,17 +761,16 @@ def train(cfg: PretrainConfig, dataset, resume: bool = True, stop_at: Optional[i
         idx = sample_indices(step, cfg.batch_size, len(dataset), cfg.seed, rank, world)
         gen = torch.Generator().manual_seed(cfg.seed * 7919 + step * 131 + rank)
         opt.zero_grad(set_to_none=True)
-        logs: dict[str, float] = {}
-        for j, i in enumerate(idx):
+        samples = []
+        for i in idx:
             sample = subsample(dataset[i], cfg.max_points, gen)
             sample = jitter_pose(jitter_colors(sample, cfg.light_jitter, cfg.color_jitter, gen), cfg.yaw_jitter, gen)
-            sample = to_device(sample, device)
-            # DDP all-reduces the gradients once per step, in the backward of the rank's last sample
-            with net.no_sync() if distributed and j < len(idx) - 1 else contextlib.nullcontext():
-                losses, renders = net(sample, w, cfg.kl_at(step))
-                (losses["total"] / len(idx)).backward()
-            for k, v in losses.items():
-                logs[k] = logs.get(k, 0.0) + float(v.detach()) / len(idx)
+            samples.append(to_device(sample, device))
+        # the rank's samples in one batch: one backward, so DDP all-reduces once per step
+        losses, renders = net(samples, w, cfg.kl_at(step))
+        losses["total"].backward()
+        renders = renders[0] if isinstance(renders, list) else renders
+        logs: dict[str, float] = {k: float(v.detach()) for k, v in losses.items()}
         opt.step()
         sched.step()
         logs.update(step=step, w=w, kl_weight=cfg.kl_at(step), lr=sched.get_last_lr()[0],

@@ -99,9 +99,9 @@ def test_ddp_gradients_equal_one_process_over_the_global_batch(samples, tmp_path
         if rank > 0:
             seed_everything(rank_seed(cfg.seed, rank))
         gen = torch.Generator().manual_seed(cfg.seed * 7919 + rank)
-        for i in sample_indices(0, cfg.batch_size, len(samples), cfg.seed, rank, 2):
-            s = jitter_colors(subsample(samples[i], cfg.max_points, gen), 0.0, 0.0, gen)
-            (module(s, w, cfg.kl_at(0))[0]["total"] / (2 * cfg.batch_size)).backward()
+        batch = [jitter_colors(subsample(samples[i], cfg.max_points, gen), 0.0, 0.0, gen)
+                 for i in sample_indices(0, cfg.batch_size, len(samples), cfg.seed, rank, 2)]
+        (module(batch, w, cfg.kl_at(0))[0]["total"] / 2).backward()  # each rank's batch in one pass
     checked = 0
     for (name, p), q in zip(module.named_parameters(), ckpt_module.parameters()):
         if p.grad is None:
@@ -114,7 +114,7 @@ def test_ddp_gradients_equal_one_process_over_the_global_batch(samples, tmp_path
 
 def test_one_all_reduce_per_step_and_each_rank_draws_its_own_noise(samples, tmp_path):
     """Two samples per rank and step all-reduce as often as one (the hook runs once per gradient
-    bucket of each synchronised backward); and two ranks given the same sample (one sample in all,
+    bucket of each backward; a rank's samples go through one); and two ranks given the same sample (one sample in all,
     every point kept) score it differently: only their VAE noise differs."""
     one = _cfg(tmp_path / "one", batch_size=1)
     two = _cfg(tmp_path / "two", batch_size=2)

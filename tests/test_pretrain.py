@@ -64,6 +64,58 @@ def test_resume_reproduces_the_uninterrupted_run_exactly(dataset, tmp_path):
     assert [[h[k] for k in keys] for h in first + rest] == [[h[k] for k in keys] for h in full]
 
 
+def test_a_batch_scores_each_sample_as_it_would_alone(dataset):
+    """A list of samples runs the networks once over all their clouds, then renders and scores
+    each sample alone: in eval mode (z = mu, no shuffled orders, BatchNorm's running statistics)
+    every sample's outputs, renders and losses, and the gradients of the mean loss, equal those of
+    the samples run one by one."""
+    torch.manual_seed(0)
+    module = Pretrainer(PretrainConfig(max_points=700, semantic_dim=8, teacher="class")).eval()
+    gen = torch.Generator().manual_seed(1)
+    # clouds of different sizes, the second sample twice (equal clouds in one batch stay apart)
+    samples = [subsample(dataset[0], 700, gen), subsample(dataset[1], 500, gen), subsample(dataset[1], 500, gen)]
+    assert len({s["points"].shape[0] for s in samples}) == 2
+    w = 0.4
+    losses, renders = module(samples, w)
+    assert isinstance(renders, list) and len(renders) == 3
+    losses["total"].backward()
+    batch_grads = {n: p.grad.clone() for n, p in module.named_parameters() if p.grad is not None}
+    module.zero_grad(set_to_none=True)
+    alone = []
+    for s in samples:
+        l, r = module(s, w)
+        (l["total"] / len(samples)).backward()
+        alone.append((l, r))
+    for (l, r), rb in zip(alone, renders):
+        for k in ("rgb", "depth", "semantic", "alpha"):
+            torch.testing.assert_close(rb[k], r[k], msg=k)
+        assert rb["latent"].keys() == r["latent"].keys()
+        for k, v in r["latent"].items():
+            torch.testing.assert_close(rb["latent"][k], v, msg=k)
+    for k in losses:
+        torch.testing.assert_close(losses[k], torch.stack([l[k] for l, _ in alone]).mean(), msg=k)
+    assert alone[1][0]["render"] != alone[0][0]["render"]
+    grads = {n: p.grad for n, p in module.named_parameters() if p.grad is not None}
+    assert grads.keys() == batch_grads.keys() and len(grads) > 20
+    for n, g in grads.items():
+        torch.testing.assert_close(batch_grads[n], g, rtol=1e-4, atol=1e-7, msg=n)
+
+
+def test_a_batch_needs_samples():
+    module = Pretrainer(PretrainConfig(semantic_dim=8, teacher="class"))
+    for bad in ([], [{"points": None}, 3]):
+        with pytest.raises(ValueError, match="samples"):
+            module(bad, 0.5)
+
+
+def test_batched_training_is_deterministic(dataset, tmp_path):
+    a = train(_cfg(tmp_path / "a", steps=3, batch_size=2), dataset, resume=False).history
+    b = train(_cfg(tmp_path / "b", steps=3, batch_size=2), dataset, resume=False).history
+    keys = ("total", "render", "recon", "vae", "kl")
+    assert len(a) == 3 and [[h[k] for k in keys] for h in a] == [[h[k] for k in keys] for h in b]
+    assert all(math.isfinite(h["total"]) for h in a)
+
+
 def test_encode_returns_z_vae_from_a_checkpoint(dataset, tmp_path):
     cfg = _cfg(tmp_path, steps=2)
     train(cfg, dataset, resume=False)

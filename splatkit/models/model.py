@@ -110,6 +110,10 @@ def latent_point_colors(sparse: Point, inverse: Tensor, color: Tensor) -> Tensor
     return total / torch.bincount(cell, minlength=m).clamp_min(1)[:, None].to(color.dtype)
 
 
+#: the outputs of ``StructuralLatentModel.forward`` with a row per latent point (beside ``sparse_*``)
+LATENT_POINT_KEYS = ("vae_feat", "mu_f", "logvar_f", "mu_p", "logvar_p", "z_f", "z_p", "decoder_feat")
+
+
 class StructuralLatentModel(nn.Module):
     """PTv3 U-Net with the PL-VAE in its latent space, the reconstruction head and the render heads."""
 
@@ -206,6 +210,30 @@ class StructuralLatentModel(nn.Module):
         else:
             out["splat_feat"] = dense
         return out
+
+    @staticmethod
+    def split(out: dict[str, Tensor]) -> list[dict[str, Tensor]]:
+        """A batched ``forward`` output as one output dict per batch element, each what ``forward``
+        gives for that element alone (batch indices 0, ``voxel_inverse`` into the element's own
+        voxels). The values are equal up to BatchNorm's batch statistics in training and the random
+        draws (serialisation shuffle, VAE noise), which a batch takes once for all its elements."""
+        b = int(out["center"].shape[0])
+        parts = []
+        for i in range(b):
+            rows, cells = out["batch"] == i, out["sparse_batch"] == i
+            part: dict[str, Tensor] = {}
+            for k, v in out.items():
+                if k in ("center", "scale"):
+                    part[k] = v[i:i + 1]
+                elif k in ("batch", "sparse_batch"):
+                    part[k] = torch.zeros_like(v[rows if k == "batch" else cells])
+                elif k == "voxel_inverse":
+                    inv = v[rows]
+                    part[k] = inv - inv.min() if inv.numel() else inv
+                else:  # a row per latent point, or per input point
+                    part[k] = v[cells if k.startswith("sparse_") or k in LATENT_POINT_KEYS else rows]
+            parts.append(part)
+        return parts
 
     def encode(self, points: dict[str, Tensor]) -> dict[str, Tensor]:
         """The representation z_vae for downstream use (encoder + PL-VAE only).
