@@ -10,6 +10,11 @@ Suites:
     workload  100k Gaussians, 8 views at 256x256, D in {3, 32, 64, 128}, RGB+ED (the CUDA target)
     sweep     N, cameras, resolution and D varied one at a time around the workload
     packed    1M Gaussians x 8 views at 256x256, D in {3, 32}: packed mode's peak memory and time
+    garden    gsplat's own test scene (its assets/test_garden.npz: the Mip-NeRF 360 garden points, 3 cameras at
+              648x420), RGB from SH degree 3, the attributes drawn as gsplat's load_test_data draws them
+    hd        one 1920x1080 view of 1.25M Gaussians (the garden repeated on a 3x3 grid), RGB from SH degree 3:
+              the classic 3DGS training step
+The garden and hd suites read the file given by --garden (fetch gsplat 1.5.3 for it).
 """
 
 from __future__ import annotations
@@ -58,6 +63,44 @@ def tabletop_scene(n: int, cameras: int, size: int, channels: int, device: str, 
     return d
 
 
+def garden_scene(path: str, grid: int, device: str, size: tuple[int, int] | None = None, seed: int = 42) -> dict:
+    """gsplat's test scene as its ``_helper.load_test_data`` builds it: the garden points cropped to
+    [-2, 2]^3, repeated on a ``grid`` x ``grid`` layout, random scales (up to 2 cm), rotations and
+    opacities; colours as SH degree 3 coefficients with the points' colours in the DC band. ``size``
+    (width, height): one view, camera 0 with its focal length scaled to the width, centred."""
+    import numpy as np
+
+    data = np.load(path)
+    g = torch.Generator().manual_seed(seed)
+    means = torch.from_numpy(data["means3d"]).float()
+    colors = torch.from_numpy(data["colors"] / 255.0).float()
+    keep = ((means >= -2) & (means <= 2)).all(-1)
+    means, colors = means[keep], colors[keep]
+    r = torch.arange(-(grid // 2), grid // 2 + 1).float()
+    offsets = torch.stack(torch.meshgrid(r, r, indexing="ij") + (torch.zeros(grid, grid),), -1).reshape(-1, 3) * 4.0
+    means = (means[None] + offsets[:, None]).reshape(-1, 3)
+    colors = colors.repeat(grid * grid, 1)
+    n = means.shape[0]
+    sh = torch.zeros(n, 16, 3)
+    sh[:, 0] = (colors - 0.5) / 0.28209479177387814  # SH degree 0 gives the colour back
+    sh[:, 1:] = torch.randn(n, 15, 3, generator=g) * 0.02
+    viewmats = torch.from_numpy(data["viewmats"]).float()
+    Ks = torch.from_numpy(data["Ks"]).float()
+    width, height = int(data["width"]), int(data["height"])
+    if size is not None:
+        width, height = size
+        Ks = Ks[:1].clone()
+        Ks[0, :2, :2] *= width / int(data["width"])
+        Ks[0, 0, 2], Ks[0, 1, 2] = width / 2, height / 2
+        viewmats = viewmats[:1]
+    d = dict(means=means, quats=torch.nn.functional.normalize(torch.randn(n, 4, generator=g), dim=-1),
+             scales=torch.rand(n, 3, generator=g) * 0.02, opacities=torch.rand(n, generator=g), colors=sh,
+             viewmats=viewmats, Ks=Ks)
+    d = {k: v.to(device) for k, v in d.items()}
+    d.update(width=width, height=height)
+    return d
+
+
 def time_call(fn, device: str, repeats: int, warmup: int = 2) -> tuple[float, float]:
     """(median, min) wall seconds over ``repeats`` calls after ``warmup`` calls."""
     ts, _ = wall_times(fn, device, repeats, warmup)
@@ -82,7 +125,7 @@ def make_calls(impl: str, scene: dict, channel_chunk: int = 32, extra: dict | No
         from gsplat.rendering import _rasterization as raster
     else:
         raise ValueError(impl)
-    kwargs = dict(render_mode="RGB+ED", channel_chunk=channel_chunk, **(extra or {}))
+    kwargs = {"render_mode": "RGB+ED", "channel_chunk": channel_chunk, **(extra or {})}
 
     def fwd():
         with torch.no_grad():
@@ -136,6 +179,10 @@ def configs(suite: str):
     elif suite == "packed":
         for d in (3, 32):
             yield dict(n=1_000_000, cameras=8, size=256, channels=d)
+    elif suite == "garden":
+        yield dict(scene="garden", grid=1, channels=3)
+    elif suite == "hd":
+        yield dict(scene="garden", grid=3, channels=3, size=(1920, 1080))
     else:
         raise ValueError(suite)
 
@@ -143,7 +190,8 @@ def configs(suite: str):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--suite", default="cpu", choices=["cpu", "workload", "sweep", "packed"])
+    ap.add_argument("--suite", default="cpu", choices=["cpu", "workload", "sweep", "packed", "garden", "hd"])
+    ap.add_argument("--garden", default=None, help="gsplat's assets/test_garden.npz (the garden and hd suites)")
     ap.add_argument("--gsplat", action="store_true", help="also time gsplat.rasterization (needs CUDA: its PyTorch path still calls CUDA kernels)")
     ap.add_argument("--impls", default=None, help="comma-separated subset of splatkit,gsplat (overrides --gsplat)")
     ap.add_argument("--no-backward", action="store_true")
@@ -176,8 +224,18 @@ def main() -> None:
     for cfg in configs(args.suite):
         if args.channels and cfg["channels"] not in args.channels:
             continue
-        scene = tabletop_scene(device=args.device, **cfg)
-        extra = {} if args.ut == "none" else {"with_ut": True, "packed": False}
+        if cfg.get("scene") == "garden":
+            if not args.garden:
+                ap.error(f"--suite {args.suite}: give --garden PATH (gsplat's assets/test_garden.npz)")
+            scene = garden_scene(args.garden, cfg["grid"], args.device, cfg.get("size"))
+            cfg = {**cfg, "n": scene["means"].shape[0], "cameras": scene["viewmats"].shape[0],
+                   "size": [scene["width"], scene["height"]]}
+            extra = {"render_mode": "RGB", "sh_degree": 3}
+        else:
+            scene = tabletop_scene(device=args.device, **cfg)
+            extra = {}
+        if args.ut != "none":
+            extra.update(with_ut=True, packed=False)
         if args.eval3d:
             extra.update(with_eval3d=True, packed=False)
         if args.ut == "distorted":
