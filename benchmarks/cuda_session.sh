@@ -46,7 +46,7 @@ for job in "$@"; do
     peer) timeout ${JOB_TIMEOUT:-400} bash tests/peer/run_gsplat_tests.sh "${GSPLAT_SRC:-.gpu/g}" cuda > "$OUT/peer$sfx.txt" 2>&1; tail -3 "$OUT/peer$sfx.txt" ;;
     profile) wait_gsplat; timeout ${JOB_TIMEOUT:-240} python benchmarks/profile_rasterize.py --impls ${PROFILE_IMPLS:-splatkit,gsplat} --channels 3 32 128 --out "$OUT/profile$sfx.txt" > "$OUT/$job.log" 2>&1; tail -5 "$OUT/$job.log" ;;
     workload) wait_gsplat; timeout ${JOB_TIMEOUT:-240} python benchmarks/rasterize.py --device cuda --suite workload --gsplat --repeats ${REPEATS:-10} --warmup ${WARMUP:-2} --out "$OUT/workload$sfx.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
-    # gsplat's garden scene (3 x 648x420) and one 1080p view of 1.25M Gaussians, SH degree 3, against gsplat
+    # gsplat's garden scene (3 x 648x420) and one 1080p view of 1.0M Gaussians, SH degree 3, against gsplat
     garden|hd) wait_gsplat; timeout ${JOB_TIMEOUT:-240} python benchmarks/rasterize.py --device cuda --suite $base --gsplat --garden "${GSPLAT_SRC:-.gpu/g}/assets/test_garden.npz" --repeats ${REPEATS:-10} --warmup ${WARMUP:-2} --out "$OUT/$job.json" > "$OUT/$job.log" 2>&1; tail -4 "$OUT/$job.log" ;;
     splatkit) timeout ${JOB_TIMEOUT:-240} python benchmarks/rasterize.py --device cuda --suite workload --impls splatkit --repeats ${REPEATS:-10} --warmup ${WARMUP:-2} --out "$OUT/workload_splatkit$sfx.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;
     gsplat) wait_gsplat; timeout ${JOB_TIMEOUT:-240} python benchmarks/rasterize.py --device cuda --suite workload --impls gsplat --repeats 10 --out "$OUT/workload_gsplat.json" > "$OUT/$job.log" 2>&1; tail -20 "$OUT/$job.log" ;;

@@ -12,7 +12,7 @@ Suites:
     packed    1M Gaussians x 8 views at 256x256, D in {3, 32}: packed mode's peak memory and time
     garden    gsplat's own test scene (its assets/test_garden.npz: the Mip-NeRF 360 garden points, 3 cameras at
               648x420), RGB from SH degree 3, the attributes drawn as gsplat's load_test_data draws them
-    hd        one 1920x1080 view of 1.25M Gaussians (the garden repeated on a 3x3 grid), RGB from SH degree 3:
+    hd        one 1920x1080 view of 1.0M Gaussians (the cropped garden, 111,785 points, repeated on a 3x3 grid), RGB from SH degree 3:
               the classic 3DGS training step
 The garden and hd suites read the file given by --garden (fetch gsplat 1.5.3 for it).
 """
