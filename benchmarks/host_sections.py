@@ -5,6 +5,7 @@ host time of each over repeated calls; "sync" is the one host read (it includes 
 queued GPU work), "other" is the Python between the sections.
 
     python benchmarks/host_sections.py --device cuda --channels 3 32
+    python benchmarks/host_sections.py --device cpu --garden test_garden.npz --grid 3 --hd   # rasterize.py's hd suite
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import torch
 
 import splatkit.rendering as R
 from _timing import sync
-from rasterize import make_calls, tabletop_scene
+from rasterize import garden_scene, make_calls, tabletop_scene
 
 SECTIONS = ("_validate", "_projection_op", "visibility", "tile_scan", "host_stats", "packed_pairs", "fill_and_sort",
             "offsets_and_order", "isect_offset_encode", "composite")
@@ -34,7 +35,12 @@ def main() -> None:
     ap.add_argument("--cameras", type=int, default=8)
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--garden", default=None, help="gsplat's test_garden.npz: its scene (SH degree 3, RGB) instead")
+    ap.add_argument("--grid", type=int, default=1, help="with --garden: the garden repeated on a grid x grid layout")
+    ap.add_argument("--hd", action="store_true", help="with --garden: one 1920x1080 view")
     args = ap.parse_args()
+    if args.garden:
+        args.channels = [3]
     acc: dict[str, float] = collections.defaultdict(float)
 
     def timed(name, fn):
@@ -53,7 +59,8 @@ def main() -> None:
     mods = [importlib.import_module(f"splatkit.{m}") for m in ("compositing", "projection", "tiles", "_host_read")
             if importlib.util.find_spec(f"splatkit.{m}") is not None]
     for mod in mods:
-        mod.launch = timed("in launch", mod.launch)
+        if hasattr(mod, "launch"):
+            mod.launch = timed("in launch", mod.launch)
     compositing._Layout.__init__ = timed("in _Layout", compositing._Layout.__init__)
     # torch ops called from rendering.py itself (part of "other")
     wrapped = {name: getattr(torch, name) for name in ("zeros", "empty", "cumsum", "_foreach_norm", "stack", "cat")}
@@ -63,8 +70,13 @@ def main() -> None:
     torch.Tensor.tolist = timed("sync", tolist)
     try:
         for d in args.channels:
-            scene = tabletop_scene(args.n, args.cameras, args.size, d, args.device)
-            fwd, _ = make_calls("splatkit", scene)
+            extra = {}
+            if args.garden:
+                scene = garden_scene(args.garden, args.grid, args.device, (1920, 1080) if args.hd else None)
+                extra = {"render_mode": "RGB", "sh_degree": 3}
+            else:
+                scene = tabletop_scene(args.n, args.cameras, args.size, d, args.device)
+            fwd, _ = make_calls("splatkit", scene, extra=extra)
             for _ in range(3):
                 fwd()
             sync(args.device)
@@ -92,7 +104,7 @@ def main() -> None:
             for r in range(args.repeats + 3):
                 sync(args.device)
                 t0 = time.perf_counter()
-                img, alpha, _ = R.rasterization(**leaves, render_mode="RGB+ED")
+                img, alpha, _ = R.rasterization(**leaves, **{"render_mode": "RGB+ED", **extra})
                 loss = img.sum() + alpha.sum()
                 t1 = time.perf_counter()
                 loss.backward()
