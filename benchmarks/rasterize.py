@@ -14,7 +14,9 @@ Suites:
               648x420), RGB from SH degree 3, the attributes drawn as gsplat's load_test_data draws them
     hd        one 1920x1080 view of 1.0M Gaussians (the cropped garden, 111,785 points, repeated on a 3x3 grid), RGB from SH degree 3:
               the classic 3DGS training step
-The garden and hd suites read the file given by --garden (fetch gsplat 1.5.3 for it).
+The garden and hd suites read the file given by --garden (fetch gsplat 1.5.3 for it), with the principal
+point at the image centre (as gswarp's Inria API assumes). --impls gswarp adds gswarp (CUDA only; one call
+per camera) to them.
 """
 
 from __future__ import annotations
@@ -66,8 +68,9 @@ def tabletop_scene(n: int, cameras: int, size: int, channels: int, device: str, 
 def garden_scene(path: str, grid: int, device: str, size: tuple[int, int] | None = None, seed: int = 42) -> dict:
     """gsplat's test scene as its ``_helper.load_test_data`` builds it: the garden points cropped to
     [-2, 2]^3, repeated on a ``grid`` x ``grid`` layout, random scales (up to 2 cm), rotations and
-    opacities; colours as SH degree 3 coefficients with the points' colours in the DC band. ``size``
-    (width, height): one view, camera 0 with its focal length scaled to the width, centred."""
+    opacities; colours as SH degree 3 coefficients with the points' colours in the DC band; the
+    principal points at the image centres. ``size`` (width, height): one view, camera 0 with its
+    focal length scaled to the width."""
     import numpy as np
 
     data = np.load(path)
@@ -88,11 +91,10 @@ def garden_scene(path: str, grid: int, device: str, size: tuple[int, int] | None
     Ks = torch.from_numpy(data["Ks"]).float()
     width, height = int(data["width"]), int(data["height"])
     if size is not None:
+        Ks, viewmats = Ks[:1].clone(), viewmats[:1]
+        Ks[0, :2, :2] *= size[0] / width
         width, height = size
-        Ks = Ks[:1].clone()
-        Ks[0, :2, :2] *= width / int(data["width"])
-        Ks[0, 0, 2], Ks[0, 1, 2] = width / 2, height / 2
-        viewmats = viewmats[:1]
+    Ks[:, 0, 2], Ks[:, 1, 2] = width / 2, height / 2
     d = dict(means=means, quats=torch.nn.functional.normalize(torch.randn(n, 4, generator=g), dim=-1),
              scales=torch.rand(n, 3, generator=g) * 0.02, opacities=torch.rand(n, generator=g), colors=sh,
              viewmats=viewmats, Ks=Ks)
@@ -123,6 +125,8 @@ def make_calls(impl: str, scene: dict, channel_chunk: int = 32, extra: dict | No
         # its binning and index walk are CUDA calls: splatkit's stand in; nerfacc: a torch stand-in
         import gsplat_plugin  # noqa: F401
         from gsplat.rendering import _rasterization as raster
+    elif impl == "gswarp":
+        return gswarp_calls(scene, extra or {})
     else:
         raise ValueError(impl)
     kwargs = {"render_mode": "RGB+ED", "channel_chunk": channel_chunk, **(extra or {})}
@@ -139,6 +143,76 @@ def make_calls(impl: str, scene: dict, channel_chunk: int = 32, extra: dict | No
         (img.sum() + alpha.sum()).backward()
 
     return fwd, fwd_bwd
+
+
+def gswarp_settings(viewmat: torch.Tensor, K: torch.Tensor, width: int, height: int, sh_degree: int,
+                    near: float = 0.01, far: float = 100.0):
+    """gswarp's (the Inria API's) settings for an OpenCV camera: the transposed world-to-camera
+    matrix, the OpenGL-style projection from the focal lengths (the principal point at the image
+    centre, which that API assumes), and the camera centre."""
+    from gswarp import GaussianRasterizationSettings
+
+    tx, ty = width / (2 * float(K[0, 0])), height / (2 * float(K[1, 1]))
+    P = torch.zeros(4, 4, device=viewmat.device)
+    P[0, 0], P[1, 1], P[3, 2] = 1 / tx, 1 / ty, 1.0
+    P[2, 2], P[2, 3] = far / (far - near), -far * near / (far - near)
+    view = viewmat.T.contiguous()
+    return GaussianRasterizationSettings(
+        image_height=height, image_width=width, tanfovx=tx, tanfovy=ty, bg=torch.zeros(3, device=viewmat.device),
+        scale_modifier=1.0, viewmatrix=view, projmatrix=(view @ P.T).contiguous(), sh_degree=sh_degree,
+        campos=torch.linalg.inv(viewmat)[:3, 3].contiguous(), prefiltered=False, debug=False)
+
+
+def gswarp_calls(scene: dict, extra: dict):
+    """(forward, forward+backward) of gswarp (pure-Warp 3DGS, the Inria API, CUDA only): one call per
+    camera, RGB from SH coefficients [N, K, 3] (the garden and hd suites)."""
+    from gswarp import GaussianRasterizer
+
+    if extra.get("render_mode") != "RGB" or scene["colors"].dim() != 3:
+        raise ValueError("gswarp: RGB from SH coefficients only (the garden and hd suites)")
+    rasterizers = [GaussianRasterizer(gswarp_settings(v, k, scene["width"], scene["height"], extra["sh_degree"]))
+                   for v, k in zip(scene["viewmats"], scene["Ks"])]
+
+    def render(s: dict) -> list:
+        means2d = torch.zeros_like(s["means"], requires_grad=s["means"].requires_grad)
+        return [r(means3D=s["means"], means2D=means2d, opacities=s["opacities"][:, None], shs=s["colors"],
+                  scales=s["scales"], rotations=s["quats"])[0] for r in rasterizers]
+
+    def fwd():
+        with torch.no_grad():
+            render(scene)
+
+    leaves = {k: (v.detach().clone().requires_grad_(True) if k in ("means", "quats", "scales", "opacities", "colors") else v)
+              for k, v in scene.items()}
+
+    def fwd_bwd():
+        sum(img.sum() for img in render(leaves)).backward()
+
+    return fwd, fwd_bwd
+
+
+@torch.no_grad()
+def image_difference(impl: str, scene: dict, extra: dict) -> float:
+    """Mean |image - splatkit's image| of camera 0 (RGB), to show that the peers render the same scene."""
+    one = {**scene, "viewmats": scene["viewmats"][:1], "Ks": scene["Ks"][:1]}
+    ref = splatkit.rasterization(**one, **extra)[0][0]
+    if impl == "splatkit":
+        return 0.0
+    if impl == "gswarp":
+        from gswarp import GaussianRasterizer
+
+        r = GaussianRasterizer(gswarp_settings(one["viewmats"][0], one["Ks"][0], one["width"], one["height"], extra["sh_degree"]))
+        img = r(means3D=one["means"], means2D=torch.zeros_like(one["means"]), opacities=one["opacities"][:, None],
+                shs=one["colors"], scales=one["scales"], rotations=one["quats"])[0].permute(1, 2, 0)
+    else:
+        fn = make_calls(impl, one, extra=extra)  # (imports the peer)
+        del fn
+        if impl == "gsplat":
+            from gsplat import rasterization as raster
+        else:
+            from gsplat.rendering import _rasterization as raster
+        img = raster(**one, **extra)[0][0]
+    return float((img - ref).abs().mean())
 
 
 def bench_one(impl: str, scene: dict, device: str, repeats: int, backward: bool, channel_chunk: int = 32,
@@ -243,8 +317,15 @@ def main() -> None:
             extra["radial_coeffs"] = torch.tensor([0.05, -0.01, 0, 0, 0, 0], device=args.device).expand(C, 6).contiguous()
             extra["tangential_coeffs"] = torch.tensor([1e-3, -1e-3], device=args.device).expand(C, 2).contiguous()
         for impl in impls:
-            r = bench_one(impl, scene, args.device, args.repeats, not args.no_backward, args.channel_chunk, args.warmup,
-                          extra)
+            try:
+                r = bench_one(impl, scene, args.device, args.repeats, not args.no_backward, args.channel_chunk,
+                              args.warmup, extra)
+            except Exception as e:  # a peer that does not run here is reported, not fatal
+                if impl == "splatkit":
+                    raise
+                r = {"impl": impl, "error": f"{type(e).__name__}: {e}"}
+            if cfg.get("scene") == "garden" and "error" not in r:
+                r["image_mean_abs_diff_vs_splatkit"] = image_difference(impl, scene, extra)
             r.update(cfg, channel_chunk=args.channel_chunk, ut=args.ut, eval3d=args.eval3d)
             if impl == "splatkit":
                 r.update(lean_launch=getattr(_warp, "lean_launch_ok", bool)() if args.device.startswith("cuda") else False,
