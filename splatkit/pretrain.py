@@ -204,36 +204,43 @@ class Pretrainer(nn.Module):
         A list runs the networks (encoder, PL-VAE, decoder, G_theta) once over all its clouds as
         one batch, then renders each sample's held-out views in one call and scores each sample
         alone; the losses are the mean of the samples' losses, the renders a list with one dict
-        per sample (a single sample: its dict). ``kl_weight`` defaults to the config's;
+        per sample (for a sample dict: its dict). A batch holds every cloud's activations at once,
+        so its memory grows with its size. ``kl_weight`` defaults to the config's;
         ``latent="prior"`` decodes z ~ N(0, I) instead of the posterior (see
         ``StructuralLatentModel.forward``)."""
         batch = [samples] if isinstance(samples, dict) else list(samples)
         if not batch or not all(isinstance(s, dict) for s in batch):
             raise ValueError("samples: expected a sample dict or a non-empty list of them")
+        counts = [int(s["points"].shape[0]) for s in batch]
+        if len(batch) > 1 and min(counts) < 1:
+            raise ValueError(f"samples: sample {counts.index(min(counts))} of the batch has no points")
         points = torch.cat([s["points"] for s in batch]) if len(batch) > 1 else batch[0]["points"]
         colors = torch.cat([s["colors"] for s in batch]) if len(batch) > 1 else batch[0]["colors"]
         inputs, offsets = {"coord": points, "color": colors}, None
         if len(batch) > 1:
-            offsets = torch.tensor([s["points"].shape[0] for s in batch], device=points.device).cumsum(0)
+            offsets = torch.tensor(counts, device=points.device).cumsum(0)
             inputs["offset"] = offsets
         dev = points.device.type
         with torch.autocast(dev, dtype=torch.bfloat16, enabled=self.cfg.precision == "bfloat16"):
             out = self.model(inputs, latent=latent)
             g = self.reasoning(points, out["feat"].float(), offsets)
         out = _float(out)
-        outs = self.model.split(out) if len(batch) > 1 else [out]
-        bounds = [0] + ([int(v) for v in offsets.tolist()] if offsets is not None else [points.shape[0]])
-        results = []
-        for s, o, lo, hi in zip(batch, outs, bounds[:-1], bounds[1:]):
-            gs = [t[lo:hi].float() for t in g] if len(batch) > 1 else [t.float() for t in g]
-            results.append(self._render_and_score(s, o, gs, w, kl_weight, dev))
+        g = {k: v.float() for k, v in g._asdict().items()}
+        if len(batch) > 1:
+            outs = self.model.split(out, counts)
+            gs = [dict(zip(g, part)) for part in zip(*(v.split(counts) for v in g.values()))]
+        else:
+            outs, gs = [out], [g]
+        results = [self._render_and_score(s, o, gi, w, kl_weight, dev) for s, o, gi in zip(batch, outs, gs, strict=True)]
         if len(batch) == 1:
-            return results[0]
-        losses = {k: torch.stack([r[0][k] for r in results]).mean() for k in results[0][0]}
-        return losses, [r[1] for r in results]
+            losses, renders = results[0]
+        else:
+            losses = {k: torch.stack([r[0][k] for r in results]).mean() for k in results[0][0]}
+        renders = [r[1] for r in results]
+        return losses, renders[0] if isinstance(samples, dict) else renders
 
-    def _render_and_score(self, sample: dict[str, Tensor], out: dict[str, Tensor], gaussians: list[Tensor], w: float,
-                          kl_weight: Optional[float], dev: str) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+    def _render_and_score(self, sample: dict[str, Tensor], out: dict[str, Tensor], gaussians: dict[str, Tensor],
+                          w: float, kl_weight: Optional[float], dev: str) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
         """One sample's held-out views rendered from its Gaussians (means, quats, scales,
         opacities), and its losses."""
         views = sample["target_views"]
@@ -241,8 +248,8 @@ class Pretrainer(nn.Module):
         H, W = sample["depths"].shape[-2:]
         h, w_px = max(1, round(H * self.cfg.render_scale)), max(1, round(W * self.cfg.render_scale))
         Ks = Ks_at(Ks, (H, W), (h, w_px))
-        feats, alphas, _ = rasterization(*gaussians, out["splat_feat"], viewmats, Ks, w_px, h,
-                                         render_mode="RGB+ED", packed=False)
+        feats, alphas, _ = rasterization(**gaussians, colors=out["splat_feat"], viewmats=viewmats, Ks=Ks, width=w_px,
+                                         height=h, render_mode="RGB+ED", packed=False)
         with torch.autocast(dev, dtype=torch.bfloat16, enabled=self.cfg.precision == "bfloat16"):
             heads = self.model.render_heads(feats[..., :-1])
         renders = _float({"rgb": heads["rgb"], "semantic": heads["semantic"], "depth": feats[..., -1],
@@ -769,7 +776,7 @@ def train(cfg: PretrainConfig, dataset, resume: bool = True, stop_at: Optional[i
         # the rank's samples in one batch: one backward, so DDP all-reduces once per step
         losses, renders = net(samples, w, cfg.kl_at(step))
         losses["total"].backward()
-        renders = renders[0] if isinstance(renders, list) else renders
+        renders = renders[0]
         logs: dict[str, float] = {k: float(v.detach()) for k, v in losses.items()}
         opt.step()
         sched.step()

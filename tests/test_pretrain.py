@@ -72,8 +72,9 @@ def test_a_batch_scores_each_sample_as_it_would_alone(dataset):
     torch.manual_seed(0)
     module = Pretrainer(PretrainConfig(max_points=700, semantic_dim=8, teacher="class")).eval()
     gen = torch.Generator().manual_seed(1)
-    # clouds of different sizes, the second sample twice (equal clouds in one batch stay apart)
-    samples = [subsample(dataset[0], 700, gen), subsample(dataset[1], 500, gen), subsample(dataset[1], 500, gen)]
+    # clouds of different sizes, the second one twice (equal clouds in one batch stay apart)
+    second = subsample(dataset[1], 500, gen)
+    samples = [subsample(dataset[0], 700, gen), second, second]
     assert len({s["points"].shape[0] for s in samples}) == 2
     w = 0.4
     losses, renders = module(samples, w)
@@ -97,15 +98,20 @@ def test_a_batch_scores_each_sample_as_it_would_alone(dataset):
     assert alone[1][0]["render"] != alone[0][0]["render"]
     grads = {n: p.grad for n, p in module.named_parameters() if p.grad is not None}
     assert grads.keys() == batch_grads.keys() and len(grads) > 20
-    for n, g in grads.items():
-        torch.testing.assert_close(batch_grads[n], g, rtol=1e-4, atol=1e-7, msg=n)
+    for n, g in grads.items():  # (float32 sums over the points in another order; the attention
+        # pooling's score bias has a gradient of 0 up to rounding, the softmax being shift-invariant)
+        torch.testing.assert_close(batch_grads[n], g, rtol=1e-4, atol=max(1e-7, 1e-6 * float(g.abs().max())), msg=n)
 
 
-def test_a_batch_needs_samples():
+def test_a_batch_needs_samples_with_points(dataset):
     module = Pretrainer(PretrainConfig(semantic_dim=8, teacher="class"))
-    for bad in ([], [{"points": None}, 3]):
+    s = subsample(dataset[0], 300, torch.Generator().manual_seed(0))
+    empty = {**s, "points": s["points"][:0], "colors": s["colors"][:0]}
+    for bad in ([], [s, 3], [s, s, empty], [s, empty, s]):
         with pytest.raises(ValueError, match="samples"):
             module(bad, 0.5)
+    _, renders = module([s], 0.5)  # a list of one gives a list
+    assert isinstance(renders, list) and len(renders) == 1
 
 
 def test_batched_training_is_deterministic(dataset, tmp_path):

@@ -16,6 +16,7 @@ renders `splat_feat` with its Gaussians and applies `render_heads` to the render
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -212,27 +213,33 @@ class StructuralLatentModel(nn.Module):
         return out
 
     @staticmethod
-    def split(out: dict[str, Tensor]) -> list[dict[str, Tensor]]:
+    def split(out: dict[str, Tensor], points: Sequence[int]) -> list[dict[str, Tensor]]:
         """A batched ``forward`` output as one output dict per batch element, each what ``forward``
         gives for that element alone (batch indices 0, ``voxel_inverse`` into the element's own
-        voxels). The values are equal up to BatchNorm's batch statistics in training and the random
-        draws (serialisation shuffle, VAE noise), which a batch takes once for all its elements."""
-        b = int(out["center"].shape[0])
-        parts = []
-        for i in range(b):
-            rows, cells = out["batch"] == i, out["sparse_batch"] == i
-            part: dict[str, Tensor] = {}
-            for k, v in out.items():
-                if k in ("center", "scale"):
-                    part[k] = v[i:i + 1]
-                elif k in ("batch", "sparse_batch"):
-                    part[k] = torch.zeros_like(v[rows if k == "batch" else cells])
+        voxels). ``points``: the input points of each element, which lie one element after another
+        in the input (as ``offset`` gives them). The values are equal up to BatchNorm's batch
+        statistics in training and the random draws (serialisation shuffle, VAE noise), which a
+        batch takes once for all its elements. The parts are views (no copies)."""
+        points = [int(n) for n in points]
+        if not points or min(points) < 1 or sum(points) != out["batch"].shape[0]:
+            raise ValueError(f"points: expected positive counts summing to the {out['batch'].shape[0]} input points, "
+                             f"got {points}")
+        # latent points lie element after element too (the batch index leads their curve codes)
+        cells = torch.bincount(out["sparse_batch"], minlength=len(points)).tolist()
+        parts: list[dict[str, Tensor]] = [{} for _ in points]
+        for k, v in out.items():
+            if k in ("center", "scale"):
+                pieces = v.split(1)
+            elif k.startswith("sparse_") or k in LATENT_POINT_KEYS:
+                pieces = v.split(cells)
+            else:  # a row per input point
+                pieces = v.split(points)
+            for part, piece in zip(parts, pieces, strict=True):
+                if k in ("batch", "sparse_batch"):
+                    piece = torch.zeros_like(piece)
                 elif k == "voxel_inverse":
-                    inv = v[rows]
-                    part[k] = inv - inv.min() if inv.numel() else inv
-                else:  # a row per latent point, or per input point
-                    part[k] = v[cells if k.startswith("sparse_") or k in LATENT_POINT_KEYS else rows]
-            parts.append(part)
+                    piece = piece - piece.min()
+                part[k] = piece
         return parts
 
     def encode(self, points: dict[str, Tensor]) -> dict[str, Tensor]:

@@ -66,7 +66,7 @@ class PTv3Config:
     skip_coord_noise: float = 0.0
     # The normalisation of the stem, the poolings and the unpoolings (the blocks use LayerNorm):
     # "batch" is Pointcept's BatchNorm, whose statistics in training come from the step's points
-    # (one scene per step here); "layer" normalises each point on its own, alike in training and
+    # (the clouds of the step's batch); "layer" normalises each point on its own, alike in training and
     # evaluation.
     point_norm: Literal["batch", "layer"] = "batch"
 

@@ -57,6 +57,9 @@ def serialize(point: Point, orders: Sequence[str] = ORDERS, shuffle: bool = Fals
         depth = max(1, (hi + 1).bit_length())
     else:
         depth = 1
+    # One depth for the whole batch: a cloud's Hilbert order depends on it (its Z order does not),
+    # so a cloud orders as it would alone when every cloud spans the same number of bits, as clouds
+    # normalised to [-1, 1] on their longest axis do unless 2 / grid_size lies next to a power of 2.
     batch_bits = max(1, point.num_batches).bit_length()
     if depth > 16 or 3 * depth + batch_bits > 63:
         raise ValueError(f"grid_coord: needs {depth} bits per axis (max 16): the cloud spans up to {hi + 1} voxels "
