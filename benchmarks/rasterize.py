@@ -109,9 +109,12 @@ def time_call(fn, device: str, repeats: int, warmup: int = 2) -> tuple[float, fl
     return statistics.median(ts), min(ts)
 
 
-def make_calls(impl: str, scene: dict, channel_chunk: int = 32, extra: dict | None = None):
-    """(forward, forward+backward) closures rendering ``scene`` with ``impl`` (splatkit or gsplat), RGB+ED;
-    ``extra``: more keyword arguments of rasterization (the same for every impl)."""
+def renderer(impl: str, scene: dict, channel_chunk: int = 32, extra: dict | None = None):
+    """``render(s)``: the tensors ``impl`` (splatkit, gsplat, gsplat_torch or gswarp) renders of
+    scene ``s`` (the images first; their sum is the benchmark's loss), RGB+ED unless ``extra`` (more
+    keyword arguments of rasterization, the same for every impl) says otherwise."""
+    if impl == "gswarp":
+        return gswarp_renderer(scene, extra or {})
     if impl == "splatkit":
         raster = splatkit.rasterization
     elif impl == "gsplat":
@@ -125,22 +128,30 @@ def make_calls(impl: str, scene: dict, channel_chunk: int = 32, extra: dict | No
         # its binning and index walk are CUDA calls: splatkit's stand in; nerfacc: a torch stand-in
         import gsplat_plugin  # noqa: F401
         from gsplat.rendering import _rasterization as raster
-    elif impl == "gswarp":
-        return gswarp_calls(scene, extra or {})
     else:
         raise ValueError(impl)
     kwargs = {"render_mode": "RGB+ED", "channel_chunk": channel_chunk, **(extra or {})}
 
+    def render(s: dict) -> list:
+        img, alpha, _ = raster(**s, **kwargs)
+        return [img, alpha]
+
+    return render
+
+
+def make_calls(impl: str, scene: dict, channel_chunk: int = 32, extra: dict | None = None):
+    """(forward, forward+backward) closures rendering ``scene`` with ``impl`` (see :func:`renderer`)."""
+    render = renderer(impl, scene, channel_chunk, extra)
+
     def fwd():
         with torch.no_grad():
-            raster(**scene, **kwargs)
+            render(scene)
 
     leaves = {k: (v.detach().clone().requires_grad_(True) if k in ("means", "quats", "scales", "opacities", "colors") else v)
               for k, v in scene.items()}
 
     def fwd_bwd():
-        img, alpha, _ = raster(**leaves, **kwargs)
-        (img.sum() + alpha.sum()).backward()
+        sum(t.sum() for t in render(leaves)).backward()
 
     return fwd, fwd_bwd
 
@@ -163,9 +174,9 @@ def gswarp_settings(viewmat: torch.Tensor, K: torch.Tensor, width: int, height: 
         campos=torch.linalg.inv(viewmat)[:3, 3].contiguous(), prefiltered=False, debug=False)
 
 
-def gswarp_calls(scene: dict, extra: dict):
-    """(forward, forward+backward) of gswarp (pure-Warp 3DGS, the Inria API, CUDA only): one call per
-    camera, RGB from SH coefficients [N, K, 3] (the garden and hd suites)."""
+def gswarp_renderer(scene: dict, extra: dict):
+    """``render(s)`` for gswarp (pure-Warp 3DGS, the Inria API, CUDA only): one call per camera of
+    ``scene``, RGB [H, W, 3] from SH coefficients [N, K, 3] (the garden and hd suites)."""
     from gswarp import GaussianRasterizer
 
     if extra.get("render_mode") != "RGB" or scene["colors"].dim() != 3:
@@ -176,43 +187,18 @@ def gswarp_calls(scene: dict, extra: dict):
     def render(s: dict) -> list:
         means2d = torch.zeros_like(s["means"], requires_grad=s["means"].requires_grad)
         return [r(means3D=s["means"], means2D=means2d, opacities=s["opacities"][:, None], shs=s["colors"],
-                  scales=s["scales"], rotations=s["quats"])[0] for r in rasterizers]
+                  scales=s["scales"], rotations=s["quats"])[0].permute(1, 2, 0) for r in rasterizers]
 
-    def fwd():
-        with torch.no_grad():
-            render(scene)
-
-    leaves = {k: (v.detach().clone().requires_grad_(True) if k in ("means", "quats", "scales", "opacities", "colors") else v)
-              for k, v in scene.items()}
-
-    def fwd_bwd():
-        sum(img.sum() for img in render(leaves)).backward()
-
-    return fwd, fwd_bwd
+    return render
 
 
 @torch.no_grad()
 def image_difference(impl: str, scene: dict, extra: dict) -> float:
     """Mean |image - splatkit's image| of camera 0 (RGB), to show that the peers render the same scene."""
     one = {**scene, "viewmats": scene["viewmats"][:1], "Ks": scene["Ks"][:1]}
-    ref = splatkit.rasterization(**one, **extra)[0][0]
-    if impl == "splatkit":
-        return 0.0
-    if impl == "gswarp":
-        from gswarp import GaussianRasterizer
-
-        r = GaussianRasterizer(gswarp_settings(one["viewmats"][0], one["Ks"][0], one["width"], one["height"], extra["sh_degree"]))
-        img = r(means3D=one["means"], means2D=torch.zeros_like(one["means"]), opacities=one["opacities"][:, None],
-                shs=one["colors"], scales=one["scales"], rotations=one["quats"])[0].permute(1, 2, 0)
-    else:
-        fn = make_calls(impl, one, extra=extra)  # (imports the peer)
-        del fn
-        if impl == "gsplat":
-            from gsplat import rasterization as raster
-        else:
-            from gsplat.rendering import _rasterization as raster
-        img = raster(**one, **extra)[0][0]
-    return float((img - ref).abs().mean())
+    shape = (one["height"], one["width"], -1)
+    ref = renderer("splatkit", one, extra=extra)(one)[0].reshape(shape)
+    return float((renderer(impl, one, extra=extra)(one)[0].reshape(shape) - ref).abs().mean())
 
 
 def bench_one(impl: str, scene: dict, device: str, repeats: int, backward: bool, channel_chunk: int = 32,
