@@ -212,30 +212,21 @@ class Pretrainer(nn.Module):
         if not batch or not all(isinstance(s, dict) for s in batch):
             raise ValueError("samples: expected a sample dict or a non-empty list of them")
         counts = [int(s["points"].shape[0]) for s in batch]
-        if len(batch) > 1 and min(counts) < 1:
-            raise ValueError(f"samples: sample {counts.index(min(counts))} of the batch has no points")
-        points = torch.cat([s["points"] for s in batch]) if len(batch) > 1 else batch[0]["points"]
-        colors = torch.cat([s["colors"] for s in batch]) if len(batch) > 1 else batch[0]["colors"]
+        if min(counts) < 1:
+            raise ValueError(f"samples: sample {counts.index(min(counts))} has no points")
+        points, colors = torch.cat([s["points"] for s in batch]), torch.cat([s["colors"] for s in batch])
         inputs, offsets = {"coord": points, "color": colors}, None
-        if len(batch) > 1:
+        if len(batch) > 1:  # (one cloud: G_theta's one-cloud path)
             offsets = torch.tensor(counts, device=points.device).cumsum(0)
             inputs["offset"] = offsets
         dev = points.device.type
         with torch.autocast(dev, dtype=torch.bfloat16, enabled=self.cfg.precision == "bfloat16"):
             out = self.model(inputs, latent=latent)
             g = self.reasoning(points, out["feat"].float(), offsets)
-        out = _float(out)
-        g = {k: v.float() for k, v in g._asdict().items()}
-        if len(batch) > 1:
-            outs = self.model.split(out, counts)
-            gs = [dict(zip(g, part)) for part in zip(*(v.split(counts) for v in g.values()))]
-        else:
-            outs, gs = [out], [g]
-        results = [self._render_and_score(s, o, gi, w, kl_weight, dev) for s, o, gi in zip(batch, outs, gs, strict=True)]
-        if len(batch) == 1:
-            losses, renders = results[0]
-        else:
-            losses = {k: torch.stack([r[0][k] for r in results]).mean() for k in results[0][0]}
+        gaussians = [dict(zip(g._fields, part)) for part in zip(*(v.float().split(counts) for v in g))]
+        results = [self._render_and_score(s, o, gs, w, kl_weight, dev)
+                   for s, o, gs in zip(batch, self.model.split(_float(out), counts), gaussians, strict=True)]
+        losses = {k: torch.stack([r[0][k] for r in results]).mean() for k in results[0][0]}
         renders = [r[1] for r in results]
         return losses, renders[0] if isinstance(samples, dict) else renders
 

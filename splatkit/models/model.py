@@ -225,7 +225,8 @@ class StructuralLatentModel(nn.Module):
             raise ValueError(f"points: expected positive counts summing to the {out['batch'].shape[0]} input points, "
                              f"got {points}")
         # latent points lie element after element too (the batch index leads their curve codes)
-        cells = torch.bincount(out["sparse_batch"], minlength=len(points)).tolist()
+        cells = (torch.bincount(out["sparse_batch"], minlength=len(points)).tolist() if len(points) > 1
+                 else [out["sparse_batch"].shape[0]])
         parts: list[dict[str, Tensor]] = [{} for _ in points]
         for k, v in out.items():
             if k in ("center", "scale"):
